@@ -1,0 +1,10 @@
+//! tofu-rig: a capture-rig streaming processor that turns synchronized
+//! multi-camera video of a face into a mesh in one fixed artist topology
+//! (ToFu, Li et al., ICCV 2021).
+//!
+//! Modules, each depending only on those above it:
+//! - [`rig`]: cameras, intrinsics, distortion, poses, capture volume; rig TOML
+//!   and calibration import.
+#![deny(missing_docs)]
+
+pub mod rig;
