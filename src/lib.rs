@@ -5,6 +5,10 @@
 //! Modules, each depending only on those above it:
 //! - [`rig`]: cameras, intrinsics, distortion, poses, capture volume; rig TOML
 //!   and calibration import.
+//! - [`mesh`]: topology, normals, OBJ reading.
+//! - [`synth`]: the synthetic capture rig (face model, rendering).
 #![deny(missing_docs)]
 
+pub mod mesh;
 pub mod rig;
+pub mod synth;
