@@ -26,6 +26,37 @@ enum Command {
     /// Rig descriptions: check and import.
     #[command(subcommand)]
     Rig(RigCommand),
+    /// The synthetic capture rig (face model rendered from a rig's cameras).
+    #[command(subcommand)]
+    Synth(SynthCommand),
+}
+
+#[derive(Subcommand)]
+enum SynthCommand {
+    /// Render one frame of a sampled subject in every view into a contact sheet PNG.
+    Sheet(SheetArgs),
+}
+
+#[derive(Args)]
+struct SheetArgs {
+    /// Rig description.
+    #[arg(long, default_value = "rig-config/synthetic-8cam.toml")]
+    rig: PathBuf,
+    /// ICT-FaceKit folder [default: $TOFU_FACE_MODEL, else ../shared/facemodel/ict-facekit].
+    #[arg(long)]
+    face_model: Option<PathBuf>,
+    /// Seed of the subject and its pose.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Views per row.
+    #[arg(long, default_value_t = 4)]
+    columns: u32,
+    /// Output PNG.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Also write the subject's albedo texture (UV layout) to this PNG.
+    #[arg(long)]
+    albedo: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -109,7 +140,54 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Rig(RigCommand::Import(args)) => import_rig(args),
+        Command::Synth(SynthCommand::Sheet(args)) => synth_sheet(args),
     }
+}
+
+fn synth_sheet(args: SheetArgs) -> anyhow::Result<()> {
+    use rand::SeedableRng;
+    use tofu_rig::synth::{self, Exposure, FaceModel, Lighting, Scene, Subject};
+
+    let rig = Rig::load(&args.rig)?;
+    let model = FaceModel::load(&synth::face_model::face_model_dir(args.face_model.as_deref()))?;
+    let subject = Subject::sample(&model, args.seed);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ 0x5eed);
+    let params = synth::sample_still(&model, &subject, &mut rng);
+    let vertices = model.evaluate(&params);
+    let scene = Scene {
+        model: &model,
+        vertices: &vertices,
+        appearance: &subject.appearance,
+    };
+    let exposures: Vec<Exposure> = (0..rig.cameras.len() as u64)
+        .map(|i| Exposure {
+            noise_seed: args.seed.wrapping_mul(1000).wrapping_add(i),
+            ..Exposure::default()
+        })
+        .collect();
+    let started = std::time::Instant::now();
+    let views = synth::render_views(&scene, &rig.cameras, &Lighting::default(), &exposures);
+    let elapsed = started.elapsed().as_secs_f64();
+    synth::contact_sheet(&views, args.columns)
+        .save(&args.output)
+        .with_context(|| format!("writing {}", args.output.display()))?;
+    println!(
+        "wrote {} ({} views of rig `{}` in {:.3} s, {:.1} views/s)",
+        args.output.display(),
+        views.len(),
+        rig.name,
+        elapsed,
+        views.len() as f64 / elapsed
+    );
+    if let Some(path) = args.albedo {
+        subject
+            .appearance
+            .to_image()
+            .save(&path)
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
 }
 
 fn import_rig(args: ImportArgs) -> anyhow::Result<()> {

@@ -28,6 +28,8 @@ pub const NARROW_FACE_VERTICES: Range<usize> = 0..6706;
 pub const EYEBALL_LEFT: Range<usize> = 21451..23021;
 /// Right eyeball (sclera and iris).
 pub const EYEBALL_RIGHT: Range<usize> = 23021..24591;
+/// Sclera and iris vertex ranges of each eye.
+pub const EYES: [(Range<usize>, Range<usize>); 2] = [(21451..22221, 22221..23021), (23021..23791, 23791..24591)];
 /// Identity modes in the model.
 pub const IDENTITY_COUNT: usize = 100;
 /// Expression blendshapes in the model.
@@ -195,6 +197,11 @@ impl FaceModel {
     /// Number of vertices of the whole head.
     pub fn vertex_count(&self) -> usize {
         self.neutral.len()
+    }
+
+    /// Neutral head vertices, metres, head frame.
+    pub fn neutral(&self) -> &[Vector3<f32>] {
+        &self.neutral
     }
 
     /// Index of an expression by name.
