@@ -12,12 +12,19 @@ use tofu_rig::synth::{self, Exposure, FaceModel, Lighting, Scene, Subject};
 
 fn main() -> anyhow::Result<()> {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let model = FaceModel::load(&synth::face_model::face_model_dir(None).canonicalize().unwrap_or_else(|_| root.join("../shared/facemodel/ict-facekit")))?;
+    let model = FaceModel::load(
+        &synth::face_model::face_model_dir(None)
+            .canonicalize()
+            .unwrap_or_else(|_| root.join("../shared/facemodel/ict-facekit")),
+    )?;
     let threads = rayon::current_num_threads();
     println!("render benchmark: {threads} rayon threads");
     let started = Instant::now();
     let subject = Subject::sample(&model, 1);
-    println!("subject (identity + 2048×1024 albedo bake): {:.3} s", started.elapsed().as_secs_f64());
+    println!(
+        "subject (identity + 2048×1024 albedo bake): {:.3} s",
+        started.elapsed().as_secs_f64()
+    );
     for rig_file in ["synthetic-8cam.toml", "synthetic-15cam.toml"] {
         let rig = Rig::load(&root.join("rig-config").join(rig_file))?;
         let exposures = vec![Exposure::default(); rig.cameras.len()];
@@ -32,7 +39,12 @@ fn main() -> anyhow::Result<()> {
                 vertices: &vertices,
                 appearance: &subject.appearance,
             };
-            std::hint::black_box(synth::render_views(&scene, &rig.cameras, &Lighting::default(), &exposures));
+            std::hint::black_box(synth::render_views(
+                &scene,
+                &rig.cameras,
+                &Lighting::default(),
+                &exposures,
+            ));
         }
         let seconds = started.elapsed().as_secs_f64();
         let views = frames * rig.cameras.len();

@@ -6,9 +6,12 @@
 //! - [`rig`]: cameras, intrinsics, distortion, poses, capture volume; rig TOML
 //!   and calibration import.
 //! - [`mesh`]: topology, normals, OBJ reading.
-//! - [`synth`]: the synthetic capture rig (face model, rendering).
+//! - [`recording`]: MCAP recordings with Foxglove protobuf schemas.
+//! - [`synth`]: the synthetic capture rig (face model, rendering, sequences,
+//!   recordings with ground truth).
 #![deny(missing_docs)]
 
 pub mod mesh;
+pub mod recording;
 pub mod rig;
 pub mod synth;

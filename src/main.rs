@@ -35,6 +35,51 @@ enum Command {
 enum SynthCommand {
     /// Render one frame of a sampled subject in every view into a contact sheet PNG.
     Sheet(SheetArgs),
+    /// Render a 30 fps performance and write it as an MCAP recording with ground truth.
+    Record(RecordArgs),
+}
+
+#[derive(Args)]
+struct RecordArgs {
+    /// Rig description.
+    #[arg(long, default_value = "rig-config/synthetic-8cam.toml")]
+    rig: PathBuf,
+    /// ICT-FaceKit folder [default: $TOFU_FACE_MODEL, else ../shared/facemodel/ict-facekit].
+    #[arg(long)]
+    face_model: Option<PathBuf>,
+    /// Seed of the subject (identity and appearance).
+    #[arg(long, default_value_t = 1)]
+    subject_seed: u64,
+    /// Seed of the performance (expressions, motion, noise, faults).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Length, seconds.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+    /// Frame rate [default: the rig's].
+    #[arg(long)]
+    fps: Option<f64>,
+    /// Image storage: jpeg, png (lossless) or raw (rgb8).
+    #[arg(long, default_value = "jpeg", value_parser = ["jpeg", "png", "raw"])]
+    format: String,
+    /// JPEG quality (1–100).
+    #[arg(long, default_value_t = 85)]
+    quality: u8,
+    /// Sensor noise, 8-bit units.
+    #[arg(long, default_value_t = 1.5)]
+    noise: f32,
+    /// Per-camera clock offset, drawn from ±this, ms.
+    #[arg(long, default_value_t = 0.0)]
+    clock_offset_ms: f64,
+    /// Per-image timestamp jitter, drawn from ±this, ms.
+    #[arg(long, default_value_t = 0.0)]
+    jitter_ms: f64,
+    /// Probability of dropping each image.
+    #[arg(long, default_value_t = 0.0)]
+    drop_rate: f64,
+    /// Output MCAP file.
+    #[arg(short, long)]
+    output: PathBuf,
 }
 
 #[derive(Args)]
@@ -141,7 +186,94 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Rig(RigCommand::Import(args)) => import_rig(args),
         Command::Synth(SynthCommand::Sheet(args)) => synth_sheet(args),
+        Command::Synth(SynthCommand::Record(args)) => synth_record(args),
     }
+}
+
+fn synth_record(args: RecordArgs) -> anyhow::Result<()> {
+    use tofu_rig::recording::ImageFormat;
+    use tofu_rig::synth::record::{RecordSpec, TimingFaults, record_synthetic};
+    use tofu_rig::synth::sequence::PerformanceSpec;
+    use tofu_rig::synth::{self, FaceModel};
+
+    let rig = Rig::load(&args.rig)?;
+    let model = FaceModel::load(&synth::face_model::face_model_dir(
+        args.face_model.as_deref(),
+    ))?;
+    let fps = args.fps.unwrap_or(rig.fps);
+    if !(fps.is_finite() && fps > 0.0 && args.seconds.is_finite() && args.seconds > 0.0) {
+        bail!(
+            "--fps and --seconds must be positive (got {fps} fps, {} s)",
+            args.seconds
+        );
+    }
+    if !(0.0..=1.0).contains(&args.drop_rate) {
+        bail!(
+            "--drop-rate must be a probability in [0, 1], got {}",
+            args.drop_rate
+        );
+    }
+    let image_format = match args.format.as_str() {
+        "png" => ImageFormat::Png,
+        "raw" => ImageFormat::Raw,
+        _ => ImageFormat::Jpeg {
+            quality: args.quality,
+        },
+    };
+    let spec = RecordSpec {
+        performance: PerformanceSpec {
+            fps,
+            frames: (args.seconds * fps).round().max(1.0) as usize,
+            seed: args.seed,
+        },
+        subject_seed: args.subject_seed,
+        image_format,
+        faults: TimingFaults {
+            clock_offset_ms: args.clock_offset_ms,
+            jitter_ms: args.jitter_ms,
+            drop_probability: args.drop_rate,
+        },
+        noise_sigma: args.noise,
+    };
+    let progress = indicatif::ProgressBar::new(spec.performance.frames as u64).with_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} frames, {per_sec}, ETA {eta}",
+        )
+        .expect("valid progress template"),
+    );
+    let started = std::time::Instant::now();
+    let report = record_synthetic(&model, &rig, &spec, &args.output, |_| progress.inc(1))?;
+    progress.finish_and_clear();
+    let seconds = started.elapsed().as_secs_f64();
+    let bytes = std::fs::metadata(&args.output)
+        .map(|m| m.len())
+        .unwrap_or(0);
+    println!(
+        "wrote {}: {} frames × {} cameras of rig `{}`, {} images, {:.2} MB, in {:.1} s ({:.1} frames/s)",
+        args.output.display(),
+        report.frames,
+        rig.cameras.len(),
+        rig.name,
+        report.images,
+        bytes as f64 / 1e6,
+        seconds,
+        report.frames as f64 / seconds
+    );
+    let dropped: u64 = report.dropped_per_camera.iter().sum();
+    if dropped > 0 || args.clock_offset_ms > 0.0 {
+        for (camera, (drops, offset)) in rig.cameras.iter().zip(
+            report
+                .dropped_per_camera
+                .iter()
+                .zip(&report.clock_offsets_ms),
+        ) {
+            println!(
+                "  {:<10} dropped {drops:>4}  clock offset {offset:+.3} ms",
+                camera.name
+            );
+        }
+    }
+    Ok(())
 }
 
 fn synth_sheet(args: SheetArgs) -> anyhow::Result<()> {
@@ -149,7 +281,9 @@ fn synth_sheet(args: SheetArgs) -> anyhow::Result<()> {
     use tofu_rig::synth::{self, Exposure, FaceModel, Lighting, Scene, Subject};
 
     let rig = Rig::load(&args.rig)?;
-    let model = FaceModel::load(&synth::face_model::face_model_dir(args.face_model.as_deref()))?;
+    let model = FaceModel::load(&synth::face_model::face_model_dir(
+        args.face_model.as_deref(),
+    ))?;
     let subject = Subject::sample(&model, args.seed);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ 0x5eed);
     let params = synth::sample_still(&model, &subject, &mut rng);

@@ -10,7 +10,12 @@ use tofu_rig::synth::face_model::FACE_VERTICES;
 use tofu_rig::synth::render::vertex_visibility;
 use tofu_rig::synth::{Exposure, FaceParams, Lighting, RenderedView, Scene, Subject, render_views};
 
-fn render(rig: &Rig, params: &FaceParams, subject: &Subject, noise_seed: u64) -> (Vec<Point3<f32>>, Vec<RenderedView>) {
+fn render(
+    rig: &Rig,
+    params: &FaceParams,
+    subject: &Subject,
+    noise_seed: u64,
+) -> (Vec<Point3<f32>>, Vec<RenderedView>) {
     let model = common::face_model();
     let vertices = model.evaluate(params);
     let scene = Scene {
@@ -32,7 +37,11 @@ fn frontal_camera(rig: &Rig) -> &Camera {
     // The camera whose optical axis points most directly at the face (−z).
     rig.cameras
         .iter()
-        .min_by(|a, b| a.optical_axis_in_world().z.total_cmp(&b.optical_axis_in_world().z))
+        .min_by(|a, b| {
+            a.optical_axis_in_world()
+                .z
+                .total_cmp(&b.optical_axis_in_world().z)
+        })
         .expect("rig has cameras")
 }
 
@@ -80,13 +89,19 @@ fn a_vertex_projects_onto_the_pixel_drawn_for_it() -> Result<()> {
     for (camera, view) in facing {
         checked += 1;
         let point = vertices[nose_tip].cast::<f64>();
-        let pixel = camera.project(&point).expect("nose in front of every camera");
+        let pixel = camera
+            .project(&point)
+            .expect("nose in front of every camera");
         let (x, y) = (pixel.x.round() as u32, pixel.y.round() as u32);
         let depth = (camera.camera_from_world * point).z as f32;
         // The surface drawn at that pixel is the nose tip (within the depth
         // change across half a pixel of a steep surface).
         let drawn = view.depth_at(x, y);
-        assert!((drawn - depth).abs() < 0.002, "{}: drawn {drawn} m, vertex {depth} m", camera.name);
+        assert!(
+            (drawn - depth).abs() < 0.002,
+            "{}: drawn {drawn} m, vertex {depth} m",
+            camera.name
+        );
     }
     assert!(checked >= 4, "only {checked} cameras face the head");
     Ok(())
@@ -103,20 +118,38 @@ fn visibility_separates_front_from_back() -> Result<()> {
     };
     let (vertices, views) = render(&rig, &params, &subject, 0);
     let camera = frontal_camera(&rig);
-    let index = rig.cameras.iter().position(|c| c.name == camera.name).unwrap();
+    let index = rig
+        .cameras
+        .iter()
+        .position(|c| c.name == camera.name)
+        .unwrap();
     let visible = vertex_visibility(&views[index], camera, &vertices, 0..vertices.len(), 0.003);
-    assert!(visible[model.landmarks[30] as usize], "nose tip visible from the front");
+    assert!(
+        visible[model.landmarks[30] as usize],
+        "nose tip visible from the front"
+    );
     // The rearmost vertex of the back of the head is hidden by the head.
     let back = (9409..11248)
         .min_by(|&a, &b| vertices[a].z.total_cmp(&vertices[b].z))
         .unwrap();
     assert!(!visible[back], "back of the head hidden from the front");
     let face_visible = visible[FACE_VERTICES].iter().filter(|&&v| v).count();
-    assert!(face_visible > 3000, "only {face_visible} face vertices visible from the front");
+    assert!(
+        face_visible > 3000,
+        "only {face_visible} face vertices visible from the front"
+    );
     // Drawn pixels over the face are not background.
-    let pixel = camera.project(&vertices[model.landmarks[30] as usize].cast()).unwrap();
-    let rgb = views[index].image.get_pixel(pixel.x.round() as u32, pixel.y.round() as u32).0;
-    assert!(rgb.iter().map(|&c| c as u32).sum::<u32>() > 150, "skin at the nose: {rgb:?}");
+    let pixel = camera
+        .project(&vertices[model.landmarks[30] as usize].cast())
+        .unwrap();
+    let rgb = views[index]
+        .image
+        .get_pixel(pixel.x.round() as u32, pixel.y.round() as u32)
+        .0;
+    assert!(
+        rgb.iter().map(|&c| c as u32).sum::<u32>() > 150,
+        "skin at the nose: {rgb:?}"
+    );
     Ok(())
 }
 
@@ -124,6 +157,9 @@ fn visibility_separates_front_from_back() -> Result<()> {
 fn expression_archetypes_use_existing_blendshapes() {
     let model = common::face_model();
     for name in tofu_rig::synth::sample::archetype_blendshapes() {
-        assert!(model.expression_index(name).is_some(), "{name} not in the model");
+        assert!(
+            model.expression_index(name).is_some(),
+            "{name} not in the model"
+        );
     }
 }

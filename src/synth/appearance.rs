@@ -52,7 +52,10 @@ pub fn material_colour(material: &str, appearance: &Appearance) -> Option<Rgb> {
 /// Materials that are transparent overlays in the original model and are not
 /// drawn (they would hide the eyes).
 pub fn is_hidden_material(material: &str) -> bool {
-    matches!(material, "M_LacrimalFluid" | "M_EyeBlend" | "M_EyeOcclusion")
+    matches!(
+        material,
+        "M_LacrimalFluid" | "M_EyeBlend" | "M_EyeOcclusion"
+    )
 }
 
 impl Appearance {
@@ -64,14 +67,22 @@ impl Appearance {
         let light = Vector3::new(0.80, 0.60, 0.50);
         let dark = Vector3::new(0.33, 0.21, 0.15);
         let skin = light.lerp(&dark, darkness);
-        let iris_palette = [[0.25, 0.15, 0.08], [0.15, 0.25, 0.35], [0.2, 0.3, 0.15], [0.1, 0.07, 0.05]];
+        let iris_palette = [
+            [0.25, 0.15, 0.08],
+            [0.15, 0.25, 0.35],
+            [0.2, 0.3, 0.15],
+            [0.1, 0.07, 0.05],
+        ];
         let iris = iris_palette[rng.random_range(0..iris_palette.len())];
         let features = Features::new(model, head, &mut rng, skin);
         let width = size * ALBEDO_TILES;
         let mut albedo = vec![[0.0f32; 3]; (width * size) as usize];
         let mut covered = vec![false; albedo.len()];
         let topology = &model.topology;
-        let skin_ids: Vec<u16> = SKIN_MATERIALS.iter().filter_map(|m| topology.material(m)).collect();
+        let skin_ids: Vec<u16> = SKIN_MATERIALS
+            .iter()
+            .filter_map(|m| topology.material(m))
+            .collect();
         for (t, triangle) in topology.triangles.iter().enumerate() {
             if !skin_ids.contains(&topology.triangle_materials[t]) {
                 continue;
@@ -159,7 +170,12 @@ struct Features {
 }
 
 impl Features {
-    fn new(model: &FaceModel, head: &[Vector3<f32>], rng: &mut ChaCha8Rng, skin: Vector3<f32>) -> Features {
+    fn new(
+        model: &FaceModel,
+        head: &[Vector3<f32>],
+        rng: &mut ChaCha8Rng,
+        skin: Vector3<f32>,
+    ) -> Features {
         let landmark = |i: usize| head[model.landmarks[i] as usize];
         let xy = |i: usize| Point2::new(landmark(i).x, landmark(i).y);
         let lip_tint = Vector3::new(rng.random_range(0.55..0.7), 0.28, 0.3);
@@ -188,7 +204,11 @@ impl Features {
         }
         if p.z > self.front_z {
             let point = Point2::new(p.x, p.y);
-            let lip = smoothstep(0.0015, -0.0015, signed_distance_to_polygon(&point, &self.lips));
+            let lip = smoothstep(
+                0.0015,
+                -0.0015,
+                signed_distance_to_polygon(&point, &self.lips),
+            );
             colour = colour.lerp(&self.lip_colour, lip);
             let brow_distance = self
                 .brows
@@ -196,7 +216,10 @@ impl Features {
                 .map(|line| distance_to_polyline(&point, line))
                 .fold(f32::INFINITY, f32::min);
             // Hair strands: streaky noise stretched along x.
-            let strands = value_noise(&Vector3::new(p.x / 0.004, p.y / 0.0006, p.z / 0.004), s ^ 0x1234);
+            let strands = value_noise(
+                &Vector3::new(p.x / 0.004, p.y / 0.0006, p.z / 0.004),
+                s ^ 0x1234,
+            );
             let brow = smoothstep(0.0055, 0.003, brow_distance) * (0.55 + 0.45 * strands);
             colour = colour.lerp(&self.brow_colour, brow);
         }
@@ -318,8 +341,14 @@ mod tests {
             Point2::new(1.0, 1.0),
             Point2::new(0.0, 1.0),
         ];
-        approx::assert_abs_diff_eq!(signed_distance_to_polygon(&Point2::new(0.5, 0.25), &square), -0.25);
-        approx::assert_abs_diff_eq!(signed_distance_to_polygon(&Point2::new(2.0, 0.5), &square), 1.0);
+        approx::assert_abs_diff_eq!(
+            signed_distance_to_polygon(&Point2::new(0.5, 0.25), &square),
+            -0.25
+        );
+        approx::assert_abs_diff_eq!(
+            signed_distance_to_polygon(&Point2::new(2.0, 0.5), &square),
+            1.0
+        );
     }
 
     #[test]

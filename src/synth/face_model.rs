@@ -29,7 +29,8 @@ pub const EYEBALL_LEFT: Range<usize> = 21451..23021;
 /// Right eyeball (sclera and iris).
 pub const EYEBALL_RIGHT: Range<usize> = 23021..24591;
 /// Sclera and iris vertex ranges of each eye.
-pub const EYES: [(Range<usize>, Range<usize>); 2] = [(21451..22221, 22221..23021), (23021..23791, 23791..24591)];
+pub const EYES: [(Range<usize>, Range<usize>); 2] =
+    [(21451..22221, 22221..23021), (23021..23791, 23791..24591)];
 /// Identity modes in the model.
 pub const IDENTITY_COUNT: usize = 100;
 /// Expression blendshapes in the model.

@@ -4,8 +4,10 @@
 pub mod appearance;
 pub mod face_model;
 mod raster;
+pub mod record;
 pub mod render;
 pub mod sample;
+pub mod sequence;
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use rand::{Rng, SeedableRng};
@@ -74,10 +76,19 @@ pub fn contact_sheet(views: &[RenderedView], columns: u32) -> image::RgbImage {
         .fold((1, 1), |(a, b), (c, d)| (a.max(c), b.max(d)));
     let rows = (views.len() as u32).div_ceil(columns).max(1);
     let gap = 4;
-    let mut sheet = image::RgbImage::from_pixel(columns * (w + gap) + gap, rows * (h + gap) + gap, image::Rgb([24, 24, 24]));
+    let mut sheet = image::RgbImage::from_pixel(
+        columns * (w + gap) + gap,
+        rows * (h + gap) + gap,
+        image::Rgb([24, 24, 24]),
+    );
     for (i, view) in views.iter().enumerate() {
         let (col, row) = (i as u32 % columns, i as u32 / columns);
-        image::imageops::overlay(&mut sheet, &view.image, (gap + col * (w + gap)) as i64, (gap + row * (h + gap)) as i64);
+        image::imageops::overlay(
+            &mut sheet,
+            &view.image,
+            (gap + col * (w + gap)) as i64,
+            (gap + row * (h + gap)) as i64,
+        );
     }
     sheet
 }

@@ -31,7 +31,12 @@ pub struct Fragment {
 /// Calls `shade` for every pixel centre of a `width × height` image inside the
 /// triangle (either winding). Triangles with a corner behind the camera are
 /// skipped: the capture volume is always in front of every camera.
-pub fn rasterize(corners: [ScreenVertex; 3], width: u32, height: u32, mut shade: impl FnMut(Fragment)) {
+pub fn rasterize(
+    corners: [ScreenVertex; 3],
+    width: u32,
+    height: u32,
+    mut shade: impl FnMut(Fragment),
+) {
     let [a, b, c] = corners;
     if a.depth <= 0.0 || b.depth <= 0.0 || c.depth <= 0.0 {
         return;
@@ -52,7 +57,11 @@ pub fn rasterize(corners: [ScreenVertex; 3], width: u32, height: u32, mut shade:
         for x in min_x as u32..=max_x as u32 {
             let (px, py) = (x as f32, y as f32);
             // Screen-space barycentrics; the same sign as `area` means inside.
-            let screen = [edge(b, c, px, py) / area, edge(c, a, px, py) / area, edge(a, b, px, py) / area];
+            let screen = [
+                edge(b, c, px, py) / area,
+                edge(c, a, px, py) / area,
+                edge(a, b, px, py) / area,
+            ];
             if screen.iter().any(|&w| w < 0.0) {
                 continue;
             }
@@ -67,7 +76,11 @@ pub fn rasterize(corners: [ScreenVertex; 3], width: u32, height: u32, mut shade:
                 x,
                 y,
                 depth: 1.0 / sum,
-                weights: [perspective[0] / sum, perspective[1] / sum, perspective[2] / sum],
+                weights: [
+                    perspective[0] / sum,
+                    perspective[1] / sum,
+                    perspective[2] / sum,
+                ],
             });
         }
     }
@@ -89,8 +102,16 @@ mod tests {
     #[test]
     fn covers_pixel_centres_inside_either_winding() {
         for corners in [
-            [corner(0.0, 0.0, 1.0), corner(4.0, 0.0, 1.0), corner(0.0, 4.0, 1.0)],
-            [corner(0.0, 0.0, 1.0), corner(0.0, 4.0, 1.0), corner(4.0, 0.0, 1.0)],
+            [
+                corner(0.0, 0.0, 1.0),
+                corner(4.0, 0.0, 1.0),
+                corner(0.0, 4.0, 1.0),
+            ],
+            [
+                corner(0.0, 0.0, 1.0),
+                corner(0.0, 4.0, 1.0),
+                corner(4.0, 0.0, 1.0),
+            ],
         ] {
             let mut count = 0;
             rasterize(corners, 10, 10, |f| {
@@ -106,7 +127,11 @@ mod tests {
     fn weights_are_perspective_correct() {
         // A segment from depth 1 to depth 3: the screen midpoint sees the 3D
         // point at a quarter of the way (1/z interpolates linearly).
-        let corners = [corner(0.0, 0.0, 1.0), corner(8.0, 0.0, 3.0), corner(0.0, 8.0, 1.0)];
+        let corners = [
+            corner(0.0, 0.0, 1.0),
+            corner(8.0, 0.0, 3.0),
+            corner(0.0, 8.0, 1.0),
+        ];
         let mut found = None;
         rasterize(corners, 16, 16, |f| {
             if f.x == 4 && f.y == 0 {

@@ -11,7 +11,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 
-use super::appearance::{Appearance, Rgb, SKIN_MATERIALS, is_hidden_material, material_colour, srgb_u8};
+use super::appearance::{
+    Appearance, Rgb, SKIN_MATERIALS, is_hidden_material, material_colour, srgb_u8,
+};
 use super::face_model::{EYES, FaceModel};
 use super::raster::{ScreenVertex, rasterize};
 use crate::mesh::vertex_normals;
@@ -93,7 +95,12 @@ impl RenderedView {
 }
 
 /// Renders every camera in parallel; `exposures[i]` belongs to `cameras[i]`.
-pub fn render_views(scene: &Scene, cameras: &[Camera], lighting: &Lighting, exposures: &[Exposure]) -> Vec<RenderedView> {
+pub fn render_views(
+    scene: &Scene,
+    cameras: &[Camera],
+    lighting: &Lighting,
+    exposures: &[Exposure],
+) -> Vec<RenderedView> {
     let normals = vertex_normals(scene.vertices, &scene.model.topology.triangles);
     let cornea = cornea_triangles(scene.model);
     cameras
@@ -114,7 +121,8 @@ fn cornea_triangles(model: &FaceModel) -> Vec<bool> {
     for (sclera, iris) in EYES {
         let iris_vertices = &neutral[iris];
         let centre = iris_vertices.iter().sum::<Vector3<f32>>() / iris_vertices.len() as f32;
-        let radial = |v: &Vector3<f32>| ((v.x - centre.x).powi(2) + (v.y - centre.y).powi(2)).sqrt();
+        let radial =
+            |v: &Vector3<f32>| ((v.x - centre.x).powi(2) + (v.y - centre.y).powi(2)).sqrt();
         let radius = iris_vertices.iter().map(radial).fold(0.0, f32::max);
         for (t, triangle) in model.topology.triangles.iter().enumerate() {
             cornea[t] |= triangle.iter().all(|&v| {
@@ -140,7 +148,11 @@ fn render_view(
     exposure: &Exposure,
 ) -> RenderedView {
     let (width, height) = (camera.resolution.width, camera.resolution.height);
-    let screen: Vec<ScreenVertex> = scene.vertices.iter().map(|v| screen_vertex(camera, v)).collect();
+    let screen: Vec<ScreenVertex> = scene
+        .vertices
+        .iter()
+        .map(|v| screen_vertex(camera, v))
+        .collect();
     let mut frame: Vec<Pixel> = (0..width * height)
         .map(|_| Pixel {
             depth: f32::INFINITY,
@@ -158,7 +170,9 @@ fn render_view(
         if matches!(shading, MaterialShading::Hidden) || cornea[t] {
             continue;
         }
-        let in_mouth = triangle.iter().any(|&v| MOUTH_SOCKET.contains(&(v as usize)));
+        let in_mouth = triangle
+            .iter()
+            .any(|&v| MOUTH_SOCKET.contains(&(v as usize)));
         let corners = triangle.map(|v| screen[v as usize]);
         let n = triangle.map(|v| normals[v as usize]);
         let uv = topology.triangle_uvs[t].map(|i| topology.uvs[i as usize]);
@@ -237,7 +251,8 @@ fn screen_vertex(camera: &Camera, vertex: &Point3<f32>) -> ScreenVertex {
 
 fn finish(frame: Vec<Pixel>, width: u32, height: u32, exposure: &Exposure) -> RenderedView {
     let mut rng = ChaCha8Rng::seed_from_u64(exposure.noise_seed);
-    let noise = Normal::new(0.0f32, exposure.noise_sigma.max(0.0)).expect("sigma is finite and non-negative");
+    let noise = Normal::new(0.0f32, exposure.noise_sigma.max(0.0))
+        .expect("sigma is finite and non-negative");
     let mut image = image::RgbImage::new(width, height);
     for (pixel, out) in frame.iter().zip(image.pixels_mut()) {
         for c in 0..3 {

@@ -23,23 +23,64 @@ pub fn sample_identity(rng: &mut impl Rng) -> Vec<f32> {
 /// Archetypes: (blendshape, lower weight, upper weight) sets.
 const ARCHETYPES: &[&[(&str, f32, f32)]] = &[
     &[],
-    &[("mouthSmile_L", 0.5, 1.0), ("mouthSmile_R", 0.5, 1.0), ("cheekSquint_L", 0.2, 0.6), ("cheekSquint_R", 0.2, 0.6)],
-    &[("jawOpen", 0.8, 1.0), ("mouthStretch_L", 0.0, 0.5), ("mouthStretch_R", 0.0, 0.5)],
-    &[("jawOpen", 0.4, 0.8), ("jawLeft", 0.5, 1.0), ("mouthLeft", 0.2, 0.6)],
-    &[("jawOpen", 0.4, 0.8), ("jawRight", 0.5, 1.0), ("mouthRight", 0.2, 0.6)],
-    &[("cheekPuff_L", 0.7, 1.0), ("cheekPuff_R", 0.7, 1.0), ("mouthClose", 0.2, 0.5)],
+    &[
+        ("mouthSmile_L", 0.5, 1.0),
+        ("mouthSmile_R", 0.5, 1.0),
+        ("cheekSquint_L", 0.2, 0.6),
+        ("cheekSquint_R", 0.2, 0.6),
+    ],
+    &[
+        ("jawOpen", 0.8, 1.0),
+        ("mouthStretch_L", 0.0, 0.5),
+        ("mouthStretch_R", 0.0, 0.5),
+    ],
+    &[
+        ("jawOpen", 0.4, 0.8),
+        ("jawLeft", 0.5, 1.0),
+        ("mouthLeft", 0.2, 0.6),
+    ],
+    &[
+        ("jawOpen", 0.4, 0.8),
+        ("jawRight", 0.5, 1.0),
+        ("mouthRight", 0.2, 0.6),
+    ],
+    &[
+        ("cheekPuff_L", 0.7, 1.0),
+        ("cheekPuff_R", 0.7, 1.0),
+        ("mouthClose", 0.2, 0.5),
+    ],
     &[("eyeBlink_L", 0.9, 1.0), ("eyeBlink_R", 0.9, 1.0)],
     &[("eyeBlink_L", 0.8, 1.0), ("mouthSmile_L", 0.3, 0.8)],
-    &[("browInnerUp_L", 0.5, 1.0), ("browInnerUp_R", 0.5, 1.0), ("eyeWide_L", 0.4, 1.0), ("eyeWide_R", 0.4, 1.0), ("jawOpen", 0.2, 0.5)],
-    &[("browDown_L", 0.5, 1.0), ("browDown_R", 0.5, 1.0), ("mouthFrown_L", 0.4, 0.9), ("mouthFrown_R", 0.4, 0.9), ("noseSneer_L", 0.2, 0.7), ("noseSneer_R", 0.2, 0.7)],
+    &[
+        ("browInnerUp_L", 0.5, 1.0),
+        ("browInnerUp_R", 0.5, 1.0),
+        ("eyeWide_L", 0.4, 1.0),
+        ("eyeWide_R", 0.4, 1.0),
+        ("jawOpen", 0.2, 0.5),
+    ],
+    &[
+        ("browDown_L", 0.5, 1.0),
+        ("browDown_R", 0.5, 1.0),
+        ("mouthFrown_L", 0.4, 0.9),
+        ("mouthFrown_R", 0.4, 0.9),
+        ("noseSneer_L", 0.2, 0.7),
+        ("noseSneer_R", 0.2, 0.7),
+    ],
     &[("mouthFunnel", 0.5, 1.0), ("mouthPucker", 0.3, 0.8)],
-    &[("mouthRollLower", 0.4, 0.9), ("mouthRollUpper", 0.4, 0.9), ("mouthPress_L", 0.3, 0.7), ("mouthPress_R", 0.3, 0.7)],
+    &[
+        ("mouthRollLower", 0.4, 0.9),
+        ("mouthRollUpper", 0.4, 0.9),
+        ("mouthPress_L", 0.3, 0.7),
+        ("mouthPress_R", 0.3, 0.7),
+    ],
     &[("jawForward", 0.5, 1.0), ("mouthShrugLower", 0.3, 0.8)],
 ];
 
 /// Every blendshape name the archetypes use.
 pub fn archetype_blendshapes() -> impl Iterator<Item = &'static str> {
-    ARCHETYPES.iter().flat_map(|a| a.iter().map(|&(name, _, _)| name))
+    ARCHETYPES
+        .iter()
+        .flat_map(|a| a.iter().map(|&(name, _, _)| name))
 }
 
 /// A sparse expression weight vector for the model.

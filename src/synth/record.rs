@@ -1,0 +1,233 @@
+//! Synthetic recordings: a performance rendered from every camera of a rig and
+//! written as an MCAP recording with exact ground truth, optionally with the
+//! timing faults a synchronizer must handle (per-camera clock offsets,
+//! timestamp jitter, dropped frames). Deterministic in the seeds.
+
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use super::Subject;
+use super::face_model::{FACE_VERTICES, FaceModel};
+use super::render::{Exposure, Lighting, Scene, render_views, vertex_visibility};
+use super::sequence::{PerformanceSpec, performance};
+use crate::recording::schemas::{FaceGroundTruth, Quaternion, Timestamp, Vector3};
+use crate::recording::{
+    ImageFormat, RecordingWriteError, RecordingWriter, WORLD_FRAME, encode_image,
+};
+use crate::rig::Rig;
+
+/// 2026-01-01T00:00:00Z: the fixed start of synthetic recordings, so that
+/// the same seeds give the same bytes.
+pub const SYNTHETIC_START_NS: u64 = 1_767_225_600_000_000_000;
+
+/// A vertex counts as visible in a view within this depth of the z-buffer.
+const VISIBILITY_TOLERANCE_M: f32 = 0.002;
+
+/// Timing faults injected into image timestamps and delivery.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TimingFaults {
+    /// Each camera's clock is offset by a constant drawn from ±this, ms.
+    pub clock_offset_ms: f64,
+    /// Each image's timestamp moves by a value drawn from ±this, ms.
+    pub jitter_ms: f64,
+    /// Probability that an image is dropped.
+    pub drop_probability: f64,
+}
+
+/// What to record.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordSpec {
+    /// The performance (frame rate, length, motion seed).
+    pub performance: PerformanceSpec,
+    /// Seed of the subject (identity and appearance).
+    pub subject_seed: u64,
+    /// How images are stored.
+    pub image_format: ImageFormat,
+    /// Injected timing faults (none by default: a hardware-triggered rig).
+    pub faults: TimingFaults,
+    /// Sensor noise, 8-bit units.
+    pub noise_sigma: f32,
+}
+
+/// What a synthetic recording holds.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RecordReport {
+    /// Frames (triggers) rendered.
+    pub frames: usize,
+    /// Images written.
+    pub images: u64,
+    /// Images dropped by the injected faults, per camera (rig order).
+    pub dropped_per_camera: Vec<u64>,
+    /// The per-camera clock offsets applied, ms.
+    pub clock_offsets_ms: Vec<f64>,
+}
+
+/// Renders `spec`'s performance from every camera of `rig` and writes it to
+/// `path`. `on_frame` is called after each frame (for progress).
+pub fn record_synthetic(
+    model: &FaceModel,
+    rig: &Rig,
+    spec: &RecordSpec,
+    path: &Path,
+    mut on_frame: impl FnMut(usize),
+) -> Result<RecordReport, RecordingWriteError> {
+    let subject = Subject::sample(model, spec.subject_seed);
+    let frames = performance(model, &subject, &spec.performance);
+    let mut faults_rng = ChaCha8Rng::seed_from_u64(spec.performance.seed ^ 0xfa17);
+    let offsets_ms: Vec<f64> = rig
+        .cameras
+        .iter()
+        .map(|_| symmetric(&mut faults_rng, spec.faults.clock_offset_ms))
+        .collect();
+    let mut writer = RecordingWriter::create(path, rig, spec.image_format, SYNTHETIC_START_NS)?;
+    let mut report = RecordReport {
+        frames: frames.len(),
+        dropped_per_camera: vec![0; rig.cameras.len()],
+        clock_offsets_ms: offsets_ms.clone(),
+        ..RecordReport::default()
+    };
+    let period_ns = 1e9 / spec.performance.fps;
+    for (frame, params) in frames.iter().enumerate() {
+        let trigger_ns = SYNTHETIC_START_NS + (frame as f64 * period_ns).round() as u64;
+        let vertices = model.evaluate(params);
+        let scene = Scene {
+            model,
+            vertices: &vertices,
+            appearance: &subject.appearance,
+        };
+        let exposures: Vec<Exposure> = (0..rig.cameras.len())
+            .map(|camera| Exposure {
+                noise_sigma: spec.noise_sigma,
+                noise_seed: spec.performance.seed ^ ((frame as u64) << 16) ^ camera as u64,
+                ..Exposure::default()
+            })
+            .collect();
+        let views = render_views(&scene, &rig.cameras, &Lighting::default(), &exposures);
+        // Draw every camera's faults in a fixed order, whatever is dropped.
+        let timing: Vec<(u64, bool)> = offsets_ms
+            .iter()
+            .map(|offset_ms| {
+                let shift_ms = offset_ms + symmetric(&mut faults_rng, spec.faults.jitter_ms);
+                let dropped = faults_rng.random_bool(spec.faults.drop_probability.clamp(0.0, 1.0));
+                (
+                    trigger_ns.saturating_add_signed((shift_ms * 1e6).round() as i64),
+                    dropped,
+                )
+            })
+            .collect();
+        let format = writer.image_format();
+        let encoded = views
+            .par_iter()
+            .zip(&rig.cameras)
+            .zip(&timing)
+            .map(|((view, camera), &(timestamp_ns, _))| {
+                encode_image(format, camera.name.clone(), timestamp_ns, &view.image)
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|message| RecordingWriteError::Io {
+                path: path.display().to_string(),
+                message,
+            })?;
+        for (camera, image) in encoded.iter().enumerate() {
+            let (timestamp_ns, dropped) = timing[camera];
+            if dropped {
+                report.dropped_per_camera[camera] += 1;
+            } else {
+                writer.write_image(camera, frame as u32, timestamp_ns, image)?;
+                report.images += 1;
+            }
+        }
+        let visibility = rig
+            .cameras
+            .iter()
+            .zip(&views)
+            .map(|(camera, view)| {
+                pack_bits(&vertex_visibility(
+                    view,
+                    camera,
+                    &vertices,
+                    FACE_VERTICES,
+                    VISIBILITY_TOLERANCE_M,
+                ))
+            })
+            .collect();
+        let head = params.world_from_head;
+        let truth = FaceGroundTruth {
+            timestamp: Some(Timestamp::from_nanos(trigger_ns)),
+            frame_id: WORLD_FRAME.into(),
+            vertex_count: FACE_VERTICES.len() as u32,
+            vertices_f32le: vertices[FACE_VERTICES]
+                .iter()
+                .flat_map(|v| [v.x, v.y, v.z])
+                .flat_map(f32::to_le_bytes)
+                .collect(),
+            identity: params.identity.clone(),
+            expression: params.expression.clone(),
+            gaze_rad: params.gaze_rad.to_vec(),
+            head_translation: Some(Vector3 {
+                x: head.translation.x as f64,
+                y: head.translation.y as f64,
+                z: head.translation.z as f64,
+            }),
+            head_rotation: Some(Quaternion {
+                x: head.rotation.i as f64,
+                y: head.rotation.j as f64,
+                z: head.rotation.k as f64,
+                w: head.rotation.w as f64,
+            }),
+            visibility,
+        };
+        writer.write_ground_truth(frame as u32, trigger_ns, &truth)?;
+        on_frame(frame);
+    }
+    writer.finish()?;
+    Ok(report)
+}
+
+/// Uniform in [−limit, limit] (0 without drawing when the limit is 0, so a
+/// fault-free recording does not depend on the fault stream).
+fn symmetric(rng: &mut ChaCha8Rng, limit: f64) -> f64 {
+    if limit > 0.0 {
+        rng.random_range(-limit..=limit)
+    } else {
+        0.0
+    }
+}
+
+/// One bit per flag, least significant bit first.
+pub fn pack_bits(flags: &[bool]) -> Vec<u8> {
+    flags
+        .chunks(8)
+        .map(|chunk| {
+            chunk
+                .iter()
+                .enumerate()
+                .fold(0u8, |byte, (i, &f)| byte | ((f as u8) << i))
+        })
+        .collect()
+}
+
+/// Inverse of [`pack_bits`] for `count` flags.
+pub fn unpack_bits(bytes: &[u8], count: usize) -> Vec<bool> {
+    (0..count)
+        .map(|i| bytes.get(i / 8).is_some_and(|b| b >> (i % 8) & 1 == 1))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bits_round_trip() {
+        let flags = [
+            true, false, true, true, false, false, false, true, true, false,
+        ];
+        let packed = pack_bits(&flags);
+        assert_eq!(packed, vec![0b1000_1101, 0b01]);
+        assert_eq!(unpack_bits(&packed, flags.len()), flags);
+    }
+}
