@@ -249,3 +249,28 @@ fn injected_faults_are_counted_exactly() -> Result<()> {
     }
     Ok(())
 }
+
+/// The shipped sample recording is exactly what its documented command writes
+/// (recordings/README.md), and reads back with 8 cameras and ground truth.
+#[test]
+fn shipped_sample_recording_is_current() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let regenerated = dir.path().join("sample-8cam.mcap");
+    let rig = common::rig_config("synthetic-8cam.toml");
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_tofu"))
+        .args(["synth", "record", "--rig"])
+        .arg(&rig)
+        .args(["--seconds", "2", "--quality", "75", "-o"])
+        .arg(&regenerated)
+        .env("TOFU_FACE_MODEL", common::face_model_dir())
+        .output()?;
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let shipped = std::fs::read(common::repo_root().join("recordings/sample-8cam.mcap"))?;
+    let fresh = std::fs::read(&regenerated)?;
+    assert!(shipped == fresh, "recordings/sample-8cam.mcap is stale: regenerate it (recordings/README.md)");
+    let topics = read_topics(&shipped)?;
+    let cameras = topics.keys().filter(|t| t.ends_with("/image")).count();
+    assert_eq!(cameras, 8);
+    assert_eq!(topics[GROUND_TRUTH_TOPIC].len(), 60);
+    Ok(())
+}
