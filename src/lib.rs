@@ -5,13 +5,17 @@
 //! Modules, each depending only on those above it:
 //! - [`rig`]: cameras, intrinsics, distortion, poses, capture volume; rig TOML
 //!   and calibration import.
+//! - [`frame`]: frames (camera, trigger, exposure time, pixels).
+//! - [`sync`]: the sans-io frame-set synchronizer.
 //! - [`mesh`]: topology, normals, OBJ reading.
 //! - [`recording`]: MCAP recordings with Foxglove protobuf schemas.
 //! - [`synth`]: the synthetic capture rig (face model, rendering, sequences,
 //!   recordings with ground truth).
 #![deny(missing_docs)]
 
+pub mod frame;
 pub mod mesh;
 pub mod recording;
 pub mod rig;
+pub mod sync;
 pub mod synth;

@@ -264,10 +264,17 @@ fn shipped_sample_recording_is_current() -> Result<()> {
         .arg(&regenerated)
         .env("TOFU_FACE_MODEL", common::face_model_dir())
         .output()?;
-    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
     let shipped = std::fs::read(common::repo_root().join("recordings/sample-8cam.mcap"))?;
     let fresh = std::fs::read(&regenerated)?;
-    assert!(shipped == fresh, "recordings/sample-8cam.mcap is stale: regenerate it (recordings/README.md)");
+    assert!(
+        shipped == fresh,
+        "recordings/sample-8cam.mcap is stale: regenerate it (recordings/README.md)"
+    );
     let topics = read_topics(&shipped)?;
     let cameras = topics.keys().filter(|t| t.ends_with("/image")).count();
     assert_eq!(cameras, 8);

@@ -1,11 +1,15 @@
 //! MCAP recordings of a rig with Foxglove protobuf schemas: what `tofu synth
 //! record` writes and what replay reads.
 
+mod reader;
 pub mod schemas;
 mod writer;
 
+pub use reader::{
+    RecordedMessage, RecordedMessages, Recording, RecordingOpenError, RecordingReadError, TimeRange,
+};
 pub use writer::{
     EncodedImage, GROUND_TRUTH_TOPIC, ImageFormat, RIG_ATTACHMENT, RecordingStats,
-    RecordingWriteError, RecordingWriter, TF_TOPIC, WORLD_FRAME, calibration_topic, encode_image,
-    image_topic,
+    RecordingWriteError, RecordingWriter, TF_TOPIC, TOFU_METADATA, WORLD_FRAME, calibration_topic,
+    encode_image, image_topic,
 };

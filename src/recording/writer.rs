@@ -39,6 +39,10 @@ pub const GROUND_TRUTH_TOPIC: &str = "/ground_truth/face";
 pub const RIG_ATTACHMENT: &str = "rig.toml";
 /// The world frame's name in transforms.
 pub const WORLD_FRAME: &str = "world";
+/// Name of the metadata record describing tofu-rig conventions of the file;
+/// its key `sequence` = `trigger` says image sequence numbers are trigger
+/// counters.
+pub const TOFU_METADATA: &str = "tofu-rig";
 
 /// How images are stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -156,6 +160,12 @@ impl RecordingWriter {
                 name: RIG_ATTACHMENT.into(),
                 media_type: "application/toml".into(),
                 data: rig.to_toml().into_bytes().into(),
+            })
+            .map_err(|e| io(&e))?;
+        writer
+            .write_metadata(&mcap::records::Metadata {
+                name: TOFU_METADATA.into(),
+                metadata: BTreeMap::from([("sequence".to_string(), "trigger".to_string())]),
             })
             .map_err(|e| io(&e))?;
         let stamp = Some(Timestamp::from_nanos(start_time_ns));

@@ -355,6 +355,6 @@ mod tests {
     fn srgb_endpoints() {
         assert_eq!(srgb_u8(0.0), 0);
         assert_eq!(srgb_u8(1.0), 255);
-        assert_eq!(srgb_u8(0.2140), 128);
+        assert_eq!(srgb_u8(0.25), 137);
     }
 }

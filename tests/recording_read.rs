@@ -1,0 +1,185 @@
+//! Reading recordings back: frames in time order with trigger counters,
+//! time-range selection, ground truth, the rig from the attachment or given
+//! and checked, and synchronization of what was read.
+
+mod common;
+
+use std::path::Path;
+
+use anyhow::Result;
+use tofu_rig::recording::{ImageFormat, RecordedMessage, Recording, RecordingOpenError, TimeRange};
+use tofu_rig::rig::Rig;
+use tofu_rig::sync::{SyncConfig, SyncEvent, Synchronizer};
+use tofu_rig::synth::record::{RecordSpec, SYNTHETIC_START_NS, TimingFaults, record_synthetic};
+use tofu_rig::synth::sequence::PerformanceSpec;
+
+const FRAMES: usize = 5;
+
+fn write(path: &Path, faults: TimingFaults, image_format: ImageFormat) -> Result<Rig> {
+    let rig = Rig::load(&common::rig_config("sparse-4cam.toml"))?;
+    let spec = RecordSpec {
+        performance: PerformanceSpec {
+            fps: 30.0,
+            frames: FRAMES,
+            seed: 8,
+        },
+        subject_seed: 3,
+        image_format,
+        faults,
+        noise_sigma: 1.0,
+    };
+    record_synthetic(common::face_model(), &rig, &spec, path, |_| {})?;
+    Ok(rig)
+}
+
+#[test]
+fn frames_come_back_in_order_with_triggers_and_truth() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("r.mcap");
+    let rig = write(&path, TimingFaults::default(), ImageFormat::Raw)?;
+    let recording = Recording::open(&path, None)?;
+    assert_eq!(recording.rig(), &rig, "rig from the attachment");
+    assert_eq!(recording.image_counts(), vec![FRAMES as u64; 4]);
+    let mut last_time = 0;
+    let (mut frames, mut truths) = (0, 0);
+    for message in recording.messages(TimeRange::default())? {
+        match message? {
+            RecordedMessage::Frame(frame) => {
+                assert!(frame.stamp.exposure_ns >= last_time);
+                last_time = frame.stamp.exposure_ns;
+                assert!(frame.stamp.trigger.is_some_and(|t| t < FRAMES as u64));
+                let tofu_rig::frame::ImageData::Raw { width, height, .. } = frame.image else {
+                    panic!("raw recording gives raw frames");
+                };
+                assert_eq!((width, height), (640, 480));
+                frames += 1;
+            }
+            RecordedMessage::GroundTruth { truth, .. } => {
+                assert_eq!(truth.vertex_count, 9409);
+                truths += 1;
+            }
+        }
+    }
+    assert_eq!((frames, truths), (4 * FRAMES, FRAMES));
+    Ok(())
+}
+
+#[test]
+fn time_range_selects_frames() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("r.mcap");
+    write(
+        &path,
+        TimingFaults::default(),
+        ImageFormat::Jpeg { quality: 70 },
+    )?;
+    let recording = Recording::open(&path, None)?;
+    let period = 1e9 / 30.0;
+    let range = TimeRange {
+        start_ns: Some(SYNTHETIC_START_NS + (1.5 * period) as u64),
+        end_ns: Some(SYNTHETIC_START_NS + (3.5 * period) as u64),
+    };
+    let triggers: Vec<u64> = recording
+        .messages(range)?
+        .filter_map(|m| match m {
+            Ok(RecordedMessage::Frame(f)) => f.stamp.trigger,
+            _ => None,
+        })
+        .collect();
+    assert_eq!(triggers, vec![2, 2, 2, 2, 3, 3, 3, 3]);
+    Ok(())
+}
+
+#[test]
+fn a_given_rig_must_match_the_recording() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("r.mcap");
+    let rig = write(
+        &path,
+        TimingFaults::default(),
+        ImageFormat::Jpeg { quality: 70 },
+    )?;
+    assert!(Recording::open(&path, Some(&rig)).is_ok());
+
+    let mut other = rig.clone();
+    other.cameras[2].intrinsics.fx += 5.0;
+    let message = Recording::open(&path, Some(&other))
+        .err()
+        .expect("mismatch")
+        .to_string();
+    assert!(
+        message.contains("r.mcap: camera `cam02`: recorded K"),
+        "{message}"
+    );
+
+    let mut renamed = rig.clone();
+    renamed.cameras[1].name = "side".into();
+    let error = Recording::open(&path, Some(&renamed))
+        .err()
+        .expect("missing channel");
+    assert!(
+        matches!(error, RecordingOpenError::RigMismatch { ref camera, .. } if camera == "side"),
+        "{error}"
+    );
+    Ok(())
+}
+
+#[test]
+fn not_an_mcap_file_is_a_clear_error() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("notes.mcap");
+    std::fs::write(&path, b"these are not the frames you are looking for")?;
+    let message = Recording::open(&path, None)
+        .err()
+        .expect("fails")
+        .to_string();
+    assert!(
+        message.contains("notes.mcap: not a readable MCAP file"),
+        "{message}"
+    );
+    let missing = Recording::open(&dir.path().join("absent.mcap"), None)
+        .err()
+        .expect("fails")
+        .to_string();
+    assert!(missing.contains("absent.mcap: cannot read"), "{missing}");
+    Ok(())
+}
+
+#[test]
+fn replayed_faulty_recording_synchronizes_with_exact_counts() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("r.mcap");
+    let faults = TimingFaults {
+        clock_offset_ms: 0.0,
+        jitter_ms: 0.4,
+        drop_probability: 0.25,
+    };
+    let rig = write(&path, faults, ImageFormat::Jpeg { quality: 70 })?;
+    let recording = Recording::open(&path, None)?;
+    let counts = recording.image_counts();
+    let mut sync = Synchronizer::new(SyncConfig::for_rig(&rig));
+    let mut events = Vec::new();
+    for message in recording.messages(TimeRange::default())? {
+        if let RecordedMessage::Frame(frame) = message? {
+            events.extend(sync.push(frame.stamp, ()));
+        }
+    }
+    events.extend(sync.finish());
+    let report = sync.report();
+    let mut sets = 0;
+    for event in &events {
+        if let SyncEvent::Set(set) = event {
+            sets += 1;
+            assert!(set.view_count() >= rig.min_views);
+        }
+    }
+    // Each trigger became a set or a skipped set: none merged, none split.
+    assert_eq!(events.len(), FRAMES);
+    assert_eq!(sets as u64, report.complete_sets + report.incomplete_sets);
+    for (camera, c) in report.cameras.iter().enumerate() {
+        assert_eq!(c.received, counts[camera]);
+        assert_eq!(c.received, c.in_sets + c.unmatched + c.duplicate + c.late);
+        assert_eq!(c.in_sets + c.missing, sets as u64);
+    }
+    Ok(())
+}
