@@ -401,11 +401,11 @@ mod tests {
         }
     }
 
-    /// Pushes all frames then finishes; returns (emitted set index → cameras) and the report.
-    fn run(
-        config: SyncConfig,
-        frames: &[FrameStamp],
-    ) -> (Vec<(u64, Vec<usize>)>, Vec<SkippedSet>, SyncReport) {
+    /// Emitted sets as (reference time, cameras present).
+    type Emitted = Vec<(u64, Vec<usize>)>;
+
+    /// Pushes all frames then finishes; returns the emitted and skipped sets and the report.
+    fn run(config: SyncConfig, frames: &[FrameStamp]) -> (Emitted, Vec<SkippedSet>, SyncReport) {
         let mut sync = Synchronizer::new(config);
         let mut events = Vec::new();
         for (i, s) in frames.iter().enumerate() {
