@@ -72,6 +72,116 @@ pub enum ImageData {
     Png(Vec<u8>),
 }
 
+/// Why an image cannot be turned into RGB pixels.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DecodeError {
+    /// Raw rows do not fit the stated size.
+    #[error(
+        "raw {width}×{height} {encoding} image with stride {stride} needs {needed} bytes, has {got}"
+    )]
+    RawSize {
+        /// Columns.
+        width: u32,
+        /// Rows.
+        height: u32,
+        /// Pixel encoding.
+        encoding: &'static str,
+        /// Bytes per row.
+        stride: u32,
+        /// Bytes needed.
+        needed: usize,
+        /// Bytes present.
+        got: usize,
+    },
+    /// The JPEG or PNG stream is corrupt or empty.
+    #[error("cannot decode {format} image: {message}")]
+    Codec {
+        /// "JPEG" or "PNG".
+        format: &'static str,
+        /// The decoder's message.
+        message: String,
+    },
+}
+
+impl ImageData {
+    /// The image as 8-bit RGB (decoding JPEG/PNG, reordering BGR, expanding
+    /// grey, dropping row padding).
+    pub fn to_rgb(&self) -> Result<image::RgbImage, DecodeError> {
+        match self {
+            ImageData::Raw {
+                width,
+                height,
+                stride,
+                format,
+                data,
+            } => {
+                let bpp = format.bytes_per_pixel();
+                let row = *width as usize * bpp;
+                let needed = *stride as usize * (*height as usize).saturating_sub(1) + row;
+                if (*stride as usize) < row || data.len() < needed || *width == 0 || *height == 0 {
+                    return Err(DecodeError::RawSize {
+                        width: *width,
+                        height: *height,
+                        encoding: format.encoding(),
+                        stride: *stride,
+                        needed,
+                        got: data.len(),
+                    });
+                }
+                let mut rgb = Vec::with_capacity(*width as usize * *height as usize * 3);
+                for y in 0..*height as usize {
+                    let line = &data[y * *stride as usize..][..row];
+                    match format {
+                        PixelFormat::Rgb8 => rgb.extend_from_slice(line),
+                        PixelFormat::Bgr8 => line
+                            .chunks_exact(3)
+                            .for_each(|p| rgb.extend_from_slice(&[p[2], p[1], p[0]])),
+                        PixelFormat::Mono8 => {
+                            line.iter().for_each(|&g| rgb.extend_from_slice(&[g, g, g]))
+                        }
+                    }
+                }
+                Ok(image::RgbImage::from_raw(*width, *height, rgb)
+                    .expect("buffer sized for width × height × 3"))
+            }
+            ImageData::Jpeg(bytes) => decode(bytes, image::ImageFormat::Jpeg, "JPEG"),
+            ImageData::Png(bytes) => decode(bytes, image::ImageFormat::Png, "PNG"),
+        }
+    }
+}
+
+fn decode(
+    bytes: &[u8],
+    format: image::ImageFormat,
+    name: &'static str,
+) -> Result<image::RgbImage, DecodeError> {
+    image::load_from_memory_with_format(bytes, format)
+        .map(|image| image.to_rgb8())
+        .map_err(|e| DecodeError::Codec {
+            format: name,
+            message: e.to_string(),
+        })
+}
+
+impl ImageData {
+    /// A 64-bit FNV-1a hash of the stored bytes, to compare frames across a
+    /// transport or a recording without keeping their pixels.
+    pub fn content_hash(&self) -> u64 {
+        match self {
+            ImageData::Raw { data, .. } | ImageData::Jpeg(data) | ImageData::Png(data) => {
+                content_hash(data)
+            }
+        }
+    }
+}
+
+/// 64-bit FNV-1a hash of bytes (see [`ImageData::content_hash`]).
+pub fn content_hash(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |hash, &b| {
+        (hash ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
 /// When and by which camera a frame was taken.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct FrameStamp {
@@ -90,4 +200,53 @@ pub struct Frame {
     pub stamp: FrameStamp,
     /// The pixels.
     pub image: ImageData,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn raw_layouts_convert_to_rgb() {
+        let bgr = ImageData::Raw {
+            width: 2,
+            height: 1,
+            stride: 8,
+            format: PixelFormat::Bgr8,
+            data: vec![1, 2, 3, 4, 5, 6, 0, 0],
+        };
+        assert_eq!(bgr.to_rgb().unwrap().as_raw(), &vec![3, 2, 1, 6, 5, 4]);
+        let mono = ImageData::Raw {
+            width: 1,
+            height: 2,
+            stride: 1,
+            format: PixelFormat::Mono8,
+            data: vec![9, 7],
+        };
+        assert_eq!(mono.to_rgb().unwrap().as_raw(), &vec![9, 9, 9, 7, 7, 7]);
+    }
+
+    #[test]
+    fn bad_images_are_errors_not_panics() {
+        let short = ImageData::Raw {
+            width: 4,
+            height: 4,
+            stride: 12,
+            format: PixelFormat::Rgb8,
+            data: vec![0; 10],
+        };
+        assert!(matches!(
+            short.to_rgb(),
+            Err(DecodeError::RawSize {
+                needed: 48,
+                got: 10,
+                ..
+            })
+        ));
+        let empty = ImageData::Jpeg(vec![]);
+        assert!(matches!(
+            empty.to_rgb(),
+            Err(DecodeError::Codec { format: "JPEG", .. })
+        ));
+    }
 }

@@ -7,6 +7,8 @@
 //!   and calibration import.
 //! - [`frame`]: frames (camera, trigger, exposure time, pixels).
 //! - [`sync`]: the sans-io frame-set synchronizer.
+//! - [`transport`]: live frames over iceoryx2 shared memory.
+//! - [`pipeline`]: the programs: live recording.
 //! - [`mesh`]: topology, normals, OBJ reading.
 //! - [`recording`]: MCAP recordings with Foxglove protobuf schemas.
 //! - [`synth`]: the synthetic capture rig (face model, rendering, sequences,
@@ -15,7 +17,9 @@
 
 pub mod frame;
 pub mod mesh;
+pub mod pipeline;
 pub mod recording;
 pub mod rig;
 pub mod sync;
 pub mod synth;
+pub mod transport;

@@ -29,6 +29,36 @@ enum Command {
     /// The synthetic capture rig (face model rendered from a rig's cameras).
     #[command(subcommand)]
     Synth(SynthCommand),
+    /// Record a live rig (iceoryx2 shared memory) into an MCAP file.
+    Record(LiveRecordArgs),
+}
+
+#[derive(Args)]
+struct LiveRecordArgs {
+    /// Rig description (names the services to subscribe to).
+    #[arg(long)]
+    rig: PathBuf,
+    /// Output MCAP file.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Image storage: raw (lossless, as received), png (lossless) or jpeg.
+    #[arg(long, default_value = "raw", value_parser = ["raw", "png", "jpeg"])]
+    format: String,
+    /// JPEG quality (1–100).
+    #[arg(long, default_value_t = 90)]
+    quality: u8,
+    /// Stop once every camera delivered this many frames.
+    #[arg(long)]
+    frames: Option<u64>,
+    /// Stop this many seconds after the first frame.
+    #[arg(long)]
+    seconds: Option<f64>,
+    /// Stop when no frame arrived for this many seconds.
+    #[arg(long)]
+    idle_timeout_s: Option<f64>,
+    /// Frames buffered between receiving and writing.
+    #[arg(long, default_value_t = 64)]
+    queue: usize,
 }
 
 #[derive(Subcommand)]
@@ -168,6 +198,8 @@ fn parse_vector(text: &str) -> Result<Vector3<f64>, String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // iceoryx2 warns about its missing optional config file on every start.
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(error) => {
@@ -187,12 +219,76 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Rig(RigCommand::Import(args)) => import_rig(args),
         Command::Synth(SynthCommand::Sheet(args)) => synth_sheet(args),
         Command::Synth(SynthCommand::Record(args)) => synth_record(args),
+        Command::Record(args) => record_live(args),
     }
+}
+
+fn image_format(name: &str, quality: u8) -> tofu_rig::recording::ImageFormat {
+    use tofu_rig::recording::ImageFormat;
+    match name {
+        "png" => ImageFormat::Png,
+        "raw" => ImageFormat::Raw,
+        _ => ImageFormat::Jpeg { quality },
+    }
+}
+
+fn seconds(value: Option<f64>, flag: &str) -> anyhow::Result<Option<std::time::Duration>> {
+    value
+        .map(|s| {
+            std::time::Duration::try_from_secs_f64(s).with_context(|| {
+                format!("{flag} must be a non-negative number of seconds, got {s}")
+            })
+        })
+        .transpose()
+}
+
+fn record_live(args: LiveRecordArgs) -> anyhow::Result<()> {
+    use tofu_rig::pipeline::record::{LiveRecordOptions, StopWhen, record_live};
+
+    let rig = Rig::load(&args.rig)?;
+    let options = LiveRecordOptions {
+        image_format: image_format(&args.format, args.quality),
+        stop: StopWhen {
+            frames_per_camera: args.frames,
+            duration: seconds(args.seconds, "--seconds")?,
+            idle: seconds(args.idle_timeout_s, "--idle-timeout-s")?,
+        },
+        queue_frames: args.queue,
+    };
+    eprintln!(
+        "recording rig `{}` ({} cameras) into {}; Ctrl-C stops",
+        rig.name,
+        rig.cameras.len(),
+        args.output.display()
+    );
+    let report = record_live(&rig, &args.output, &options)?;
+    let written: u64 = report.cameras.iter().map(|c| c.written).sum();
+    let seconds = report.seconds.max(1e-9);
+    println!(
+        "wrote {}: {written} frames in {:.2} s ({:.1} frames/s, {:.1} MB/s of pixels), stopped by {:?}",
+        args.output.display(),
+        report.seconds,
+        written as f64 / seconds,
+        report.pixel_bytes as f64 / 1e6 / seconds,
+        report.stopped_by
+    );
+    println!(
+        "{:<10} {:>8} {:>13} {:>10}",
+        "camera", "written", "trigger gaps", "malformed"
+    );
+    for (camera, counts) in rig.cameras.iter().zip(&report.cameras) {
+        println!(
+            "{:<10} {:>8} {:>13} {:>10}",
+            camera.name, counts.written, counts.trigger_gaps, counts.malformed
+        );
+    }
+    Ok(())
 }
 
 fn synth_record(args: RecordArgs) -> anyhow::Result<()> {
     use tofu_rig::recording::ImageFormat;
-    use tofu_rig::synth::record::{RecordSpec, TimingFaults, record_synthetic};
+    use tofu_rig::synth::faults::TimingFaults;
+    use tofu_rig::synth::record::{RecordSpec, record_synthetic};
     use tofu_rig::synth::sequence::PerformanceSpec;
     use tofu_rig::synth::{self, FaceModel};
 

@@ -10,7 +10,8 @@ use anyhow::Result;
 use tofu_rig::recording::{ImageFormat, RecordedMessage, Recording, RecordingOpenError, TimeRange};
 use tofu_rig::rig::Rig;
 use tofu_rig::sync::{SyncConfig, SyncEvent, Synchronizer};
-use tofu_rig::synth::record::{RecordSpec, SYNTHETIC_START_NS, TimingFaults, record_synthetic};
+use tofu_rig::synth::faults::TimingFaults;
+use tofu_rig::synth::record::{RecordSpec, SYNTHETIC_START_NS, record_synthetic};
 use tofu_rig::synth::sequence::PerformanceSpec;
 
 const FRAMES: usize = 5;

@@ -15,8 +15,9 @@ use tofu_rig::recording::{GROUND_TRUTH_TOPIC, ImageFormat, RIG_ATTACHMENT, TF_TO
 use tofu_rig::rig::Rig;
 use tofu_rig::synth::FaceParams;
 use tofu_rig::synth::face_model::FACE_VERTICES;
+use tofu_rig::synth::faults::TimingFaults;
 use tofu_rig::synth::record::{
-    RecordReport, RecordSpec, SYNTHETIC_START_NS, TimingFaults, record_synthetic, unpack_bits,
+    RecordReport, RecordSpec, SYNTHETIC_START_NS, record_synthetic, unpack_bits,
 };
 use tofu_rig::synth::sequence::PerformanceSpec;
 

@@ -12,13 +12,13 @@ use std::fs::File;
 use std::io::{BufWriter, Cursor};
 use std::path::Path;
 
-use image::RgbImage;
 use prost::Message;
 
 use super::schemas::{
     self, CameraCalibration, CompressedImage, FaceGroundTruth, FrameTransform, FrameTransforms,
     RawImage, Schema, Timestamp,
 };
+use crate::frame::ImageData;
 use crate::rig::{Camera, Rig};
 
 /// Topic of a camera's images.
@@ -110,11 +110,14 @@ pub struct RecordingWriter {
 impl RecordingWriter {
     /// Creates the file and writes the rig: its TOML attachment, each camera's
     /// calibration and the camera poses, valid from `start_time_ns`.
+    /// `sequence_is_trigger` declares (in the file's metadata) that image
+    /// sequence numbers are trigger counters.
     pub fn create(
         path: &Path,
         rig: &Rig,
         image_format: ImageFormat,
         start_time_ns: u64,
+        sequence_is_trigger: bool,
     ) -> Result<RecordingWriter, RecordingWriteError> {
         let origin = path.display().to_string();
         let io = |e: &dyn std::fmt::Display| RecordingWriteError::Io {
@@ -162,10 +165,15 @@ impl RecordingWriter {
                 data: rig.to_toml().into_bytes().into(),
             })
             .map_err(|e| io(&e))?;
+        let sequence = if sequence_is_trigger {
+            "trigger"
+        } else {
+            "counter"
+        };
         writer
             .write_metadata(&mcap::records::Metadata {
                 name: TOFU_METADATA.into(),
-                metadata: BTreeMap::from([("sequence".to_string(), "trigger".to_string())]),
+                metadata: BTreeMap::from([("sequence".to_string(), sequence.to_string())]),
             })
             .map_err(|e| io(&e))?;
         let stamp = Some(Timestamp::from_nanos(start_time_ns));
@@ -205,6 +213,11 @@ impl RecordingWriter {
             frame_ids: rig.cameras.iter().map(|c| c.name.clone()).collect(),
             stats: RecordingStats::default(),
         })
+    }
+
+    /// The file path.
+    pub fn path(&self) -> &str {
+        &self.path
     }
 
     /// How this recording stores images (for [`encode_image`]).
@@ -296,47 +309,77 @@ fn write(
     writer.write_to_known_channel(&header, data)
 }
 
-/// Encodes an image of camera `frame_id` as its channel's message body.
-/// CPU-heavy for JPEG and PNG, and independent of the writer, so views can be
-/// encoded in parallel before they are written.
+/// Encodes an image of camera `frame_id` as its channel's message body in
+/// `format`: raw frames pass through as `RawImage` (their own encoding) or are
+/// compressed; JPEG/PNG pass through when the format matches, else are
+/// decoded first. CPU-heavy when compressing, and independent of the writer,
+/// so views can be encoded in parallel before they are written.
 pub fn encode_image(
     format: ImageFormat,
     frame_id: String,
     timestamp_ns: u64,
-    image: &RgbImage,
+    image: &ImageData,
 ) -> Result<EncodedImage, String> {
     let timestamp = Some(Timestamp::from_nanos(timestamp_ns));
-    let compressed = |data: Vec<u8>, format: &str| CompressedImage {
-        timestamp,
-        frame_id: frame_id.clone(),
-        data,
-        format: format.into(),
+    let compressed = |data: Vec<u8>, format: &str| {
+        CompressedImage {
+            timestamp,
+            frame_id: frame_id.clone(),
+            data,
+            format: format.into(),
+        }
+        .encode_to_vec()
     };
-    let message = match format {
-        ImageFormat::Jpeg { quality } => {
+    let rgb = || image.to_rgb().map_err(|e| e.to_string());
+    let message = match (format, image) {
+        (ImageFormat::Jpeg { .. }, ImageData::Jpeg(bytes)) => compressed(bytes.clone(), "jpeg"),
+        (ImageFormat::Png, ImageData::Png(bytes)) => compressed(bytes.clone(), "png"),
+        (ImageFormat::Jpeg { quality }, _) => {
             let mut data = Vec::new();
             image::codecs::jpeg::JpegEncoder::new_with_quality(&mut data, quality.clamp(1, 100))
-                .encode_image(image)
+                .encode_image(&rgb()?)
                 .map_err(|e| format!("JPEG encoding failed: {e}"))?;
-            compressed(data, "jpeg").encode_to_vec()
+            compressed(data, "jpeg")
         }
-        ImageFormat::Png => {
+        (ImageFormat::Png, _) => {
             let mut data = Cursor::new(Vec::new());
-            image
+            rgb()?
                 .write_to(&mut data, image::ImageFormat::Png)
                 .map_err(|e| format!("PNG encoding failed: {e}"))?;
-            compressed(data.into_inner(), "png").encode_to_vec()
+            compressed(data.into_inner(), "png")
         }
-        ImageFormat::Raw => RawImage {
+        (
+            ImageFormat::Raw,
+            ImageData::Raw {
+                width,
+                height,
+                stride,
+                format,
+                data,
+            },
+        ) => RawImage {
             timestamp,
             frame_id,
-            width: image.width(),
-            height: image.height(),
-            encoding: "rgb8".into(),
-            step: image.width() * 3,
-            data: image.as_raw().clone(),
+            width: *width,
+            height: *height,
+            encoding: format.encoding().into(),
+            step: *stride,
+            data: data.clone(),
         }
         .encode_to_vec(),
+        (ImageFormat::Raw, _) => {
+            let rgb = rgb()?;
+            RawImage {
+                timestamp,
+                frame_id,
+                width: rgb.width(),
+                height: rgb.height(),
+                encoding: "rgb8".into(),
+                step: rgb.width() * 3,
+                data: rgb.into_raw(),
+            }
+            .encode_to_vec()
+        }
     };
     Ok(EncodedImage(message))
 }

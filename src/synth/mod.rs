@@ -3,6 +3,7 @@
 
 pub mod appearance;
 pub mod face_model;
+pub mod faults;
 mod raster;
 pub mod record;
 pub mod render;

@@ -5,14 +5,14 @@
 
 use std::path::Path;
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use super::Subject;
 use super::face_model::{FACE_VERTICES, FaceModel};
+use super::faults::{FaultInjector, TimingFaults};
 use super::render::{Exposure, Lighting, Scene, render_views, vertex_visibility};
 use super::sequence::{PerformanceSpec, performance};
+use crate::frame::{ImageData, PixelFormat};
 use crate::recording::schemas::{FaceGroundTruth, Quaternion, Timestamp, Vector3};
 use crate::recording::{
     ImageFormat, RecordingWriteError, RecordingWriter, WORLD_FRAME, encode_image,
@@ -25,17 +25,6 @@ pub const SYNTHETIC_START_NS: u64 = 1_767_225_600_000_000_000;
 
 /// A vertex counts as visible in a view within this depth of the z-buffer.
 const VISIBILITY_TOLERANCE_M: f32 = 0.002;
-
-/// Timing faults injected into image timestamps and delivery.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct TimingFaults {
-    /// Each camera's clock is offset by a constant drawn from ±this, ms.
-    pub clock_offset_ms: f64,
-    /// Each image's timestamp moves by a value drawn from ±this, ms.
-    pub jitter_ms: f64,
-    /// Probability that an image is dropped.
-    pub drop_probability: f64,
-}
 
 /// What to record.
 #[derive(Debug, Clone, PartialEq)]
@@ -76,17 +65,13 @@ pub fn record_synthetic(
 ) -> Result<RecordReport, RecordingWriteError> {
     let subject = Subject::sample(model, spec.subject_seed);
     let frames = performance(model, &subject, &spec.performance);
-    let mut faults_rng = ChaCha8Rng::seed_from_u64(spec.performance.seed ^ 0xfa17);
-    let offsets_ms: Vec<f64> = rig
-        .cameras
-        .iter()
-        .map(|_| symmetric(&mut faults_rng, spec.faults.clock_offset_ms))
-        .collect();
-    let mut writer = RecordingWriter::create(path, rig, spec.image_format, SYNTHETIC_START_NS)?;
+    let mut faults = FaultInjector::new(spec.faults, rig.cameras.len(), spec.performance.seed);
+    let mut writer =
+        RecordingWriter::create(path, rig, spec.image_format, SYNTHETIC_START_NS, true)?;
     let mut report = RecordReport {
         frames: frames.len(),
         dropped_per_camera: vec![0; rig.cameras.len()],
-        clock_offsets_ms: offsets_ms.clone(),
+        clock_offsets_ms: faults.clock_offsets_ms().to_vec(),
         ..RecordReport::default()
     };
     let period_ns = 1e9 / spec.performance.fps;
@@ -106,25 +91,22 @@ pub fn record_synthetic(
             })
             .collect();
         let views = render_views(&scene, &rig.cameras, &Lighting::default(), &exposures);
-        // Draw every camera's faults in a fixed order, whatever is dropped.
-        let timing: Vec<(u64, bool)> = offsets_ms
-            .iter()
-            .map(|offset_ms| {
-                let shift_ms = offset_ms + symmetric(&mut faults_rng, spec.faults.jitter_ms);
-                let dropped = faults_rng.random_bool(spec.faults.drop_probability.clamp(0.0, 1.0));
-                (
-                    trigger_ns.saturating_add_signed((shift_ms * 1e6).round() as i64),
-                    dropped,
-                )
-            })
-            .collect();
+        let timing = faults.trigger(trigger_ns);
         let format = writer.image_format();
         let encoded = views
             .par_iter()
             .zip(&rig.cameras)
             .zip(&timing)
             .map(|((view, camera), &(timestamp_ns, _))| {
-                encode_image(format, camera.name.clone(), timestamp_ns, &view.image)
+                let (width, height) = view.image.dimensions();
+                let raw = ImageData::Raw {
+                    width,
+                    height,
+                    stride: width * 3,
+                    format: PixelFormat::Rgb8,
+                    data: view.image.as_raw().clone(),
+                };
+                encode_image(format, camera.name.clone(), timestamp_ns, &raw)
             })
             .collect::<Result<Vec<_>, _>>()
             .map_err(|message| RecordingWriteError::Io {
@@ -185,16 +167,6 @@ pub fn record_synthetic(
     }
     writer.finish()?;
     Ok(report)
-}
-
-/// Uniform in [−limit, limit] (0 without drawing when the limit is 0, so a
-/// fault-free recording does not depend on the fault stream).
-fn symmetric(rng: &mut ChaCha8Rng, limit: f64) -> f64 {
-    if limit > 0.0 {
-        rng.random_range(-limit..=limit)
-    } else {
-        0.0
-    }
 }
 
 /// One bit per flag, least significant bit first.

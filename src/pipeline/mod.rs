@@ -1,0 +1,3 @@
+//! Wiring of sources, stages and sinks into the programs users run.
+
+pub mod record;

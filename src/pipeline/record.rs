@@ -1,0 +1,237 @@
+//! `tofu record`: subscribe to a live rig over iceoryx2 and write every frame
+//! into an MCAP recording (same schemas and calibration as synthetic ones).
+//!
+//! Two threads: this one drains the shared-memory queues (iceoryx2 ports stay
+//! on the thread that made them) and hands frames over a bounded channel to
+//! a writer thread that encodes and writes them. When the writer falls behind,
+//! the channel fills, draining pauses and the oldest frames are overwritten in
+//! shared memory; such losses show as trigger gaps, counted per camera.
+//! Stopping (limits, idle timeout, SIGINT, SIGTERM) closes the file properly.
+
+use std::path::Path;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use crate::frame::Frame;
+use crate::recording::{ImageFormat, RecordingWriteError, RecordingWriter, encode_image};
+use crate::rig::Rig;
+use crate::transport::ipc::{self, RigSubscriber, TransportOpenError};
+
+/// When a live recording stops (whichever comes first; SIGINT/SIGTERM always).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StopWhen {
+    /// Every camera has delivered this many frames.
+    pub frames_per_camera: Option<u64>,
+    /// This long after the first frame.
+    pub duration: Option<Duration>,
+    /// No frame for this long, once frames have arrived.
+    pub idle: Option<Duration>,
+}
+
+/// Options of a live recording.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LiveRecordOptions {
+    /// How images are stored.
+    pub image_format: ImageFormat,
+    /// When to stop.
+    pub stop: StopWhen,
+    /// Frames buffered between the receiving and the writing thread.
+    pub queue_frames: usize,
+}
+
+/// Why recording stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopReason {
+    /// Every camera delivered the requested frames.
+    FrameLimit,
+    /// The requested duration passed.
+    Duration,
+    /// No frames arrived for the idle timeout.
+    Idle,
+    /// SIGINT or SIGTERM.
+    Signal,
+}
+
+/// Per-camera accounting of a live recording.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LiveCameraCounts {
+    /// Frames written.
+    pub written: u64,
+    /// Triggers skipped between consecutive frames (lost before or in transport).
+    pub trigger_gaps: u64,
+    /// Frames whose header did not match their payload (dropped).
+    pub malformed: u64,
+}
+
+/// What a live recording did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LiveRecordReport {
+    /// Per camera, rig order.
+    pub cameras: Vec<LiveCameraCounts>,
+    /// Why it stopped.
+    pub stopped_by: StopReason,
+    /// From the first frame to the stop, seconds.
+    pub seconds: f64,
+    /// Bytes of pixel data received.
+    pub pixel_bytes: u64,
+}
+
+/// Why a live recording failed (what was written up to then is closed properly
+/// where the file could still be written).
+#[derive(Debug, thiserror::Error)]
+pub enum LiveRecordError {
+    /// The transport could not be opened.
+    #[error(transparent)]
+    Transport(#[from] TransportOpenError),
+    /// The recording could not be written.
+    #[error(transparent)]
+    Write(#[from] RecordingWriteError),
+}
+
+/// Records the live rig into `path` until `options.stop` says so.
+pub fn record_live(
+    rig: &Rig,
+    path: &Path,
+    options: &LiveRecordOptions,
+) -> Result<LiveRecordReport, LiveRecordError> {
+    let node = ipc::create_node(&format!("tofu-record-{}", std::process::id()))?;
+    let mut subscriber = RigSubscriber::open(&node, rig)?;
+    let (sender, receiver) = crossbeam_channel::bounded::<Frame>(options.queue_frames.max(1));
+    let format = options.image_format;
+
+    std::thread::scope(|scope| {
+        let writing = scope.spawn(move || write_frames(path, rig, format, receiver));
+        let (stopped_by, seconds, pixel_bytes, mut counts) =
+            receive_frames(&node, &mut subscriber, rig, &options.stop, &sender);
+        drop(sender);
+        let written = writing.join().expect("the writer thread does not panic")?;
+        for (camera, count) in counts.iter_mut().enumerate() {
+            count.written = written[camera];
+            count.malformed = subscriber.counts()[camera].malformed;
+        }
+        Ok(LiveRecordReport {
+            cameras: counts,
+            stopped_by,
+            seconds,
+            pixel_bytes,
+        })
+    })
+}
+
+fn receive_frames(
+    node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    subscriber: &mut RigSubscriber,
+    rig: &Rig,
+    stop: &StopWhen,
+    sender: &crossbeam_channel::Sender<Frame>,
+) -> (StopReason, f64, u64, Vec<LiveCameraCounts>) {
+    let cameras = rig.cameras.len();
+    let mut counts = vec![LiveCameraCounts::default(); cameras];
+    let mut received = vec![0u64; cameras];
+    let mut last_trigger: Vec<Option<u64>> = vec![None; cameras];
+    let mut first_frame: Option<Instant> = None;
+    let mut last_frame = Instant::now();
+    let mut pixel_bytes = 0u64;
+    let mut batch = Vec::new();
+    let mut writer_gone = false;
+    let reason = loop {
+        // Also the place where SIGINT / SIGTERM are noticed.
+        if node.wait(Duration::from_millis(1)).is_err() {
+            break StopReason::Signal;
+        }
+        if writer_gone {
+            // The writer stopped on an error, which it reports.
+            break StopReason::Signal;
+        }
+        if subscriber.receive_into(&mut batch) > 0 {
+            last_frame = Instant::now();
+            first_frame.get_or_insert(last_frame);
+        }
+        for frame in batch.drain(..) {
+            let camera = frame.stamp.camera;
+            received[camera] += 1;
+            if let (Some(trigger), Some(last)) = (frame.stamp.trigger, last_trigger[camera]) {
+                counts[camera].trigger_gaps += trigger.saturating_sub(last + 1);
+            }
+            last_trigger[camera] = frame.stamp.trigger.or(last_trigger[camera]);
+            if let crate::frame::ImageData::Raw { data, .. } = &frame.image {
+                pixel_bytes += data.len() as u64;
+            }
+            if sender.send(frame).is_err() {
+                writer_gone = true;
+                break;
+            }
+        }
+        let Some(first) = first_frame else { continue };
+        if stop
+            .frames_per_camera
+            .is_some_and(|n| received.iter().all(|&r| r >= n))
+        {
+            break StopReason::FrameLimit;
+        }
+        if stop.duration.is_some_and(|d| first.elapsed() >= d) {
+            break StopReason::Duration;
+        }
+        if stop.idle.is_some_and(|d| last_frame.elapsed() >= d) {
+            break StopReason::Idle;
+        }
+    };
+    let seconds = first_frame.map_or(0.0, |f| f.elapsed().as_secs_f64());
+    (reason, seconds, pixel_bytes, counts)
+}
+
+/// Writes frames as they come. The file is created at the first frame, which
+/// says whether frames carry trigger counters (else at the end, empty).
+fn write_frames(
+    path: &Path,
+    rig: &Rig,
+    format: ImageFormat,
+    frames: crossbeam_channel::Receiver<Frame>,
+) -> Result<Vec<u64>, RecordingWriteError> {
+    let mut written = vec![0u64; rig.cameras.len()];
+    let first = frames.recv().ok();
+    let now_ns = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0);
+    let start_ns = first
+        .as_ref()
+        .map_or(now_ns, |f| f.stamp.exposure_ns.min(now_ns));
+    let has_triggers = first.as_ref().is_some_and(|f| f.stamp.trigger.is_some());
+    let mut writer = RecordingWriter::create(path, rig, format, start_ns, has_triggers)?;
+    let mut failure = None;
+    for frame in first.into_iter().chain(frames) {
+        let camera = frame.stamp.camera;
+        let stamp = frame.stamp;
+        let result = encode_image(
+            format,
+            rig.cameras[camera].name.clone(),
+            stamp.exposure_ns,
+            &frame.image,
+        )
+        .map_err(|message| RecordingWriteError::Io {
+            path: writer.path().to_string(),
+            message: format!("camera `{}`: {message}", rig.cameras[camera].name),
+        })
+        .and_then(|encoded| {
+            writer.write_image(
+                camera,
+                stamp.trigger.unwrap_or(0) as u32,
+                stamp.exposure_ns,
+                &encoded,
+            )
+        });
+        match result {
+            Ok(()) => written[camera] += 1,
+            Err(e) => {
+                failure = Some(e);
+                break;
+            }
+        }
+    }
+    // Close the file whatever happened, so what was written stays readable.
+    let finished = writer.finish();
+    match failure {
+        Some(e) => Err(e),
+        None => finished.map(|_| written),
+    }
+}
