@@ -31,6 +31,26 @@ enum Command {
     Synth(SynthCommand),
     /// Record a live rig (iceoryx2 shared memory) into an MCAP file.
     Record(LiveRecordArgs),
+    /// Summarise a recording and how its frames synchronize into frame sets.
+    Inspect(InspectArgs),
+}
+
+#[derive(Args)]
+struct InspectArgs {
+    /// MCAP recording.
+    recording: PathBuf,
+    /// Rig TOML [default: the recording's rig.toml attachment].
+    #[arg(long)]
+    rig: Option<PathBuf>,
+    /// Start, seconds from the first message.
+    #[arg(long)]
+    start_s: Option<f64>,
+    /// End, seconds from the first message.
+    #[arg(long)]
+    end_s: Option<f64>,
+    /// Emit only complete frame sets (else sets with at least the rig's minimum views too).
+    #[arg(long)]
+    complete_only: bool,
 }
 
 #[derive(Args)]
@@ -59,6 +79,9 @@ struct LiveRecordArgs {
     /// Frames buffered between receiving and writing.
     #[arg(long, default_value_t = 64)]
     queue: usize,
+    /// Chunk compression: lz4 (keeps up with raw frames), zstd (smaller) or none.
+    #[arg(long, default_value = "lz4", value_parser = ["lz4", "zstd", "none"])]
+    compression: String,
 }
 
 #[derive(Subcommand)]
@@ -107,6 +130,9 @@ struct RecordArgs {
     /// Probability of dropping each image.
     #[arg(long, default_value_t = 0.0)]
     drop_rate: f64,
+    /// Leave trigger counters out (frames then match by time only).
+    #[arg(long)]
+    no_trigger: bool,
     /// Output MCAP file.
     #[arg(short, long)]
     output: PathBuf,
@@ -220,6 +246,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Synth(SynthCommand::Sheet(args)) => synth_sheet(args),
         Command::Synth(SynthCommand::Record(args)) => synth_record(args),
         Command::Record(args) => record_live(args),
+        Command::Inspect(args) => inspect(args),
     }
 }
 
@@ -242,6 +269,65 @@ fn seconds(value: Option<f64>, flag: &str) -> anyhow::Result<Option<std::time::D
         .transpose()
 }
 
+fn inspect(args: InspectArgs) -> anyhow::Result<()> {
+    use tofu_rig::pipeline::inspect::synchronize_recording;
+    use tofu_rig::recording::{Recording, TimeRange};
+    use tofu_rig::sync::SyncConfig;
+
+    let given = args.rig.as_deref().map(Rig::load).transpose()?;
+    let recording = Recording::open(&args.recording, given.as_ref())?;
+    let rig = recording.rig();
+    let (first_ns, last_ns) = recording.time_span_ns().unwrap_or((0, 0));
+    let at = |s: Option<f64>| s.map(|s| first_ns.saturating_add((s * 1e9).max(0.0) as u64));
+    let range = TimeRange {
+        start_ns: at(args.start_s),
+        end_ns: at(args.end_s),
+    };
+    let mut config = SyncConfig::for_rig(rig);
+    config.emit_incomplete = !args.complete_only;
+    let result = synchronize_recording(&recording, config, range)?;
+    let report = &result.report;
+    println!(
+        "{}: rig `{}`, {} cameras, {:.3} s, {} ground-truth frames",
+        recording.path(),
+        rig.name,
+        rig.cameras.len(),
+        last_ns.saturating_sub(first_ns) as f64 / 1e9,
+        result.ground_truth
+    );
+    println!(
+        "frame sets: {} complete, {} incomplete, {} skipped (tolerance {} ms, min views {})",
+        report.complete_sets,
+        report.incomplete_sets,
+        report.skipped_sets,
+        rig.sync_tolerance_ms,
+        rig.min_views
+    );
+    println!(
+        "{:<10} {:>8} {:>8} {:>10} {:>6} {:>10} {:>8}",
+        "camera", "received", "in sets", "duplicate", "late", "unmatched", "missing"
+    );
+    for (camera, c) in rig.cameras.iter().zip(&report.cameras) {
+        println!(
+            "{:<10} {:>8} {:>8} {:>10} {:>6} {:>10} {:>8}",
+            camera.name, c.received, c.in_sets, c.duplicate, c.late, c.unmatched, c.missing
+        );
+    }
+    if report.unknown_camera > 0 {
+        println!("frames of unknown cameras: {}", report.unknown_camera);
+    }
+    for skipped in &result.skipped {
+        println!(
+            "skipped set at {} ns (trigger {:?}): {:?}, cameras {:?}",
+            skipped.reference_ns, skipped.trigger, skipped.reason, skipped.cameras
+        );
+    }
+    for error in &result.read_errors {
+        println!("unreadable: {error}");
+    }
+    Ok(())
+}
+
 fn record_live(args: LiveRecordArgs) -> anyhow::Result<()> {
     use tofu_rig::pipeline::record::{LiveRecordOptions, StopWhen, record_live};
 
@@ -254,6 +340,11 @@ fn record_live(args: LiveRecordArgs) -> anyhow::Result<()> {
             idle: seconds(args.idle_timeout_s, "--idle-timeout-s")?,
         },
         queue_frames: args.queue,
+        chunk_compression: match args.compression.as_str() {
+            "zstd" => tofu_rig::recording::ChunkCompression::Zstd,
+            "none" => tofu_rig::recording::ChunkCompression::None,
+            _ => tofu_rig::recording::ChunkCompression::Lz4,
+        },
     };
     eprintln!(
         "recording rig `{}` ({} cameras) into {}; Ctrl-C stops",
@@ -330,6 +421,7 @@ fn synth_record(args: RecordArgs) -> anyhow::Result<()> {
             drop_probability: args.drop_rate,
         },
         noise_sigma: args.noise,
+        triggers: !args.no_trigger,
     };
     let progress = indicatif::ProgressBar::new(spec.performance.frames as u64).with_style(
         indicatif::ProgressStyle::with_template(

@@ -28,6 +28,7 @@ fn write(path: &Path, faults: TimingFaults, image_format: ImageFormat) -> Result
         image_format,
         faults,
         noise_sigma: 1.0,
+        triggers: true,
     };
     record_synthetic(common::face_model(), &rig, &spec, path, |_| {})?;
     Ok(rig)
@@ -109,7 +110,20 @@ fn a_given_rig_must_match_the_recording() -> Result<()> {
         .expect("mismatch")
         .to_string();
     assert!(
-        message.contains("r.mcap: camera `cam02`: recorded K"),
+        message.contains("r.mcap: camera `cam02`: recorded calibration: intrinsics"),
+        "{message}"
+    );
+
+    let mut moved = rig.clone();
+    moved.cameras[0].camera_from_world.translation.vector.x += 0.01;
+    let message = Recording::open(&path, Some(&moved))
+        .err()
+        .expect("pose mismatch")
+        .to_string();
+    assert!(
+        message.contains(
+            "camera `cam00`: recorded pose (/tf): pose differs from the rig's by 10.000 mm"
+        ),
         "{message}"
     );
 
@@ -182,5 +196,98 @@ fn replayed_faulty_recording_synchronizes_with_exact_counts() -> Result<()> {
         assert_eq!(c.received, c.in_sets + c.unmatched + c.duplicate + c.late);
         assert_eq!(c.in_sets + c.missing, sets as u64);
     }
+    Ok(())
+}
+
+/// Without trigger counters the synchronizer matches by time: with jitter and
+/// clock offsets inside the tolerance, every trigger becomes one set and each
+/// camera's missing views are exactly the frames dropped on purpose.
+#[test]
+fn time_matching_counts_injected_drops_exactly() -> Result<()> {
+    use tofu_rig::pipeline::inspect::synchronize_recording;
+
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("untriggered.mcap");
+    let rig = Rig::load(&common::rig_config("sparse-4cam.toml"))?;
+    let frames = 12;
+    let spec = RecordSpec {
+        performance: PerformanceSpec {
+            fps: 30.0,
+            frames,
+            seed: 21,
+        },
+        subject_seed: 3,
+        image_format: ImageFormat::Jpeg { quality: 60 },
+        // Worst spread between two cameras: 2 · (0.5 + 1.0) = 3 ms < 4 ms tolerance.
+        faults: TimingFaults {
+            clock_offset_ms: 0.5,
+            jitter_ms: 1.0,
+            drop_probability: 0.2,
+        },
+        noise_sigma: 1.0,
+        triggers: false,
+    };
+    let written = record_synthetic(common::face_model(), &rig, &spec, &path, |_| {})?;
+    let recording = Recording::open(&path, None)?;
+    let result =
+        synchronize_recording(&recording, SyncConfig::for_rig(&rig), TimeRange::default())?;
+    let report = &result.report;
+    assert_eq!(
+        report.complete_sets + report.incomplete_sets + report.skipped_sets,
+        frames as u64
+    );
+    for (camera, counts) in report.cameras.iter().enumerate() {
+        let dropped = written.dropped_per_camera[camera];
+        assert_eq!(counts.received, frames as u64 - dropped);
+        assert_eq!(counts.duplicate + counts.late, 0);
+        // A skipped set's frames are unmatched; an emitted set lacking the camera is missing.
+        assert_eq!(
+            counts.missing + (report.skipped_sets - counts.unmatched),
+            dropped,
+            "camera {camera}"
+        );
+    }
+    assert!(
+        written.dropped_per_camera.iter().sum::<u64>() > 0,
+        "the seed drops some frames"
+    );
+    Ok(())
+}
+
+/// Copies a recording's messages (not its attachments) into a new file, as a
+/// foreign tool would write it.
+fn without_attachments(from: &Path, to: &Path) -> Result<()> {
+    let bytes = std::fs::read(from)?;
+    let mut writer = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(to)?))?;
+    for message in mcap::MessageStream::new(&bytes)? {
+        writer.write(&message?)?;
+    }
+    writer.finish()?;
+    Ok(())
+}
+
+#[test]
+fn a_recording_without_rig_gets_one_from_its_calibration() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let (path, foreign) = (dir.path().join("r.mcap"), dir.path().join("foreign.mcap"));
+    let rig = write(
+        &path,
+        TimingFaults::default(),
+        ImageFormat::Jpeg { quality: 70 },
+    )?;
+    without_attachments(&path, &foreign)?;
+    let recording = Recording::open(&foreign, None)?;
+    let rebuilt = recording.rig();
+    assert_eq!(rebuilt.name, "foreign");
+    assert_eq!(rebuilt.cameras.len(), rig.cameras.len());
+    for (a, b) in rig.cameras.iter().zip(&rebuilt.cameras) {
+        assert_eq!(a.name, b.name);
+        assert_eq!(a.intrinsics, b.intrinsics);
+        assert_eq!(a.distortion, b.distortion);
+        let delta = a.camera_from_world.inverse() * b.camera_from_world;
+        assert!(delta.translation.vector.norm() < 1e-9 && delta.rotation.angle() < 1e-9);
+    }
+    // 5 frames at 30 fps: the frame rate comes back from the image times.
+    assert!((rebuilt.fps - 30.0).abs() < 0.5, "fps {}", rebuilt.fps);
     Ok(())
 }

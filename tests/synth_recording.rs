@@ -34,6 +34,7 @@ fn spec(seed: u64, faults: TimingFaults) -> RecordSpec {
         image_format: ImageFormat::Jpeg { quality: 80 },
         faults,
         noise_sigma: 1.5,
+        triggers: true,
     }
 }
 

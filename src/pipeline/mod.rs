@@ -1,3 +1,4 @@
 //! Wiring of sources, stages and sinks into the programs users run.
 
+pub mod inspect;
 pub mod record;

@@ -12,7 +12,10 @@ use std::path::Path;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use crate::frame::Frame;
-use crate::recording::{ImageFormat, RecordingWriteError, RecordingWriter, encode_image};
+use crate::recording::{
+    ChunkCompression, ImageFormat, RecordingOptions, RecordingWriteError, RecordingWriter,
+    encode_image,
+};
 use crate::rig::Rig;
 use crate::transport::ipc::{self, RigSubscriber, TransportOpenError};
 
@@ -34,6 +37,8 @@ pub struct LiveRecordOptions {
     pub image_format: ImageFormat,
     /// When to stop.
     pub stop: StopWhen,
+    /// How chunks are compressed (LZ4 keeps up with raw frames live).
+    pub chunk_compression: ChunkCompression,
     /// Frames buffered between the receiving and the writing thread.
     pub queue_frames: usize,
 }
@@ -99,7 +104,8 @@ pub fn record_live(
     let format = options.image_format;
 
     std::thread::scope(|scope| {
-        let writing = scope.spawn(move || write_frames(path, rig, format, receiver));
+        let writing = scope
+            .spawn(move || write_frames(path, rig, format, options.chunk_compression, receiver));
         let (stopped_by, seconds, pixel_bytes, mut counts) =
             receive_frames(&node, &mut subscriber, rig, &options.stop, &sender);
         drop(sender);
@@ -185,6 +191,7 @@ fn write_frames(
     path: &Path,
     rig: &Rig,
     format: ImageFormat,
+    chunk_compression: ChunkCompression,
     frames: crossbeam_channel::Receiver<Frame>,
 ) -> Result<Vec<u64>, RecordingWriteError> {
     let mut written = vec![0u64; rig.cameras.len()];
@@ -197,7 +204,13 @@ fn write_frames(
         .as_ref()
         .map_or(now_ns, |f| f.stamp.exposure_ns.min(now_ns));
     let has_triggers = first.as_ref().is_some_and(|f| f.stamp.trigger.is_some());
-    let mut writer = RecordingWriter::create(path, rig, format, start_ns, has_triggers)?;
+    let options = RecordingOptions {
+        image_format: format,
+        chunk_compression,
+        start_time_ns: start_ns,
+        sequence_is_trigger: has_triggers,
+    };
+    let mut writer = RecordingWriter::create(path, rig, &options)?;
     let mut failure = None;
     for frame in first.into_iter().chain(frames) {
         let camera = frame.stamp.camera;

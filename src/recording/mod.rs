@@ -9,7 +9,7 @@ pub use reader::{
     RecordedMessage, RecordedMessages, Recording, RecordingOpenError, RecordingReadError, TimeRange,
 };
 pub use writer::{
-    EncodedImage, GROUND_TRUTH_TOPIC, ImageFormat, RIG_ATTACHMENT, RecordingStats,
-    RecordingWriteError, RecordingWriter, TF_TOPIC, TOFU_METADATA, WORLD_FRAME, calibration_topic,
-    encode_image, image_topic,
+    ChunkCompression, EncodedImage, GROUND_TRUTH_TOPIC, ImageFormat, RIG_ATTACHMENT,
+    RecordingOptions, RecordingStats, RecordingWriteError, RecordingWriter, TF_TOPIC,
+    TOFU_METADATA, WORLD_FRAME, calibration_topic, encode_image, image_topic,
 };

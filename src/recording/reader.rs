@@ -13,12 +13,17 @@ use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedRead
 use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader};
 use prost::Message;
 
-use super::schemas::{CameraCalibration, CompressedImage, FaceGroundTruth, RawImage};
+use nalgebra::Isometry3;
+
+use super::schemas::{
+    CameraCalibration, CompressedImage, FaceGroundTruth, FrameTransforms, RawImage,
+};
 use super::writer::{
-    GROUND_TRUTH_TOPIC, RIG_ATTACHMENT, TOFU_METADATA, calibration_topic, image_topic,
+    GROUND_TRUTH_TOPIC, RIG_ATTACHMENT, TF_TOPIC, TOFU_METADATA, calibration_topic, image_topic,
 };
 use crate::frame::{Frame, FrameStamp, ImageData, PixelFormat};
-use crate::rig::Rig;
+use crate::rig::import::{RigSettings, assemble_rig};
+use crate::rig::{Camera, Distortion, PinholeIntrinsics, Resolution, Rig};
 
 /// Why a recording cannot be opened.
 #[derive(Debug, thiserror::Error)]
@@ -39,13 +44,16 @@ pub enum RecordingOpenError {
         /// What is wrong.
         problem: String,
     },
-    /// No rig was given and the recording carries none.
+    /// No rig was given, the recording carries none, and none can be built
+    /// from its calibration.
     #[error(
-        "{path}: the recording has no `{RIG_ATTACHMENT}` attachment; give the rig TOML (--rig)"
+        "{path}: no `{RIG_ATTACHMENT}` attachment and no rig from its calibration ({detail}); give the rig TOML (--rig)"
     )]
     NoRig {
         /// File path.
         path: String,
+        /// Why the calibration channels do not make a rig.
+        detail: String,
     },
     /// The given rig and the recording disagree.
     #[error("{path}: camera `{camera}`: {problem} (rig `{rig}`)")]
@@ -134,7 +142,7 @@ impl Recording {
         let rig = match (rig, attached) {
             (Some(given), _) => given.clone(),
             (None, Some(attached)) => attached,
-            (None, None) => return Err(RecordingOpenError::NoRig { path: origin }),
+            (None, None) => rig_from_calibration(&mut file, &summary, path)?,
         };
         let sequence_is_trigger = read_metadata_flag(&mut file, &summary, "sequence", "trigger");
 
@@ -247,8 +255,8 @@ impl Recording {
         })
     }
 
-    /// Every rig camera has an image channel, and each calibration in the
-    /// recording matches the rig's camera.
+    /// Every rig camera has an image channel, and each calibration and pose in
+    /// the recording matches the rig's camera.
     fn check_rig(&self, file: &mut File) -> Result<(), RecordingOpenError> {
         let mismatch = |camera: &str, problem: String| RecordingOpenError::RigMismatch {
             path: self.path.clone(),
@@ -256,140 +264,40 @@ impl Recording {
             camera: camera.to_string(),
             problem,
         };
-        let calibrations = self.read_calibrations(file)?;
+        let names: Vec<String> = self.rig.cameras.iter().map(|c| c.name.clone()).collect();
+        let recorded = recorded_cameras(file, &self.summary, &self.path, &names)?;
         for (index, camera) in self.rig.cameras.iter().enumerate() {
             let has_images = self
                 .roles
                 .values()
                 .any(|r| matches!(r, ChannelRole::Image { camera: c, .. } if *c == index));
             if !has_images {
+                let topic = image_topic(&camera.name);
                 return Err(mismatch(
                     &camera.name,
-                    format!(
-                        "no image channel `{}` in the recording",
-                        image_topic(&camera.name)
-                    ),
+                    format!("no image channel `{topic}` in the recording"),
                 ));
             }
-            let Some(calibration) = calibrations.get(&camera.name) else {
+            let Some(seen) = recorded.get(&camera.name) else {
                 continue;
             };
-            let k = camera.intrinsics;
-            let expected = [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0];
-            if (calibration.width, calibration.height)
-                != (camera.resolution.width, camera.resolution.height)
-            {
-                return Err(mismatch(
-                    &camera.name,
-                    format!(
-                        "recorded resolution {}×{} differs from the rig's {}×{}",
-                        calibration.width,
-                        calibration.height,
-                        camera.resolution.width,
-                        camera.resolution.height
-                    ),
-                ));
+            if let Some(calibration) = &seen.calibration {
+                let from_recording =
+                    camera_from_calibration(&camera.name, calibration, camera.camera_from_world)
+                        .map_err(|problem| mismatch(&camera.name, problem))?;
+                differences(camera, &from_recording, "recorded calibration")
+                    .map_err(|problem| mismatch(&camera.name, problem))?;
             }
-            let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(b.abs()).max(1.0);
-            if calibration.k.len() != 9
-                || !calibration
-                    .k
-                    .iter()
-                    .zip(&expected)
-                    .all(|(a, b)| close(*a, *b))
-            {
-                return Err(mismatch(
-                    &camera.name,
-                    format!(
-                        "recorded K {:?} differs from the rig's {expected:?}",
-                        calibration.k
-                    ),
-                ));
-            }
-            let rig_d = camera.distortion.coefficients();
-            let padded = |d: &[f64]| -> Vec<f64> {
-                (0..8).map(|i| d.get(i).copied().unwrap_or(0.0)).collect()
-            };
-            if !padded(&calibration.d)
-                .iter()
-                .zip(padded(&rig_d))
-                .all(|(a, b)| close(*a, b))
-            {
-                return Err(mismatch(
-                    &camera.name,
-                    format!(
-                        "recorded distortion {:?} differs from the rig's {rig_d:?}",
-                        calibration.d
-                    ),
-                ));
+            if let Some(pose) = seen.camera_from_world {
+                let posed = Camera {
+                    camera_from_world: pose,
+                    ..camera.clone()
+                };
+                differences(camera, &posed, "recorded pose (/tf)")
+                    .map_err(|problem| mismatch(&camera.name, problem))?;
             }
         }
         Ok(())
-    }
-
-    /// The first calibration message of each camera topic.
-    fn read_calibrations(
-        &self,
-        file: &mut File,
-    ) -> Result<HashMap<String, CameraCalibration>, RecordingOpenError> {
-        let topics: Vec<String> = self
-            .rig
-            .cameras
-            .iter()
-            .map(|c| calibration_topic(&c.name))
-            .collect();
-        let wanted: Vec<String> = self
-            .summary
-            .channels
-            .values()
-            .map(|c| c.topic.clone())
-            .filter(|t| topics.contains(t))
-            .collect();
-        let mut found = HashMap::new();
-        if wanted.is_empty() {
-            return Ok(found);
-        }
-        let format = |problem: String| RecordingOpenError::Format {
-            path: self.path.clone(),
-            problem,
-        };
-        let mut reader = IndexedReader::new_with_options(
-            &self.summary,
-            IndexedReaderOptions::new().include_topics(wanted.clone()),
-        )
-        .map_err(|e| format(format!("unusable index: {e}")))?;
-        let mut buffer = Vec::new();
-        while let Some(event) = reader.next_event() {
-            match event.map_err(|e| format(e.to_string()))? {
-                IndexedReadEvent::ReadChunkRequest { offset, length } => {
-                    read_at(file, offset, length, &mut buffer)
-                        .map_err(|e| format(e.to_string()))?;
-                    reader
-                        .insert_chunk_record_data(offset, &buffer)
-                        .map_err(|e| format(e.to_string()))?;
-                }
-                IndexedReadEvent::Message { header, data } => {
-                    let Some(channel) = self.summary.channels.get(&header.channel_id) else {
-                        continue;
-                    };
-                    let camera = channel
-                        .topic
-                        .trim_start_matches('/')
-                        .trim_end_matches("/calibration")
-                        .to_string();
-                    if found.contains_key(&camera) {
-                        continue;
-                    }
-                    let calibration = CameraCalibration::decode(data)
-                        .map_err(|e| format(format!("topic `{}`: {e}", channel.topic)))?;
-                    found.insert(camera, calibration);
-                    if found.len() == wanted.len() {
-                        break;
-                    }
-                }
-            }
-        }
-        Ok(found)
     }
 
     fn decode(
@@ -576,6 +484,261 @@ fn read_summary(file: &mut File) -> mcap::McapResult<Option<mcap::Summary>> {
         }
     }
     Ok(reader.finish())
+}
+
+/// What a recording says about one camera.
+#[derive(Default)]
+struct RecordedCamera {
+    calibration: Option<CameraCalibration>,
+    camera_from_world: Option<Isometry3<f64>>,
+}
+
+/// The first calibration of each named camera and its pose from the first
+/// `/tf` message.
+fn recorded_cameras(
+    file: &mut File,
+    summary: &mcap::Summary,
+    origin: &str,
+    names: &[String],
+) -> Result<HashMap<String, RecordedCamera>, RecordingOpenError> {
+    let format = |problem: String| RecordingOpenError::Format {
+        path: origin.to_string(),
+        problem,
+    };
+    let mut topics: Vec<String> = names.iter().map(|n| calibration_topic(n)).collect();
+    topics.push(TF_TOPIC.to_string());
+    let messages = first_messages(file, summary, &topics).map_err(format)?;
+    let mut cameras: HashMap<String, RecordedCamera> = HashMap::new();
+    for name in names {
+        if let Some(data) = messages.get(&calibration_topic(name)) {
+            let calibration = CameraCalibration::decode(data.as_slice())
+                .map_err(|e| format(format!("topic `{}`: {e}", calibration_topic(name))))?;
+            cameras.entry(name.clone()).or_default().calibration = Some(calibration);
+        }
+    }
+    if let Some(data) = messages.get(TF_TOPIC) {
+        let transforms = FrameTransforms::decode(data.as_slice())
+            .map_err(|e| format(format!("topic `{TF_TOPIC}`: {e}")))?;
+        for transform in transforms.transforms {
+            if !names.contains(&transform.child_frame_id) {
+                continue;
+            }
+            let (t, q) = (
+                transform.translation.unwrap_or_default(),
+                transform.rotation.unwrap_or_default(),
+            );
+            let rotation = nalgebra::Quaternion::new(q.w, q.x, q.y, q.z);
+            let Some(rotation) = nalgebra::UnitQuaternion::try_new(rotation, 1e-9) else {
+                return Err(format(format!(
+                    "topic `{TF_TOPIC}`: camera `{}` has a zero rotation quaternion",
+                    transform.child_frame_id
+                )));
+            };
+            let world_from_camera =
+                Isometry3::from_parts(nalgebra::Translation3::new(t.x, t.y, t.z), rotation);
+            cameras
+                .entry(transform.child_frame_id)
+                .or_default()
+                .camera_from_world = Some(world_from_camera.inverse());
+        }
+    }
+    Ok(cameras)
+}
+
+/// The body of the first message on each of `topics` present in the file.
+fn first_messages(
+    file: &mut File,
+    summary: &mcap::Summary,
+    topics: &[String],
+) -> Result<HashMap<String, Vec<u8>>, String> {
+    let wanted: Vec<String> = summary
+        .channels
+        .values()
+        .map(|c| c.topic.clone())
+        .filter(|t| topics.contains(t))
+        .collect();
+    let mut found = HashMap::new();
+    if wanted.is_empty() {
+        return Ok(found);
+    }
+    let mut reader = IndexedReader::new_with_options(
+        summary,
+        IndexedReaderOptions::new().include_topics(wanted.clone()),
+    )
+    .map_err(|e| format!("unusable index: {e}"))?;
+    let mut buffer = Vec::new();
+    while let Some(event) = reader.next_event() {
+        match event.map_err(|e| e.to_string())? {
+            IndexedReadEvent::ReadChunkRequest { offset, length } => {
+                read_at(file, offset, length, &mut buffer).map_err(|e| e.to_string())?;
+                reader
+                    .insert_chunk_record_data(offset, &buffer)
+                    .map_err(|e| e.to_string())?;
+            }
+            IndexedReadEvent::Message { header, data } => {
+                let Some(channel) = summary.channels.get(&header.channel_id) else {
+                    continue;
+                };
+                found
+                    .entry(channel.topic.clone())
+                    .or_insert_with(|| data.to_vec());
+                if found.len() == wanted.len() {
+                    break;
+                }
+            }
+        }
+    }
+    Ok(found)
+}
+
+/// A camera from a CameraInfo-style calibration and a pose.
+fn camera_from_calibration(
+    name: &str,
+    calibration: &CameraCalibration,
+    camera_from_world: Isometry3<f64>,
+) -> Result<Camera, String> {
+    let k = &calibration.k;
+    if k.len() != 9 || k[1] != 0.0 || k[3] != 0.0 || k[6] != 0.0 || k[7] != 0.0 || k[8] != 1.0 {
+        return Err(format!(
+            "calibration K {k:?} is not a pinhole matrix without skew"
+        ));
+    }
+    // CameraInfo's plumb_bob with all zeros is an ideal lens.
+    let distortion = if calibration.d.iter().all(|&d| d == 0.0) {
+        Distortion::None
+    } else {
+        Distortion::from_coefficients(&calibration.distortion_model, &calibration.d)
+            .map_err(|e| format!("calibration: {e}"))?
+    };
+    Ok(Camera {
+        name: name.to_string(),
+        resolution: Resolution {
+            width: calibration.width,
+            height: calibration.height,
+        },
+        intrinsics: PinholeIntrinsics {
+            fx: k[0],
+            fy: k[4],
+            cx: k[2],
+            cy: k[5],
+        },
+        distortion,
+        camera_from_world,
+    })
+}
+
+/// Where a recorded camera differs from the rig's beyond rounding.
+fn differences(rig: &Camera, recorded: &Camera, what: &str) -> Result<(), String> {
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(b.abs()).max(1.0);
+    if rig.resolution != recorded.resolution {
+        let (a, b) = (rig.resolution, recorded.resolution);
+        return Err(format!(
+            "{what}: resolution {}×{} differs from the rig's {}×{}",
+            b.width, b.height, a.width, a.height
+        ));
+    }
+    let (a, b) = (rig.intrinsics, recorded.intrinsics);
+    if !(close(a.fx, b.fx) && close(a.fy, b.fy) && close(a.cx, b.cx) && close(a.cy, b.cy)) {
+        return Err(format!(
+            "{what}: intrinsics {b:?} differ from the rig's {a:?}"
+        ));
+    }
+    let padded =
+        |d: Vec<f64>| -> Vec<f64> { (0..8).map(|i| d.get(i).copied().unwrap_or(0.0)).collect() };
+    let (da, db) = (
+        padded(rig.distortion.coefficients()),
+        padded(recorded.distortion.coefficients()),
+    );
+    if !da.iter().zip(&db).all(|(x, y)| close(*x, *y)) {
+        return Err(format!(
+            "{what}: distortion {:?} differs from the rig's {:?}",
+            recorded.distortion, rig.distortion
+        ));
+    }
+    let delta = rig.camera_from_world.inverse() * recorded.camera_from_world;
+    let (metres, radians) = (delta.translation.vector.norm(), delta.rotation.angle());
+    if metres > 1e-6 || radians > 1e-6 {
+        return Err(format!(
+            "{what}: pose differs from the rig's by {:.3} mm and {:.4}°",
+            metres * 1e3,
+            radians.to_degrees()
+        ));
+    }
+    Ok(())
+}
+
+/// A rig for a recording that carries none: its cameras from the image,
+/// calibration and `/tf` channels; frame rate from the image rate; the
+/// remaining settings as for imported calibrations.
+fn rig_from_calibration(
+    file: &mut File,
+    summary: &mcap::Summary,
+    path: &Path,
+) -> Result<Rig, RecordingOpenError> {
+    let origin = path.display().to_string();
+    let no_rig = |detail: String| RecordingOpenError::NoRig {
+        path: origin.clone(),
+        detail,
+    };
+    let mut names: Vec<String> = summary
+        .channels
+        .values()
+        .filter_map(|c| {
+            c.topic
+                .strip_prefix('/')?
+                .strip_suffix("/image")
+                .map(str::to_string)
+        })
+        .collect();
+    names.sort();
+    if names.is_empty() {
+        return Err(no_rig("no `/<camera>/image` channels".into()));
+    }
+    let recorded = recorded_cameras(file, summary, &origin, &names)?;
+    let mut cameras = Vec::with_capacity(names.len());
+    for name in &names {
+        let seen = recorded.get(name);
+        let calibration = seen.and_then(|s| s.calibration.as_ref()).ok_or_else(|| {
+            no_rig(format!(
+                "camera `{name}` has no calibration on `{}`",
+                calibration_topic(name)
+            ))
+        })?;
+        let pose = seen
+            .and_then(|s| s.camera_from_world)
+            .ok_or_else(|| no_rig(format!("camera `{name}` has no pose on `{TF_TOPIC}`")))?;
+        cameras.push(
+            camera_from_calibration(name, calibration, pose)
+                .map_err(|problem| no_rig(format!("camera `{name}`: {problem}")))?,
+        );
+    }
+    let fps = summary
+        .stats
+        .as_ref()
+        .and_then(|stats| {
+            let channel = summary
+                .channels
+                .iter()
+                .find(|(_, c)| c.topic == image_topic(&names[0]))?
+                .0;
+            let count = *stats.channel_message_counts.get(channel)?;
+            let span_s = stats
+                .message_end_time
+                .saturating_sub(stats.message_start_time) as f64
+                / 1e9;
+            (count > 1 && span_s > 0.0)
+                .then(|| ((count - 1) as f64 / span_s * 100.0).round() / 100.0)
+        })
+        .unwrap_or(30.0);
+    let settings = RigSettings {
+        name: path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "recording".into()),
+        fps,
+        ..RigSettings::default()
+    };
+    assemble_rig(cameras, &settings, &origin).map_err(|e| no_rig(e.to_string()))
 }
 
 fn read_rig_attachment(

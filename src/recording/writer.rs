@@ -58,6 +58,31 @@ pub enum ImageFormat {
     Raw,
 }
 
+/// How MCAP chunks are compressed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChunkCompression {
+    /// Smallest files; for compressed images and offline writing.
+    Zstd,
+    /// Several times faster: for raw frames written live.
+    Lz4,
+    /// No compression.
+    None,
+}
+
+/// How a recording is written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RecordingOptions {
+    /// How images are stored.
+    pub image_format: ImageFormat,
+    /// How chunks are compressed.
+    pub chunk_compression: ChunkCompression,
+    /// Time the calibration and poses are valid from, ns since the Unix epoch.
+    pub start_time_ns: u64,
+    /// Declares (in the file's metadata) that image sequence numbers are
+    /// trigger counters.
+    pub sequence_is_trigger: bool,
+}
+
 /// An image encoded for its channel (the message body).
 pub struct EncodedImage(Vec<u8>);
 
@@ -109,16 +134,18 @@ pub struct RecordingWriter {
 
 impl RecordingWriter {
     /// Creates the file and writes the rig: its TOML attachment, each camera's
-    /// calibration and the camera poses, valid from `start_time_ns`.
-    /// `sequence_is_trigger` declares (in the file's metadata) that image
-    /// sequence numbers are trigger counters.
+    /// calibration and the camera poses, valid from `options.start_time_ns`.
     pub fn create(
         path: &Path,
         rig: &Rig,
-        image_format: ImageFormat,
-        start_time_ns: u64,
-        sequence_is_trigger: bool,
+        options: &RecordingOptions,
     ) -> Result<RecordingWriter, RecordingWriteError> {
+        let RecordingOptions {
+            image_format,
+            chunk_compression,
+            start_time_ns,
+            sequence_is_trigger,
+        } = *options;
         let origin = path.display().to_string();
         let io = |e: &dyn std::fmt::Display| RecordingWriteError::Io {
             path: origin.clone(),
@@ -126,7 +153,11 @@ impl RecordingWriter {
         };
         let file = File::create(path).map_err(|e| io(&e))?;
         let mut writer = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
+            .compression(match chunk_compression {
+                ChunkCompression::Zstd => Some(mcap::Compression::Zstd),
+                ChunkCompression::Lz4 => Some(mcap::Compression::Lz4),
+                ChunkCompression::None => None,
+            })
             // Single-threaded zstd: the same bytes on every machine.
             .compression_threads(0)
             .create(BufWriter::new(file))

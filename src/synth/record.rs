@@ -15,7 +15,8 @@ use super::sequence::{PerformanceSpec, performance};
 use crate::frame::{ImageData, PixelFormat};
 use crate::recording::schemas::{FaceGroundTruth, Quaternion, Timestamp, Vector3};
 use crate::recording::{
-    ImageFormat, RecordingWriteError, RecordingWriter, WORLD_FRAME, encode_image,
+    ChunkCompression, ImageFormat, RecordingOptions, RecordingWriteError, RecordingWriter,
+    WORLD_FRAME, encode_image,
 };
 use crate::rig::Rig;
 
@@ -39,6 +40,9 @@ pub struct RecordSpec {
     pub faults: TimingFaults,
     /// Sensor noise, 8-bit units.
     pub noise_sigma: f32,
+    /// Store trigger counters as image sequence numbers (a hardware-triggered
+    /// rig); without, frames can only be matched by time.
+    pub triggers: bool,
 }
 
 /// What a synthetic recording holds.
@@ -66,8 +70,16 @@ pub fn record_synthetic(
     let subject = Subject::sample(model, spec.subject_seed);
     let frames = performance(model, &subject, &spec.performance);
     let mut faults = FaultInjector::new(spec.faults, rig.cameras.len(), spec.performance.seed);
-    let mut writer =
-        RecordingWriter::create(path, rig, spec.image_format, SYNTHETIC_START_NS, true)?;
+    let mut writer = RecordingWriter::create(
+        path,
+        rig,
+        &RecordingOptions {
+            image_format: spec.image_format,
+            chunk_compression: ChunkCompression::Zstd,
+            start_time_ns: SYNTHETIC_START_NS,
+            sequence_is_trigger: spec.triggers,
+        },
+    )?;
     let mut report = RecordReport {
         frames: frames.len(),
         dropped_per_camera: vec![0; rig.cameras.len()],
@@ -118,7 +130,8 @@ pub fn record_synthetic(
             if dropped {
                 report.dropped_per_camera[camera] += 1;
             } else {
-                writer.write_image(camera, frame as u32, timestamp_ns, image)?;
+                let sequence = if spec.triggers { frame as u32 } else { 0 };
+                writer.write_image(camera, sequence, timestamp_ns, image)?;
                 report.images += 1;
             }
         }
