@@ -12,7 +12,7 @@ cargo build --release --bins --quiet
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT
 # A rig name of its own, so no other run's services are met.
-sed "s/^name = .*/name = \"bench-live-$$\"/" rig-config/synthetic-8cam.toml > "$work/rig.toml"
+sed "0,/^name = .*/s//name = \"bench-live-$$\"/" rig-config/synthetic-8cam.toml > "$work/rig.toml"
 target/release/tofu record --rig "$work/rig.toml" -o "$work/live.mcap" --format "$format" --idle-timeout-s 2 > "$work/record.txt" &
 recorder=$!
 target/release/rig-sim --rig "$work/rig.toml" --triggers "$triggers" --wait-subscribers 1

@@ -74,7 +74,7 @@ pub struct LiveRecordReport {
     pub cameras: Vec<LiveCameraCounts>,
     /// Why it stopped.
     pub stopped_by: StopReason,
-    /// From the first frame to the stop, seconds.
+    /// From the first frame to the last, seconds.
     pub seconds: f64,
     /// Bytes of pixel data received.
     pub pixel_bytes: u64,
@@ -181,7 +181,7 @@ fn receive_frames(
             break StopReason::Idle;
         }
     };
-    let seconds = first_frame.map_or(0.0, |f| f.elapsed().as_secs_f64());
+    let seconds = first_frame.map_or(0.0, |f| (last_frame - f).as_secs_f64());
     (reason, seconds, pixel_bytes, counts)
 }
 

@@ -79,8 +79,17 @@ struct Args {
     manifest: Option<PathBuf>,
 }
 
-fn main() -> anyhow::Result<()> {
-    let args = Args::parse();
+fn main() -> std::process::ExitCode {
+    match run(Args::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("error: {error:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
     // iceoryx2 warns about its missing optional config file on every start.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let rig = Rig::load(&args.rig)?;
