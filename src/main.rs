@@ -133,6 +133,9 @@ struct RecordArgs {
     /// Leave trigger counters out (frames then match by time only).
     #[arg(long)]
     no_trigger: bool,
+    /// Per-camera exposure gains drawn from 1 ± this.
+    #[arg(long, default_value_t = 0.0)]
+    exposure_spread: f32,
     /// Output MCAP file.
     #[arg(short, long)]
     output: PathBuf,
@@ -422,6 +425,7 @@ fn synth_record(args: RecordArgs) -> anyhow::Result<()> {
         },
         noise_sigma: args.noise,
         triggers: !args.no_trigger,
+        exposure_spread: args.exposure_spread,
     };
     let progress = indicatif::ProgressBar::new(spec.performance.frames as u64).with_style(
         indicatif::ProgressStyle::with_template(

@@ -29,6 +29,7 @@ fn write(path: &Path, faults: TimingFaults, image_format: ImageFormat) -> Result
         faults,
         noise_sigma: 1.0,
         triggers: true,
+        exposure_spread: 0.1,
     };
     record_synthetic(common::face_model(), &rig, &spec, path, |_| {})?;
     Ok(rig)
@@ -226,6 +227,7 @@ fn time_matching_counts_injected_drops_exactly() -> Result<()> {
         },
         noise_sigma: 1.0,
         triggers: false,
+        exposure_spread: 0.0,
     };
     let written = record_synthetic(common::face_model(), &rig, &spec, &path, |_| {})?;
     let recording = Recording::open(&path, None)?;

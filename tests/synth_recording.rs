@@ -35,6 +35,7 @@ fn spec(seed: u64, faults: TimingFaults) -> RecordSpec {
         faults,
         noise_sigma: 1.5,
         triggers: true,
+        exposure_spread: 0.1,
     }
 }
 

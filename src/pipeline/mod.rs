@@ -1,4 +1,5 @@
 //! Wiring of sources, stages and sinks into the programs users run.
 
 pub mod inspect;
+pub mod latest;
 pub mod record;

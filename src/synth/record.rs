@@ -43,6 +43,9 @@ pub struct RecordSpec {
     /// Store trigger counters as image sequence numbers (a hardware-triggered
     /// rig); without, frames can only be matched by time.
     pub triggers: bool,
+    /// Per-camera exposure gains are drawn from 1 ± this (cameras of a real
+    /// rig never match exactly); 0 gives every camera gain 1.
+    pub exposure_spread: f32,
 }
 
 /// What a synthetic recording holds.
@@ -86,6 +89,7 @@ pub fn record_synthetic(
         clock_offsets_ms: faults.clock_offsets_ms().to_vec(),
         ..RecordReport::default()
     };
+    let gains = camera_gains(rig.cameras.len(), spec.exposure_spread, spec.subject_seed);
     let period_ns = 1e9 / spec.performance.fps;
     for (frame, params) in frames.iter().enumerate() {
         let trigger_ns = SYNTHETIC_START_NS + (frame as f64 * period_ns).round() as u64;
@@ -97,9 +101,9 @@ pub fn record_synthetic(
         };
         let exposures: Vec<Exposure> = (0..rig.cameras.len())
             .map(|camera| Exposure {
+                gain: gains[camera],
                 noise_sigma: spec.noise_sigma,
                 noise_seed: spec.performance.seed ^ ((frame as u64) << 16) ^ camera as u64,
-                ..Exposure::default()
             })
             .collect();
         let views = render_views(&scene, &rig.cameras, &Lighting::default(), &exposures);
@@ -180,6 +184,21 @@ pub fn record_synthetic(
     }
     writer.finish()?;
     Ok(report)
+}
+
+/// Per-camera exposure gains 1 ± `spread`, fixed for a rig and seed.
+fn camera_gains(cameras: usize, spread: f32, seed: u64) -> Vec<f32> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6a1e);
+    (0..cameras)
+        .map(|_| {
+            if spread > 0.0 {
+                1.0 + rng.random_range(-spread..=spread)
+            } else {
+                1.0
+            }
+        })
+        .collect()
 }
 
 /// One bit per flag, least significant bit first.
