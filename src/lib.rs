@@ -10,6 +10,7 @@
 //! - [`transport`]: live frames over iceoryx2 shared memory.
 //! - [`pipeline`]: the programs: live recording.
 //! - [`mesh`]: topology, normals, OBJ reading.
+//! - [`model`]: the ToFu network in candle.
 //! - [`recording`]: MCAP recordings with Foxglove protobuf schemas.
 //! - [`synth`]: the synthetic capture rig (face model, rendering, sequences,
 //!   recordings with ground truth).
@@ -17,6 +18,7 @@
 
 pub mod frame;
 pub mod mesh;
+pub mod model;
 pub mod pipeline;
 pub mod recording;
 pub mod rig;

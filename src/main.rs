@@ -33,6 +33,11 @@ enum Command {
     Record(LiveRecordArgs),
     /// Summarise a recording and how its frames synchronize into frame sets.
     Inspect(InspectArgs),
+    /// Check this port against a reference-parity fixture folder; non-zero exit if any output is over its tolerance.
+    Parity {
+        /// Fixture folder (cameras.json, views, weights_manifest.json, outputs.safetensors, parity_report.json).
+        dir: PathBuf,
+    },
 }
 
 #[derive(Args)]
@@ -250,6 +255,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Synth(SynthCommand::Record(args)) => synth_record(args),
         Command::Record(args) => record_live(args),
         Command::Inspect(args) => inspect(args),
+        Command::Parity { dir } => parity(&dir),
     }
 }
 
@@ -270,6 +276,33 @@ fn seconds(value: Option<f64>, flag: &str) -> anyhow::Result<Option<std::time::D
             })
         })
         .transpose()
+}
+
+fn parity(dir: &std::path::Path) -> anyhow::Result<()> {
+    use tofu_rig::model::parity::ParityFixture;
+
+    let fixture = ParityFixture::open(dir, &candle_core::Device::Cpu)?;
+    let checks = fixture.check_inputs_and_features()?;
+    println!(
+        "{:<24} {:<36} {:>12} {:>10}  result",
+        "output", "scope", "max |Δ|", "tolerance"
+    );
+    for check in &checks {
+        let verdict = if check.passed() { "ok" } else { "OVER" };
+        println!(
+            "{:<24} {:<36} {:>12.3e} {:>10.1e}  {verdict}",
+            check.output, check.scope, check.max_abs_error, check.tolerance
+        );
+    }
+    let over = checks.iter().filter(|c| !c.passed()).count();
+    println!(
+        "{} outputs checked, {over} over tolerance; not yet computed by this port: sampling and V2V stages (vol_global onwards)",
+        checks.len()
+    );
+    if over > 0 {
+        bail!("{over} outputs over tolerance");
+    }
+    Ok(())
 }
 
 fn inspect(args: InspectArgs) -> anyhow::Result<()> {

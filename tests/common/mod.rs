@@ -32,3 +32,8 @@ pub fn face_model() -> &'static tofu_rig::synth::FaceModel {
         tofu_rig::synth::FaceModel::load(&face_model_dir()).expect("face model loads")
     })
 }
+
+/// The reference-parity fixture folder (beside the repository).
+pub fn parity_fixture_dir() -> PathBuf {
+    repo_root().join("../shared/fixtures/tofu-reference-parity")
+}

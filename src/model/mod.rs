@@ -1,0 +1,9 @@
+//! The ToFu network in candle: per-view 2-D features, volumetric sampling,
+//! the global V2V stage and the local refinement stages. One code path serves
+//! inference and training; nothing here assumes the CPU device.
+
+pub mod feature_net;
+pub mod fixture;
+pub mod layers;
+pub mod parity;
+pub mod preprocess;

@@ -1,0 +1,241 @@
+//! Reference-parity fixtures (`../shared/fixtures/tofu-reference-parity/`
+//! and folders like it): inputs, recipe weights, stored reference outputs and
+//! their tolerances; and the checks of this port against them, step by step
+//! along the fixture's test ladder.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, IndexOp, Module, Tensor};
+use candle_nn::VarBuilder;
+
+use super::feature_net::{FeatureNet, FeatureNetConfig};
+use super::fixture::fixture_weights;
+use super::preprocess::normalized_input;
+
+/// Why a fixture cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ParityError {
+    /// A fixture file is missing or malformed.
+    #[error("{path}: {problem}")]
+    Fixture {
+        /// File path.
+        path: String,
+        /// What is wrong.
+        problem: String,
+    },
+    /// Computing an output failed.
+    #[error("computing `{output}`: {source}")]
+    Compute {
+        /// The output being computed.
+        output: String,
+        /// candle's error.
+        source: candle_core::Error,
+    },
+}
+
+/// One output compared with the reference.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParityCheck {
+    /// Output name (as in `outputs.safetensors`).
+    pub output: String,
+    /// Which tolerance applies (`end_to_end`, `dense_stage_given_stored_pts_global`).
+    pub scope: String,
+    /// Largest absolute difference over all elements.
+    pub max_abs_error: f64,
+    /// The fixture's tolerance.
+    pub tolerance: f64,
+}
+
+impl ParityCheck {
+    /// Within tolerance.
+    pub fn passed(&self) -> bool {
+        self.max_abs_error <= self.tolerance
+    }
+}
+
+/// An opened fixture folder.
+pub struct ParityFixture {
+    dir: PathBuf,
+    outputs: HashMap<String, Tensor>,
+    tolerances: serde_json::Value,
+    /// View image files in run order.
+    pub views: Vec<PathBuf>,
+    device: Device,
+}
+
+impl ParityFixture {
+    /// Opens a fixture folder (`cameras.json`, view PNGs, `outputs.safetensors`,
+    /// `parity_report.json`, `weights_manifest.json`).
+    pub fn open(dir: &Path, device: &Device) -> Result<ParityFixture, ParityError> {
+        let fail = |file: &str, problem: String| ParityError::Fixture {
+            path: dir.join(file).display().to_string(),
+            problem,
+        };
+        let read_json = |file: &str| -> Result<serde_json::Value, ParityError> {
+            let text =
+                std::fs::read_to_string(dir.join(file)).map_err(|e| fail(file, e.to_string()))?;
+            serde_json::from_str(&text).map_err(|e| fail(file, e.to_string()))
+        };
+        let cameras = read_json("cameras.json")?;
+        let report = read_json("parity_report.json")?;
+        let views = cameras["views"]
+            .as_array()
+            .ok_or_else(|| fail("cameras.json", "no `views` list".into()))?
+            .iter()
+            .map(|v| v["image"].as_str().map(|name| dir.join(name)))
+            .collect::<Option<Vec<_>>>()
+            .ok_or_else(|| fail("cameras.json", "a view without `image`".into()))?;
+        let outputs = candle_core::safetensors::load(dir.join("outputs.safetensors"), device)
+            .map_err(|e| fail("outputs.safetensors", e.to_string()))?;
+        Ok(ParityFixture {
+            dir: dir.to_path_buf(),
+            outputs,
+            tolerances: report["tolerances"].clone(),
+            views,
+            device: device.clone(),
+        })
+    }
+
+    /// A stored reference output.
+    pub fn output(&self, name: &str) -> Result<&Tensor, ParityError> {
+        self.outputs.get(name).ok_or_else(|| ParityError::Fixture {
+            path: self.dir.join("outputs.safetensors").display().to_string(),
+            problem: format!("no tensor `{name}`"),
+        })
+    }
+
+    /// Compares `actual` with the stored output `name` under `scope`'s tolerance.
+    pub fn check(
+        &self,
+        name: &str,
+        scope: &str,
+        actual: &Tensor,
+    ) -> Result<ParityCheck, ParityError> {
+        let expected = self.output(name)?;
+        let compute = |source| ParityError::Compute {
+            output: name.to_string(),
+            source,
+        };
+        if actual.dims() != expected.dims() {
+            return Err(ParityError::Fixture {
+                path: self.dir.join("outputs.safetensors").display().to_string(),
+                problem: format!(
+                    "`{name}` has shape {:?}, the port computed {:?}",
+                    expected.dims(),
+                    actual.dims()
+                ),
+            });
+        }
+        let max_abs_error = (actual - expected)
+            .and_then(|d| d.abs())
+            .and_then(|d| d.flatten_all())
+            .and_then(|d| d.max(0))
+            .and_then(|d| d.to_scalar::<f32>())
+            .map_err(compute)? as f64;
+        let tolerance =
+            self.tolerances[name][scope]
+                .as_f64()
+                .ok_or_else(|| ParityError::Fixture {
+                    path: self.dir.join("parity_report.json").display().to_string(),
+                    problem: format!("no tolerance `tolerances.{name}.{scope}`"),
+                })?;
+        Ok(ParityCheck {
+            output: name.to_string(),
+            scope: scope.to_string(),
+            max_abs_error,
+            tolerance,
+        })
+    }
+
+    /// The network input of every view, (V, 3, H, W).
+    pub fn inputs(&self) -> Result<Tensor, ParityError> {
+        let views = self
+            .views
+            .iter()
+            .map(|path| {
+                let image = image::open(path)
+                    .map_err(|e| ParityError::Fixture {
+                        path: path.display().to_string(),
+                        problem: e.to_string(),
+                    })?
+                    .to_rgb8();
+                normalized_input(&image, &self.device).map_err(|source| ParityError::Compute {
+                    output: "network input".into(),
+                    source,
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Tensor::stack(&views, 0).map_err(|source| ParityError::Compute {
+            output: "network input".into(),
+            source,
+        })
+    }
+
+    /// The recipe weights of model `sparse` (global) or `dense` (local).
+    pub fn weights(&self, model: &str) -> Result<VarBuilder<'static>, ParityError> {
+        let manifest = self.dir.join("weights_manifest.json");
+        let weights =
+            fixture_weights(&manifest, model, &self.device).map_err(|e| ParityError::Fixture {
+                path: manifest.display().to_string(),
+                problem: e.to_string(),
+            })?;
+        Ok(VarBuilder::from_tensors(
+            weights,
+            candle_core::DType::F32,
+            &self.device,
+        ))
+    }
+
+    /// Ladder steps 2 and 3: the preprocessed input of view 0 and both
+    /// feature networks' view-0 maps (every 4th row and column, as stored).
+    pub fn check_inputs_and_features(&self) -> Result<Vec<ParityCheck>, ParityError> {
+        let compute = |output: &str| {
+            let output = output.to_string();
+            move |source| ParityError::Compute {
+                output: output.clone(),
+                source,
+            }
+        };
+        let inputs = self.inputs()?;
+        let view0 = inputs.i(0..1).map_err(compute("img_view0_sub4"))?;
+        let mut checks = vec![
+            self.check(
+                "img_view0_sub4",
+                "end_to_end",
+                &every_fourth(&view0.squeeze(0).map_err(compute("img_view0_sub4"))?)
+                    .map_err(compute("img_view0_sub4"))?,
+            )?,
+        ];
+        for (model, output) in [
+            ("sparse", "feat_view0_global"),
+            ("dense", "feat_view0_dense"),
+        ] {
+            let net = FeatureNet::new(
+                &FeatureNetConfig::reference(),
+                self.weights(model)?.pp("feature_net.model"),
+            )
+            .map_err(compute(output))?;
+            let features = net
+                .forward(&view0)
+                .map_err(compute(output))?
+                .squeeze(0)
+                .map_err(compute(output))?;
+            checks.push(self.check(
+                output,
+                "end_to_end",
+                &every_fourth(&features).map_err(compute(output))?,
+            )?);
+        }
+        Ok(checks)
+    }
+}
+
+/// (C, H, W) → (C, ⌈H/4⌉, ⌈W/4⌉): rows and columns 0, 4, 8, …
+fn every_fourth(t: &Tensor) -> candle_core::Result<Tensor> {
+    let (_, h, w) = t.dims3()?;
+    let device = t.device();
+    let rows = Tensor::arange_step(0u32, h as u32, 4, device)?;
+    let cols = Tensor::arange_step(0u32, w as u32, 4, device)?;
+    t.index_select(&rows, 1)?.index_select(&cols, 2)
+}

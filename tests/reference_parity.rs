@@ -1,0 +1,45 @@
+//! Parity with the published reference implementation, along the fixture's
+//! test ladder: each component on its stored input, against the stored
+//! float32 outputs, within the fixture's own tolerances (never loosened).
+
+mod common;
+
+use anyhow::Result;
+use candle_core::Device;
+use tofu_rig::model::parity::ParityFixture;
+
+#[test]
+fn preprocessing_and_feature_nets_match_the_reference() -> Result<()> {
+    let fixture = ParityFixture::open(&common::parity_fixture_dir(), &Device::Cpu)?;
+    let checks = fixture.check_inputs_and_features()?;
+    assert_eq!(checks.len(), 3);
+    for check in &checks {
+        assert!(
+            check.passed(),
+            "{}: max |Δ| {:.3e} > tolerance {:.1e}",
+            check.output,
+            check.max_abs_error,
+            check.tolerance
+        );
+    }
+    Ok(())
+}
+
+#[test]
+fn recipe_weights_cover_both_checkpoints() -> Result<()> {
+    let manifest = common::parity_fixture_dir().join("weights_manifest.json");
+    let sparse = tofu_rig::model::fixture::fixture_weights(&manifest, "sparse", &Device::Cpu)?;
+    let dense = tofu_rig::model::fixture::fixture_weights(&manifest, "dense", &Device::Cpu)?;
+    // Every float32 entry of the reference checkpoints' key lists, except the
+    // dense model's mesh-resampler buffers (they come from the hierarchy).
+    let float_keys = |file: &str| -> Result<usize> {
+        let keys = std::fs::read_to_string(common::repo_root().join("../shared/spec").join(file))?;
+        Ok(keys
+            .lines()
+            .filter(|l| l.ends_with("float32") && !l.contains(".mr."))
+            .count())
+    };
+    assert_eq!(sparse.len(), float_keys("reference-keys-global.txt")?);
+    assert_eq!(dense.len(), float_keys("reference-keys-dense.txt")?);
+    Ok(())
+}
