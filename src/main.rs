@@ -282,7 +282,8 @@ fn parity(dir: &std::path::Path) -> anyhow::Result<()> {
     use tofu_rig::model::parity::ParityFixture;
 
     let fixture = ParityFixture::open(dir, &candle_core::Device::Cpu)?;
-    let checks = fixture.check_inputs_and_features()?;
+    let mut checks = fixture.check_inputs_and_features()?;
+    checks.extend(fixture.check_global_stage()?.0);
     println!(
         "{:<24} {:<36} {:>12} {:>10}  result",
         "output", "scope", "max |Δ|", "tolerance"
@@ -296,7 +297,7 @@ fn parity(dir: &std::path::Path) -> anyhow::Result<()> {
     }
     let over = checks.iter().filter(|c| !c.passed()).count();
     println!(
-        "{} outputs checked, {over} over tolerance; not yet computed by this port: sampling and V2V stages (vol_global onwards)",
+        "{} outputs checked, {over} over tolerance; not yet computed by this port: the dense stage (up_l2 onwards)",
         checks.len()
     );
     if over > 0 {

@@ -43,3 +43,32 @@ fn recipe_weights_cover_both_checkpoints() -> Result<()> {
     assert_eq!(dense.len(), float_keys("reference-keys-dense.txt")?);
     Ok(())
 }
+
+#[test]
+fn global_stage_matches_the_reference() -> Result<()> {
+    let fixture = ParityFixture::open(&common::parity_fixture_dir(), &Device::Cpu)?;
+    let (checks, _) = fixture.check_global_stage()?;
+    let outputs: Vec<&str> = checks.iter().map(|c| c.output.as_str()).collect();
+    assert_eq!(
+        outputs,
+        [
+            "vol_global",
+            "logits_global_ch0",
+            "logits_global_ch340",
+            "logits_global_ch0",
+            "logits_global_ch340",
+            "pts_global"
+        ]
+    );
+    for check in &checks {
+        assert!(
+            check.passed(),
+            "{} ({}): max |Δ| {:.3e} > tolerance {:.1e}",
+            check.output,
+            check.scope,
+            check.max_abs_error,
+            check.tolerance
+        );
+    }
+    Ok(())
+}

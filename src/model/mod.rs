@@ -7,3 +7,6 @@ pub mod fixture;
 pub mod layers;
 pub mod parity;
 pub mod preprocess;
+pub mod sampler;
+pub mod v2v;
+pub mod volume;

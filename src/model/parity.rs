@@ -12,6 +12,8 @@ use candle_nn::VarBuilder;
 use super::feature_net::{FeatureNet, FeatureNetConfig};
 use super::fixture::fixture_weights;
 use super::preprocess::normalized_input;
+use super::sampler::{grid_offsets, sample_and_fuse, soft_argmax};
+use super::v2v::{V2v, V2vConfig};
 
 /// Why a fixture cannot be used.
 #[derive(Debug, thiserror::Error)]
@@ -229,6 +231,111 @@ impl ParityFixture {
         }
         Ok(checks)
     }
+}
+
+impl ParityFixture {
+    /// `K·[R|t]` of every view, (V, 3, 4), in the fixture's world unit (cm).
+    pub fn projections(&self) -> Result<Tensor, ParityError> {
+        let path = self.dir.join("cameras.json");
+        let fail = |problem: String| ParityError::Fixture {
+            path: path.display().to_string(),
+            problem,
+        };
+        let text = std::fs::read_to_string(&path).map_err(|e| fail(e.to_string()))?;
+        let json: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| fail(e.to_string()))?;
+        let matrix = |value: &serde_json::Value, rows: usize, cols: usize| -> Option<Vec<f32>> {
+            let m: Vec<f32> = value
+                .as_array()?
+                .iter()
+                .flat_map(|r| r.as_array().into_iter().flatten())
+                .map(|v| v.as_f64().map(|v| v as f32))
+                .collect::<Option<_>>()?;
+            (m.len() == rows * cols).then_some(m)
+        };
+        let mut projections = Vec::new();
+        for (i, view) in json["views"].as_array().into_iter().flatten().enumerate() {
+            let k =
+                matrix(&view["K"], 3, 3).ok_or_else(|| fail(format!("views[{i}].K is not 3×3")))?;
+            let rt = matrix(&view["RT"], 3, 4)
+                .ok_or_else(|| fail(format!("views[{i}].RT is not 3×4")))?;
+            let compute = |source| ParityError::Compute {
+                output: "projections".into(),
+                source,
+            };
+            let k = Tensor::from_vec(k, (3, 3), &self.device).map_err(compute)?;
+            let rt = Tensor::from_vec(rt, (3, 4), &self.device).map_err(compute)?;
+            projections.push(k.matmul(&rt).map_err(compute)?);
+        }
+        Tensor::stack(&projections, 0).map_err(|source| ParityError::Compute {
+            output: "projections".into(),
+            source,
+        })
+    }
+
+    /// Ladder steps 4–6 for the global stage: sampling and fusion of all
+    /// views' features on the 32³ grid (`vol_global`), the global V2V on the
+    /// stored volume (`logits_global_ch*`, the component check) and on this
+    /// port's volume, and the soft-argmax (`pts_global`), end to end.
+    pub fn check_global_stage(&self) -> Result<(Vec<ParityCheck>, Tensor), ParityError> {
+        let compute = |output: &str| {
+            let output = output.to_string();
+            move |source| ParityError::Compute {
+                output: output.clone(),
+                source,
+            }
+        };
+        let weights = self.weights("sparse")?;
+        let inputs = self.inputs()?;
+        let features = FeatureNet::new(
+            &FeatureNetConfig::reference(),
+            weights.pp("feature_net.model"),
+        )
+        .and_then(|net| net.forward(&inputs))
+        .map_err(compute("feat (all views)"))?;
+        let grid = global_grid(&self.device).map_err(compute("global grid"))?;
+        let fused = sample_and_fuse(&features, &self.projections()?, &grid)
+            .map_err(compute("vol_global"))?;
+        let volume = fused
+            .t()
+            .and_then(|t| t.reshape((1, 16, 32, 32, 32)))
+            .map_err(compute("vol_global"))?;
+        let mut checks = vec![self.check("vol_global", "end_to_end", &volume)?];
+
+        let net = V2v::new(
+            &V2vConfig::reference_global(),
+            weights.pp("sparse_point_net.global_net"),
+        )
+        .map_err(compute("global V2V"))?;
+        let channel =
+            |logits: &Tensor, c: usize| logits.i((0, c)).map_err(compute("logits_global"));
+        let stored_logits = net
+            .forward(self.output("vol_global")?)
+            .map_err(compute("logits_global"))?;
+        for (name, c) in [("logits_global_ch0", 0), ("logits_global_ch340", 340)] {
+            let mut check = self.check(name, "end_to_end", &channel(&stored_logits, c)?)?;
+            check.scope = "component (stored vol_global)".into();
+            checks.push(check);
+        }
+        let logits = net.forward(&volume).map_err(compute("logits_global"))?;
+        for (name, c) in [("logits_global_ch0", 0), ("logits_global_ch340", 340)] {
+            checks.push(self.check(name, "end_to_end", &channel(&logits, c)?)?);
+        }
+        let points = soft_argmax(&logits, &grid)
+            .and_then(|p| p.squeeze(0))
+            .map_err(compute("pts_global"))?;
+        checks.push(self.check("pts_global", "end_to_end", &points)?);
+        Ok((checks, points))
+    }
+}
+
+/// The reference global grid: 32³ points, 1 cm apart, centred at (0, 0, 0.5) cm.
+fn global_grid(device: &Device) -> candle_core::Result<Tensor> {
+    let points: Vec<f32> = grid_offsets(32, 1.0)
+        .into_iter()
+        .flat_map(|[x, y, z]| [x, y, z + 0.5])
+        .collect();
+    Tensor::from_vec(points, (32 * 32 * 32, 3), device)
 }
 
 /// (C, H, W) → (C, ⌈H/4⌉, ⌈W/4⌉): rows and columns 0, 4, 8, …

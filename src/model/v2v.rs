@@ -1,0 +1,217 @@
+//! The V2V encoder–decoder (reference `V2VModel`, `v2v_alternative*.py`):
+//! a 7³ basic block and three residual blocks at full resolution, `levels`
+//! pooling levels each with a residual skip branch taken before pooling, a
+//! bottleneck, a decoder of residual blocks and 2×2×2 up-convolutions whose
+//! outputs add to the skips, three back layers and a 1³ output layer.
+//! All convolutions have bias; batch norm is eval-mode. (B, C_in, D, D, D) →
+//! (B, C_out, D, D, D); D must be divisible by 2^levels.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use super::layers::BatchNorm;
+use super::volume::{Conv3d, UpConv3d, max_pool_2};
+
+/// Shape of a V2V network.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct V2vConfig {
+    /// Input channels.
+    pub in_channels: usize,
+    /// Output channels (logit volumes).
+    pub out_channels: usize,
+    /// Channels of the first (7³) block.
+    pub stem_width: usize,
+    /// Channels at full resolution and after each pooling level
+    /// (`levels + 1` entries).
+    pub widths: Vec<usize>,
+}
+
+impl V2vConfig {
+    /// The reference global network: 16 → 341 channels, 5 levels.
+    pub fn reference_global() -> V2vConfig {
+        V2vConfig {
+            in_channels: 16,
+            out_channels: 341,
+            stem_width: 16,
+            widths: vec![32, 64, 128, 128, 128, 128],
+        }
+    }
+
+    /// The reference local network: 18 → 1 channel, 3 levels.
+    pub fn reference_local() -> V2vConfig {
+        V2vConfig {
+            in_channels: 18,
+            out_channels: 1,
+            stem_width: 16,
+            widths: vec![32, 64, 128, 128],
+        }
+    }
+
+    /// Pooling levels.
+    pub fn levels(&self) -> usize {
+        self.widths.len() - 1
+    }
+}
+
+/// k³ convolution → BN → ReLU (`block.0`, `block.1`).
+#[derive(Debug, Clone)]
+struct Basic {
+    conv: Conv3d,
+    bn: BatchNorm,
+}
+
+impl Basic {
+    fn new(a: usize, b: usize, kernel: usize, vb: VarBuilder) -> Result<Basic> {
+        Ok(Basic {
+            conv: Conv3d::new(a, b, kernel, vb.pp("block.0"))?,
+            bn: BatchNorm::new(b, 3, vb.pp("block.1"))?,
+        })
+    }
+}
+
+impl Module for Basic {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        self.bn.forward(&self.conv.forward(xs)?)?.relu()
+    }
+}
+
+/// [3³ conv → BN → ReLU → 3³ conv → BN] + skip → ReLU; the skip is a 1³
+/// conv → BN when the width changes (`res_branch.{0,1,3,4}`, `skip_con.{0,1}`).
+#[derive(Debug, Clone)]
+struct Res {
+    conv1: Conv3d,
+    bn1: BatchNorm,
+    conv2: Conv3d,
+    bn2: BatchNorm,
+    skip: Option<(Conv3d, BatchNorm)>,
+}
+
+impl Res {
+    fn new(a: usize, b: usize, vb: VarBuilder) -> Result<Res> {
+        let skip = if a != b {
+            Some((
+                Conv3d::new(a, b, 1, vb.pp("skip_con.0"))?,
+                BatchNorm::new(b, 3, vb.pp("skip_con.1"))?,
+            ))
+        } else {
+            None
+        };
+        Ok(Res {
+            conv1: Conv3d::new(a, b, 3, vb.pp("res_branch.0"))?,
+            bn1: BatchNorm::new(b, 3, vb.pp("res_branch.1"))?,
+            conv2: Conv3d::new(b, b, 3, vb.pp("res_branch.3"))?,
+            bn2: BatchNorm::new(b, 3, vb.pp("res_branch.4"))?,
+            skip,
+        })
+    }
+}
+
+impl Module for Res {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let ys = self.bn1.forward(&self.conv1.forward(xs)?)?.relu()?;
+        let ys = self.bn2.forward(&self.conv2.forward(&ys)?)?;
+        let skip = match &self.skip {
+            Some((conv, bn)) => bn.forward(&conv.forward(xs)?)?,
+            None => xs.clone(),
+        };
+        (ys + skip)?.relu()
+    }
+}
+
+/// 2×2×2 up-convolution → BN → ReLU (`block.0`, `block.1`).
+#[derive(Debug, Clone)]
+struct Up {
+    conv: UpConv3d,
+    bn: BatchNorm,
+}
+
+impl Up {
+    fn new(a: usize, b: usize, vb: VarBuilder) -> Result<Up> {
+        Ok(Up {
+            conv: UpConv3d::new(a, b, vb.pp("block.0"))?,
+            bn: BatchNorm::new(b, 3, vb.pp("block.1"))?,
+        })
+    }
+}
+
+impl Module for Up {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        self.bn.forward(&self.conv.forward(xs)?)?.relu()
+    }
+}
+
+/// One pooling level: skip branch, encoder block, decoder block, up-conv.
+#[derive(Debug, Clone)]
+struct Level {
+    skip: Res,
+    encoder: Res,
+    decoder: Res,
+    upsample: Up,
+}
+
+/// The V2V network.
+#[derive(Debug, Clone)]
+pub struct V2v {
+    front: (Basic, Res, Res, Res),
+    levels: Vec<Level>,
+    mid: Res,
+    back: (Res, Basic, Basic),
+    output: Conv3d,
+}
+
+impl V2v {
+    /// Loads from checkpoint names under `vb` (e.g. `sparse_point_net.global_net`).
+    pub fn new(config: &V2vConfig, vb: VarBuilder) -> Result<V2v> {
+        let w = &config.widths;
+        let front_vb = vb.pp("front_layers");
+        let front = (
+            Basic::new(config.in_channels, config.stem_width, 7, front_vb.pp("0"))?,
+            Res::new(config.stem_width, w[0], front_vb.pp("1"))?,
+            Res::new(w[0], w[0], front_vb.pp("2"))?,
+            Res::new(w[0], w[0], front_vb.pp("3"))?,
+        );
+        let ed = vb.pp("encoder_decoder");
+        let levels = (1..=config.levels())
+            .map(|i| {
+                Ok(Level {
+                    skip: Res::new(w[i - 1], w[i - 1], ed.pp(format!("skip_res{i}")))?,
+                    encoder: Res::new(w[i - 1], w[i], ed.pp(format!("encoder_res{i}")))?,
+                    decoder: Res::new(w[i], w[i], ed.pp(format!("decoder_res{i}")))?,
+                    upsample: Up::new(w[i], w[i - 1], ed.pp(format!("decoder_upsample{i}")))?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let back_vb = vb.pp("back_layers");
+        Ok(V2v {
+            front,
+            levels,
+            mid: Res::new(w[config.levels()], w[config.levels()], ed.pp("mid_res"))?,
+            back: (
+                Res::new(w[0], w[0], back_vb.pp("0"))?,
+                Basic::new(w[0], w[0], 1, back_vb.pp("1"))?,
+                Basic::new(w[0], w[0], 1, back_vb.pp("2"))?,
+            ),
+            output: Conv3d::new(w[0], config.out_channels, 1, vb.pp("output_layer"))?,
+        })
+    }
+}
+
+impl Module for V2v {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let (f0, f1, f2, f3) = &self.front;
+        let mut x = f3.forward(&f2.forward(&f1.forward(&f0.forward(xs)?)?)?)?;
+        let mut skips = Vec::with_capacity(self.levels.len());
+        for level in &self.levels {
+            skips.push(level.skip.forward(&x)?);
+            x = level.encoder.forward(&max_pool_2(&x)?)?;
+        }
+        x = self.mid.forward(&x)?;
+        for (level, skip) in self.levels.iter().zip(skips).rev() {
+            x = (level.upsample.forward(&level.decoder.forward(&x)?)? + skip)?;
+        }
+        let (b0, b1, b2) = &self.back;
+        self.output
+            .forward(&b2.forward(&b1.forward(&b0.forward(&x)?)?)?)
+    }
+}
