@@ -282,8 +282,12 @@ fn parity(dir: &std::path::Path) -> anyhow::Result<()> {
     use tofu_rig::model::parity::ParityFixture;
 
     let fixture = ParityFixture::open(dir, &candle_core::Device::Cpu)?;
+    use tofu_rig::model::parity::DENSE_SCOPE;
     let mut checks = fixture.check_inputs_and_features()?;
-    checks.extend(fixture.check_global_stage()?.0);
+    let (global, pts_global) = fixture.check_global_stage()?;
+    checks.extend(global);
+    checks.extend(fixture.check_dense_stage(fixture.output("pts_global")?, DENSE_SCOPE)?);
+    checks.extend(fixture.check_dense_stage(&pts_global, "end_to_end")?);
     println!(
         "{:<24} {:<36} {:>12} {:>10}  result",
         "output", "scope", "max |Δ|", "tolerance"
@@ -296,10 +300,7 @@ fn parity(dir: &std::path::Path) -> anyhow::Result<()> {
         );
     }
     let over = checks.iter().filter(|c| !c.passed()).count();
-    println!(
-        "{} outputs checked, {over} over tolerance; not yet computed by this port: the dense stage (up_l2 onwards)",
-        checks.len()
-    );
+    println!("{} outputs checked, {over} over tolerance", checks.len());
     if over > 0 {
         bail!("{over} outputs over tolerance");
     }

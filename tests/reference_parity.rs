@@ -72,3 +72,34 @@ fn global_stage_matches_the_reference() -> Result<()> {
     }
     Ok(())
 }
+
+/// Steps 7–10: the dense stage from the stored global points (its own,
+/// tighter tolerances) and end to end from this port's global points: every
+/// refined level and the final mesh.
+#[test]
+fn dense_stage_and_end_to_end_match_the_reference() -> Result<()> {
+    use tofu_rig::model::parity::DENSE_SCOPE;
+    let fixture = ParityFixture::open(&common::parity_fixture_dir(), &Device::Cpu)?;
+    let stored = fixture.output("pts_global")?.clone();
+    let (_, pts_global) = fixture.check_global_stage()?;
+    let mut checks = fixture.check_dense_stage(&stored, DENSE_SCOPE)?;
+    checks.extend(fixture.check_dense_stage(&pts_global, "end_to_end")?);
+    for level in ["pts_l2", "pts_l1", "pts_l0"] {
+        assert_eq!(
+            checks.iter().filter(|c| c.output == level).count(),
+            2,
+            "{level} checked in both scopes"
+        );
+    }
+    for check in &checks {
+        assert!(
+            check.passed(),
+            "{} ({}): max |Δ| {:.3e} > tolerance {:.1e}",
+            check.output,
+            check.scope,
+            check.max_abs_error,
+            check.tolerance
+        );
+    }
+    Ok(())
+}

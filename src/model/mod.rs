@@ -5,8 +5,10 @@
 pub mod feature_net;
 pub mod fixture;
 pub mod layers;
+pub mod local;
 pub mod parity;
 pub mod preprocess;
 pub mod sampler;
+pub mod upsample;
 pub mod v2v;
 pub mod volume;

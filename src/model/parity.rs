@@ -11,9 +11,12 @@ use candle_nn::VarBuilder;
 
 use super::feature_net::{FeatureNet, FeatureNetConfig};
 use super::fixture::fixture_weights;
+use super::local::LocalStage;
 use super::preprocess::normalized_input;
 use super::sampler::{grid_offsets, sample_and_fuse, soft_argmax};
+use super::upsample::Upsampler;
 use super::v2v::{V2v, V2vConfig};
+use crate::mesh::hierarchy::MeshHierarchy;
 
 /// Why a fixture cannot be used.
 #[derive(Debug, thiserror::Error)]
@@ -326,6 +329,85 @@ impl ParityFixture {
             .map_err(compute("pts_global"))?;
         checks.push(self.check("pts_global", "end_to_end", &points)?);
         Ok((checks, points))
+    }
+}
+
+/// Tolerance scope of the dense stage run from the stored global points.
+pub const DENSE_SCOPE: &str = "dense_stage_given_stored_pts_global";
+
+impl ParityFixture {
+    /// Ladder steps 7–9: the dense stage from `pts_global` (the stored one for
+    /// [`DENSE_SCOPE`], or this port's for `end_to_end`): upsampling with
+    /// normals, local volumes and logits of the first four vertices (and the
+    /// local V2V on the stored volumes), refinement of every vertex, and the
+    /// final upsampling to level 0.
+    pub fn check_dense_stage(
+        &self,
+        pts_global: &Tensor,
+        scope: &str,
+    ) -> Result<Vec<ParityCheck>, ParityError> {
+        let compute = |output: &str| {
+            let output = output.to_string();
+            move |source| ParityError::Compute {
+                output: output.clone(),
+                source,
+            }
+        };
+        let path = self.dir.join("hierarchy.safetensors");
+        let hierarchy = MeshHierarchy::load(&path).map_err(|e| ParityError::Fixture {
+            path: path.display().to_string(),
+            problem: e.problem,
+        })?;
+        let upsampler = Upsampler::new(&hierarchy, &self.device).map_err(compute("hierarchy"))?;
+        let weights = self.weights("dense")?;
+        let inputs = self.inputs()?;
+        let features = FeatureNet::new(
+            &FeatureNetConfig::reference(),
+            weights.pp("feature_net.model"),
+        )
+        .and_then(|net| net.forward(&inputs))
+        .map_err(compute("feat (all views)"))?;
+        let projections = self.projections()?;
+        let net = V2v::new(
+            &V2vConfig::reference_local(),
+            weights.pp("densify_net.local_net"),
+        )
+        .map_err(compute("local V2V"))?;
+        let stage = LocalStage::new(net, &hierarchy, 8, 0.25, &self.device)
+            .map_err(compute("local stage"))?;
+
+        let mut checks = Vec::new();
+        let mut points = pts_global.clone();
+        for level in [2usize, 1] {
+            let up_name = format!("up_l{level}");
+            let up = upsampler
+                .upsample(&points, level)
+                .map_err(compute(&up_name))?;
+            checks.push(self.check(&up_name, scope, &up)?);
+            let feat_name = format!("local_feat_l{level}_first4");
+            let logits_name = format!("local_logits_l{level}_first4");
+            let first4 = up
+                .narrow(0, 0, 4)
+                .and_then(|v| stage.volumes(&features, &projections, &v, level, 0))
+                .map_err(compute(&feat_name))?;
+            checks.push(self.check(&feat_name, scope, &first4)?);
+            let stored_logits = stage
+                .logits(self.output(&feat_name)?)
+                .map_err(compute(&logits_name))?;
+            let mut component = self.check(&logits_name, DENSE_SCOPE, &stored_logits)?;
+            component.scope = format!("component (stored {feat_name})");
+            checks.push(component);
+            let logits = stage.logits(&first4).map_err(compute(&logits_name))?;
+            checks.push(self.check(&logits_name, scope, &logits)?);
+            let pts_name = format!("pts_l{level}");
+            points = stage
+                .refine(&features, &projections, &up, level)
+                .map_err(compute(&pts_name))?;
+            checks.push(self.check(&pts_name, scope, &points)?);
+        }
+        let finest = upsampler.upsample(&points, 0).map_err(compute("pts_l0"))?;
+        checks.push(self.check("pts_l0", scope, &finest)?);
+        Ok(checks)
     }
 }
 

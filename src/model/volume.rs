@@ -1,18 +1,22 @@
 //! 3-D layers for the V2V networks, composed from candle operations (candle
-//! has no conv3d): a k³ convolution is the sum over its k depth taps of 2-D
-//! convolutions with depth folded into the batch; the 2×2×2 stride-2
-//! transposed convolution is one matrix product per voxel; 2×2×2 max pooling
-//! is a reshape and two maxima. Layout (B, C, D, H, W) throughout; the same
-//! code runs forward and backward on any candle device.
+//! has no conv3d): a k³ convolution gathers its k³ shifted copies of the
+//! input (im2col) and does one matrix product, in chunks that bound the
+//! column buffer; the 2×2×2 stride-2 transposed convolution is one matrix
+//! product per voxel; 2×2×2 max pooling is a reshape and three maxima.
+//! Layout (B, C, D, H, W) throughout; the same code runs forward and backward
+//! on any candle device.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+/// Largest im2col buffer of one chunk, in elements (64 Mi floats = 256 MiB).
+const COLUMN_BUDGET: usize = 64 << 20;
+
 /// A k×k×k convolution, stride 1, padding (k−1)/2, with bias.
 #[derive(Debug, Clone)]
 pub struct Conv3d {
-    /// Per depth tap t, the (out, in, k, k) 2-D kernel.
-    taps: Vec<Tensor>,
+    /// (k³·C, O): the kernel as a matrix, rows ordered (kd, kh, kw, channel).
+    weight: Tensor,
     bias: Tensor,
     kernel: usize,
 }
@@ -25,48 +29,173 @@ impl Conv3d {
         kernel: usize,
         vb: VarBuilder,
     ) -> Result<Conv3d> {
-        let weight = vb.get(
-            (out_channels, in_channels, kernel, kernel, kernel),
-            "weight",
-        )?;
-        let taps = (0..kernel)
-            .map(|t| weight.narrow(2, t, 1)?.squeeze(2)?.contiguous())
-            .collect::<Result<_>>()?;
+        let weight = vb
+            .get(
+                (out_channels, in_channels, kernel, kernel, kernel),
+                "weight",
+            )?
+            .permute((0, 2, 3, 4, 1))?
+            .reshape((out_channels, in_channels * kernel * kernel * kernel))?
+            .t()?
+            .contiguous()?;
         Ok(Conv3d {
-            taps,
+            weight,
             bias: vb.get(out_channels, "bias")?,
             kernel,
         })
+    }
+
+    /// Output depth slices `[d0, d0 + depth)` of batch items `[b0, b0 + batch)`
+    /// from the channels-last input (B, D, H, W, C), as (batch, depth, H, W, O).
+    fn chunk(
+        &self,
+        input: &Tensor,
+        b0: usize,
+        batch: usize,
+        d0: usize,
+        depth: usize,
+    ) -> Result<Tensor> {
+        let (_, full_depth, height, width, channels) = input.dims5()?;
+        let k = self.kernel;
+        let rows = batch * depth * height * width;
+        let columns = if k == 1 {
+            input
+                .narrow(0, b0, batch)?
+                .narrow(1, d0, depth)?
+                .reshape((rows, channels))?
+        } else if input.device().is_cpu() {
+            let block = input.narrow(0, b0, batch)?.contiguous()?;
+            let data = block.flatten_all()?.to_vec1::<f32>()?;
+            let shape = Im2col {
+                depth: full_depth,
+                height,
+                width,
+                channels,
+                kernel: k,
+            };
+            Tensor::from_vec(
+                shape.columns(&data, batch, d0, depth),
+                (rows, k * k * k * channels),
+                input.device(),
+            )?
+        } else {
+            // Any other device: the same columns from tensor operations.
+            let pad = (k - 1) / 2;
+            let padded = input
+                .narrow(0, b0, batch)?
+                .pad_with_zeros(1, pad, pad)?
+                .pad_with_zeros(2, pad, pad)?
+                .pad_with_zeros(3, pad, pad)?
+                .narrow(1, d0, depth + k - 1)?;
+            let mut taps = Vec::with_capacity(k * k * k);
+            for a in 0..k {
+                for b in 0..k {
+                    for c in 0..k {
+                        taps.push(
+                            padded
+                                .narrow(1, a, depth)?
+                                .narrow(2, b, height)?
+                                .narrow(3, c, width)?,
+                        );
+                    }
+                }
+            }
+            Tensor::cat(&taps, 4)?.reshape((rows, k * k * k * channels))?
+        };
+        columns
+            .matmul(&self.weight)?
+            .reshape((batch, depth, height, width, ()))
     }
 }
 
 impl Module for Conv3d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let (batch, channels, depth, height, width) = xs.dims5()?;
-        let pad = (self.kernel - 1) / 2;
-        let padded = if pad > 0 {
-            xs.pad_with_zeros(2, pad, pad)?
+        let k = self.kernel;
+        let input = xs.permute((0, 2, 3, 4, 1))?.contiguous()?;
+        // Chunk over batch items, or over depth within one item, so that the
+        // column buffer stays within budget.
+        let per_slice = channels * k * k * k * height * width;
+        let slices = (COLUMN_BUDGET / per_slice.max(1)).max(1);
+        let mut chunks = Vec::new();
+        if slices >= depth {
+            let items = (slices / depth).max(1);
+            for b0 in (0..batch).step_by(items) {
+                chunks.push(self.chunk(&input, b0, items.min(batch - b0), 0, depth)?);
+            }
         } else {
-            xs.clone()
-        };
-        let mut sum: Option<Tensor> = None;
-        for (t, kernel) in self.taps.iter().enumerate() {
-            // Depth slices t..t+D, depth folded into the batch: (B·D, C, H, W).
-            let slices = padded
-                .narrow(2, t, depth)?
-                .permute((0, 2, 1, 3, 4))?
-                .reshape((batch * depth, channels, height, width))?;
-            let ys = slices.conv2d(kernel, pad, 1, 1, 1)?;
-            sum = Some(match sum {
-                Some(acc) => (acc + ys)?,
-                None => ys,
-            });
+            for b0 in 0..batch {
+                let item: Vec<Tensor> = (0..depth)
+                    .step_by(slices)
+                    .map(|d0| self.chunk(&input, b0, 1, d0, slices.min(depth - d0)))
+                    .collect::<Result<_>>()?;
+                chunks.push(Tensor::cat(&item, 1)?);
+            }
         }
-        let ys = sum.expect("a kernel has at least one tap");
-        let out_channels = ys.dim(1)?;
-        ys.reshape((batch, depth, out_channels, height, width))?
-            .permute((0, 2, 1, 3, 4))?
+        let ys = Tensor::cat(&chunks, 0)?; // (B, D, H, W, O)
+        let out_channels = ys.dim(4)?;
+        ys.permute((0, 4, 1, 2, 3))?
             .broadcast_add(&self.bias.reshape((1, out_channels, 1, 1, 1))?)
+    }
+}
+
+/// The column matrix of a k³ "same" convolution on CPU memory: for every
+/// output voxel a row of k³ runs of C values (zeros outside the volume),
+/// ordered (kd, kh, kw, channel). Rows are filled in parallel.
+struct Im2col {
+    depth: usize,
+    height: usize,
+    width: usize,
+    channels: usize,
+    kernel: usize,
+}
+
+impl Im2col {
+    /// Rows for output depths `[d0, d0 + out_depth)` of `batch` items of
+    /// channels-last `data` (batch, depth, height, width, channels).
+    fn columns(&self, data: &[f32], batch: usize, d0: usize, out_depth: usize) -> Vec<f32> {
+        use rayon::prelude::*;
+        let (dd, hh, ww, c, k) = (
+            self.depth,
+            self.height,
+            self.width,
+            self.channels,
+            self.kernel,
+        );
+        let pad = (k - 1) / 2;
+        let row_len = k * k * k * c;
+        let mut columns = vec![0f32; batch * out_depth * hh * ww * row_len];
+        columns
+            .par_chunks_mut(row_len)
+            .enumerate()
+            .for_each(|(row, out)| {
+                let w = row % ww;
+                let h = (row / ww) % hh;
+                let d = d0 + (row / (ww * hh)) % out_depth;
+                let b = row / (ww * hh * out_depth);
+                let mut at = 0;
+                for a in 0..k {
+                    let z = d + a;
+                    for bb in 0..k {
+                        let y = h + bb;
+                        for cc in 0..k {
+                            let x = w + cc;
+                            let inside = z >= pad
+                                && z - pad < dd
+                                && y >= pad
+                                && y - pad < hh
+                                && x >= pad
+                                && x - pad < ww;
+                            if inside {
+                                let src = (((b * dd + z - pad) * hh + y - pad) * ww + x - pad) * c;
+                                out[at..at + c].copy_from_slice(&data[src..src + c]);
+                            }
+                            at += c;
+                        }
+                    }
+                }
+            });
+        columns
     }
 }
 

@@ -1,0 +1,156 @@
+//! A coarse-to-fine mesh hierarchy (level 0 finest): per level the triangles
+//! and per-vertex UVs, and per pair of levels the upsampling matrix U_l that
+//! maps level l+1 to level l "with normals": fine = U_l · [P; Q] for coarse
+//! positions P and unit vertex normals Q, so each fine vertex is a
+//! barycentric combination of a coarse triangle plus an offset along its
+//! interpolated normal (ToFu's Q_k and D_k blocks).
+
+use std::path::Path;
+
+use safetensors::SafeTensors;
+
+/// A sparse matrix as COO triplets, sorted by (row, column).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SparseMatrix {
+    /// Rows, columns.
+    pub shape: (usize, usize),
+    /// Row of each entry.
+    pub rows: Vec<u32>,
+    /// Column of each entry.
+    pub cols: Vec<u32>,
+    /// Value of each entry.
+    pub values: Vec<f32>,
+}
+
+/// One level of the hierarchy.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HierarchyLevel {
+    /// Vertices.
+    pub vertex_count: usize,
+    /// Triangles, counter-clockwise seen from outside.
+    pub faces: Vec<[u32; 3]>,
+    /// Per-vertex (u, v) in [0, 1].
+    pub uvs: Vec<[f32; 2]>,
+}
+
+/// The hierarchy.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MeshHierarchy {
+    /// Level 0 (finest) first.
+    pub levels: Vec<HierarchyLevel>,
+    /// `upsampling[l]` maps level l+1 to level l: shape (N_l, 2·N_{l+1}).
+    pub upsampling: Vec<SparseMatrix>,
+}
+
+/// Why a hierarchy cannot be read.
+#[derive(Debug, thiserror::Error)]
+#[error("{path}: {problem}")]
+pub struct HierarchyError {
+    /// File path.
+    pub path: String,
+    /// What is wrong.
+    pub problem: String,
+}
+
+impl MeshHierarchy {
+    /// Reads the safetensors layout of the parity fixtures and model bundles:
+    /// `num_nodes` (L,) i32, `faces_l{l}` (F, 3) i32, `uv_l{l}` (N, 2) f32,
+    /// `U_l{l}_rows` / `_cols` i32, `_vals` f32, `_shape` (2,) i32.
+    pub fn load(path: &Path) -> Result<MeshHierarchy, HierarchyError> {
+        let fail = |problem: String| HierarchyError {
+            path: path.display().to_string(),
+            problem,
+        };
+        let bytes = std::fs::read(path).map_err(|e| fail(e.to_string()))?;
+        let tensors = SafeTensors::deserialize(&bytes).map_err(|e| fail(e.to_string()))?;
+        let ints = |name: &str| -> Result<Vec<i32>, HierarchyError> {
+            let view = tensors
+                .tensor(name)
+                .map_err(|e| fail(format!("`{name}`: {e}")))?;
+            if view.dtype() != safetensors::Dtype::I32 {
+                return Err(fail(format!(
+                    "`{name}` is {:?}, expected I32",
+                    view.dtype()
+                )));
+            }
+            Ok(view
+                .data()
+                .chunks_exact(4)
+                .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect())
+        };
+        let floats = |name: &str| -> Result<Vec<f32>, HierarchyError> {
+            let view = tensors
+                .tensor(name)
+                .map_err(|e| fail(format!("`{name}`: {e}")))?;
+            if view.dtype() != safetensors::Dtype::F32 {
+                return Err(fail(format!(
+                    "`{name}` is {:?}, expected F32",
+                    view.dtype()
+                )));
+            }
+            Ok(view
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect())
+        };
+        let counts: Vec<usize> = ints("num_nodes")?
+            .into_iter()
+            .map(|n| n.max(0) as usize)
+            .collect();
+        let mut levels = Vec::with_capacity(counts.len());
+        for (l, &vertex_count) in counts.iter().enumerate() {
+            let faces = ints(&format!("faces_l{l}"))?;
+            if faces.len() % 3 != 0 || faces.iter().any(|&v| v < 0 || v as usize >= vertex_count) {
+                return Err(fail(format!(
+                    "`faces_l{l}` must be (F, 3) indices below {vertex_count}"
+                )));
+            }
+            let uvs = floats(&format!("uv_l{l}"))?;
+            if uvs.len() != 2 * vertex_count {
+                return Err(fail(format!(
+                    "`uv_l{l}` has {} values, expected {}",
+                    uvs.len(),
+                    2 * vertex_count
+                )));
+            }
+            levels.push(HierarchyLevel {
+                vertex_count,
+                faces: faces
+                    .chunks_exact(3)
+                    .map(|f| [f[0] as u32, f[1] as u32, f[2] as u32])
+                    .collect(),
+                uvs: uvs.chunks_exact(2).map(|uv| [uv[0], uv[1]]).collect(),
+            });
+        }
+        let mut upsampling = Vec::with_capacity(counts.len().saturating_sub(1));
+        for l in 0..counts.len().saturating_sub(1) {
+            let shape = ints(&format!("U_l{l}_shape"))?;
+            let rows = ints(&format!("U_l{l}_rows"))?;
+            let cols = ints(&format!("U_l{l}_cols"))?;
+            let values = floats(&format!("U_l{l}_vals"))?;
+            let expected = (counts[l], 2 * counts[l + 1]);
+            if shape != [expected.0 as i32, expected.1 as i32]
+                || rows.len() != cols.len()
+                || rows.len() != values.len()
+            {
+                return Err(fail(format!(
+                    "`U_l{l}` must be {expected:?} with equally long rows/cols/vals, got shape {shape:?}"
+                )));
+            }
+            if rows.iter().any(|&r| r < 0 || r as usize >= expected.0)
+                || cols.iter().any(|&c| c < 0 || c as usize >= expected.1)
+            {
+                return Err(fail(format!("`U_l{l}` has entries outside {expected:?}")));
+            }
+            upsampling.push(SparseMatrix {
+                shape: expected,
+                rows: rows.into_iter().map(|r| r as u32).collect(),
+                cols: cols.into_iter().map(|c| c as u32).collect(),
+                values,
+            });
+        }
+        Ok(MeshHierarchy { levels, upsampling })
+    }
+}

@@ -1,0 +1,110 @@
+//! The local refinement stage: around every vertex of an upsampled level, an
+//! axis-aligned 8³ grid (offsets (i − 4)·spacing, so index 4 is the vertex
+//! and the cube is off-centre, as in the reference) is sampled from all views
+//! into [mean, variance] features, the vertex's UV is appended as two
+//! constant channels, the local V2V scores the grid, and the vertex moves by
+//! the soft-argmax of the offsets.
+
+use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
+
+use super::sampler::{grid_offsets, sample_and_fuse, soft_argmax};
+use super::v2v::V2v;
+use crate::mesh::hierarchy::MeshHierarchy;
+
+/// Vertices processed together (bounds the memory of sampling and V2V).
+const VERTEX_CHUNK: usize = 256;
+
+/// The local stage of one model.
+pub struct LocalStage {
+    net: V2v,
+    /// (dim³, 3) grid offsets, world units.
+    offsets: Tensor,
+    dim: usize,
+    /// Per hierarchy level, (N_l, 2) vertex UVs.
+    uvs: Vec<Tensor>,
+}
+
+impl LocalStage {
+    /// A stage with grid `dim`³ at `spacing` (world units) over `hierarchy`'s UVs.
+    pub fn new(
+        net: V2v,
+        hierarchy: &MeshHierarchy,
+        dim: usize,
+        spacing: f32,
+        device: &Device,
+    ) -> Result<LocalStage> {
+        let offsets: Vec<f32> = grid_offsets(dim, spacing).into_iter().flatten().collect();
+        let uvs = hierarchy
+            .levels
+            .iter()
+            .map(|level| {
+                let flat: Vec<f32> = level.uvs.iter().flatten().copied().collect();
+                Tensor::from_vec(flat, (level.vertex_count, 2), device)
+            })
+            .collect::<Result<_>>()?;
+        Ok(LocalStage {
+            net,
+            offsets: Tensor::from_vec(offsets, (dim * dim * dim, 3), device)?,
+            dim,
+            uvs,
+        })
+    }
+
+    /// The V2V input of `vertices` (n, 3) of level `level` starting at vertex
+    /// `first`: (n, 2F + 2, dim, dim, dim), channels [mean, variance, u, v].
+    pub fn volumes(
+        &self,
+        features: &Tensor,
+        projections: &Tensor,
+        vertices: &Tensor,
+        level: usize,
+        first: usize,
+    ) -> Result<Tensor> {
+        let n = vertices.dim(0)?;
+        let cells = self.dim * self.dim * self.dim;
+        let points = vertices
+            .unsqueeze(1)?
+            .broadcast_add(&self.offsets.unsqueeze(0)?)?
+            .reshape((n * cells, 3))?;
+        let fused = sample_and_fuse(features, projections, &points)?; // (n·cells, 2F)
+        let channels = fused.dim(1)?;
+        let fused = fused.reshape((n, cells, channels))?.permute((0, 2, 1))?;
+        let uv = self.uvs[level]
+            .narrow(0, first, n)?
+            .unsqueeze(2)?
+            .broadcast_as((n, 2, cells))?;
+        Tensor::cat(&[fused, uv.contiguous()?], 1)?.reshape((
+            n,
+            channels + 2,
+            self.dim,
+            self.dim,
+            self.dim,
+        ))
+    }
+
+    /// Local V2V logits of input volumes: (n, C, d, d, d) → (n, 1, d, d, d).
+    pub fn logits(&self, volumes: &Tensor) -> Result<Tensor> {
+        self.net.forward(volumes)
+    }
+
+    /// Refines the upsampled points `up` (N, 3) of level `level`.
+    pub fn refine(
+        &self,
+        features: &Tensor,
+        projections: &Tensor,
+        up: &Tensor,
+        level: usize,
+    ) -> Result<Tensor> {
+        let total = up.dim(0)?;
+        let mut refined = Vec::with_capacity(total.div_ceil(VERTEX_CHUNK));
+        for first in (0..total).step_by(VERTEX_CHUNK) {
+            let n = VERTEX_CHUNK.min(total - first);
+            let vertices = up.narrow(0, first, n)?;
+            let logits =
+                self.logits(&self.volumes(features, projections, &vertices, level, first)?)?;
+            let flow = soft_argmax(&logits, &self.offsets)?.i((.., 0))?; // (n, 3)
+            refined.push((vertices + flow)?);
+        }
+        Tensor::cat(&refined, 0)?.to_dtype(DType::F32)
+    }
+}
