@@ -40,7 +40,7 @@ fn main() -> anyhow::Result<()> {
         &FeatureNetConfig::reference(),
         sparse.pp("feature_net.model"),
     )?;
-    // ResNet-34 trunk + heads at 376×512: about 13.9 GMAC per view.
+    // ResNet-34 trunk + heads at 376×512: 14.22 GMAC per view (spec §9).
     timed(
         &format!("feature net, {views} views of 512×376"),
         13.9 * views as f64,
