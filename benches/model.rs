@@ -43,7 +43,7 @@ fn main() -> anyhow::Result<()> {
     // ResNet-34 trunk + heads at 376×512: 14.22 GMAC per view (spec §9).
     timed(
         &format!("feature net, {views} views of 512×376"),
-        13.9 * views as f64,
+        14.22 * views as f64,
         || net.forward(&inputs),
     )?;
     let global = V2v::new(
