@@ -4,6 +4,7 @@
 
 pub mod feature_net;
 pub mod fixture;
+pub mod global;
 pub mod layers;
 pub mod local;
 pub mod parity;

@@ -11,9 +11,9 @@ use candle_nn::VarBuilder;
 
 use super::feature_net::{FeatureNet, FeatureNetConfig};
 use super::fixture::fixture_weights;
+use super::global::GlobalStage;
 use super::local::LocalStage;
 use super::preprocess::normalized_input;
-use super::sampler::{grid_offsets, sample_and_fuse, soft_argmax};
 use super::upsample::Upsampler;
 use super::v2v::{V2v, V2vConfig};
 use crate::mesh::hierarchy::MeshHierarchy;
@@ -296,37 +296,32 @@ impl ParityFixture {
         )
         .and_then(|net| net.forward(&inputs))
         .map_err(compute("feat (all views)"))?;
-        let grid = global_grid(&self.device).map_err(compute("global grid"))?;
-        let fused = sample_and_fuse(&features, &self.projections()?, &grid)
-            .map_err(compute("vol_global"))?;
-        let volume = fused
-            .t()
-            .and_then(|t| t.reshape((1, 16, 32, 32, 32)))
-            .map_err(compute("vol_global"))?;
-        let mut checks = vec![self.check("vol_global", "end_to_end", &volume)?];
-
         let net = V2v::new(
             &V2vConfig::reference_global(),
             weights.pp("sparse_point_net.global_net"),
         )
         .map_err(compute("global V2V"))?;
+        let stage = GlobalStage::reference(net, &self.device).map_err(compute("global grid"))?;
+        let volume = stage
+            .volume(&features, &self.projections()?)
+            .map_err(compute("vol_global"))?;
+        let mut checks = vec![self.check("vol_global", "end_to_end", &volume)?];
+
         let channel =
             |logits: &Tensor, c: usize| logits.i((0, c)).map_err(compute("logits_global"));
-        let stored_logits = net
-            .forward(self.output("vol_global")?)
+        let stored_logits = stage
+            .logits(self.output("vol_global")?)
             .map_err(compute("logits_global"))?;
         for (name, c) in [("logits_global_ch0", 0), ("logits_global_ch340", 340)] {
             let mut check = self.check(name, "end_to_end", &channel(&stored_logits, c)?)?;
             check.scope = "component (stored vol_global)".into();
             checks.push(check);
         }
-        let logits = net.forward(&volume).map_err(compute("logits_global"))?;
+        let logits = stage.logits(&volume).map_err(compute("logits_global"))?;
         for (name, c) in [("logits_global_ch0", 0), ("logits_global_ch340", 340)] {
             checks.push(self.check(name, "end_to_end", &channel(&logits, c)?)?);
         }
-        let points = soft_argmax(&logits, &grid)
-            .and_then(|p| p.squeeze(0))
-            .map_err(compute("pts_global"))?;
+        let points = stage.points(&logits).map_err(compute("pts_global"))?;
         checks.push(self.check("pts_global", "end_to_end", &points)?);
         Ok((checks, points))
     }
@@ -409,15 +404,6 @@ impl ParityFixture {
         checks.push(self.check("pts_l0", scope, &finest)?);
         Ok(checks)
     }
-}
-
-/// The reference global grid: 32³ points, 1 cm apart, centred at (0, 0, 0.5) cm.
-fn global_grid(device: &Device) -> candle_core::Result<Tensor> {
-    let points: Vec<f32> = grid_offsets(32, 1.0)
-        .into_iter()
-        .flat_map(|[x, y, z]| [x, y, z + 0.5])
-        .collect();
-    Tensor::from_vec(points, (32 * 32 * 32, 3), device)
 }
 
 /// (C, H, W) → (C, ⌈H/4⌉, ⌈W/4⌉): rows and columns 0, 4, 8, …

@@ -1,0 +1,62 @@
+//! The global stage: fused multi-view features on a fixed grid over the
+//! capture volume, the global V2V, and a soft-argmax per output channel that
+//! gives the coarsest mesh level (one channel per vertex).
+
+use candle_core::{Module, Result, Tensor};
+
+use super::sampler::{grid_offsets, sample_and_fuse, soft_argmax};
+use super::v2v::V2v;
+
+/// The global stage of one model.
+pub struct GlobalStage {
+    net: V2v,
+    /// (dim³, 3) world positions of the grid points, i-major, (i, j, k) ↔ (x, y, z).
+    grid: Tensor,
+    dim: usize,
+}
+
+impl GlobalStage {
+    /// A stage with a `dim`³ grid of `spacing` around `centre` (world units;
+    /// offsets −dim/2 … dim/2 − 1, as the reference).
+    pub fn new(
+        net: V2v,
+        centre: [f32; 3],
+        dim: usize,
+        spacing: f32,
+        device: &candle_core::Device,
+    ) -> Result<GlobalStage> {
+        let points: Vec<f32> = grid_offsets(dim, spacing)
+            .into_iter()
+            .flat_map(|[x, y, z]| [x + centre[0], y + centre[1], z + centre[2]])
+            .collect();
+        Ok(GlobalStage {
+            net,
+            grid: Tensor::from_vec(points, (dim * dim * dim, 3), device)?,
+            dim,
+        })
+    }
+
+    /// The reference grid: 32³ points 1 cm apart around (0, 0, 0.5) cm.
+    pub fn reference(net: V2v, device: &candle_core::Device) -> Result<GlobalStage> {
+        GlobalStage::new(net, [0.0, 0.0, 0.5], 32, 1.0, device)
+    }
+
+    /// Fused features (V, F, H, W) of all views on the grid: (1, 2F, d, d, d).
+    pub fn volume(&self, features: &Tensor, projections: &Tensor) -> Result<Tensor> {
+        let fused = sample_and_fuse(features, projections, &self.grid)?; // (d³, 2F)
+        let channels = fused.dim(1)?;
+        fused
+            .t()?
+            .reshape((1, channels, self.dim, self.dim, self.dim))
+    }
+
+    /// V2V logits of a volume: (1, C, d, d, d).
+    pub fn logits(&self, volume: &Tensor) -> Result<Tensor> {
+        self.net.forward(volume)
+    }
+
+    /// Soft-argmax positions of every channel: (C, 3), world units.
+    pub fn points(&self, logits: &Tensor) -> Result<Tensor> {
+        soft_argmax(logits, &self.grid)?.squeeze(0)
+    }
+}
