@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use rand::SeedableRng;
 use tofu_rig::rig::Rig;
-use tofu_rig::synth::{self, Exposure, FaceModel, Lighting, Scene, Subject};
+use tofu_rig::synth::{self, Exposure, FaceModel, Lighting, Subject};
 
 fn main() -> anyhow::Result<()> {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
@@ -33,14 +33,10 @@ fn main() -> anyhow::Result<()> {
         let started = Instant::now();
         for _ in 0..frames {
             let params = synth::sample_still(&model, &subject, &mut rng);
-            let vertices = model.evaluate(&params);
-            let scene = Scene {
-                model: &model,
-                vertices: &vertices,
-                appearance: &subject.appearance,
-            };
-            std::hint::black_box(synth::render_views(
-                &scene,
+            std::hint::black_box(synth::render_frame(
+                &model,
+                &subject.appearance,
+                &params,
                 &rig.cameras,
                 &Lighting::default(),
                 &exposures,

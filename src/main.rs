@@ -505,7 +505,7 @@ fn synth_record(args: RecordArgs) -> anyhow::Result<()> {
 
 fn synth_sheet(args: SheetArgs) -> anyhow::Result<()> {
     use rand::SeedableRng;
-    use tofu_rig::synth::{self, Exposure, FaceModel, Lighting, Scene, Subject};
+    use tofu_rig::synth::{self, Exposure, FaceModel, Lighting, Subject};
 
     let rig = Rig::load(&args.rig)?;
     let model = FaceModel::load(&synth::face_model::face_model_dir(
@@ -514,20 +514,18 @@ fn synth_sheet(args: SheetArgs) -> anyhow::Result<()> {
     let subject = Subject::sample(&model, args.seed);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ 0x5eed);
     let params = synth::sample_still(&model, &subject, &mut rng);
-    let vertices = model.evaluate(&params);
-    let scene = Scene {
-        model: &model,
-        vertices: &vertices,
-        appearance: &subject.appearance,
-    };
     let exposures: Vec<Exposure> = (0..rig.cameras.len() as u64)
-        .map(|i| Exposure {
-            noise_seed: args.seed.wrapping_mul(1000).wrapping_add(i),
-            ..Exposure::default()
-        })
+        .map(|camera| Exposure::for_frame(args.seed, 0, camera))
         .collect();
     let started = std::time::Instant::now();
-    let views = synth::render_views(&scene, &rig.cameras, &Lighting::default(), &exposures);
+    let (_, views) = synth::render_frame(
+        &model,
+        &subject.appearance,
+        &params,
+        &rig.cameras,
+        &Lighting::default(),
+        &exposures,
+    );
     let elapsed = started.elapsed().as_secs_f64();
     synth::contact_sheet(&views, args.columns)
         .save(&args.output)

@@ -8,7 +8,7 @@ use nalgebra::Point3;
 use tofu_rig::rig::{Camera, Rig};
 use tofu_rig::synth::face_model::FACE_VERTICES;
 use tofu_rig::synth::render::vertex_visibility;
-use tofu_rig::synth::{Exposure, FaceParams, Lighting, RenderedView, Scene, Subject, render_views};
+use tofu_rig::synth::{Exposure, FaceParams, Lighting, RenderedView, Subject, render_frame};
 
 fn render(
     rig: &Rig,
@@ -16,21 +16,17 @@ fn render(
     subject: &Subject,
     noise_seed: u64,
 ) -> (Vec<Point3<f32>>, Vec<RenderedView>) {
-    let model = common::face_model();
-    let vertices = model.evaluate(params);
-    let scene = Scene {
-        model,
-        vertices: &vertices,
-        appearance: &subject.appearance,
-    };
     let exposures: Vec<Exposure> = (0..rig.cameras.len() as u64)
-        .map(|i| Exposure {
-            noise_seed: noise_seed + i,
-            ..Exposure::default()
-        })
+        .map(|camera| Exposure::for_frame(noise_seed, 0, camera))
         .collect();
-    let views = render_views(&scene, &rig.cameras, &Lighting::default(), &exposures);
-    (vertices, views)
+    render_frame(
+        common::face_model(),
+        &subject.appearance,
+        params,
+        &rig.cameras,
+        &Lighting::default(),
+        &exposures,
+    )
 }
 
 fn frontal_camera(rig: &Rig) -> &Camera {

@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 
 pub use appearance::Appearance;
 pub use face_model::{FaceModel, FaceModelError, FaceParams, ShapeIndex};
-pub use render::{Exposure, Lighting, RenderedView, Scene, render_views};
+pub use render::{Exposure, Lighting, RenderedView, Scene, render_frame, render_views};
 
 /// Albedo texture side used for synthetic subjects, texels.
 pub const ALBEDO_SIZE: u32 = 1024;

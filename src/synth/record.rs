@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use super::Subject;
 use super::face_model::{FACE_VERTICES, FaceModel};
 use super::faults::{FaultInjector, TimingFaults};
-use super::render::{Exposure, Lighting, Scene, render_views, vertex_visibility};
+use super::render::{Exposure, Lighting, render_frame, vertex_visibility};
 use super::sequence::{PerformanceSpec, performance};
 use crate::frame::{ImageData, PixelFormat};
 use crate::recording::schemas::{FaceGroundTruth, Quaternion, Timestamp, Vector3};
@@ -93,20 +93,21 @@ pub fn record_synthetic(
     let period_ns = 1e9 / spec.performance.fps;
     for (frame, params) in frames.iter().enumerate() {
         let trigger_ns = SYNTHETIC_START_NS + (frame as f64 * period_ns).round() as u64;
-        let vertices = model.evaluate(params);
-        let scene = Scene {
-            model,
-            vertices: &vertices,
-            appearance: &subject.appearance,
-        };
         let exposures: Vec<Exposure> = (0..rig.cameras.len())
             .map(|camera| Exposure {
                 gain: gains[camera],
                 noise_sigma: spec.noise_sigma,
-                noise_seed: spec.performance.seed ^ ((frame as u64) << 16) ^ camera as u64,
+                ..Exposure::for_frame(spec.performance.seed, frame as u64, camera as u64)
             })
             .collect();
-        let views = render_views(&scene, &rig.cameras, &Lighting::default(), &exposures);
+        let (vertices, views) = render_frame(
+            model,
+            &subject.appearance,
+            params,
+            &rig.cameras,
+            &Lighting::default(),
+            &exposures,
+        );
         let timing = faults.trigger(trigger_ns);
         let format = writer.image_format();
         let encoded = views

@@ -68,6 +68,37 @@ impl Default for Exposure {
     }
 }
 
+impl Exposure {
+    /// Nominal gain and noise, the noise seeded per (seed, frame, camera) so
+    /// that every image of a sequence has its own.
+    pub fn for_frame(seed: u64, frame: u64, camera: u64) -> Exposure {
+        Exposure {
+            noise_seed: seed ^ (frame << 16) ^ camera,
+            ..Exposure::default()
+        }
+    }
+}
+
+/// Evaluates the face model for `params` and renders it from every camera:
+/// the world vertices (metres) and the views.
+pub fn render_frame(
+    model: &FaceModel,
+    appearance: &Appearance,
+    params: &super::FaceParams,
+    cameras: &[Camera],
+    lighting: &Lighting,
+    exposures: &[Exposure],
+) -> (Vec<Point3<f32>>, Vec<RenderedView>) {
+    let vertices = model.evaluate(params);
+    let scene = Scene {
+        model,
+        vertices: &vertices,
+        appearance,
+    };
+    let views = render_views(&scene, cameras, lighting, exposures);
+    (vertices, views)
+}
+
 /// A posed head to render: world vertices of the whole head and its subject.
 pub struct Scene<'a> {
     /// The model (topology, materials).

@@ -17,7 +17,7 @@ use tofu_rig::frame::PixelFormat;
 use tofu_rig::rig::Rig;
 use tofu_rig::synth::faults::{FaultInjector, TimingFaults};
 use tofu_rig::synth::sequence::{PerformanceSpec, performance};
-use tofu_rig::synth::{self, Exposure, FaceModel, Lighting, Scene, Subject};
+use tofu_rig::synth::{self, Exposure, FaceModel, Lighting, Subject};
 use tofu_rig::transport::ipc::{self, CameraPublisher, RawPixels};
 
 #[derive(Parser)]
@@ -262,22 +262,21 @@ fn render(args: &Args, rig: &Rig, fps: f64) -> anyhow::Result<Vec<Vec<image::Rgb
         .iter()
         .enumerate()
         .map(|(frame, params)| {
-            let vertices = model.evaluate(params);
-            let scene = Scene {
-                model: &model,
-                vertices: &vertices,
-                appearance: &subject.appearance,
-            };
             let exposures: Vec<Exposure> = (0..rig.cameras.len() as u64)
-                .map(|camera| Exposure {
-                    noise_seed: args.seed ^ ((frame as u64) << 16) ^ camera,
-                    ..Exposure::default()
-                })
+                .map(|camera| Exposure::for_frame(args.seed, frame as u64, camera))
                 .collect();
-            synth::render_views(&scene, &rig.cameras, &lighting, &exposures)
-                .into_iter()
-                .map(|view| view.image)
-                .collect()
+            synth::render_frame(
+                &model,
+                &subject.appearance,
+                params,
+                &rig.cameras,
+                &lighting,
+                &exposures,
+            )
+            .1
+            .into_iter()
+            .map(|view| view.image)
+            .collect()
         })
         .collect())
 }
