@@ -177,6 +177,20 @@ impl ParityFixture {
         })
     }
 
+    /// Feature maps of every view, (V, 8, H, W), by a model's feature net.
+    fn all_view_features(&self, weights: &VarBuilder) -> Result<Tensor, ParityError> {
+        let inputs = self.inputs()?;
+        FeatureNet::new(
+            &FeatureNetConfig::reference(),
+            weights.pp("feature_net.model"),
+        )
+        .and_then(|net| net.forward(&inputs))
+        .map_err(|source| ParityError::Compute {
+            output: "features of all views".into(),
+            source,
+        })
+    }
+
     /// The recipe weights of model `sparse` (global) or `dense` (local).
     pub fn weights(&self, model: &str) -> Result<VarBuilder<'static>, ParityError> {
         let manifest = self.dir.join("weights_manifest.json");
@@ -289,13 +303,7 @@ impl ParityFixture {
             }
         };
         let weights = self.weights("sparse")?;
-        let inputs = self.inputs()?;
-        let features = FeatureNet::new(
-            &FeatureNetConfig::reference(),
-            weights.pp("feature_net.model"),
-        )
-        .and_then(|net| net.forward(&inputs))
-        .map_err(compute("feat (all views)"))?;
+        let features = self.all_view_features(&weights)?;
         let net = V2v::new(
             &V2vConfig::reference_global(),
             weights.pp("sparse_point_net.global_net"),
@@ -355,13 +363,7 @@ impl ParityFixture {
         })?;
         let upsampler = Upsampler::new(&hierarchy, &self.device).map_err(compute("hierarchy"))?;
         let weights = self.weights("dense")?;
-        let inputs = self.inputs()?;
-        let features = FeatureNet::new(
-            &FeatureNetConfig::reference(),
-            weights.pp("feature_net.model"),
-        )
-        .and_then(|net| net.forward(&inputs))
-        .map_err(compute("feat (all views)"))?;
+        let features = self.all_view_features(&weights)?;
         let projections = self.projections()?;
         let net = V2v::new(
             &V2vConfig::reference_local(),
