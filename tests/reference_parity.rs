@@ -73,23 +73,15 @@ fn global_stage_matches_the_reference() -> Result<()> {
     Ok(())
 }
 
-/// Steps 7–10: the dense stage from the stored global points (its own,
-/// tighter tolerances) and end to end from this port's global points: every
-/// refined level and the final mesh.
+/// Steps 7–9: the dense stage from the stored global points, under its own
+/// tighter tolerances: every refined level and the final mesh.
 #[test]
-fn dense_stage_and_end_to_end_match_the_reference() -> Result<()> {
+fn dense_stage_matches_the_reference() -> Result<()> {
     use tofu_rig::model::parity::DENSE_SCOPE;
     let fixture = ParityFixture::open(&common::parity_fixture_dir(), &Device::Cpu)?;
-    let stored = fixture.output("pts_global")?.clone();
-    let (_, pts_global) = fixture.check_global_stage()?;
-    let mut checks = fixture.check_dense_stage(&stored, DENSE_SCOPE)?;
-    checks.extend(fixture.check_dense_stage(&pts_global, "end_to_end")?);
-    for level in ["pts_l2", "pts_l1", "pts_l0"] {
-        assert_eq!(
-            checks.iter().filter(|c| c.output == level).count(),
-            2,
-            "{level} checked in both scopes"
-        );
+    let checks = fixture.check_dense_stage(&fixture.output("pts_global")?.clone(), DENSE_SCOPE)?;
+    for level in ["up_l2", "pts_l2", "up_l1", "pts_l1", "pts_l0"] {
+        assert!(checks.iter().any(|c| c.output == level), "{level} checked");
     }
     for check in &checks {
         assert!(
@@ -97,6 +89,38 @@ fn dense_stage_and_end_to_end_match_the_reference() -> Result<()> {
             "{} ({}): max |Δ| {:.3e} > tolerance {:.1e}",
             check.output,
             check.scope,
+            check.max_abs_error,
+            check.tolerance
+        );
+    }
+    Ok(())
+}
+
+/// Step 10, through the product path: the fixture's weights and hierarchy
+/// written as a model bundle, loaded back, and run end to end from the
+/// images; the global points and every level match the reference.
+#[test]
+fn reference_bundle_reconstructs_the_reference_meshes() -> Result<()> {
+    use tofu_rig::model::bundle::ModelBundle;
+    use tofu_rig::model::tofu::Tofu;
+    let fixture = ParityFixture::open(&common::parity_fixture_dir(), &Device::Cpu)?;
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("reference.safetensors");
+    fixture.bundle()?.save(&path)?;
+    let bundle = ModelBundle::load(&path, &Device::Cpu)?;
+    let model = Tofu::new(&bundle, &Device::Cpu)?;
+    let levels = model.reconstruct(&fixture.inputs()?, &fixture.projections()?)?;
+    assert_eq!(levels.len(), 4);
+    for (level, name) in [
+        (3, "pts_global"),
+        (2, "pts_l2"),
+        (1, "pts_l1"),
+        (0, "pts_l0"),
+    ] {
+        let check = fixture.check(name, "end_to_end", &levels[level])?;
+        assert!(
+            check.passed(),
+            "{name}: max |Δ| {:.3e} > tolerance {:.1e}",
             check.max_abs_error,
             check.tolerance
         );

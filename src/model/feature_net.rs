@@ -10,7 +10,7 @@ use candle_nn::VarBuilder;
 use super::layers::{BatchNorm, Conv2d};
 
 /// Trunk shape: blocks per stage and their widths.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct FeatureNetConfig {
     /// Basic blocks in layer1..layer4.
     pub blocks: [usize; 4],

@@ -2,6 +2,7 @@
 //! the global V2V stage and the local refinement stages. One code path serves
 //! inference and training; nothing here assumes the CPU device.
 
+pub mod bundle;
 pub mod feature_net;
 pub mod fixture;
 pub mod global;
@@ -10,6 +11,7 @@ pub mod local;
 pub mod parity;
 pub mod preprocess;
 pub mod sampler;
+pub mod tofu;
 pub mod upsample;
 pub mod v2v;
 pub mod volume;

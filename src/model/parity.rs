@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, IndexOp, Module, Tensor};
 use candle_nn::VarBuilder;
 
+use super::bundle::{ModelBundle, ModelConfig};
 use super::feature_net::{FeatureNet, FeatureNetConfig};
 use super::fixture::fixture_weights;
 use super::global::GlobalStage;
@@ -174,6 +175,29 @@ impl ParityFixture {
         Tensor::stack(&views, 0).map_err(|source| ParityError::Compute {
             output: "network input".into(),
             source,
+        })
+    }
+
+    /// A reference-architecture model bundle of this fixture: its recipe
+    /// weights, its hierarchy and the reference configuration.
+    pub fn bundle(&self) -> Result<ModelBundle, ParityError> {
+        let manifest = self.dir.join("weights_manifest.json");
+        let weights = |model: &str| {
+            fixture_weights(&manifest, model, &self.device).map_err(|e| ParityError::Fixture {
+                path: manifest.display().to_string(),
+                problem: e.to_string(),
+            })
+        };
+        let path = self.dir.join("hierarchy.safetensors");
+        let hierarchy = MeshHierarchy::load(&path).map_err(|e| ParityError::Fixture {
+            path: path.display().to_string(),
+            problem: e.problem,
+        })?;
+        Ok(ModelBundle {
+            config: ModelConfig::reference(),
+            global: weights("sparse")?,
+            dense: weights("dense")?,
+            hierarchy,
         })
     }
 

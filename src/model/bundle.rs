@@ -1,0 +1,316 @@
+//! Model bundles: one safetensors file with everything a reconstruction
+//! needs. Tensors: the global model's weights under `global.` and the dense
+//! model's under `dense.` (reference state-dict names after the prefix), and
+//! the mesh hierarchy (`hierarchy.faces_l{l}`, `hierarchy.uv_l{l}`,
+//! `hierarchy.U_l{l}_{rows,cols,vals,shape}`). Metadata `tofu_rig.config`:
+//! the [`ModelConfig`] as JSON (architecture, grids, world unit).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use super::feature_net::FeatureNetConfig;
+use super::v2v::V2vConfig;
+use crate::mesh::hierarchy::{HierarchyLevel, MeshHierarchy, SparseMatrix};
+
+/// Metadata key of the configuration.
+pub const CONFIG_KEY: &str = "tofu_rig.config";
+
+/// A cubic sampling grid: `dim`³ points `spacing` apart (model world units).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GridConfig {
+    /// Points per axis.
+    pub dim: usize,
+    /// Distance between points, model world units.
+    pub spacing: f32,
+}
+
+/// Architecture and placement of a model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// Feature net of both stages.
+    pub feature_net: FeatureNetConfig,
+    /// Global V2V.
+    pub global_v2v: V2vConfig,
+    /// Local V2V.
+    pub local_v2v: V2vConfig,
+    /// Global grid.
+    pub global_grid: GridConfig,
+    /// Global grid centre, model world units.
+    pub global_centre: [f32; 3],
+    /// Local grid around every vertex.
+    pub local_grid: GridConfig,
+    /// Metres per model world unit (the reference works in centimetres: 0.01).
+    pub metres_per_unit: f64,
+}
+
+impl ModelConfig {
+    /// The reference ToFu networks and grids.
+    pub fn reference() -> ModelConfig {
+        ModelConfig {
+            feature_net: FeatureNetConfig::reference(),
+            global_v2v: V2vConfig::reference_global(),
+            local_v2v: V2vConfig::reference_local(),
+            global_grid: GridConfig {
+                dim: 32,
+                spacing: 1.0,
+            },
+            global_centre: [0.0, 0.0, 0.5],
+            local_grid: GridConfig {
+                dim: 8,
+                spacing: 0.25,
+            },
+            metres_per_unit: 0.01,
+        }
+    }
+}
+
+/// Why a bundle cannot be read or written.
+#[derive(Debug, thiserror::Error)]
+#[error("model bundle {path}: {problem}")]
+pub struct BundleError {
+    /// File path.
+    pub path: String,
+    /// What is wrong (naming the tensor or field).
+    pub problem: String,
+}
+
+/// A loaded bundle.
+#[derive(Debug, Clone)]
+pub struct ModelBundle {
+    /// Architecture and placement.
+    pub config: ModelConfig,
+    /// Global model weights, reference names.
+    pub global: HashMap<String, Tensor>,
+    /// Dense model weights, reference names.
+    pub dense: HashMap<String, Tensor>,
+    /// Mesh hierarchy, level 0 finest.
+    pub hierarchy: MeshHierarchy,
+}
+
+impl ModelBundle {
+    /// Writes the bundle.
+    pub fn save(&self, path: &Path) -> Result<(), BundleError> {
+        let fail = |problem: String| BundleError {
+            path: path.display().to_string(),
+            problem,
+        };
+        let mut tensors: HashMap<String, Tensor> = HashMap::new();
+        for (prefix, weights) in [("global", &self.global), ("dense", &self.dense)] {
+            for (name, tensor) in weights {
+                tensors.insert(format!("{prefix}.{name}"), tensor.clone());
+            }
+        }
+        let device = Device::Cpu;
+        let ints = |values: Vec<i64>, shape: Vec<usize>| {
+            Tensor::from_vec(values, shape, &device).and_then(|t| t.to_dtype(DType::I64))
+        };
+        let tensor_error = |e: candle_core::Error| fail(e.to_string());
+        let counts: Vec<i64> = self
+            .hierarchy
+            .levels
+            .iter()
+            .map(|l| l.vertex_count as i64)
+            .collect();
+        tensors.insert(
+            "hierarchy.num_nodes".into(),
+            ints(counts.clone(), vec![counts.len()]).map_err(tensor_error)?,
+        );
+        for (l, level) in self.hierarchy.levels.iter().enumerate() {
+            let faces: Vec<i64> = level.faces.iter().flatten().map(|&v| v as i64).collect();
+            tensors.insert(
+                format!("hierarchy.faces_l{l}"),
+                ints(faces, vec![level.faces.len(), 3]).map_err(tensor_error)?,
+            );
+            let uvs: Vec<f32> = level.uvs.iter().flatten().copied().collect();
+            tensors.insert(
+                format!("hierarchy.uv_l{l}"),
+                Tensor::from_vec(uvs, (level.vertex_count, 2), &device).map_err(tensor_error)?,
+            );
+        }
+        for (l, u) in self.hierarchy.upsampling.iter().enumerate() {
+            let nnz = u.values.len();
+            tensors.insert(
+                format!("hierarchy.U_l{l}_rows"),
+                ints(u.rows.iter().map(|&r| r as i64).collect(), vec![nnz])
+                    .map_err(tensor_error)?,
+            );
+            tensors.insert(
+                format!("hierarchy.U_l{l}_cols"),
+                ints(u.cols.iter().map(|&c| c as i64).collect(), vec![nnz])
+                    .map_err(tensor_error)?,
+            );
+            tensors.insert(
+                format!("hierarchy.U_l{l}_vals"),
+                Tensor::from_vec(u.values.clone(), nnz, &device).map_err(tensor_error)?,
+            );
+            tensors.insert(
+                format!("hierarchy.U_l{l}_shape"),
+                ints(vec![u.shape.0 as i64, u.shape.1 as i64], vec![2]).map_err(tensor_error)?,
+            );
+        }
+        let config = serde_json::to_string(&self.config).map_err(|e| fail(e.to_string()))?;
+        let metadata = HashMap::from([(CONFIG_KEY.to_string(), config)]);
+        safetensors::serialize_to_file(
+            tensors.iter().map(|(k, v)| (k.clone(), TensorView(v))),
+            Some(metadata),
+            path,
+        )
+        .map_err(|e| fail(e.to_string()))
+    }
+
+    /// Reads a bundle; every problem names the tensor or field.
+    pub fn load(path: &Path, device: &Device) -> Result<ModelBundle, BundleError> {
+        let fail = |problem: String| BundleError {
+            path: path.display().to_string(),
+            problem,
+        };
+        let bytes = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
+        let (_, header) =
+            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| fail(e.to_string()))?;
+        let config_text = header
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(CONFIG_KEY))
+            .ok_or_else(|| fail(format!("no `{CONFIG_KEY}` metadata")))?;
+        let config: ModelConfig =
+            serde_json::from_str(config_text).map_err(|e| fail(format!("`{CONFIG_KEY}`: {e}")))?;
+        let all = candle_core::safetensors::load_buffer(&bytes, device)
+            .map_err(|e| fail(e.to_string()))?;
+        let mut global = HashMap::new();
+        let mut dense = HashMap::new();
+        let mut hierarchy_tensors = HashMap::new();
+        for (name, tensor) in all {
+            if let Some(key) = name.strip_prefix("global.") {
+                global.insert(key.to_string(), tensor);
+            } else if let Some(key) = name.strip_prefix("dense.") {
+                dense.insert(key.to_string(), tensor);
+            } else if let Some(key) = name.strip_prefix("hierarchy.") {
+                hierarchy_tensors.insert(key.to_string(), tensor);
+            }
+        }
+        let hierarchy = hierarchy_from_tensors(&hierarchy_tensors).map_err(fail)?;
+        Ok(ModelBundle {
+            config,
+            global,
+            dense,
+            hierarchy,
+        })
+    }
+}
+
+fn hierarchy_from_tensors(tensors: &HashMap<String, Tensor>) -> Result<MeshHierarchy, String> {
+    let get = |name: &str| {
+        tensors
+            .get(name)
+            .ok_or_else(|| format!("missing tensor `hierarchy.{name}`"))
+    };
+    let ints = |name: &str| -> Result<Vec<i64>, String> {
+        get(name)?
+            .to_dtype(DType::I64)
+            .and_then(|t| t.flatten_all())
+            .and_then(|t| t.to_vec1::<i64>())
+            .map_err(|e| format!("`hierarchy.{name}`: {e}"))
+    };
+    let floats = |name: &str| -> Result<Vec<f32>, String> {
+        get(name)?
+            .to_dtype(DType::F32)
+            .and_then(|t| t.flatten_all())
+            .and_then(|t| t.to_vec1::<f32>())
+            .map_err(|e| format!("`hierarchy.{name}`: {e}"))
+    };
+    let counts: Vec<usize> = ints("num_nodes")?
+        .into_iter()
+        .map(|n| n.max(0) as usize)
+        .collect();
+    let mut levels = Vec::new();
+    for (l, &vertex_count) in counts.iter().enumerate() {
+        let faces = ints(&format!("faces_l{l}"))?;
+        if faces.len() % 3 != 0 || faces.iter().any(|&v| v < 0 || v as usize >= vertex_count) {
+            return Err(format!(
+                "`hierarchy.faces_l{l}` must be (F, 3) indices below {vertex_count}"
+            ));
+        }
+        let uvs = floats(&format!("uv_l{l}"))?;
+        if uvs.len() != 2 * vertex_count {
+            return Err(format!(
+                "`hierarchy.uv_l{l}` has {} values, expected {}",
+                uvs.len(),
+                2 * vertex_count
+            ));
+        }
+        levels.push(HierarchyLevel {
+            vertex_count,
+            faces: faces
+                .chunks_exact(3)
+                .map(|f| [f[0] as u32, f[1] as u32, f[2] as u32])
+                .collect(),
+            uvs: uvs.chunks_exact(2).map(|uv| [uv[0], uv[1]]).collect(),
+        });
+    }
+    let mut upsampling = Vec::new();
+    for l in 0..counts.len().saturating_sub(1) {
+        let shape = ints(&format!("U_l{l}_shape"))?;
+        let rows = ints(&format!("U_l{l}_rows"))?;
+        let cols = ints(&format!("U_l{l}_cols"))?;
+        let values = floats(&format!("U_l{l}_vals"))?;
+        let expected = (counts[l], 2 * counts[l + 1]);
+        let valid = shape == [expected.0 as i64, expected.1 as i64]
+            && rows.len() == values.len()
+            && cols.len() == values.len()
+            && rows.iter().all(|&r| r >= 0 && (r as usize) < expected.0)
+            && cols.iter().all(|&c| c >= 0 && (c as usize) < expected.1);
+        if !valid {
+            return Err(format!(
+                "`hierarchy.U_l{l}` must be a {expected:?} COO matrix with entries inside it"
+            ));
+        }
+        upsampling.push(SparseMatrix {
+            shape: expected,
+            rows: rows.into_iter().map(|r| r as u32).collect(),
+            cols: cols.into_iter().map(|c| c as u32).collect(),
+            values,
+        });
+    }
+    Ok(MeshHierarchy { levels, upsampling })
+}
+
+/// A candle tensor as a safetensors view (CPU bytes).
+struct TensorView<'a>(&'a Tensor);
+
+impl safetensors::View for TensorView<'_> {
+    fn dtype(&self) -> safetensors::Dtype {
+        // Bundles hold i64 indices and f32 values; anything else is stored as f32.
+        match self.0.dtype() {
+            DType::I64 => safetensors::Dtype::I64,
+            _ => safetensors::Dtype::F32,
+        }
+    }
+
+    fn shape(&self) -> &[usize] {
+        self.0.dims()
+    }
+
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        let bytes = match self.0.dtype() {
+            DType::I64 => self
+                .0
+                .flatten_all()
+                .and_then(|t| t.to_vec1::<i64>())
+                .map(|v| v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+            _ => self
+                .0
+                .to_dtype(DType::F32)
+                .and_then(|t| t.flatten_all())
+                .and_then(|t| t.to_vec1::<f32>())
+                .map(|v| v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+        };
+        std::borrow::Cow::Owned(bytes.unwrap_or_default())
+    }
+
+    fn data_len(&self) -> usize {
+        self.0.elem_count() * if self.0.dtype() == DType::I64 { 8 } else { 4 }
+    }
+}
