@@ -1,0 +1,135 @@
+//! Model bundles: a round trip of configuration and hierarchy, and clear
+//! errors for missing or mis-shaped parts.
+
+mod common;
+
+use std::collections::HashMap;
+
+use anyhow::Result;
+use candle_core::{Device, Tensor};
+use tofu_rig::mesh::hierarchy::MeshHierarchy;
+use tofu_rig::model::bundle::{ModelBundle, ModelConfig};
+use tofu_rig::model::tofu::Tofu;
+
+fn hierarchy() -> Result<MeshHierarchy> {
+    Ok(MeshHierarchy::load(
+        &common::parity_fixture_dir().join("hierarchy.safetensors"),
+    )?)
+}
+
+#[test]
+fn config_and_hierarchy_round_trip() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("b.safetensors");
+    let weight = Tensor::new(&[1f32, 2.0, 3.0], &Device::Cpu)?;
+    let bundle = ModelBundle {
+        config: ModelConfig::reference(),
+        global: HashMap::from([("a.weight".to_string(), weight.clone())]),
+        dense: HashMap::new(),
+        hierarchy: hierarchy()?,
+    };
+    bundle.save(&path)?;
+    let back = ModelBundle::load(&path, &Device::Cpu)?;
+    assert_eq!(back.config, bundle.config);
+    assert_eq!(back.hierarchy, bundle.hierarchy);
+    assert_eq!(
+        back.global["a.weight"].to_vec1::<f32>()?,
+        vec![1.0, 2.0, 3.0]
+    );
+    Ok(())
+}
+
+#[test]
+fn missing_weights_name_the_tensor() -> Result<()> {
+    let bundle = ModelBundle {
+        config: ModelConfig::reference(),
+        global: HashMap::new(),
+        dense: HashMap::new(),
+        hierarchy: hierarchy()?,
+    };
+    let message = Tofu::new(&bundle, &Device::Cpu)
+        .err()
+        .expect("no weights")
+        .to_string();
+    assert!(
+        message.contains(
+            "cannot find tensor sparse_point_net.global_net.front_layers.0.block.0.weight"
+        ),
+        "{message}"
+    );
+    Ok(())
+}
+
+#[test]
+fn mis_shaped_weight_names_the_tensor_and_shapes() -> Result<()> {
+    let mut global = HashMap::new();
+    let name = "sparse_point_net.global_net.front_layers.0.block.0.weight";
+    global.insert(
+        name.to_string(),
+        Tensor::zeros((16, 16, 5, 5, 5), candle_core::DType::F32, &Device::Cpu)?,
+    );
+    let bundle = ModelBundle {
+        config: ModelConfig::reference(),
+        global,
+        dense: HashMap::new(),
+        hierarchy: hierarchy()?,
+    };
+    let message = Tofu::new(&bundle, &Device::Cpu)
+        .err()
+        .expect("wrong shape")
+        .to_string();
+    assert!(
+        message.contains(name) && message.contains("shape"),
+        "{message}"
+    );
+    Ok(())
+}
+
+#[test]
+fn a_file_that_is_not_a_bundle_is_a_clear_error() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("plain.safetensors");
+    // A valid safetensors file without the bundle's configuration.
+    candle_core::safetensors::save(
+        &HashMap::from([("x".to_string(), Tensor::new(&[0f32], &Device::Cpu)?)]),
+        &path,
+    )?;
+    let message = ModelBundle::load(&path, &Device::Cpu)
+        .err()
+        .expect("not a bundle")
+        .to_string();
+    assert!(
+        message.contains("plain.safetensors") && message.contains("no `tofu_rig.config` metadata"),
+        "{message}"
+    );
+    let missing = ModelBundle::load(&dir.path().join("absent.safetensors"), &Device::Cpu)
+        .err()
+        .expect("absent")
+        .to_string();
+    assert!(
+        missing.contains("absent.safetensors: cannot read"),
+        "{missing}"
+    );
+    Ok(())
+}
+
+#[test]
+fn a_hierarchy_that_does_not_fit_the_global_net_is_refused() -> Result<()> {
+    let mut config = ModelConfig::reference();
+    config.global_v2v.out_channels = 100;
+    let bundle = ModelBundle {
+        config,
+        global: HashMap::new(),
+        dense: HashMap::new(),
+        hierarchy: hierarchy()?,
+    };
+    let message = Tofu::new(&bundle, &Device::Cpu)
+        .err()
+        .expect("mismatch")
+        .to_string();
+    assert!(
+        message.contains("341 vertices") && message.contains("predicts 100 points"),
+        "{message}"
+    );
+    Ok(())
+}
