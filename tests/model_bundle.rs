@@ -95,16 +95,14 @@ fn a_file_that_is_not_a_bundle_is_a_clear_error() -> Result<()> {
         &path,
     )?;
     let message = ModelBundle::load(&path, &Device::Cpu)
-        .err()
-        .expect("not a bundle")
+        .expect_err("not a bundle")
         .to_string();
     assert!(
         message.contains("plain.safetensors") && message.contains("no `tofu_rig.config` metadata"),
         "{message}"
     );
     let missing = ModelBundle::load(&dir.path().join("absent.safetensors"), &Device::Cpu)
-        .err()
-        .expect("absent")
+        .expect_err("absent")
         .to_string();
     assert!(
         missing.contains("absent.safetensors: cannot read"),
