@@ -53,9 +53,9 @@ pub struct HierarchyError {
 }
 
 impl MeshHierarchy {
-    /// Reads the safetensors layout of the parity fixtures and model bundles:
-    /// `num_nodes` (L,) i32, `faces_l{l}` (F, 3) i32, `uv_l{l}` (N, 2) f32,
-    /// `U_l{l}_rows` / `_cols` i32, `_vals` f32, `_shape` (2,) i32.
+    /// Reads the safetensors layout of the parity fixtures: `num_nodes`,
+    /// `faces_l{l}`, `U_l{l}_rows` / `_cols` / `_shape` (i32 or i64),
+    /// `uv_l{l}`, `U_l{l}_vals` (f32).
     pub fn load(path: &Path) -> Result<MeshHierarchy, HierarchyError> {
         let fail = |problem: String| HierarchyError {
             path: path.display().to_string(),
@@ -63,31 +63,26 @@ impl MeshHierarchy {
         };
         let bytes = std::fs::read(path).map_err(|e| fail(e.to_string()))?;
         let tensors = SafeTensors::deserialize(&bytes).map_err(|e| fail(e.to_string()))?;
-        let ints = |name: &str| -> Result<Vec<i32>, HierarchyError> {
-            let view = tensors
-                .tensor(name)
-                .map_err(|e| fail(format!("`{name}`: {e}")))?;
-            if view.dtype() != safetensors::Dtype::I32 {
-                return Err(fail(format!(
-                    "`{name}` is {:?}, expected I32",
-                    view.dtype()
-                )));
+        let ints = |name: &str| -> Result<Vec<i64>, String> {
+            let view = tensors.tensor(name).map_err(|e| format!("`{name}`: {e}"))?;
+            match view.dtype() {
+                safetensors::Dtype::I32 => Ok(view
+                    .data()
+                    .chunks_exact(4)
+                    .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as i64)
+                    .collect()),
+                safetensors::Dtype::I64 => Ok(view
+                    .data()
+                    .chunks_exact(8)
+                    .map(|b| i64::from_le_bytes(b.try_into().expect("8-byte chunks")))
+                    .collect()),
+                other => Err(format!("`{name}` is {other:?}, expected I32 or I64")),
             }
-            Ok(view
-                .data()
-                .chunks_exact(4)
-                .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect())
         };
-        let floats = |name: &str| -> Result<Vec<f32>, HierarchyError> {
-            let view = tensors
-                .tensor(name)
-                .map_err(|e| fail(format!("`{name}`: {e}")))?;
+        let floats = |name: &str| -> Result<Vec<f32>, String> {
+            let view = tensors.tensor(name).map_err(|e| format!("`{name}`: {e}"))?;
             if view.dtype() != safetensors::Dtype::F32 {
-                return Err(fail(format!(
-                    "`{name}` is {:?}, expected F32",
-                    view.dtype()
-                )));
+                return Err(format!("`{name}` is {:?}, expected F32", view.dtype()));
             }
             Ok(view
                 .data()
@@ -95,25 +90,34 @@ impl MeshHierarchy {
                 .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
                 .collect())
         };
+        MeshHierarchy::from_arrays(ints, floats).map_err(fail)
+    }
+
+    /// Builds and checks a hierarchy from its named arrays (as in
+    /// [`MeshHierarchy::load`]), whatever stores them.
+    pub fn from_arrays(
+        ints: impl Fn(&str) -> Result<Vec<i64>, String>,
+        floats: impl Fn(&str) -> Result<Vec<f32>, String>,
+    ) -> Result<MeshHierarchy, String> {
         let counts: Vec<usize> = ints("num_nodes")?
             .into_iter()
             .map(|n| n.max(0) as usize)
             .collect();
-        let mut levels = Vec::with_capacity(counts.len());
+        let mut levels = Vec::new();
         for (l, &vertex_count) in counts.iter().enumerate() {
             let faces = ints(&format!("faces_l{l}"))?;
             if faces.len() % 3 != 0 || faces.iter().any(|&v| v < 0 || v as usize >= vertex_count) {
-                return Err(fail(format!(
+                return Err(format!(
                     "`faces_l{l}` must be (F, 3) indices below {vertex_count}"
-                )));
+                ));
             }
             let uvs = floats(&format!("uv_l{l}"))?;
             if uvs.len() != 2 * vertex_count {
-                return Err(fail(format!(
+                return Err(format!(
                     "`uv_l{l}` has {} values, expected {}",
                     uvs.len(),
                     2 * vertex_count
-                )));
+                ));
             }
             levels.push(HierarchyLevel {
                 vertex_count,
@@ -124,25 +128,22 @@ impl MeshHierarchy {
                 uvs: uvs.chunks_exact(2).map(|uv| [uv[0], uv[1]]).collect(),
             });
         }
-        let mut upsampling = Vec::with_capacity(counts.len().saturating_sub(1));
+        let mut upsampling = Vec::new();
         for l in 0..counts.len().saturating_sub(1) {
             let shape = ints(&format!("U_l{l}_shape"))?;
             let rows = ints(&format!("U_l{l}_rows"))?;
             let cols = ints(&format!("U_l{l}_cols"))?;
             let values = floats(&format!("U_l{l}_vals"))?;
             let expected = (counts[l], 2 * counts[l + 1]);
-            if shape != [expected.0 as i32, expected.1 as i32]
-                || rows.len() != cols.len()
-                || rows.len() != values.len()
-            {
-                return Err(fail(format!(
-                    "`U_l{l}` must be {expected:?} with equally long rows/cols/vals, got shape {shape:?}"
-                )));
-            }
-            if rows.iter().any(|&r| r < 0 || r as usize >= expected.0)
-                || cols.iter().any(|&c| c < 0 || c as usize >= expected.1)
-            {
-                return Err(fail(format!("`U_l{l}` has entries outside {expected:?}")));
+            let valid = shape == [expected.0 as i64, expected.1 as i64]
+                && rows.len() == values.len()
+                && cols.len() == values.len()
+                && rows.iter().all(|&r| r >= 0 && (r as usize) < expected.0)
+                && cols.iter().all(|&c| c >= 0 && (c as usize) < expected.1);
+            if !valid {
+                return Err(format!(
+                    "`U_l{l}` must be a {expected:?} COO matrix with entries inside it"
+                ));
             }
             upsampling.push(SparseMatrix {
                 shape: expected,

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::feature_net::FeatureNetConfig;
 use super::v2v::V2vConfig;
-use crate::mesh::hierarchy::{HierarchyLevel, MeshHierarchy, SparseMatrix};
+use crate::mesh::hierarchy::MeshHierarchy;
 
 /// Metadata key of the configuration.
 pub const CONFIG_KEY: &str = "tofu_rig.config";
@@ -221,60 +221,7 @@ fn hierarchy_from_tensors(tensors: &HashMap<String, Tensor>) -> Result<MeshHiera
             .and_then(|t| t.to_vec1::<f32>())
             .map_err(|e| format!("`hierarchy.{name}`: {e}"))
     };
-    let counts: Vec<usize> = ints("num_nodes")?
-        .into_iter()
-        .map(|n| n.max(0) as usize)
-        .collect();
-    let mut levels = Vec::new();
-    for (l, &vertex_count) in counts.iter().enumerate() {
-        let faces = ints(&format!("faces_l{l}"))?;
-        if faces.len() % 3 != 0 || faces.iter().any(|&v| v < 0 || v as usize >= vertex_count) {
-            return Err(format!(
-                "`hierarchy.faces_l{l}` must be (F, 3) indices below {vertex_count}"
-            ));
-        }
-        let uvs = floats(&format!("uv_l{l}"))?;
-        if uvs.len() != 2 * vertex_count {
-            return Err(format!(
-                "`hierarchy.uv_l{l}` has {} values, expected {}",
-                uvs.len(),
-                2 * vertex_count
-            ));
-        }
-        levels.push(HierarchyLevel {
-            vertex_count,
-            faces: faces
-                .chunks_exact(3)
-                .map(|f| [f[0] as u32, f[1] as u32, f[2] as u32])
-                .collect(),
-            uvs: uvs.chunks_exact(2).map(|uv| [uv[0], uv[1]]).collect(),
-        });
-    }
-    let mut upsampling = Vec::new();
-    for l in 0..counts.len().saturating_sub(1) {
-        let shape = ints(&format!("U_l{l}_shape"))?;
-        let rows = ints(&format!("U_l{l}_rows"))?;
-        let cols = ints(&format!("U_l{l}_cols"))?;
-        let values = floats(&format!("U_l{l}_vals"))?;
-        let expected = (counts[l], 2 * counts[l + 1]);
-        let valid = shape == [expected.0 as i64, expected.1 as i64]
-            && rows.len() == values.len()
-            && cols.len() == values.len()
-            && rows.iter().all(|&r| r >= 0 && (r as usize) < expected.0)
-            && cols.iter().all(|&c| c >= 0 && (c as usize) < expected.1);
-        if !valid {
-            return Err(format!(
-                "`hierarchy.U_l{l}` must be a {expected:?} COO matrix with entries inside it"
-            ));
-        }
-        upsampling.push(SparseMatrix {
-            shape: expected,
-            rows: rows.into_iter().map(|r| r as u32).collect(),
-            cols: cols.into_iter().map(|c| c as u32).collect(),
-            values,
-        });
-    }
-    Ok(MeshHierarchy { levels, upsampling })
+    MeshHierarchy::from_arrays(ints, floats)
 }
 
 /// A candle tensor as a safetensors view (CPU bytes).
