@@ -66,5 +66,19 @@ fn main() -> anyhow::Result<()> {
         0.24933 * vertices as f64,
         || local.forward(&batch),
     )?;
+    // The whole reconstruction of the fixture's frame set through a bundle.
+    let bundle = fixture.bundle()?;
+    let model = tofu_rig::model::tofu::Tofu::new(&bundle, &device)?;
+    let projections = fixture.projections()?;
+    let vertices: usize = bundle.hierarchy.levels[1..bundle.hierarchy.levels.len() - 1]
+        .iter()
+        .map(|l| l.vertex_count)
+        .sum();
+    let gmac = 2.0 * 14.22 * views as f64 + 15.98 + 0.24933 * vertices as f64;
+    timed(
+        &format!("Tofu::reconstruct, {views} views, {vertices} refined vertices"),
+        gmac,
+        || model.reconstruct(&inputs, &projections),
+    )?;
     Ok(())
 }
