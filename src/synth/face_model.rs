@@ -149,6 +149,16 @@ impl FaceModel {
         };
         let tensors = SafeTensors::deserialize(&bytes).map_err(|e| content(e.to_string()))?;
         let vertex_count = obj.positions.len();
+        // The region ranges (face, eyes, mouth) are those of ICT-FaceKit.
+        if vertex_count < EYEBALL_RIGHT.end {
+            return Err(FaceModelError::Content {
+                path: dir.join("generic_neutral_mesh.obj").display().to_string(),
+                problem: format!(
+                    "{vertex_count} vertices; the ICT-FaceKit layout needs at least {}",
+                    EYEBALL_RIGHT.end
+                ),
+            });
+        }
         let neutral = shape_rows(&tensors, "neutral", 1, vertex_count).map_err(content)?;
         let identity =
             shape_rows(&tensors, "identity", IDENTITY_COUNT, vertex_count).map_err(content)?;
