@@ -6,22 +6,28 @@ mod common;
 
 use anyhow::Result;
 use candle_core::Device;
-use tofu_rig::model::parity::ParityFixture;
+use tofu_rig::model::parity::{ParityCheck, ParityFixture};
+
+/// Every check within its fixture tolerance (the message names output and scope).
+fn assert_all_within_tolerance(checks: &[ParityCheck]) {
+    for check in checks {
+        assert!(
+            check.passed(),
+            "{} ({}): max |Δ| {:.3e} > tolerance {:.1e}",
+            check.output,
+            check.scope,
+            check.max_abs_error,
+            check.tolerance
+        );
+    }
+}
 
 #[test]
 fn preprocessing_and_feature_nets_match_the_reference() -> Result<()> {
     let fixture = ParityFixture::open(&common::parity_fixture_dir(), &Device::Cpu)?;
     let checks = fixture.check_inputs_and_features()?;
     assert_eq!(checks.len(), 3);
-    for check in &checks {
-        assert!(
-            check.passed(),
-            "{}: max |Δ| {:.3e} > tolerance {:.1e}",
-            check.output,
-            check.max_abs_error,
-            check.tolerance
-        );
-    }
+    assert_all_within_tolerance(&checks);
     Ok(())
 }
 
@@ -60,16 +66,7 @@ fn global_stage_matches_the_reference() -> Result<()> {
             "pts_global"
         ]
     );
-    for check in &checks {
-        assert!(
-            check.passed(),
-            "{} ({}): max |Δ| {:.3e} > tolerance {:.1e}",
-            check.output,
-            check.scope,
-            check.max_abs_error,
-            check.tolerance
-        );
-    }
+    assert_all_within_tolerance(&checks);
     Ok(())
 }
 
@@ -83,16 +80,7 @@ fn dense_stage_matches_the_reference() -> Result<()> {
     for level in ["up_l2", "pts_l2", "up_l1", "pts_l1", "pts_l0"] {
         assert!(checks.iter().any(|c| c.output == level), "{level} checked");
     }
-    for check in &checks {
-        assert!(
-            check.passed(),
-            "{} ({}): max |Δ| {:.3e} > tolerance {:.1e}",
-            check.output,
-            check.scope,
-            check.max_abs_error,
-            check.tolerance
-        );
-    }
+    assert_all_within_tolerance(&checks);
     Ok(())
 }
 
