@@ -4,6 +4,7 @@
 
 pub mod hierarchy;
 pub mod obj;
+pub mod simplify;
 
 use std::ops::Range;
 
@@ -75,6 +76,21 @@ impl Topology {
             .iter()
             .flatten()
             .all(|&v| (v as usize) < self.vertex_count)
+    }
+
+    /// One texture coordinate per vertex (the first corner's where a seam
+    /// gives a vertex several; (0, 0) for unused vertices).
+    pub fn vertex_uvs(&self) -> Vec<[f32; 2]> {
+        let mut uvs = vec![None; self.vertex_count];
+        for (triangle, corners) in self.triangles.iter().zip(&self.triangle_uvs) {
+            for (&v, &t) in triangle.iter().zip(corners) {
+                let slot = &mut uvs[v as usize];
+                if slot.is_none() {
+                    *slot = self.uvs.get(t as usize).copied();
+                }
+            }
+        }
+        uvs.into_iter().map(|uv| uv.unwrap_or([0.0, 0.0])).collect()
     }
 
     /// Index of a material by name.
