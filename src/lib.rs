@@ -16,6 +16,7 @@
 //!   recordings with ground truth).
 #![deny(missing_docs)]
 
+pub mod eval;
 pub mod frame;
 pub mod mesh;
 pub mod model;
@@ -24,4 +25,5 @@ pub mod recording;
 pub mod rig;
 pub mod sync;
 pub mod synth;
+pub mod train;
 pub mod transport;

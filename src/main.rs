@@ -33,11 +33,77 @@ enum Command {
     Record(LiveRecordArgs),
     /// Summarise a recording and how its frames synchronize into frame sets.
     Inspect(InspectArgs),
+    /// Train the lite model on the synthetic rig (resumes from the run folder).
+    Train(TrainArgs),
+    /// Measure a model on the held-out synthetic set; writes a markdown report.
+    Eval(EvalArgs),
     /// Check this port against a reference-parity fixture folder; non-zero exit if any output is over its tolerance.
     Parity {
         /// Fixture folder (cameras.json, views, weights_manifest.json, outputs.safetensors, parity_report.json).
         dir: PathBuf,
     },
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// Model bundle.
+    #[arg(long, default_value = "models/tofu-lite.safetensors")]
+    model: PathBuf,
+    /// Rig whose cameras render the evaluation views.
+    #[arg(long, default_value = "rig-config/synthetic-8cam.toml")]
+    rig: PathBuf,
+    /// ICT-FaceKit folder [default: $TOFU_FACE_MODEL, else ../shared/facemodel/ict-facekit].
+    #[arg(long)]
+    face_model: Option<PathBuf>,
+    /// View counts, comma-separated (each at most the rig's cameras).
+    #[arg(long, value_delimiter = ',', default_value = "4,8")]
+    views: Vec<usize>,
+    /// Frame sets per view count.
+    #[arg(long, default_value_t = 16)]
+    frames: usize,
+    /// Seed of the held-out poses.
+    #[arg(long, default_value_t = 2024)]
+    seed: u64,
+    /// Markdown report to write (printed too).
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Rig whose cameras render the training views.
+    #[arg(long, default_value = "rig-config/synthetic-8cam.toml")]
+    rig: PathBuf,
+    /// ICT-FaceKit folder [default: $TOFU_FACE_MODEL, else ../shared/facemodel/ict-facekit].
+    #[arg(long)]
+    face_model: Option<PathBuf>,
+    /// Run folder: checkpoint, state and training log (resumed when present).
+    #[arg(long, default_value = "runs/lite")]
+    run: PathBuf,
+    /// Model bundle written at every checkpoint.
+    #[arg(long, default_value = "models/tofu-lite.safetensors")]
+    bundle: PathBuf,
+    /// Total steps.
+    #[arg(long, default_value_t = 2000)]
+    steps: u64,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    learning_rate: f64,
+    /// Training subjects.
+    #[arg(long, default_value_t = 32)]
+    subjects: usize,
+    /// Fewest views per sample.
+    #[arg(long, default_value_t = 4)]
+    min_views: usize,
+    /// Vertices per refined level in each step's loss.
+    #[arg(long, default_value_t = 256)]
+    local_vertices: usize,
+    /// Sampling seed.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Steps between checkpoints.
+    #[arg(long, default_value_t = 25)]
+    checkpoint_every: u64,
 }
 
 #[derive(Args)]
@@ -255,8 +321,90 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Synth(SynthCommand::Record(args)) => synth_record(args),
         Command::Record(args) => record_live(args),
         Command::Inspect(args) => inspect(args),
+        Command::Train(args) => train(args),
+        Command::Eval(args) => eval(args),
         Command::Parity { dir } => parity(&dir),
     }
+}
+
+/// The face model from the flag, `$TOFU_FACE_MODEL` or the default folder.
+fn load_face_model(
+    explicit: Option<&std::path::Path>,
+) -> anyhow::Result<tofu_rig::synth::FaceModel> {
+    use tofu_rig::synth::face_model::face_model_dir;
+    Ok(tofu_rig::synth::FaceModel::load(&face_model_dir(explicit))?)
+}
+
+fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    use tofu_rig::eval::{EvalSettings, evaluate, markdown};
+    let rig = Rig::load(&args.rig)?;
+    if let Some(&bad) = args.views.iter().find(|&&v| v < 2 || v > rig.cameras.len()) {
+        bail!(
+            "--views {bad}: the rig {} has {} cameras (at least 2 views needed)",
+            args.rig.display(),
+            rig.cameras.len()
+        );
+    }
+    let model = load_face_model(args.face_model.as_deref())?;
+    let bundle =
+        tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
+    let started = std::time::Instant::now();
+    let rows = evaluate(
+        &model,
+        &rig,
+        &bundle,
+        &EvalSettings {
+            frames: args.frames.max(1),
+            view_counts: args.views.clone(),
+            seed: args.seed,
+        },
+    )?;
+    let seconds = started.elapsed().as_secs_f64();
+    let frame_sets = args.frames * args.views.len();
+    let command: Vec<String> = std::env::args().collect();
+    let text = format!(
+        "# Evaluation of {}\n\nCommand: `{}`\n\nHeld-out synthetic set: {} frame sets per view count, rig {}, subjects 1–{} (training uses seeds ≥ {}), pose seed {}. {} frame sets reconstructed in {:.1} s ({:.2} s each, CPU).\n\n{}",
+        args.model.display(),
+        command.join(" "),
+        args.frames,
+        args.rig.display(),
+        tofu_rig::eval::EVAL_SUBJECTS,
+        tofu_rig::train::data::TRAINING_SEED_BASE,
+        args.seed,
+        frame_sets,
+        seconds,
+        seconds / frame_sets.max(1) as f64,
+        markdown(&rows)
+    );
+    println!("{text}");
+    if let Some(path) = &args.report {
+        std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn train(args: TrainArgs) -> anyhow::Result<()> {
+    let rig = Rig::load(&args.rig)?;
+    let model = load_face_model(args.face_model.as_deref())?;
+    if args.min_views < 2 || args.min_views > rig.cameras.len() {
+        bail!(
+            "--min-views must be between 2 and the rig's {} cameras",
+            rig.cameras.len()
+        );
+    }
+    let settings = tofu_rig::train::TrainSettings {
+        steps: args.steps,
+        learning_rate: args.learning_rate,
+        subjects: args.subjects.max(1),
+        min_views: args.min_views,
+        local_vertices: args.local_vertices.max(1),
+        seed: args.seed,
+        checkpoint_every: args.checkpoint_every.max(1),
+    };
+    if let Some(parent) = args.bundle.parent() {
+        std::fs::create_dir_all(parent)?;
+    }
+    tofu_rig::train::train(&model, &rig, &settings, &args.run, &args.bundle)
 }
 
 fn image_format(name: &str, quality: u8) -> tofu_rig::recording::ImageFormat {
@@ -419,12 +567,9 @@ fn synth_record(args: RecordArgs) -> anyhow::Result<()> {
     use tofu_rig::synth::faults::TimingFaults;
     use tofu_rig::synth::record::{RecordSpec, record_synthetic};
     use tofu_rig::synth::sequence::PerformanceSpec;
-    use tofu_rig::synth::{self, FaceModel};
 
     let rig = Rig::load(&args.rig)?;
-    let model = FaceModel::load(&synth::face_model::face_model_dir(
-        args.face_model.as_deref(),
-    ))?;
+    let model = load_face_model(args.face_model.as_deref())?;
     let fps = args.fps.unwrap_or(rig.fps);
     if !(fps.is_finite() && fps > 0.0 && args.seconds.is_finite() && args.seconds > 0.0) {
         bail!(
@@ -505,12 +650,10 @@ fn synth_record(args: RecordArgs) -> anyhow::Result<()> {
 
 fn synth_sheet(args: SheetArgs) -> anyhow::Result<()> {
     use rand::SeedableRng;
-    use tofu_rig::synth::{self, Exposure, FaceModel, Lighting, Subject};
+    use tofu_rig::synth::{self, Exposure, Lighting, Subject};
 
     let rig = Rig::load(&args.rig)?;
-    let model = FaceModel::load(&synth::face_model::face_model_dir(
-        args.face_model.as_deref(),
-    ))?;
+    let model = load_face_model(args.face_model.as_deref())?;
     let subject = Subject::sample(&model, args.seed);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ 0x5eed);
     let params = synth::sample_still(&model, &subject, &mut rng);

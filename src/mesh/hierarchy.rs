@@ -31,6 +31,10 @@ pub struct HierarchyLevel {
     pub faces: Vec<[u32; 3]>,
     /// Per-vertex (u, v) in [0, 1].
     pub uvs: Vec<[f32; 2]>,
+    /// Each vertex's index in the template mesh, where the level is a subset
+    /// of it (hierarchies built here; the reference's are not): ground truth
+    /// of any level is the template-topology truth at these indices.
+    pub template_ids: Option<Vec<u32>>,
 }
 
 /// The hierarchy.
@@ -119,8 +123,16 @@ impl MeshHierarchy {
                     2 * vertex_count
                 ));
             }
+            let template_ids = match ints(&format!("ids_l{l}")) {
+                Ok(ids) if ids.len() == vertex_count && ids.iter().all(|&i| i >= 0) => {
+                    Some(ids.into_iter().map(|i| i as u32).collect())
+                }
+                Ok(_) => return Err(format!("`ids_l{l}` must hold {vertex_count} indices")),
+                Err(_) => None,
+            };
             levels.push(HierarchyLevel {
                 vertex_count,
+                template_ids,
                 faces: faces
                     .chunks_exact(3)
                     .map(|f| [f[0] as u32, f[1] as u32, f[2] as u32])

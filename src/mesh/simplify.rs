@@ -193,6 +193,7 @@ fn local_level(ids: &[u32], triangles: &[[u32; 3]], uvs: &[[f32; 2]]) -> Hierarc
             .map(|&[a, b, c]| [local(a), local(b), local(c)])
             .collect(),
         uvs: ids.iter().map(|&t| uvs[t as usize]).collect(),
+        template_ids: Some(ids.to_vec()),
     }
 }
 
@@ -412,7 +413,7 @@ fn embed_exactly(
 
 /// Barycentric weights of the point of triangle `t` closest to `p`
 /// (Ericson, Real-Time Collision Detection, 5.1.5).
-fn closest_barycentric(p: &Point3<f32>, t: &[Point3<f32>; 3]) -> [f32; 3] {
+pub fn closest_barycentric(p: &Point3<f32>, t: &[Point3<f32>; 3]) -> [f32; 3] {
     let (a, b, c) = (t[0], t[1], t[2]);
     let (ab, ac, ap) = (b - a, c - a, p - a);
     let (d1, d2) = (ab.dot(&ap), ac.dot(&ap));

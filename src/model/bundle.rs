@@ -44,6 +44,20 @@ pub struct ModelConfig {
     pub local_grid: GridConfig,
     /// Metres per model world unit (the reference works in centimetres: 0.01).
     pub metres_per_unit: f64,
+    /// One feature net serves both stages (its weights under `global.`).
+    #[serde(default)]
+    pub shared_feature_net: bool,
+    /// Images are resized by this factor before the feature net.
+    #[serde(default = "full_size")]
+    pub input_scale: f64,
+    /// The global grid is centred on the rig's capture volume instead of
+    /// `global_centre`.
+    #[serde(default)]
+    pub global_on_capture_volume: bool,
+}
+
+fn full_size() -> f64 {
+    1.0
 }
 
 impl ModelConfig {
@@ -63,6 +77,34 @@ impl ModelConfig {
                 spacing: 0.25,
             },
             metres_per_unit: 0.01,
+            shared_feature_net: false,
+            input_scale: 1.0,
+            global_on_capture_volume: false,
+        }
+    }
+
+    /// The lite architecture for CPUs, coarsest level of `coarse_vertices`:
+    /// half-resolution input, one shared narrow feature net, a 3-level
+    /// global V2V on a 32³ grid of 1 cm over the capture volume, and a 4³
+    /// local grid of 0.3 cm with a 2-level local V2V; no batch norm.
+    pub fn lite(coarse_vertices: usize) -> ModelConfig {
+        ModelConfig {
+            feature_net: FeatureNetConfig::lite(),
+            global_v2v: V2vConfig::lite_global(coarse_vertices),
+            local_v2v: V2vConfig::lite_local(),
+            global_grid: GridConfig {
+                dim: 32,
+                spacing: 1.0,
+            },
+            global_centre: [0.0, 0.0, 0.0],
+            local_grid: GridConfig {
+                dim: 4,
+                spacing: 0.3,
+            },
+            metres_per_unit: 0.01,
+            shared_feature_net: true,
+            input_scale: 0.5,
+            global_on_capture_volume: true,
         }
     }
 }
@@ -124,6 +166,13 @@ impl ModelBundle {
                 format!("hierarchy.faces_l{l}"),
                 ints(faces, vec![level.faces.len(), 3]).map_err(tensor_error)?,
             );
+            if let Some(ids) = &level.template_ids {
+                tensors.insert(
+                    format!("hierarchy.ids_l{l}"),
+                    ints(ids.iter().map(|&i| i as i64).collect(), vec![ids.len()])
+                        .map_err(tensor_error)?,
+                );
+            }
             let uvs: Vec<f32> = level.uvs.iter().flatten().copied().collect();
             tensors.insert(
                 format!("hierarchy.uv_l{l}"),

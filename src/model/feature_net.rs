@@ -7,7 +7,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::layers::{BatchNorm, Conv2d};
+use super::layers::{Conv2d, Norm};
 
 /// Trunk shape: blocks per stage and their widths.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -18,6 +18,26 @@ pub struct FeatureNetConfig {
     pub widths: [usize; 4],
     /// Output descriptor channels.
     pub out_channels: usize,
+    /// Channels of the 7×7 stem (64 in ResNet-34).
+    #[serde(default = "resnet_stem_width")]
+    pub stem_width: usize,
+    /// Batch norm after every trunk convolution (bias-free convolutions);
+    /// without it the convolutions carry biases.
+    #[serde(default = "super::yes")]
+    pub batch_norm: bool,
+    /// The input is zero-padded (bottom, right) to a multiple of this and
+    /// the output cropped back: every strided convolution then halves both
+    /// axes exactly (candle's convolution gradient needs that).
+    #[serde(default = "unpadded")]
+    pub pad_to_multiple: usize,
+}
+
+fn unpadded() -> usize {
+    1
+}
+
+fn resnet_stem_width() -> usize {
+    64
 }
 
 impl FeatureNetConfig {
@@ -27,6 +47,21 @@ impl FeatureNetConfig {
             blocks: [3, 4, 6, 3],
             widths: [64, 128, 256, 512],
             out_channels: 8,
+            stem_width: 64,
+            batch_norm: true,
+            pad_to_multiple: 1,
+        }
+    }
+
+    /// The lite trunk: one block per stage, narrow, no batch norm.
+    pub fn lite() -> FeatureNetConfig {
+        FeatureNetConfig {
+            blocks: [1, 1, 1, 1],
+            widths: [16, 32, 64, 64],
+            out_channels: 8,
+            stem_width: 16,
+            batch_norm: false,
+            pad_to_multiple: 32,
         }
     }
 }
@@ -36,10 +71,10 @@ impl FeatureNetConfig {
 #[derive(Debug, Clone)]
 struct BasicBlock {
     conv1: Conv2d,
-    bn1: BatchNorm,
+    bn1: Norm,
     conv2: Conv2d,
-    bn2: BatchNorm,
-    downsample: Option<(Conv2d, BatchNorm)>,
+    bn2: Norm,
+    downsample: Option<(Conv2d, Norm)>,
 }
 
 impl BasicBlock {
@@ -47,8 +82,10 @@ impl BasicBlock {
         in_channels: usize,
         out_channels: usize,
         stride: usize,
+        batch_norm: bool,
         vb: VarBuilder,
     ) -> Result<BasicBlock> {
+        let bias = !batch_norm;
         let downsample = if stride != 1 || in_channels != out_channels {
             Some((
                 Conv2d::new(
@@ -57,10 +94,10 @@ impl BasicBlock {
                     1,
                     stride,
                     0,
-                    false,
+                    bias,
                     vb.pp("downsample.0"),
                 )?,
-                BatchNorm::new(out_channels, 2, vb.pp("downsample.1"))?,
+                Norm::new(batch_norm, out_channels, 2, vb.pp("downsample.1"))?,
             ))
         } else {
             None
@@ -72,12 +109,12 @@ impl BasicBlock {
                 3,
                 stride,
                 1,
-                false,
+                bias,
                 vb.pp("conv1"),
             )?,
-            bn1: BatchNorm::new(out_channels, 2, vb.pp("bn1"))?,
-            conv2: Conv2d::new(out_channels, out_channels, 3, 1, 1, false, vb.pp("conv2"))?,
-            bn2: BatchNorm::new(out_channels, 2, vb.pp("bn2"))?,
+            bn1: Norm::new(batch_norm, out_channels, 2, vb.pp("bn1"))?,
+            conv2: Conv2d::new(out_channels, out_channels, 3, 1, 1, bias, vb.pp("conv2"))?,
+            bn2: Norm::new(batch_norm, out_channels, 2, vb.pp("bn2"))?,
             downsample,
         })
     }
@@ -99,18 +136,19 @@ impl Module for BasicBlock {
 #[derive(Debug, Clone)]
 pub struct FeatureNet {
     conv1: Conv2d,
-    bn1: BatchNorm,
+    bn1: Norm,
     layers: [Vec<BasicBlock>; 4],
     score_8s: Conv2d,
     score_16s: Conv2d,
     score_32s: Conv2d,
+    pad_to_multiple: usize,
 }
 
 impl FeatureNet {
     /// Loads from checkpoint names under `vb` (reference: `feature_net.model`).
     pub fn new(config: &FeatureNetConfig, vb: VarBuilder) -> Result<FeatureNet> {
         let trunk = vb.pp("resnet34_32s");
-        let mut in_channels = 64;
+        let mut in_channels = config.stem_width;
         let mut layers: [Vec<BasicBlock>; 4] = Default::default();
         for (stage, layer) in layers.iter_mut().enumerate() {
             let width = config.widths[stage];
@@ -121,6 +159,7 @@ impl FeatureNet {
                     in_channels,
                     width,
                     stride,
+                    config.batch_norm,
                     stage_vb.pp(block.to_string()),
                 )?);
                 in_channels = width;
@@ -128,12 +167,21 @@ impl FeatureNet {
         }
         let out = config.out_channels;
         Ok(FeatureNet {
-            conv1: Conv2d::new(3, 64, 7, 2, 3, false, trunk.pp("conv1"))?,
-            bn1: BatchNorm::new(64, 2, trunk.pp("bn1"))?,
+            conv1: Conv2d::new(
+                3,
+                config.stem_width,
+                7,
+                2,
+                3,
+                !config.batch_norm,
+                trunk.pp("conv1"),
+            )?,
+            bn1: Norm::new(config.batch_norm, config.stem_width, 2, trunk.pp("bn1"))?,
             layers,
             score_8s: Conv2d::new(config.widths[1], out, 1, 1, 0, true, vb.pp("score_8s"))?,
             score_16s: Conv2d::new(config.widths[2], out, 1, 1, 0, true, vb.pp("score_16s"))?,
             score_32s: Conv2d::new(config.widths[3], out, 1, 1, 0, true, vb.pp("score_32s"))?,
+            pad_to_multiple: config.pad_to_multiple.max(1),
         })
     }
 
@@ -148,13 +196,19 @@ impl Module for FeatureNet {
     /// (B, 3, H, W) → (B, out_channels, H, W).
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let (_, _, height, width) = xs.dims4()?;
+        let m = self.pad_to_multiple;
+        if m > 1 && (height % m != 0 || width % m != 0) {
+            let padded = xs
+                .pad_with_zeros(2, 0, height.next_multiple_of(m) - height)?
+                .pad_with_zeros(3, 0, width.next_multiple_of(m) - width)?;
+            return self
+                .forward(&padded)?
+                .narrow(2, 0, height)?
+                .narrow(3, 0, width)?
+                .contiguous();
+        }
         let stem = self.bn1.forward(&self.conv1.forward(xs)?)?.relu()?;
-        // 3×3 stride-2 max pool with padding 1: zero padding equals PyTorch's
-        // −∞ padding here because the input is a ReLU output (≥ 0).
-        let pooled = stem
-            .pad_with_zeros(2, 1, 1)?
-            .pad_with_zeros(3, 1, 1)?
-            .max_pool2d_with_stride(3, 2)?;
+        let pooled = max_pool_3x3_stride_2(&stem)?;
         let x1 = self.stage(0, &pooled)?;
         let x2 = self.stage(1, &x1)?;
         let x3 = self.stage(2, &x2)?;
@@ -164,10 +218,123 @@ impl Module for FeatureNet {
         let s32 = self.score_32s.forward(&x4)?;
         let up = |t: &Tensor, like: &Tensor| -> Result<Tensor> {
             let (_, _, h, w) = like.dims4()?;
-            t.upsample_bilinear2d(h, w, true)
+            upsample_bilinear_aligned(t, h, w)
         };
         let s16 = (s16.clone() + up(&s32, &s16)?)?;
         let s8 = (s8.clone() + up(&s16, &s8)?)?;
-        s8.upsample_bilinear2d(height, width, true)
+        upsample_bilinear_aligned(&s8, height, width)
+    }
+}
+
+/// 3×3 max pooling, stride 2, padding 1, of a ReLU output (≥ 0, so zero
+/// padding equals PyTorch's −∞ padding): the maximum of nine shifted copies,
+/// then every second row and column. Differentiable (candle's pooling
+/// backward needs kernel = stride).
+fn max_pool_3x3_stride_2(xs: &Tensor) -> Result<Tensor> {
+    let (batch, channels, height, width) = xs.dims4()?;
+    let padded = xs.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
+    let mut pooled: Option<Tensor> = None;
+    for dy in 0..3 {
+        for dx in 0..3 {
+            let tap = padded.narrow(2, dy, height)?.narrow(3, dx, width)?;
+            pooled = Some(match pooled {
+                Some(m) => m.maximum(&tap)?,
+                None => tap,
+            });
+        }
+    }
+    let pooled = pooled.expect("nine taps");
+    // Pad to even sizes, then keep the even rows and columns.
+    let pooled = pooled
+        .pad_with_zeros(2, 0, height % 2)?
+        .pad_with_zeros(3, 0, width % 2)?;
+    let (h2, w2) = (height.div_ceil(2), width.div_ceil(2));
+    pooled
+        .reshape((batch, channels, h2, 2, w2, 2))?
+        .narrow(3, 0, 1)?
+        .narrow(5, 0, 1)?
+        .reshape((batch, channels, h2, w2))
+}
+
+/// Bilinear resize with `align_corners=True` (corner pixels map to corner
+/// pixels) as two products with interpolation matrices: differentiable
+/// (candle's `upsample_bilinear2d` has no backward).
+fn upsample_bilinear_aligned(xs: &Tensor, height: usize, width: usize) -> Result<Tensor> {
+    let (_, _, h, w) = xs.dims4()?;
+    let rows = interpolation_matrix(h, height, xs.device())?; // (height, h)
+    let columns = interpolation_matrix(w, width, xs.device())?; // (width, w)
+    xs.broadcast_matmul(&columns.t()?)?
+        .transpose(2, 3)?
+        .broadcast_matmul(&rows.t()?)?
+        .transpose(2, 3)?
+        .contiguous()
+}
+
+/// (out, in) weights of corner-aligned linear interpolation from `input`
+/// samples to `output` samples (source position `o·(in − 1)/(out − 1)`).
+fn interpolation_matrix(
+    input: usize,
+    output: usize,
+    device: &candle_core::Device,
+) -> Result<Tensor> {
+    let mut weights = vec![0f32; output * input];
+    let scale = if output > 1 {
+        (input as f32 - 1.0) / (output as f32 - 1.0)
+    } else {
+        0.0
+    };
+    for o in 0..output {
+        let source = o as f32 * scale;
+        let i0 = (source.floor() as usize).min(input - 1);
+        let i1 = (i0 + 1).min(input - 1);
+        let f = source - i0 as f32;
+        weights[o * input + i0] += 1.0 - f;
+        weights[o * input + i1] += f;
+    }
+    Tensor::from_vec(weights, (output, input), device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Tensor};
+
+    #[test]
+    fn pooling_and_resizing_match_candle_where_candle_has_them() {
+        let device = Device::Cpu;
+        for (h, w) in [(94, 128), (47, 63)] {
+            let xs = Tensor::rand(0f32, 1f32, (2, 3, h, w), &device).unwrap();
+            let ours = max_pool_3x3_stride_2(&xs).unwrap();
+            let theirs = xs
+                .pad_with_zeros(2, 1, 1)
+                .unwrap()
+                .pad_with_zeros(3, 1, 1)
+                .unwrap()
+                .max_pool2d_with_stride(3, 2)
+                .unwrap();
+            assert_eq!(ours.dims(), theirs.dims());
+            let diff = (ours - theirs).unwrap().abs().unwrap().max_all().unwrap();
+            assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0);
+            let up = upsample_bilinear_aligned(&xs, 2 * h + 1, 3 * w).unwrap();
+            let reference = xs.upsample_bilinear2d(2 * h + 1, 3 * w, true).unwrap();
+            let diff = (up - reference).unwrap().abs().unwrap().max_all().unwrap();
+            // candle forms the source positions in f64, PyTorch (and this
+            // resize) in f32: they differ in the last bits of the weights.
+            let diff = diff.to_scalar::<f32>().unwrap();
+            assert!(diff < 2e-5, "resize differs by {diff}");
+            // Both are differentiable end to end.
+            let var = candle_core::Var::from_tensor(&xs).unwrap();
+            let loss = (max_pool_3x3_stride_2(var.as_tensor())
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                + upsample_bilinear_aligned(var.as_tensor(), 2 * h + 1, 3 * w)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap())
+            .unwrap();
+            let grads = loss.backward().unwrap();
+            assert_eq!(grads.get(var.as_tensor()).unwrap().dims(), xs.dims());
+        }
     }
 }

@@ -8,11 +8,13 @@ use super::sampler::{grid_offsets, sample_and_fuse, soft_argmax};
 use super::v2v::V2v;
 
 /// The global stage of one model.
+#[derive(Debug, Clone)]
 pub struct GlobalStage {
     net: V2v,
     /// (dim³, 3) world positions of the grid points, i-major, (i, j, k) ↔ (x, y, z).
     grid: Tensor,
     dim: usize,
+    spacing: f32,
 }
 
 impl GlobalStage {
@@ -33,6 +35,33 @@ impl GlobalStage {
             net,
             grid: Tensor::from_vec(points, (dim * dim * dim, 3), device)?,
             dim,
+            spacing,
+        })
+    }
+
+    /// The same stage with its grid centred on `centre` (world units).
+    pub fn recentred(&self, centre: [f32; 3]) -> Result<GlobalStage> {
+        GlobalStage::new(
+            self.net.clone(),
+            centre,
+            self.dim,
+            self.spacing,
+            self.grid.device(),
+        )
+    }
+
+    /// The same stage with its grid rotated by `rotation` (3, 3) about its
+    /// centre (training augmentation: the net must not learn one axis frame).
+    pub fn rotated(&self, rotation: &Tensor) -> Result<GlobalStage> {
+        let centre = self.grid.mean_keepdim(0)?;
+        let grid = self
+            .grid
+            .broadcast_sub(&centre)?
+            .matmul(&rotation.t()?)?
+            .broadcast_add(&centre)?;
+        Ok(GlobalStage {
+            grid,
+            ..self.clone()
         })
     }
 

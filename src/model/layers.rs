@@ -47,6 +47,36 @@ impl Module for BatchNorm {
     }
 }
 
+/// Batch norm where the architecture has it, identity where it does not
+/// (the lite networks train without normalisation).
+#[derive(Debug, Clone)]
+pub struct Norm(Option<BatchNorm>);
+
+impl Norm {
+    /// Loads a [`BatchNorm`] if `enabled`.
+    pub fn new(
+        enabled: bool,
+        channels: usize,
+        spatial_dims: usize,
+        vb: VarBuilder,
+    ) -> Result<Norm> {
+        Ok(Norm(if enabled {
+            Some(BatchNorm::new(channels, spatial_dims, vb)?)
+        } else {
+            None
+        }))
+    }
+}
+
+impl Module for Norm {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        match &self.0 {
+            Some(bn) => bn.forward(xs),
+            None => Ok(xs.clone()),
+        }
+    }
+}
+
 /// A 2-D convolution, optionally biased.
 #[derive(Debug, Clone)]
 pub struct Conv2d {

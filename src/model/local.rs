@@ -15,6 +15,7 @@ use crate::mesh::hierarchy::MeshHierarchy;
 const VERTEX_CHUNK: usize = 256;
 
 /// The local stage of one model.
+#[derive(Debug, Clone)]
 pub struct LocalStage {
     net: V2v,
     /// (dim³, 3) grid offsets, world units.
@@ -50,6 +51,20 @@ impl LocalStage {
         })
     }
 
+    /// The same stage with its grid offsets rotated by `rotation` (3, 3)
+    /// (training augmentation).
+    pub fn rotated(&self, rotation: &Tensor) -> Result<LocalStage> {
+        Ok(LocalStage {
+            offsets: self.offsets.matmul(&rotation.t()?)?,
+            ..self.clone()
+        })
+    }
+
+    /// (N_l, 2) UVs of level `level`'s vertices.
+    pub fn uvs(&self, level: usize) -> &Tensor {
+        &self.uvs[level]
+    }
+
     /// The V2V input of `vertices` (n, 3) of level `level` starting at vertex
     /// `first`: (n, 2F + 2, dim, dim, dim), channels [mean, variance, u, v].
     pub fn volumes(
@@ -60,6 +75,18 @@ impl LocalStage {
         level: usize,
         first: usize,
     ) -> Result<Tensor> {
+        let uv = self.uvs[level].narrow(0, first, vertices.dim(0)?)?;
+        self.volumes_with_uv(features, projections, vertices, &uv)
+    }
+
+    /// The V2V input of `vertices` (n, 3) with their UVs `uv` (n, 2).
+    pub fn volumes_with_uv(
+        &self,
+        features: &Tensor,
+        projections: &Tensor,
+        vertices: &Tensor,
+        uv: &Tensor,
+    ) -> Result<Tensor> {
         let n = vertices.dim(0)?;
         let cells = self.dim * self.dim * self.dim;
         let points = vertices
@@ -69,10 +96,7 @@ impl LocalStage {
         let fused = sample_and_fuse(features, projections, &points)?; // (n·cells, 2F)
         let channels = fused.dim(1)?;
         let fused = fused.reshape((n, cells, channels))?.permute((0, 2, 1))?;
-        let uv = self.uvs[level]
-            .narrow(0, first, n)?
-            .unsqueeze(2)?
-            .broadcast_as((n, 2, cells))?;
+        let uv = uv.unsqueeze(2)?.broadcast_as((n, 2, cells))?;
         Tensor::cat(&[fused, uv.contiguous()?], 1)?.reshape((
             n,
             channels + 2,
@@ -100,11 +124,22 @@ impl LocalStage {
         for first in (0..total).step_by(VERTEX_CHUNK) {
             let n = VERTEX_CHUNK.min(total - first);
             let vertices = up.narrow(0, first, n)?;
-            let logits =
-                self.logits(&self.volumes(features, projections, &vertices, level, first)?)?;
-            let flow = soft_argmax(&logits, &self.offsets)?.i((.., 0))?; // (n, 3)
-            refined.push((vertices + flow)?);
+            let uv = self.uvs[level].narrow(0, first, n)?;
+            refined.push(self.refine_vertices(features, projections, &vertices, &uv)?);
         }
         Tensor::cat(&refined, 0)?.to_dtype(DType::F32)
+    }
+
+    /// Refines `vertices` (n, 3) with UVs `uv` (n, 2) in one batch.
+    pub fn refine_vertices(
+        &self,
+        features: &Tensor,
+        projections: &Tensor,
+        vertices: &Tensor,
+        uv: &Tensor,
+    ) -> Result<Tensor> {
+        let logits = self.logits(&self.volumes_with_uv(features, projections, vertices, uv)?)?;
+        let flow = soft_argmax(&logits, &self.offsets)?.i((.., 0))?; // (n, 3)
+        vertices + flow
     }
 }

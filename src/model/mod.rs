@@ -15,3 +15,8 @@ pub mod tofu;
 pub mod upsample;
 pub mod v2v;
 pub mod volume;
+
+/// Serde default `true` (fields added after the first bundles).
+fn yes() -> bool {
+    true
+}

@@ -4,6 +4,9 @@
 
 use candle_core::{Device, Result, Tensor};
 
+use super::bundle::ModelConfig;
+use crate::rig::Camera;
+
 /// ImageNet channel means (R, G, B), as the reference's f32 constants.
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 /// ImageNet channel standard deviations (R, G, B).
@@ -22,4 +25,51 @@ pub fn normalized_input(image: &image::RgbImage, device: &Device) -> Result<Tens
         }
     }
     Tensor::from_vec(values, (3, height as usize, width as usize), device)
+}
+
+/// The network inputs (V, 3, H', W') and projections (V, 3, 4) `K·[R|t]`
+/// (model world units) of undistorted views for a model: each image resized
+/// by the model's input scale (triangle filter) with its camera.
+pub fn network_views(
+    images: &[&image::RgbImage],
+    cameras: &[&Camera],
+    config: &ModelConfig,
+    device: &Device,
+) -> Result<(Tensor, Tensor)> {
+    let mut inputs = Vec::with_capacity(images.len());
+    let mut projections = Vec::with_capacity(images.len());
+    for (image, camera) in images.iter().zip(cameras) {
+        let width = ((image.width() as f64 * config.input_scale).round() as u32).max(1);
+        let height = ((image.height() as f64 * config.input_scale).round() as u32).max(1);
+        let camera = camera.resized(width, height);
+        if (width, height) == image.dimensions() {
+            inputs.push(normalized_input(image, device)?);
+        } else {
+            let resized = image::imageops::resize(
+                *image,
+                width,
+                height,
+                image::imageops::FilterType::Triangle,
+            );
+            inputs.push(normalized_input(&resized, device)?);
+        }
+        projections.push(projection(&camera, config.metres_per_unit, device)?);
+    }
+    Ok((Tensor::stack(&inputs, 0)?, Tensor::stack(&projections, 0)?))
+}
+
+/// `K·[R|t]` (3, 4) of a camera, translation in model world units.
+pub fn projection(camera: &Camera, metres_per_unit: f64, device: &Device) -> Result<Tensor> {
+    let k = camera.intrinsics.matrix();
+    let rotation = camera.camera_from_world.rotation.to_rotation_matrix();
+    let translation = camera.camera_from_world.translation.vector / metres_per_unit;
+    let mut rt = nalgebra::Matrix3x4::<f64>::zeros();
+    rt.fixed_view_mut::<3, 3>(0, 0).copy_from(rotation.matrix());
+    rt.fixed_view_mut::<3, 1>(0, 3).copy_from(&translation);
+    let p = k * rt;
+    let values: Vec<f32> = (0..3)
+        .flat_map(|r| (0..4).map(move |c| (r, c)))
+        .map(|(r, c)| p[(r, c)] as f32)
+        .collect();
+    Tensor::from_vec(values, (3, 4), device)
 }

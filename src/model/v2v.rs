@@ -10,7 +10,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::layers::BatchNorm;
+use super::layers::Norm;
 use super::volume::{Conv3d, UpConv3d, max_pool_2};
 
 /// Shape of a V2V network.
@@ -25,6 +25,16 @@ pub struct V2vConfig {
     /// Channels at full resolution and after each pooling level
     /// (`levels + 1` entries).
     pub widths: Vec<usize>,
+    /// Kernel of the first block (7 in the reference).
+    #[serde(default = "reference_stem_kernel")]
+    pub stem_kernel: usize,
+    /// Batch norm after every convolution.
+    #[serde(default = "super::yes")]
+    pub batch_norm: bool,
+}
+
+fn reference_stem_kernel() -> usize {
+    7
 }
 
 impl V2vConfig {
@@ -35,6 +45,8 @@ impl V2vConfig {
             out_channels: 341,
             stem_width: 16,
             widths: vec![32, 64, 128, 128, 128, 128],
+            stem_kernel: 7,
+            batch_norm: true,
         }
     }
 
@@ -45,6 +57,32 @@ impl V2vConfig {
             out_channels: 1,
             stem_width: 16,
             widths: vec![32, 64, 128, 128],
+            stem_kernel: 7,
+            batch_norm: true,
+        }
+    }
+
+    /// The lite global network: 3³ stem, 8 → 32 channels over 3 levels.
+    pub fn lite_global(out_channels: usize) -> V2vConfig {
+        V2vConfig {
+            in_channels: 16,
+            out_channels,
+            stem_width: 8,
+            widths: vec![8, 16, 32, 32],
+            stem_kernel: 3,
+            batch_norm: false,
+        }
+    }
+
+    /// The lite local network on 4³ grids: 2 levels, 8 → 16 channels.
+    pub fn lite_local() -> V2vConfig {
+        V2vConfig {
+            in_channels: 18,
+            out_channels: 1,
+            stem_width: 8,
+            widths: vec![8, 16, 16],
+            stem_kernel: 3,
+            batch_norm: false,
         }
     }
 
@@ -58,14 +96,14 @@ impl V2vConfig {
 #[derive(Debug, Clone)]
 struct Basic {
     conv: Conv3d,
-    bn: BatchNorm,
+    bn: Norm,
 }
 
 impl Basic {
-    fn new(a: usize, b: usize, kernel: usize, vb: VarBuilder) -> Result<Basic> {
+    fn new(a: usize, b: usize, kernel: usize, norm: bool, vb: VarBuilder) -> Result<Basic> {
         Ok(Basic {
             conv: Conv3d::new(a, b, kernel, vb.pp("block.0"))?,
-            bn: BatchNorm::new(b, 3, vb.pp("block.1"))?,
+            bn: Norm::new(norm, b, 3, vb.pp("block.1"))?,
         })
     }
 }
@@ -81,27 +119,27 @@ impl Module for Basic {
 #[derive(Debug, Clone)]
 struct Res {
     conv1: Conv3d,
-    bn1: BatchNorm,
+    bn1: Norm,
     conv2: Conv3d,
-    bn2: BatchNorm,
-    skip: Option<(Conv3d, BatchNorm)>,
+    bn2: Norm,
+    skip: Option<(Conv3d, Norm)>,
 }
 
 impl Res {
-    fn new(a: usize, b: usize, vb: VarBuilder) -> Result<Res> {
+    fn new(a: usize, b: usize, norm: bool, vb: VarBuilder) -> Result<Res> {
         let skip = if a != b {
             Some((
                 Conv3d::new(a, b, 1, vb.pp("skip_con.0"))?,
-                BatchNorm::new(b, 3, vb.pp("skip_con.1"))?,
+                Norm::new(norm, b, 3, vb.pp("skip_con.1"))?,
             ))
         } else {
             None
         };
         Ok(Res {
             conv1: Conv3d::new(a, b, 3, vb.pp("res_branch.0"))?,
-            bn1: BatchNorm::new(b, 3, vb.pp("res_branch.1"))?,
+            bn1: Norm::new(norm, b, 3, vb.pp("res_branch.1"))?,
             conv2: Conv3d::new(b, b, 3, vb.pp("res_branch.3"))?,
-            bn2: BatchNorm::new(b, 3, vb.pp("res_branch.4"))?,
+            bn2: Norm::new(norm, b, 3, vb.pp("res_branch.4"))?,
             skip,
         })
     }
@@ -123,14 +161,14 @@ impl Module for Res {
 #[derive(Debug, Clone)]
 struct Up {
     conv: UpConv3d,
-    bn: BatchNorm,
+    bn: Norm,
 }
 
 impl Up {
-    fn new(a: usize, b: usize, vb: VarBuilder) -> Result<Up> {
+    fn new(a: usize, b: usize, norm: bool, vb: VarBuilder) -> Result<Up> {
         Ok(Up {
             conv: UpConv3d::new(a, b, vb.pp("block.0"))?,
-            bn: BatchNorm::new(b, 3, vb.pp("block.1"))?,
+            bn: Norm::new(norm, b, 3, vb.pp("block.1"))?,
         })
     }
 }
@@ -164,21 +202,28 @@ impl V2v {
     /// Loads from checkpoint names under `vb` (e.g. `sparse_point_net.global_net`).
     pub fn new(config: &V2vConfig, vb: VarBuilder) -> Result<V2v> {
         let w = &config.widths;
+        let n = config.batch_norm;
         let front_vb = vb.pp("front_layers");
         let front = (
-            Basic::new(config.in_channels, config.stem_width, 7, front_vb.pp("0"))?,
-            Res::new(config.stem_width, w[0], front_vb.pp("1"))?,
-            Res::new(w[0], w[0], front_vb.pp("2"))?,
-            Res::new(w[0], w[0], front_vb.pp("3"))?,
+            Basic::new(
+                config.in_channels,
+                config.stem_width,
+                config.stem_kernel,
+                n,
+                front_vb.pp("0"),
+            )?,
+            Res::new(config.stem_width, w[0], n, front_vb.pp("1"))?,
+            Res::new(w[0], w[0], n, front_vb.pp("2"))?,
+            Res::new(w[0], w[0], n, front_vb.pp("3"))?,
         );
         let ed = vb.pp("encoder_decoder");
         let levels = (1..=config.levels())
             .map(|i| {
                 Ok(Level {
-                    skip: Res::new(w[i - 1], w[i - 1], ed.pp(format!("skip_res{i}")))?,
-                    encoder: Res::new(w[i - 1], w[i], ed.pp(format!("encoder_res{i}")))?,
-                    decoder: Res::new(w[i], w[i], ed.pp(format!("decoder_res{i}")))?,
-                    upsample: Up::new(w[i], w[i - 1], ed.pp(format!("decoder_upsample{i}")))?,
+                    skip: Res::new(w[i - 1], w[i - 1], n, ed.pp(format!("skip_res{i}")))?,
+                    encoder: Res::new(w[i - 1], w[i], n, ed.pp(format!("encoder_res{i}")))?,
+                    decoder: Res::new(w[i], w[i], n, ed.pp(format!("decoder_res{i}")))?,
+                    upsample: Up::new(w[i], w[i - 1], n, ed.pp(format!("decoder_upsample{i}")))?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -186,11 +231,11 @@ impl V2v {
         Ok(V2v {
             front,
             levels,
-            mid: Res::new(w[config.levels()], w[config.levels()], ed.pp("mid_res"))?,
+            mid: Res::new(w[config.levels()], w[config.levels()], n, ed.pp("mid_res"))?,
             back: (
-                Res::new(w[0], w[0], back_vb.pp("0"))?,
-                Basic::new(w[0], w[0], 1, back_vb.pp("1"))?,
-                Basic::new(w[0], w[0], 1, back_vb.pp("2"))?,
+                Res::new(w[0], w[0], n, back_vb.pp("0"))?,
+                Basic::new(w[0], w[0], 1, n, back_vb.pp("1"))?,
+                Basic::new(w[0], w[0], 1, n, back_vb.pp("2"))?,
             ),
             output: Conv3d::new(w[0], config.out_channels, 1, vb.pp("output_layer"))?,
         })

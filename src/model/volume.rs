@@ -15,7 +15,7 @@ const COLUMN_BUDGET: usize = 64 << 20;
 /// A k×k×k convolution, stride 1, padding (k−1)/2, with bias.
 #[derive(Debug, Clone)]
 pub struct Conv3d {
-    /// (k³·C, O): the kernel as a matrix, rows ordered (kd, kh, kw, channel).
+    /// (out, in, k, k, k), as stored (and trained).
     weight: Tensor,
     bias: Tensor,
     kernel: usize,
@@ -29,20 +29,25 @@ impl Conv3d {
         kernel: usize,
         vb: VarBuilder,
     ) -> Result<Conv3d> {
-        let weight = vb
-            .get(
+        Ok(Conv3d {
+            weight: vb.get(
                 (out_channels, in_channels, kernel, kernel, kernel),
                 "weight",
-            )?
-            .permute((0, 2, 3, 4, 1))?
-            .reshape((out_channels, in_channels * kernel * kernel * kernel))?
-            .t()?
-            .contiguous()?;
-        Ok(Conv3d {
-            weight,
+            )?,
             bias: vb.get(out_channels, "bias")?,
             kernel,
         })
+    }
+
+    /// (k³·C, O): the kernel as a matrix, rows ordered (kd, kh, kw, channel).
+    /// Formed per call so that a trained weight is always current.
+    fn matrix(&self) -> Result<Tensor> {
+        let (out_channels, in_channels, k, _, _) = self.weight.dims5()?;
+        self.weight
+            .permute((0, 2, 3, 4, 1))?
+            .reshape((out_channels, in_channels * k * k * k))?
+            .t()?
+            .contiguous()
     }
 
     /// Output depth slices `[d0, d0 + depth)` of batch items `[b0, b0 + batch)`
@@ -50,6 +55,7 @@ impl Conv3d {
     fn chunk(
         &self,
         input: &Tensor,
+        weight: &Tensor,
         b0: usize,
         batch: usize,
         d0: usize,
@@ -64,46 +70,25 @@ impl Conv3d {
                 .narrow(1, d0, depth)?
                 .reshape((rows, channels))?
         } else if input.device().is_cpu() {
+            // CPU: a parallel gather, differentiable through its scatter twin.
             let block = input.narrow(0, b0, batch)?.contiguous()?;
-            let data = block.flatten_all()?.to_vec1::<f32>()?;
-            let shape = Im2col {
-                depth: full_depth,
-                height,
-                width,
-                channels,
-                kernel: k,
-            };
-            Tensor::from_vec(
-                shape.columns(&data, batch, d0, depth),
-                (rows, k * k * k * channels),
-                input.device(),
-            )?
+            block
+                .apply_op1(Im2col {
+                    depth: full_depth,
+                    height,
+                    width,
+                    channels,
+                    kernel: k,
+                    d0,
+                    out_depth: depth,
+                })?
+                .reshape((rows, k * k * k * channels))?
         } else {
-            // Any other device: the same columns from tensor operations.
-            let pad = (k - 1) / 2;
-            let padded = input
-                .narrow(0, b0, batch)?
-                .pad_with_zeros(1, pad, pad)?
-                .pad_with_zeros(2, pad, pad)?
-                .pad_with_zeros(3, pad, pad)?
-                .narrow(1, d0, depth + k - 1)?;
-            let mut taps = Vec::with_capacity(k * k * k);
-            for a in 0..k {
-                for b in 0..k {
-                    for c in 0..k {
-                        taps.push(
-                            padded
-                                .narrow(1, a, depth)?
-                                .narrow(2, b, height)?
-                                .narrow(3, c, width)?,
-                        );
-                    }
-                }
-            }
-            Tensor::cat(&taps, 4)?.reshape((rows, k * k * k * channels))?
+            // Other devices: the same columns from tensor operations.
+            tensor_columns(&input.narrow(0, b0, batch)?, k, d0, depth)?
         };
         columns
-            .matmul(&self.weight)?
+            .matmul(weight)?
             .reshape((batch, depth, height, width, ()))
     }
 }
@@ -117,17 +102,18 @@ impl Module for Conv3d {
         // column buffer stays within budget.
         let per_slice = channels * k * k * k * height * width;
         let slices = (COLUMN_BUDGET / per_slice.max(1)).max(1);
+        let weight = self.matrix()?;
         let mut chunks = Vec::new();
         if slices >= depth {
             let items = (slices / depth).max(1);
             for b0 in (0..batch).step_by(items) {
-                chunks.push(self.chunk(&input, b0, items.min(batch - b0), 0, depth)?);
+                chunks.push(self.chunk(&input, &weight, b0, items.min(batch - b0), 0, depth)?);
             }
         } else {
             for b0 in 0..batch {
                 let item: Vec<Tensor> = (0..depth)
                     .step_by(slices)
-                    .map(|d0| self.chunk(&input, b0, 1, d0, slices.min(depth - d0)))
+                    .map(|d0| self.chunk(&input, &weight, b0, 1, d0, slices.min(depth - d0)))
                     .collect::<Result<_>>()?;
                 chunks.push(Tensor::cat(&item, 1)?);
             }
@@ -139,22 +125,57 @@ impl Module for Conv3d {
     }
 }
 
-/// The column matrix of a k³ "same" convolution on CPU memory: for every
-/// output voxel a row of k³ runs of C values (zeros outside the volume),
-/// ordered (kd, kh, kw, channel). Rows are filled in parallel.
+/// The columns of [`Im2col`] from tensor operations (any device): the
+/// padded volume's k³ shifted windows, concatenated along channels.
+fn tensor_columns(block: &Tensor, k: usize, d0: usize, depth: usize) -> Result<Tensor> {
+    let (batch, _, height, width, channels) = block.dims5()?;
+    let pad = (k - 1) / 2;
+    let padded = block
+        .pad_with_zeros(1, pad, pad)?
+        .pad_with_zeros(2, pad, pad)?
+        .pad_with_zeros(3, pad, pad)?
+        .narrow(1, d0, depth + k - 1)?;
+    let mut taps = Vec::with_capacity(k * k * k);
+    for a in 0..k {
+        for b in 0..k {
+            for c in 0..k {
+                taps.push(
+                    padded
+                        .narrow(1, a, depth)?
+                        .narrow(2, b, height)?
+                        .narrow(3, c, width)?,
+                );
+            }
+        }
+    }
+    Tensor::cat(&taps, 4)?.reshape((batch * depth * height * width, k * k * k * channels))
+}
+
+/// The column matrix of a k³ "same" convolution on CPU memory, as a candle
+/// operation: input (batch, depth, height, width, channels) contiguous →
+/// (batch · out_depth · height · width, k³ · channels), for output depths
+/// `[d0, d0 + out_depth)`; each row holds k³ runs of C values (zeros outside
+/// the volume), ordered (kd, kh, kw, channel). Rows fill in parallel. Its
+/// gradient is [`Col2im`].
+#[derive(Debug, Clone, Copy)]
 struct Im2col {
     depth: usize,
     height: usize,
     width: usize,
     channels: usize,
     kernel: usize,
+    d0: usize,
+    out_depth: usize,
 }
 
 impl Im2col {
-    /// Rows for output depths `[d0, d0 + out_depth)` of `batch` items of
-    /// channels-last `data` (batch, depth, height, width, channels).
-    fn columns(&self, data: &[f32], batch: usize, d0: usize, out_depth: usize) -> Vec<f32> {
-        use rayon::prelude::*;
+    fn row_len(&self) -> usize {
+        self.kernel.pow(3) * self.channels
+    }
+
+    /// Calls `visit(row, offset in row, input offset)` for every tap of
+    /// every output voxel of row range that lies inside the volume.
+    fn source(&self, row: usize, batch_rows: usize) -> impl Iterator<Item = (usize, usize)> {
         let (dd, hh, ww, c, k) = (
             self.depth,
             self.height,
@@ -163,39 +184,133 @@ impl Im2col {
             self.kernel,
         );
         let pad = (k - 1) / 2;
-        let row_len = k * k * k * c;
-        let mut columns = vec![0f32; batch * out_depth * hh * ww * row_len];
+        let w = row % ww;
+        let h = (row / ww) % hh;
+        let d = self.d0 + (row / (ww * hh)) % self.out_depth;
+        let b = row / batch_rows;
+        (0..k * k * k).filter_map(move |tap| {
+            let (a, bb, cc) = (tap / (k * k), (tap / k) % k, tap % k);
+            let (z, y, x) = (d + a, h + bb, w + cc);
+            let inside =
+                z >= pad && z - pad < dd && y >= pad && y - pad < hh && x >= pad && x - pad < ww;
+            inside.then(|| {
+                (
+                    tap * c,
+                    (((b * dd + z - pad) * hh + y - pad) * ww + x - pad) * c,
+                )
+            })
+        })
+    }
+
+    fn columns(&self, data: &[f32], batch: usize) -> Vec<f32> {
+        use rayon::prelude::*;
+        let c = self.channels;
+        let batch_rows = self.out_depth * self.height * self.width;
+        let mut columns = vec![0f32; batch * batch_rows * self.row_len()];
         columns
-            .par_chunks_mut(row_len)
+            .par_chunks_mut(self.row_len())
             .enumerate()
             .for_each(|(row, out)| {
-                let w = row % ww;
-                let h = (row / ww) % hh;
-                let d = d0 + (row / (ww * hh)) % out_depth;
-                let b = row / (ww * hh * out_depth);
-                let mut at = 0;
-                for a in 0..k {
-                    let z = d + a;
-                    for bb in 0..k {
-                        let y = h + bb;
-                        for cc in 0..k {
-                            let x = w + cc;
-                            let inside = z >= pad
-                                && z - pad < dd
-                                && y >= pad
-                                && y - pad < hh
-                                && x >= pad
-                                && x - pad < ww;
-                            if inside {
-                                let src = (((b * dd + z - pad) * hh + y - pad) * ww + x - pad) * c;
-                                out[at..at + c].copy_from_slice(&data[src..src + c]);
-                            }
-                            at += c;
-                        }
-                    }
+                for (at, src) in self.source(row, batch_rows) {
+                    out[at..at + c].copy_from_slice(&data[src..src + c]);
                 }
             });
         columns
+    }
+}
+
+fn cpu_f32<'a>(
+    storage: &'a candle_core::CpuStorage,
+    layout: &candle_core::Layout,
+) -> Result<&'a [f32]> {
+    let data = storage.as_slice::<f32>()?;
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("3-D convolution columns need a contiguous f32 input"),
+    }
+}
+
+impl candle_core::CustomOp1 for Im2col {
+    fn name(&self) -> &'static str {
+        "im2col3d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let data = cpu_f32(storage, layout)?;
+        let batch = layout.dims()[0];
+        let rows = batch * self.out_depth * self.height * self.width;
+        Ok((
+            candle_core::CpuStorage::F32(self.columns(data, batch)),
+            (rows, self.row_len()).into(),
+        ))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        let grad = grad_res.contiguous()?.apply_op1_no_bwd(&Col2im {
+            forward: *self,
+            batch: arg.dim(0)?,
+        })?;
+        Ok(Some(grad.reshape(arg.shape())?))
+    }
+}
+
+/// The gradient of [`Im2col`]: every input value sums the column entries
+/// that copied it. Parallel over input voxels, each gathering its taps.
+struct Col2im {
+    forward: Im2col,
+    batch: usize,
+}
+
+impl candle_core::CustomOp1 for Col2im {
+    fn name(&self) -> &'static str {
+        "col2im3d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let columns = cpu_f32(storage, layout)?;
+        let f = &self.forward;
+        let (dd, hh, ww, c, k) = (f.depth, f.height, f.width, f.channels, f.kernel);
+        let pad = (k - 1) / 2;
+        let row_len = f.row_len();
+        let mut grad = vec![0f32; self.batch * dd * hh * ww * c];
+        grad.par_chunks_mut(c).enumerate().for_each(|(voxel, out)| {
+            let x = voxel % ww;
+            let y = (voxel / ww) % hh;
+            let z = (voxel / (ww * hh)) % dd;
+            let b = voxel / (ww * hh * dd);
+            for tap in 0..k * k * k {
+                let (a, bb, cc) = (tap / (k * k), (tap / k) % k, tap % k);
+                // Output voxel (d, h, w) read this input at (d + a − pad, …).
+                let (Some(d), Some(h), Some(w)) = (
+                    (z + pad).checked_sub(a),
+                    (y + pad).checked_sub(bb),
+                    (x + pad).checked_sub(cc),
+                ) else {
+                    continue;
+                };
+                if d < f.d0 || d >= f.d0 + f.out_depth || h >= hh || w >= ww {
+                    continue;
+                }
+                let row = ((b * f.out_depth + d - f.d0) * hh + h) * ww + w;
+                let src = row * row_len + tap * c;
+                for (o, v) in out.iter_mut().zip(&columns[src..src + c]) {
+                    *o += v;
+                }
+            }
+        });
+        Ok((
+            candle_core::CpuStorage::F32(grad),
+            (self.batch, dd, hh, ww, c).into(),
+        ))
     }
 }
 
@@ -360,5 +475,70 @@ mod tests {
             vec![21.0, 23.0, 29.0, 31.0, 53.0, 55.0, 61.0, 63.0]
         );
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod column_tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// The CPU gather and the tensor-operation columns agree, values and
+    /// gradients, including a depth window.
+    #[test]
+    fn cpu_columns_and_their_gradient_match_tensor_operations() {
+        let device = Device::Cpu;
+        let (batch, depth, height, width, channels, k) = (2, 5, 4, 3, 2, 3);
+        let input =
+            Tensor::randn(0f32, 1f32, (batch, depth, height, width, channels), &device).unwrap();
+        for (d0, out_depth) in [(0, depth), (1, 3)] {
+            let op = Im2col {
+                depth,
+                height,
+                width,
+                channels,
+                kernel: k,
+                d0,
+                out_depth,
+            };
+            let a = Var::from_tensor(&input).unwrap();
+            let b = Var::from_tensor(&input).unwrap();
+            let ours = a.as_tensor().apply_op1(op).unwrap();
+            let theirs = tensor_columns(b.as_tensor(), k, d0, out_depth).unwrap();
+            assert_eq!(ours.dims(), theirs.dims());
+            let max_diff = |x: &Tensor, y: &Tensor| -> f32 {
+                (x - y)
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar()
+                    .unwrap()
+            };
+            assert_eq!(max_diff(&ours, &theirs), 0.0);
+            let weights = Tensor::randn(0f32, 1f32, ours.dims(), &device).unwrap();
+            let ga = (ours * &weights)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let gb = (theirs * &weights)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let (ga, gb) = (
+                ga.get(a.as_tensor()).unwrap(),
+                gb.get(b.as_tensor()).unwrap(),
+            );
+            assert!(
+                max_diff(ga, gb) < 1e-5,
+                "gradients differ by {}",
+                max_diff(ga, gb)
+            );
+        }
     }
 }

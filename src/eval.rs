@@ -1,0 +1,252 @@
+//! Accuracy of a model against exact ground truth on a held-out synthetic
+//! set: subjects and poses disjoint from training (seeds below
+//! [`TRAINING_SEED_BASE`]), per view count, per hierarchy level and per
+//! region, in millimetres.
+//!
+//! - v2v: distance between corresponding vertices (same topology);
+//! - s2m: distance from every ground-truth vertex to the predicted surface,
+//!   searched over the triangles around the corresponding predicted vertex
+//!   and its two-ring (the topologies match, so the nearest surface point
+//!   lies there unless the prediction folds far over itself);
+//! - landmarks: v2v of the face model's 68 landmark vertices.
+
+use std::fmt::Write as _;
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use nalgebra::Point3;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::model::bundle::ModelBundle;
+use crate::model::preprocess::network_views;
+use crate::model::tofu::Tofu;
+use crate::rig::Rig;
+use crate::synth::FaceModel;
+use crate::synth::face_model::NARROW_FACE_VERTICES;
+use crate::train::data::SampleSource;
+
+/// Held-out subjects: seeds 1 … this.
+pub const EVAL_SUBJECTS: u64 = 8;
+
+/// Error statistics of one set of distances, millimetres.
+#[derive(Debug, Clone, Copy)]
+pub struct Stats {
+    /// Median.
+    pub median_mm: f64,
+    /// Mean.
+    pub mean_mm: f64,
+    /// Share of distances under 1 mm, percent.
+    pub under_1mm_percent: f64,
+}
+
+impl Stats {
+    fn of(mut distances_mm: Vec<f64>) -> Stats {
+        distances_mm.sort_by(f64::total_cmp);
+        let n = distances_mm.len().max(1) as f64;
+        Stats {
+            median_mm: distances_mm
+                .get(distances_mm.len() / 2)
+                .copied()
+                .unwrap_or(f64::NAN),
+            mean_mm: distances_mm.iter().sum::<f64>() / n,
+            under_1mm_percent: 100.0 * distances_mm.iter().filter(|&&d| d < 1.0).count() as f64 / n,
+        }
+    }
+}
+
+/// One row of the report.
+#[derive(Debug, Clone)]
+pub struct Row {
+    /// Views per frame set.
+    pub views: usize,
+    /// What was measured ("level 0 v2v", "level 0 s2m", "landmarks" …).
+    pub metric: String,
+    /// Region ("narrow face", "full face").
+    pub region: &'static str,
+    /// Statistics over all vertices of all frames.
+    pub stats: Stats,
+}
+
+/// Settings of an evaluation.
+#[derive(Debug, Clone)]
+pub struct EvalSettings {
+    /// Frame sets per view count.
+    pub frames: usize,
+    /// View counts to evaluate (each at most the rig's cameras).
+    pub view_counts: Vec<usize>,
+    /// Seed of poses and view choice.
+    pub seed: u64,
+}
+
+/// Evaluates `bundle` on the held-out synthetic set rendered on `rig`.
+pub fn evaluate(
+    model: &FaceModel,
+    rig: &Rig,
+    bundle: &ModelBundle,
+    settings: &EvalSettings,
+) -> Result<Vec<Row>> {
+    let device = Device::Cpu;
+    let config = &bundle.config;
+    let mut tofu = Tofu::new(bundle, &device)?;
+    if config.global_on_capture_volume {
+        let centre = rig.capture_volume.centre_in_world() / config.metres_per_unit;
+        tofu.centre_global_grid([centre.x as f32, centre.y as f32, centre.z as f32])?;
+    }
+    let source = SampleSource::new(model, rig, 1..=EVAL_SUBJECTS, config.metres_per_unit);
+    let mm_per_unit = config.metres_per_unit * 1000.0;
+    let hierarchy = &bundle.hierarchy;
+    let template_ids: Vec<&Vec<u32>> = hierarchy
+        .levels
+        .iter()
+        .enumerate()
+        .map(|(l, level)| {
+            level
+                .template_ids
+                .as_ref()
+                .with_context(|| format!("the bundle's hierarchy level {l} has no template indices: it cannot be compared with template ground truth"))
+        })
+        .collect::<Result<_>>()?;
+    let faces0 = &hierarchy.levels[0].faces;
+    let rings = two_rings(hierarchy.levels[0].vertex_count, faces0);
+    let mut rows = Vec::new();
+    for &views in &settings.view_counts {
+        let mut rng = ChaCha8Rng::seed_from_u64(settings.seed ^ views as u64);
+        // [level][region] distances; region 0 = narrow, 1 = full.
+        let mut v2v = vec![[Vec::new(), Vec::new()]; hierarchy.levels.len()];
+        let mut s2m = [Vec::new(), Vec::new()];
+        let mut landmarks = Vec::new();
+        for _ in 0..settings.frames {
+            let sample = source.sample(views, &mut rng);
+            let images: Vec<_> = sample.images.iter().collect();
+            let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
+            let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
+            let levels = tofu.reconstruct(&inputs, &projections)?;
+            for (l, points) in levels.iter().enumerate() {
+                let predicted = to_points(points)?;
+                for (i, &t) in template_ids[l].iter().enumerate() {
+                    let d = (predicted[i] - sample.face_vertices[t as usize]).norm() as f64
+                        * mm_per_unit;
+                    let narrow = NARROW_FACE_VERTICES.contains(&(t as usize));
+                    if narrow {
+                        v2v[l][0].push(d);
+                    }
+                    v2v[l][1].push(d);
+                    if l == 0 {
+                        let surface = surface_distance(
+                            &sample.face_vertices[t as usize],
+                            &predicted,
+                            faces0,
+                            &rings[i],
+                        ) as f64
+                            * mm_per_unit;
+                        if narrow {
+                            s2m[0].push(surface);
+                        }
+                        s2m[1].push(surface);
+                    }
+                }
+                if l == 0 {
+                    for &t in &model.landmarks {
+                        if let Some(i) = template_ids[0].iter().position(|&x| x == t) {
+                            let d = (predicted[i] - sample.face_vertices[t as usize]).norm();
+                            landmarks.push(d as f64 * mm_per_unit);
+                        }
+                    }
+                }
+            }
+        }
+        const REGIONS: [&str; 2] = ["narrow face", "full face"];
+        for (r, region) in REGIONS.iter().enumerate() {
+            rows.push(Row {
+                views,
+                metric: "level 0 s2m".into(),
+                region,
+                stats: Stats::of(std::mem::take(&mut s2m[r])),
+            });
+            for (l, per_region) in v2v.iter_mut().enumerate() {
+                rows.push(Row {
+                    views,
+                    metric: format!("level {l} v2v"),
+                    region,
+                    stats: Stats::of(std::mem::take(&mut per_region[r])),
+                });
+            }
+        }
+        rows.push(Row {
+            views,
+            metric: "68 landmarks".into(),
+            region: "landmarks",
+            stats: Stats::of(landmarks),
+        });
+    }
+    Ok(rows)
+}
+
+fn to_points(points: &candle_core::Tensor) -> Result<Vec<Point3<f32>>> {
+    Ok(points
+        .to_vec2::<f32>()?
+        .into_iter()
+        .map(|p| Point3::new(p[0], p[1], p[2]))
+        .collect())
+}
+
+/// Per vertex, the triangles of its two-ring.
+fn two_rings(vertex_count: usize, faces: &[[u32; 3]]) -> Vec<Vec<u32>> {
+    let mut faces_of = vec![Vec::new(); vertex_count];
+    for (f, face) in faces.iter().enumerate() {
+        for &v in face {
+            faces_of[v as usize].push(f as u32);
+        }
+    }
+    (0..vertex_count)
+        .map(|v| {
+            let mut ring: Vec<u32> = faces_of[v]
+                .iter()
+                .flat_map(|&f| faces[f as usize])
+                .flat_map(|u| faces_of[u as usize].iter().copied())
+                .collect();
+            ring.sort_unstable();
+            ring.dedup();
+            ring
+        })
+        .collect()
+}
+
+/// Distance from `p` to the nearest of triangles `candidates` of `points`.
+fn surface_distance(
+    p: &Point3<f32>,
+    points: &[Point3<f32>],
+    faces: &[[u32; 3]],
+    candidates: &[u32],
+) -> f32 {
+    candidates
+        .iter()
+        .map(|&f| {
+            let t = faces[f as usize].map(|v| points[v as usize]);
+            let w = crate::mesh::simplify::closest_barycentric(p, &t);
+            let q = t[0].coords * w[0] + t[1].coords * w[1] + t[2].coords * w[2];
+            (p.coords - q).norm()
+        })
+        .fold(f32::INFINITY, f32::min)
+}
+
+/// The report as markdown: one table, rows grouped by view count.
+pub fn markdown(rows: &[Row]) -> String {
+    let mut out = String::from(
+        "| views | metric | region | median (mm) | mean (mm) | < 1 mm |\n|---|---|---|---|---|---|\n",
+    );
+    for row in rows {
+        let _ = writeln!(
+            out,
+            "| {} | {} | {} | {:.2} | {:.2} | {:.1} % |",
+            row.views,
+            row.metric,
+            row.region,
+            row.stats.median_mm,
+            row.stats.mean_mm,
+            row.stats.under_1mm_percent
+        );
+    }
+    out
+}

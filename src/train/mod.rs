@@ -1,0 +1,424 @@
+//! Training ToFu on the synthetic rig with candle's autograd: samples are
+//! rendered on the fly, the global stage is fitted by L2 on the coarsest
+//! vertices and the local stage by L2 on a random subset of the vertices of
+//! every refined level; sampling grids are randomly rotated, view subsets
+//! random (4 … all views), the optimiser Adam. Checkpoints (weights and
+//! state) make a run resumable; every checkpoint also writes the model
+//! bundle.
+
+pub mod data;
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{Optimizer, VarBuilder, VarMap};
+use nalgebra::{Point3, UnitQuaternion, Vector4};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use crate::mesh::hierarchy::MeshHierarchy;
+use crate::mesh::simplify::build_hierarchy;
+use crate::model::bundle::{ModelBundle, ModelConfig};
+use crate::model::preprocess::network_views;
+use crate::model::tofu::Tofu;
+use crate::rig::Rig;
+use crate::synth::face_model::FACE_VERTICES;
+use crate::synth::{FaceModel, FaceParams};
+use data::{SampleSource, TRAINING_SEED_BASE};
+
+/// Vertex counts of the face hierarchy below the template (9409 vertices).
+pub const FACE_LEVEL_COUNTS: [usize; 3] = [3400, 1200, 341];
+
+/// The face-region hierarchy of the lite model, in model world units: built
+/// from the neutral template, bindings scored on the open jaw.
+pub fn face_hierarchy(model: &FaceModel, metres_per_unit: f64) -> Result<MeshHierarchy> {
+    let scale = (1.0 / metres_per_unit) as f32;
+    let region = |params: &FaceParams| -> Vec<Point3<f32>> {
+        model.evaluate(params)[FACE_VERTICES]
+            .iter()
+            .map(|p| p * scale)
+            .collect()
+    };
+    let neutral = region(&FaceParams::neutral());
+    let mut open = FaceParams::neutral();
+    if let Some(jaw) = model.expression_index("jawOpen") {
+        open.expression[jaw] = 1.0;
+    }
+    let topology = &model.face_topology;
+    let built = build_hierarchy(
+        &neutral,
+        &[region(&open)],
+        &topology.triangles,
+        &topology.vertex_uvs(),
+        &FACE_LEVEL_COUNTS,
+    )?;
+    Ok(built.hierarchy)
+}
+
+/// Settings of a training run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainSettings {
+    /// Steps to reach (a resumed run continues to this count).
+    pub steps: u64,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Training subjects (seeds from [`TRAINING_SEED_BASE`]).
+    pub subjects: usize,
+    /// Fewest views per sample (the most is the rig's camera count).
+    pub min_views: usize,
+    /// Vertices per refined level in each step's local loss.
+    pub local_vertices: usize,
+    /// Seed of sampling.
+    pub seed: u64,
+    /// Steps between checkpoints.
+    pub checkpoint_every: u64,
+}
+
+/// Resumable state, next to the weights.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainState {
+    step: u64,
+    settings: TrainSettings,
+}
+
+/// Files of a run directory.
+struct RunFiles {
+    weights: PathBuf,
+    state: PathBuf,
+    log: PathBuf,
+}
+
+impl RunFiles {
+    fn new(dir: &Path) -> RunFiles {
+        RunFiles {
+            weights: dir.join("checkpoint.safetensors"),
+            state: dir.join("state.json"),
+            log: dir.join("train-log.tsv"),
+        }
+    }
+}
+
+/// Trains (or resumes) the lite model on `rig`, writing checkpoints to
+/// `run_dir` and the bundle to `bundle_path`.
+pub fn train(
+    model: &FaceModel,
+    rig: &Rig,
+    settings: &TrainSettings,
+    run_dir: &Path,
+    bundle_path: &Path,
+) -> Result<()> {
+    std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let files = RunFiles::new(run_dir);
+    let device = Device::Cpu;
+    let config = ModelConfig::lite(FACE_LEVEL_COUNTS[FACE_LEVEL_COUNTS.len() - 1]);
+    let hierarchy = face_hierarchy(model, config.metres_per_unit)?;
+    let mut varmap = VarMap::new();
+    let mut tofu = build(&config, &hierarchy, &varmap, &device)?;
+    let first_step = if files.state.exists() {
+        let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&files.state)?)
+            .with_context(|| format!("reading {}", files.state.display()))?;
+        varmap
+            .load(&files.weights)
+            .with_context(|| format!("loading {}", files.weights.display()))?;
+        tracing::info!(step = state.step, "resuming");
+        state.step
+    } else {
+        initialise(&varmap, settings.seed)?;
+        0
+    };
+    if config.global_on_capture_volume {
+        let centre = rig.capture_volume.centre_in_world() / config.metres_per_unit;
+        tofu.centre_global_grid([centre.x as f32, centre.y as f32, centre.z as f32])?;
+    }
+    let source = SampleSource::new(
+        model,
+        rig,
+        (0..settings.subjects as u64).map(|i| TRAINING_SEED_BASE + i),
+        config.metres_per_unit,
+    );
+    let mut optimiser = candle_nn::AdamW::new(
+        varmap.all_vars(),
+        candle_nn::ParamsAdamW {
+            lr: settings.learning_rate,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&files.log)?;
+    if first_step == 0 {
+        writeln!(log, "step\tviews\tglobal_rmse_cm\tlocal_rmse_cm\tseconds")?;
+    }
+    let bar = indicatif::ProgressBar::new(settings.steps);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} [{elapsed_precise} < {eta_precise}] {msg}",
+        )
+        .expect("valid template"),
+    );
+    bar.set_position(first_step);
+    let coarsest = hierarchy.levels.len() - 1;
+    for step in first_step..settings.steps {
+        let started = Instant::now();
+        // Every step has its own generator: a resumed run draws the same data.
+        let mut rng = ChaCha8Rng::seed_from_u64(settings.seed ^ step.wrapping_mul(0x9E37_79B9));
+        let views = rng.random_range(settings.min_views..=rig.cameras.len());
+        let sample = source.sample(views, &mut rng);
+        let images: Vec<_> = sample.images.iter().collect();
+        let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
+        let (inputs, projections) = network_views(&images, &cameras, &config, &device)?;
+        let truth = level_truth(&hierarchy, &sample.face_vertices, &device)?;
+        let rotation = random_rotation(&mut rng, &device)?;
+        let losses = step_losses(
+            &tofu,
+            &inputs,
+            &projections,
+            &truth,
+            &rotation,
+            settings.local_vertices,
+            coarsest,
+            &mut rng,
+        )?;
+        let total = (&losses.global + &losses.local)?;
+        optimiser.step(&total.backward()?)?;
+        let global = losses.global.to_scalar::<f32>()?.sqrt();
+        let local = losses.local_mean()?;
+        let seconds = started.elapsed().as_secs_f64();
+        writeln!(
+            log,
+            "{}\t{views}\t{global:.4}\t{local:.4}\t{seconds:.2}",
+            step + 1
+        )?;
+        bar.set_message(format!(
+            "global {global:.3} cm, local {local:.3} cm, {seconds:.1} s/step"
+        ));
+        bar.inc(1);
+        let done = step + 1;
+        if done % settings.checkpoint_every == 0 || done == settings.steps {
+            save(
+                &varmap,
+                &files,
+                done,
+                settings,
+                &config,
+                &hierarchy,
+                bundle_path,
+            )?;
+        }
+    }
+    bar.finish();
+    Ok(())
+}
+
+/// The model over trainable variables: global-model names under `global.`,
+/// dense-model names under `dense.`.
+fn build(
+    config: &ModelConfig,
+    hierarchy: &MeshHierarchy,
+    varmap: &VarMap,
+    device: &Device,
+) -> Result<Tofu> {
+    let vb = VarBuilder::from_varmap(varmap, DType::F32, device);
+    Ok(Tofu::from_weights(
+        config,
+        hierarchy,
+        vb.pp("global"),
+        vb.pp("dense"),
+        device,
+    )?)
+}
+
+/// He-normal weights (fan-in of everything but the first axis; for 2×2×2
+/// up-convolutions, whose layout is (in, out, k³), of the input channels),
+/// the last convolution of every residual branch ×0.1 (no batch norm: the
+/// blocks start close to identity), output layers small, biases zero.
+fn initialise(varmap: &VarMap, seed: u64) -> Result<()> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let data = varmap.data().lock().expect("variable map lock");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let var = &data[name];
+        let dims = var.dims().to_vec();
+        if dims.len() < 2 {
+            var.set(&var.zeros_like()?)?;
+            continue;
+        }
+        let receptive: usize = dims[2..].iter().product();
+        let fan_in = if name.contains("decoder_upsample") {
+            dims[0]
+        } else {
+            dims[1] * receptive
+        };
+        let mut std = (2.0 / fan_in as f64).sqrt();
+        if name.contains("res_branch.3.") || name.ends_with("conv2.weight") {
+            std *= 0.1;
+        }
+        if name.contains("output_layer") || name.contains("score_") {
+            std = 0.01;
+        }
+        let values: Vec<f32> = (0..var.elem_count())
+            .map(|_| (Distribution::<f64>::sample(&StandardNormal, &mut rng) * std) as f32)
+            .collect();
+        var.set(&Tensor::from_vec(values, dims, var.device())?)?;
+    }
+    Ok(())
+}
+
+/// Ground truth of every level: the template-topology vertices at each
+/// level's template indices, (N_l, 3).
+fn level_truth(
+    hierarchy: &MeshHierarchy,
+    face_vertices: &[Point3<f32>],
+    device: &Device,
+) -> Result<Vec<Tensor>> {
+    hierarchy
+        .levels
+        .iter()
+        .enumerate()
+        .map(|(l, level)| {
+            let ids = level
+                .template_ids
+                .as_ref()
+                .with_context(|| format!("hierarchy level {l} has no template indices"))?;
+            let flat: Vec<f32> = ids
+                .iter()
+                .flat_map(|&i| {
+                    let p = face_vertices[i as usize];
+                    [p.x, p.y, p.z]
+                })
+                .collect();
+            Ok(Tensor::from_vec(flat, (ids.len(), 3), device)?)
+        })
+        .collect()
+}
+
+/// A uniformly random rotation (3, 3).
+fn random_rotation(rng: &mut impl Rng, device: &Device) -> Result<Tensor> {
+    let mut gaussian = || -> f64 { StandardNormal.sample(rng) };
+    let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::from_vector(Vector4::new(
+        gaussian(),
+        gaussian(),
+        gaussian(),
+        gaussian(),
+    )));
+    let m = q.to_rotation_matrix();
+    let values: Vec<f32> = (0..3)
+        .flat_map(|r| (0..3).map(move |c| (r, c)))
+        .map(|(r, c)| m[(r, c)] as f32)
+        .collect();
+    Ok(Tensor::from_vec(values, (3, 3), device)?)
+}
+
+/// Mean squared distances of one step.
+struct StepLosses {
+    global: Tensor,
+    /// Sum over refined levels.
+    local: Tensor,
+    levels: usize,
+}
+
+impl StepLosses {
+    /// RMS distance of the refined levels, mean over levels.
+    fn local_mean(&self) -> Result<f32> {
+        Ok((self.local.to_scalar::<f32>()? / self.levels.max(1) as f32).sqrt())
+    }
+}
+
+/// Mean squared distance between point sets (N, 3).
+fn mean_squared_distance(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    Ok((a - b)?.sqr()?.sum(1)?.mean(0)?)
+}
+
+/// Forward pass with the losses: the global stage on rotated grids, then
+/// per refined level a random vertex subset refined from the upsampled
+/// (unrefined) chain of the detached global points.
+#[allow(clippy::too_many_arguments)]
+fn step_losses(
+    tofu: &Tofu,
+    inputs: &Tensor,
+    projections: &Tensor,
+    truth: &[Tensor],
+    rotation: &Tensor,
+    local_vertices: usize,
+    coarsest: usize,
+    rng: &mut impl Rng,
+) -> Result<StepLosses> {
+    let (features, dense_features) = tofu.features(inputs)?;
+    let global = tofu.global().rotated(rotation)?;
+    let volume = global.volume(&features, projections)?;
+    let coarse = global.points(&global.logits(&volume)?)?;
+    let global_loss = mean_squared_distance(&coarse, &truth[coarsest])?;
+    let local = tofu.local().rotated(rotation)?;
+    let mut previous = coarse.detach();
+    let mut local_loss = Tensor::zeros((), DType::F32, inputs.device())?;
+    let mut levels = 0;
+    for level in (1..coarsest).rev() {
+        let up = tofu.upsampler().upsample(&previous, level)?;
+        let n = up.dim(0)?;
+        let picked: Vec<u32> = rand::seq::index::sample(rng, n, local_vertices.min(n))
+            .into_iter()
+            .map(|i| i as u32)
+            .collect();
+        let index = Tensor::new(picked.as_slice(), inputs.device())?;
+        let refined = local.refine_vertices(
+            &dense_features,
+            projections,
+            &up.index_select(&index, 0)?,
+            &local.uvs(level).index_select(&index, 0)?,
+        )?;
+        let target = truth[level].index_select(&index, 0)?;
+        local_loss = (local_loss + mean_squared_distance(&refined, &target)?)?;
+        levels += 1;
+        previous = up;
+    }
+    Ok(StepLosses {
+        global: global_loss,
+        local: local_loss,
+        levels,
+    })
+}
+
+/// Writes weights, state and the bundle (weights renamed to reference names).
+fn save(
+    varmap: &VarMap,
+    files: &RunFiles,
+    step: u64,
+    settings: &TrainSettings,
+    config: &ModelConfig,
+    hierarchy: &MeshHierarchy,
+    bundle_path: &Path,
+) -> Result<()> {
+    varmap.save(&files.weights)?;
+    let state = TrainState {
+        step,
+        settings: settings.clone(),
+    };
+    std::fs::write(&files.state, serde_json::to_string_pretty(&state)?)?;
+    let mut global = HashMap::new();
+    let mut dense = HashMap::new();
+    for (name, var) in varmap.data().lock().expect("variable map lock").iter() {
+        let tensor = Var::as_tensor(var).copy()?;
+        if let Some(key) = name.strip_prefix("global.") {
+            global.insert(key.to_string(), tensor);
+        } else if let Some(key) = name.strip_prefix("dense.") {
+            dense.insert(key.to_string(), tensor);
+        }
+    }
+    ModelBundle {
+        config: config.clone(),
+        global,
+        dense,
+        hierarchy: hierarchy.clone(),
+    }
+    .save(bundle_path)?;
+    Ok(())
+}

@@ -1,0 +1,70 @@
+//! The trainer end to end on the synthetic rig: two steps, a resume to a
+//! third (same run folder), the bundle it writes loads and is evaluated on
+//! the held-out set.
+
+mod common;
+
+use tofu_rig::eval::{EvalSettings, evaluate};
+use tofu_rig::model::bundle::ModelBundle;
+use tofu_rig::rig::Rig;
+use tofu_rig::train::{TrainSettings, train};
+
+#[test]
+fn training_checkpoints_resume_and_the_bundle_evaluates() {
+    let model = common::face_model();
+    let rig = Rig::load(&common::rig_config("synthetic-8cam.toml")).expect("rig");
+    let dir = tempfile::tempdir().expect("temp dir");
+    let run = dir.path().join("run");
+    let bundle_path = dir.path().join("lite.safetensors");
+    let mut settings = TrainSettings {
+        steps: 2,
+        learning_rate: 1e-3,
+        subjects: 1,
+        min_views: 4,
+        local_vertices: 16,
+        seed: 3,
+        checkpoint_every: 2,
+    };
+    train(model, &rig, &settings, &run, &bundle_path).expect("two steps");
+    let weights_after_two = std::fs::read(run.join("checkpoint.safetensors")).expect("checkpoint");
+    settings.steps = 3;
+    train(model, &rig, &settings, &run, &bundle_path).expect("resumed to three");
+    let log = std::fs::read_to_string(run.join("train-log.tsv")).expect("log");
+    let steps: Vec<&str> = log
+        .lines()
+        .skip(1)
+        .map(|l| l.split('\t').next().unwrap())
+        .collect();
+    assert_eq!(steps, ["1", "2", "3"], "{log}");
+    assert!(log.lines().skip(1).all(|l| {
+        l.split('\t')
+            .skip(2)
+            .take(2)
+            .all(|v| v.parse::<f32>().unwrap().is_finite())
+    }));
+    let weights_after_three =
+        std::fs::read(run.join("checkpoint.safetensors")).expect("checkpoint");
+    assert_ne!(
+        weights_after_two, weights_after_three,
+        "the third step changed no weight"
+    );
+
+    let bundle = ModelBundle::load(&bundle_path, &candle_core::Device::Cpu).expect("bundle");
+    assert!(bundle.config.shared_feature_net);
+    let rows = evaluate(
+        model,
+        &rig,
+        &bundle,
+        &EvalSettings {
+            frames: 1,
+            view_counts: vec![4],
+            seed: 1,
+        },
+    )
+    .expect("evaluation");
+    assert!(rows.iter().any(|r| r.metric == "level 0 s2m"));
+    assert!(
+        rows.iter()
+            .all(|r| r.stats.median_mm.is_finite() && r.stats.median_mm > 0.0)
+    );
+}
