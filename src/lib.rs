@@ -17,6 +17,7 @@
 #![deny(missing_docs)]
 
 pub mod eval;
+pub mod export;
 pub mod frame;
 pub mod mesh;
 pub mod model;
@@ -27,3 +28,4 @@ pub mod sync;
 pub mod synth;
 pub mod train;
 pub mod transport;
+pub mod viz;

@@ -31,6 +31,8 @@ enum Command {
     Synth(SynthCommand),
     /// Record a live rig (iceoryx2 shared memory) into an MCAP file.
     Record(LiveRecordArgs),
+    /// Reconstruct every frame set of a recording: rerun log, exports, summary.
+    Replay(ReplayArgs),
     /// Summarise a recording and how its frames synchronize into frame sets.
     Inspect(InspectArgs),
     /// Train the lite model on the synthetic rig (resumes from the run folder).
@@ -42,6 +44,57 @@ enum Command {
         /// Fixture folder (cameras.json, views, weights_manifest.json, outputs.safetensors, parity_report.json).
         dir: PathBuf,
     },
+}
+
+#[derive(Args)]
+struct ReplayArgs {
+    /// MCAP recording.
+    recording: PathBuf,
+    /// Model bundle.
+    #[arg(long, default_value = "models/tofu-lite.safetensors")]
+    model: PathBuf,
+    /// Rig TOML [default: the recording's rig.toml attachment].
+    #[arg(long)]
+    rig: Option<PathBuf>,
+    /// Write the rerun log to this .rrd file.
+    #[arg(long)]
+    rrd: Option<PathBuf>,
+    /// Start a rerun viewer and log to it.
+    #[arg(long, conflicts_with_all = ["rrd", "connect"])]
+    spawn: bool,
+    /// Log to a running rerun viewer (gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy).
+    #[arg(long, conflicts_with = "rrd")]
+    connect: Option<String>,
+    /// Folder for one OBJ per frame set (same topology, UVs).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// USD ASCII point cache (.usda) of all frame sets.
+    #[arg(long)]
+    usd: Option<PathBuf>,
+    /// Stop after this many frame sets.
+    #[arg(long)]
+    max_sets: Option<u64>,
+    /// Start, seconds from the first message.
+    #[arg(long)]
+    start_s: Option<f64>,
+    /// End, seconds from the first message.
+    #[arg(long)]
+    end_s: Option<f64>,
+    /// Reconstruct only complete frame sets.
+    #[arg(long)]
+    complete_only: bool,
+    /// Leave the camera images out of the rerun log.
+    #[arg(long)]
+    no_images: bool,
+    /// Log the coarser hierarchy levels too.
+    #[arg(long)]
+    levels: bool,
+    /// Machine-readable summary (JSON).
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Frame sets buffered between stages.
+    #[arg(long, default_value_t = 2)]
+    queue: usize,
 }
 
 #[derive(Args)]
@@ -322,6 +375,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Record(args) => record_live(args),
         Command::Inspect(args) => inspect(args),
         Command::Train(args) => train(args),
+        Command::Replay(args) => replay(args),
         Command::Eval(args) => eval(args),
         Command::Parity { dir } => parity(&dir),
     }
@@ -333,6 +387,119 @@ fn load_face_model(
 ) -> anyhow::Result<tofu_rig::synth::FaceModel> {
     use tofu_rig::synth::face_model::face_model_dir;
     Ok(tofu_rig::synth::FaceModel::load(&face_model_dir(explicit))?)
+}
+
+fn replay(args: ReplayArgs) -> anyhow::Result<()> {
+    use tofu_rig::pipeline::replay::{ReplaySettings, replay};
+    use tofu_rig::recording::{Recording, TimeRange};
+    use tofu_rig::viz::RerunTarget;
+
+    let given = args.rig.as_deref().map(Rig::load).transpose()?;
+    let recording = Recording::open(&args.recording, given.as_ref())?;
+    let bundle =
+        tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
+    let (first_ns, _) = recording.time_span_ns().unwrap_or((0, 0));
+    let at = |s: Option<f64>| s.map(|s| first_ns.saturating_add((s * 1e9).max(0.0) as u64));
+    let rerun = match (&args.rrd, args.spawn, &args.connect) {
+        (Some(path), _, _) => Some(RerunTarget::Save(path.clone())),
+        (None, true, _) => Some(RerunTarget::Spawn),
+        (None, false, Some(url)) => Some(RerunTarget::Connect(url.clone())),
+        (None, false, None) => None,
+    };
+    let settings = ReplaySettings {
+        range: TimeRange {
+            start_ns: at(args.start_s),
+            end_ns: at(args.end_s),
+        },
+        max_sets: args.max_sets,
+        complete_only: args.complete_only,
+        rerun,
+        log_images: !args.no_images,
+        log_levels: args.levels,
+        obj_dir: args.out.clone(),
+        usd: args.usd.clone(),
+        queue: args.queue,
+    };
+    let expected = recording.image_counts().into_iter().max().unwrap_or(0);
+    let expected = args.max_sets.map_or(expected, |m| m.min(expected));
+    let bar = indicatif::ProgressBar::new(expected);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} frame sets, {per_sec} [{elapsed_precise} < {eta_precise}]",
+        )
+        .expect("valid template"),
+    );
+    let summary = replay(&recording, &bundle, &settings, &|done| {
+        bar.set_position(done)
+    })?;
+    bar.finish_and_clear();
+    print_replay_summary(&summary, recording.rig());
+    if let Some(path) = &args.rrd {
+        println!("rerun log: {}", path.display());
+    }
+    if let Some(path) = &args.report {
+        std::fs::write(path, serde_json::to_string_pretty(&summary)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig) {
+    println!("{}: rig `{}`", s.recording, rig.name);
+    let frames: Vec<String> = rig
+        .cameras
+        .iter()
+        .zip(&s.frames_per_camera)
+        .map(|(c, n)| format!("{} {n}", c.name))
+        .collect();
+    println!("frames in: {}", frames.join(", "));
+    println!(
+        "frame sets: {} emitted, {} reconstructed, {} failed, {} skipped by the synchronizer{}",
+        s.sets_emitted,
+        s.sets_reconstructed,
+        s.failed.len(),
+        s.skipped.len(),
+        if s.stopped_at_max_sets {
+            " (stopped at --max-sets)"
+        } else {
+            ""
+        }
+    );
+    for f in &s.failed {
+        println!(
+            "  failed set {} at {} ns: {}",
+            f.index, f.reference_ns, f.reason
+        );
+    }
+    for k in &s.skipped {
+        println!(
+            "  skipped set at {} ns (trigger {:?}, cameras {:?}): {}",
+            k.reference_ns, k.trigger, k.cameras, k.reason
+        );
+    }
+    for e in &s.unreadable_messages {
+        println!("  unreadable: {e}");
+    }
+    println!("{:.2} frame sets/s over {:.1} s", s.fps, s.seconds);
+    for (name, latency) in [
+        ("prepare", s.prepare),
+        ("reconstruct", s.reconstruct),
+        ("sinks", s.sinks),
+        ("end to end", s.end_to_end),
+    ] {
+        if let Some(l) = latency {
+            println!(
+                "  {name:<12} p50 {:>9.1} ms  p95 {:>9.1} ms",
+                l.p50_ms, l.p95_ms
+            );
+        }
+    }
+    if let Some(m) = s.median_v2v_mm {
+        println!(
+            "error against ground truth ({} sets): median v2v {m:.2} mm",
+            s.sets_with_ground_truth
+        );
+    }
 }
 
 fn eval(args: EvalArgs) -> anyhow::Result<()> {

@@ -3,3 +3,4 @@
 pub mod inspect;
 pub mod latest;
 pub mod record;
+pub mod replay;

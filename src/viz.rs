@@ -1,0 +1,205 @@
+//! Logging to rerun (the only module that knows it): the rig as static
+//! cameras, per frame set the camera images, the reconstructed mesh, optional
+//! coarse levels, the ground truth with a per-vertex error colouring, and
+//! metrics. Entity tree:
+//!
+//! - `world` (static view coordinates: the rig's world, y up);
+//! - `world/rig/<camera>`: Transform3D (camera → world) + Pinhole (OpenCV
+//!   camera frame: x right, y down, z forward), static;
+//!   `world/rig/<camera>/image`: EncodedImage (JPEG) per frame set;
+//! - `world/face`: Mesh3D, triangles and UVs static, positions and normals per
+//!   frame set (vertex colours = error against ground truth when known);
+//! - `world/levels/<l>`: Points3D of coarser levels (option);
+//! - `world/ground_truth`: Points3D of the true vertices (when known);
+//! - `metrics/…`: Scalars (latency per stage in ms, views, error in mm).
+//!
+//! Timelines: `frame` (frame-set index) and `capture_time` (exposure time of
+//! the set's first frame).
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use nalgebra::{Point3, UnitQuaternion, Vector3};
+
+use crate::rig::Rig;
+
+/// Where the log goes.
+#[derive(Debug, Clone)]
+pub enum RerunTarget {
+    /// An .rrd file.
+    Save(PathBuf),
+    /// A viewer process started here.
+    Spawn,
+    /// A running viewer or server (gRPC URL, e.g. `rerun+http://127.0.0.1:9876/proxy`).
+    Connect(String),
+}
+
+/// The default layout: the 3-D scene beside a grid of the camera views, and
+/// the metrics below.
+fn default_blueprint(rig: &Rig) -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{
+        Blueprint, ContainerLike, Grid, Horizontal, Spatial2DView, Spatial3DView, TimeSeriesView,
+        Vertical,
+    };
+    let cameras: Vec<ContainerLike> = rig
+        .cameras
+        .iter()
+        .map(|c| {
+            Spatial2DView::new(c.name.as_str())
+                .with_origin(format!("world/rig/{}", c.name))
+                .into()
+        })
+        .collect();
+    let top = Horizontal::new([
+        ContainerLike::from(Spatial3DView::new("face").with_origin("world")),
+        Grid::new(cameras).into(),
+    ])
+    .with_column_shares([2.0, 1.0]);
+    Blueprint::new(
+        Vertical::new([
+            ContainerLike::from(top),
+            TimeSeriesView::new("metrics").with_origin("metrics").into(),
+        ])
+        .with_row_shares([3.0, 1.0]),
+    )
+}
+
+/// Errors above this (mm) are drawn fully red.
+const ERROR_SCALE_MM: f32 = 5.0;
+
+/// One frame set's content for the log.
+pub struct LoggedSet<'a> {
+    /// Frame-set index.
+    pub index: u64,
+    /// Exposure time of its first frame, ns since the epoch.
+    pub capture_ns: u64,
+    /// JPEG bytes per camera (rig index), when images are logged.
+    pub images: &'a [(usize, Vec<u8>)],
+    /// Finest-level vertices, metres.
+    pub vertices: &'a [Point3<f32>],
+    /// Their unit normals.
+    pub normals: &'a [Vector3<f32>],
+    /// Coarser levels (level 1 first), metres, when logged.
+    pub levels: &'a [Vec<Point3<f32>>],
+    /// True vertices, metres, when the recording has them.
+    pub ground_truth: Option<&'a [Point3<f32>]>,
+    /// Named scalars under `metrics/`.
+    pub metrics: &'a [(&'static str, f64)],
+}
+
+/// A rerun recording stream with the static scene logged.
+pub struct RerunLog {
+    stream: rerun::RecordingStream,
+    cameras: Vec<String>,
+}
+
+impl RerunLog {
+    /// Opens `target` and logs the rig and the mesh topology (triangles, UVs).
+    pub fn open(
+        target: &RerunTarget,
+        rig: &Rig,
+        triangles: &[[u32; 3]],
+        uvs: &[[f32; 2]],
+    ) -> Result<RerunLog> {
+        let builder = rerun::RecordingStreamBuilder::new("tofu-rig");
+        let stream = match target {
+            RerunTarget::Save(path) => builder
+                .save(path)
+                .with_context(|| format!("creating {}", path.display()))?,
+            RerunTarget::Spawn => builder.spawn().context("starting the rerun viewer")?,
+            RerunTarget::Connect(url) => builder
+                .connect_grpc_opts(url.clone())
+                .with_context(|| format!("connecting to {url}"))?,
+        };
+        default_blueprint(rig).send(&stream, rerun::blueprint::BlueprintActivation::default())?;
+        stream.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Y_UP())?;
+        for camera in &rig.cameras {
+            let entity = format!("world/rig/{}", camera.name);
+            let world_from_camera = camera.camera_from_world.inverse();
+            let t = world_from_camera.translation.vector.cast::<f32>();
+            let q: UnitQuaternion<f32> = world_from_camera.rotation.cast();
+            stream.log_static(
+                entity.as_str(),
+                &rerun::Transform3D::from_translation_rotation(
+                    [t.x, t.y, t.z],
+                    rerun::Quaternion::from_xyzw([q.i, q.j, q.k, q.w]),
+                ),
+            )?;
+            let k = &camera.intrinsics;
+            // rerun's pixel coordinates start at the first pixel's corner,
+            // OpenCV's at its centre.
+            stream.log_static(
+                entity.as_str(),
+                &rerun::Pinhole::from_focal_length_and_resolution(
+                    [k.fx as f32, k.fy as f32],
+                    [
+                        camera.resolution.width as f32,
+                        camera.resolution.height as f32,
+                    ],
+                )
+                .with_principal_point([k.cx as f32 + 0.5, k.cy as f32 + 0.5])
+                .with_image_plane_distance(0.1),
+            )?;
+        }
+        stream.log_static(
+            "world/face",
+            &rerun::Mesh3D::update_fields()
+                .with_triangle_indices(triangles.iter().map(|&[a, b, c]| [a, b, c]))
+                .with_vertex_texcoords(uvs.iter().map(|&[u, v]| [u, 1.0 - v])),
+        )?;
+        Ok(RerunLog {
+            stream,
+            cameras: rig.cameras.iter().map(|c| c.name.clone()).collect(),
+        })
+    }
+
+    /// Logs one reconstructed frame set.
+    pub fn log(&self, set: &LoggedSet) -> Result<()> {
+        let s = &self.stream;
+        s.set_time_sequence("frame", set.index as i64);
+        s.set_time(
+            "capture_time",
+            rerun::TimeCell::from_timestamp_nanos_since_epoch(set.capture_ns as i64),
+        );
+        for (camera, jpeg) in set.images {
+            s.log(
+                format!("world/rig/{}/image", self.cameras[*camera]),
+                &rerun::EncodedImage::from_file_contents(jpeg.clone()),
+            )?;
+        }
+        let mut mesh = rerun::Mesh3D::update_fields()
+            .with_vertex_positions(set.vertices.iter().map(|p| [p.x, p.y, p.z]))
+            .with_vertex_normals(set.normals.iter().map(|n| [n.x, n.y, n.z]));
+        if let Some(truth) = set.ground_truth {
+            let colours = set.vertices.iter().zip(truth).map(|(p, t)| {
+                let e = ((p - t).norm() * 1000.0 / ERROR_SCALE_MM).clamp(0.0, 1.0);
+                rerun::Color::from_rgb((255.0 * e) as u8, (255.0 * (1.0 - e)) as u8, 80)
+            });
+            mesh = mesh.with_vertex_colors(colours);
+            s.log(
+                "world/ground_truth",
+                &rerun::Points3D::new(truth.iter().map(|p| [p.x, p.y, p.z]))
+                    .with_radii([0.0004f32]),
+            )?;
+        }
+        s.log("world/face", &mesh)?;
+        for (l, level) in set.levels.iter().enumerate() {
+            s.log(
+                format!("world/levels/{}", l + 1),
+                &rerun::Points3D::new(level.iter().map(|p| [p.x, p.y, p.z])).with_radii([0.001f32]),
+            )?;
+        }
+        for (name, value) in set.metrics {
+            s.log(format!("metrics/{name}"), &rerun::Scalars::single(*value))?;
+        }
+        Ok(())
+    }
+
+    /// Writes everything out (blocking).
+    pub fn flush(&self) -> Result<()> {
+        self.stream
+            .flush_blocking()
+            .context("flushing the rerun log")?;
+        Ok(())
+    }
+}

@@ -1,0 +1,64 @@
+//! Replay of the shipped sample recording end to end with the shipped model:
+//! every emitted frame set is reconstructed, the rerun log is written, the
+//! OBJ and USD exports hold the mesh of every set in the model's topology.
+
+mod common;
+
+use tofu_rig::model::bundle::ModelBundle;
+use tofu_rig::pipeline::replay::{ReplaySettings, replay};
+use tofu_rig::recording::Recording;
+use tofu_rig::viz::RerunTarget;
+
+fn sample() -> Recording {
+    Recording::open(
+        &common::repo_root().join("recordings/sample-8cam.mcap"),
+        None,
+    )
+    .expect("sample")
+}
+
+fn shipped_model() -> ModelBundle {
+    ModelBundle::load(
+        &common::repo_root().join("models/tofu-lite.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .expect("shipped model")
+}
+
+#[test]
+fn sample_replays_into_rerun_obj_and_usd() {
+    let recording = sample();
+    let bundle = shipped_model();
+    let dir = tempfile::tempdir().expect("temp dir");
+    let settings = ReplaySettings {
+        max_sets: Some(2),
+        rerun: Some(RerunTarget::Save(dir.path().join("out.rrd"))),
+        log_images: true,
+        log_levels: true,
+        obj_dir: Some(dir.path().join("obj")),
+        usd: Some(dir.path().join("face.usda")),
+        queue: 2,
+        ..Default::default()
+    };
+    let summary = replay(&recording, &bundle, &settings, &|_| {}).expect("replay");
+    assert_eq!(summary.sets_emitted, 2);
+    assert_eq!(summary.sets_reconstructed, 2, "{:?}", summary.failed);
+    assert!(summary.failed.is_empty());
+    assert!(summary.stopped_at_max_sets);
+    assert_eq!(summary.sets_with_ground_truth, 2);
+    assert!(summary.median_v2v_mm.is_some_and(|m| m.is_finite()));
+    assert!(summary.reconstruct.is_some() && summary.end_to_end.is_some());
+
+    let vertices = bundle.hierarchy.levels[0].vertex_count;
+    for index in 0..2 {
+        let obj = tofu_rig::mesh::read_obj(&dir.path().join(format!("obj/frame_{index:06}.obj")))
+            .expect("obj");
+        assert_eq!(obj.positions.len(), vertices);
+        assert_eq!(obj.polygons.len(), bundle.hierarchy.levels[0].faces.len());
+        assert!(obj.positions.iter().flatten().all(|v| v.is_finite()));
+    }
+    let usda = std::fs::read_to_string(dir.path().join("face.usda")).expect("usda");
+    assert!(usda.contains("        0: [") && usda.contains("        1: ["));
+    let rrd = std::fs::metadata(dir.path().join("out.rrd")).expect("rrd");
+    assert!(rrd.len() > 100_000, "rrd of {} bytes", rrd.len());
+}
