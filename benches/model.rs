@@ -2,7 +2,10 @@
 //! the reference-parity fixture's recipe weights (4 views of 512×376):
 //! feature net, global V2V (15.98 GMAC), local V2V (249.33 MMAC per vertex).
 //!
-//! `cargo bench --bench model`
+//! Then the shipped lite model (`models/tofu-lite.safetensors`) on 8 views of
+//! the synthetic rig, stage by stage (MAC counts in docs/training.md).
+//!
+//! `cargo bench --bench model` (`-- lite`: the lite model only)
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -26,6 +29,9 @@ fn timed<T>(
 
 fn main() -> anyhow::Result<()> {
     let device = Device::Cpu;
+    if std::env::args().any(|a| a == "lite") {
+        return lite(&device);
+    }
     let dir =
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures/tofu-reference-parity");
     let fixture = ParityFixture::open(&dir, &device)?;
@@ -80,5 +86,48 @@ fn main() -> anyhow::Result<()> {
         gmac,
         || model.reconstruct(&inputs, &projections),
     )?;
+    lite(&device)
+}
+
+/// The lite model's stages on one 8-view frame set (image content does not
+/// change the work).
+fn lite(device: &Device) -> anyhow::Result<()> {
+    use tofu_rig::model::bundle::ModelBundle;
+    use tofu_rig::model::preprocess::network_views;
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let bundle = ModelBundle::load(&root.join("models/tofu-lite.safetensors"), device)?;
+    let rig = tofu_rig::rig::Rig::load(&root.join("rig-config/synthetic-8cam.toml"))?;
+    let images: Vec<image::RgbImage> = rig
+        .cameras
+        .iter()
+        .map(|c| image::RgbImage::new(c.resolution.width, c.resolution.height))
+        .collect();
+    let image_refs: Vec<_> = images.iter().collect();
+    let cameras: Vec<_> = rig.cameras.iter().collect();
+    let model = tofu_rig::model::tofu::Tofu::new(&bundle, device)?;
+    let (inputs, projections) = timed("lite: decode-free input preparation, 8 views", 0.0, || {
+        network_views(&image_refs, &cameras, &bundle.config, device)
+    })?;
+    let (features, _) = timed("lite: feature net, 8 views", 8.0 * 0.069, || {
+        model.features(&inputs)
+    })?;
+    let global = model.global();
+    let volume = timed("lite: global sampling, 32³", 0.0, || {
+        global.volume(&features, &projections)
+    })?;
+    let logits = timed("lite: global V2V", 1.03, || global.logits(&volume))?;
+    let mut points = timed("lite: global soft-argmax", 0.0, || global.points(&logits))?;
+    for level in (1..model.levels() - 1).rev() {
+        let up = model.upsampler().upsample(&points, level)?;
+        let n = up.dim(0)?;
+        points = timed(
+            &format!("lite: local stage, level {level}, {n} vertices"),
+            0.0017 * n as f64,
+            || model.local().refine(&features, &projections, &up, level),
+        )?;
+    }
+    timed("lite: whole reconstruction, 8 views", 9.4, || {
+        model.reconstruct(&inputs, &projections)
+    })?;
     Ok(())
 }
