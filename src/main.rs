@@ -43,7 +43,29 @@ enum Command {
     Parity {
         /// Fixture folder (cameras.json, views, weights_manifest.json, outputs.safetensors, parity_report.json).
         dir: PathBuf,
+        /// Check this reference-architecture bundle's weights and hierarchy
+        /// (e.g. from `tofu convert-reference`) instead of the fixture's recipe.
+        #[arg(long)]
+        bundle: Option<PathBuf>,
     },
+    /// Convert the reference implementation's released checkpoints and resampling pickle into a model bundle.
+    ConvertReference(ConvertReferenceArgs),
+}
+
+#[derive(Args)]
+struct ConvertReferenceArgs {
+    /// Global model checkpoint (torch zip archive).
+    #[arg(long, default_value = "sparse_model.pth.tar")]
+    sparse: PathBuf,
+    /// Dense model checkpoint (torch zip archive).
+    #[arg(long, default_value = "dense_model.pth.tar")]
+    dense: PathBuf,
+    /// Mesh hierarchy pickle.
+    #[arg(long, default_value = "resampling_matrices_with_normals.pkl")]
+    resampling: PathBuf,
+    /// Bundle to write.
+    #[arg(long, default_value = "models/tofu-reference.safetensors")]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -377,7 +399,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(args) => train(args),
         Command::Replay(args) => replay(args),
         Command::Eval(args) => eval(args),
-        Command::Parity { dir } => parity(&dir),
+        Command::Parity { dir, bundle } => parity(&dir, bundle.as_deref()),
+        Command::ConvertReference(args) => convert_reference(args),
     }
 }
 
@@ -593,10 +616,58 @@ fn seconds(value: Option<f64>, flag: &str) -> anyhow::Result<Option<std::time::D
         .transpose()
 }
 
-fn parity(dir: &std::path::Path) -> anyhow::Result<()> {
+fn convert_reference(args: ConvertReferenceArgs) -> anyhow::Result<()> {
+    use tofu_rig::model::reference::{ReferenceFiles, convert};
+
+    let conversion = convert(&ReferenceFiles {
+        sparse_model: args.sparse.clone(),
+        dense_model: args.dense.clone(),
+        resampling: args.resampling.clone(),
+    })?;
+    for (path, state) in [
+        (&args.sparse, &conversion.global),
+        (&args.dense, &conversion.dense),
+    ] {
+        println!(
+            "{}: {} tensors, {} sparse buffers, {} integer entries skipped",
+            path.display(),
+            state.tensors.len(),
+            state.sparse.len(),
+            state.skipped.len()
+        );
+    }
+    let hierarchy = &conversion.bundle.hierarchy;
+    let counts: Vec<String> = hierarchy
+        .levels
+        .iter()
+        .map(|l| l.vertex_count.to_string())
+        .collect();
+    println!(
+        "{}: levels of {} vertices; upsampling matrices from {}",
+        args.resampling.display(),
+        counts.join(", "),
+        if conversion.upsampling_from_checkpoint {
+            "the dense checkpoint's densify_net.mr.U_* buffers"
+        } else {
+            "the pickle"
+        }
+    );
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    conversion.bundle.save(&args.out)?;
+    println!("wrote {}", args.out.display());
+    Ok(())
+}
+
+fn parity(dir: &std::path::Path, bundle: Option<&std::path::Path>) -> anyhow::Result<()> {
     use tofu_rig::model::parity::ParityFixture;
 
-    let fixture = ParityFixture::open(dir, &candle_core::Device::Cpu)?;
+    let device = candle_core::Device::Cpu;
+    let mut fixture = ParityFixture::open(dir, &device)?;
+    if let Some(path) = bundle {
+        fixture = fixture.with_bundle(tofu_rig::model::bundle::ModelBundle::load(path, &device)?);
+    }
     use tofu_rig::model::parity::DENSE_SCOPE;
     let mut checks = fixture.check_inputs_and_features()?;
     let (global, pts_global) = fixture.check_global_stage()?;

@@ -68,6 +68,8 @@ pub struct ParityFixture {
     /// View image files in run order.
     pub views: Vec<PathBuf>,
     device: Device,
+    /// Weights and hierarchy to check instead of the fixture's recipe.
+    model: Option<ModelBundle>,
 }
 
 impl ParityFixture {
@@ -100,6 +102,7 @@ impl ParityFixture {
             tolerances: report["tolerances"].clone(),
             views,
             device: device.clone(),
+            model: None,
         })
     }
 
@@ -188,11 +191,7 @@ impl ParityFixture {
                 problem: e.to_string(),
             })
         };
-        let path = self.dir.join("hierarchy.safetensors");
-        let hierarchy = MeshHierarchy::load(&path).map_err(|e| ParityError::Fixture {
-            path: path.display().to_string(),
-            problem: e.problem,
-        })?;
+        let hierarchy = self.fixture_hierarchy()?;
         Ok(ModelBundle {
             config: ModelConfig::reference(),
             global: weights("sparse")?,
@@ -215,8 +214,45 @@ impl ParityFixture {
         })
     }
 
-    /// The recipe weights of model `sparse` (global) or `dense` (local).
+    /// The fixture's own mesh hierarchy.
+    fn fixture_hierarchy(&self) -> Result<MeshHierarchy, ParityError> {
+        let path = self.dir.join("hierarchy.safetensors");
+        MeshHierarchy::load(&path).map_err(|e| ParityError::Fixture {
+            path: path.display().to_string(),
+            problem: e.problem,
+        })
+    }
+
+    /// The hierarchy under test: the bundle's, or the fixture's.
+    fn hierarchy(&self) -> Result<MeshHierarchy, ParityError> {
+        match &self.model {
+            Some(bundle) => Ok(bundle.hierarchy.clone()),
+            None => self.fixture_hierarchy(),
+        }
+    }
+
+    /// Checks `bundle`'s weights and hierarchy (a converted reference
+    /// release, say) instead of the recipe's: they must be the fixture's.
+    pub fn with_bundle(mut self, bundle: ModelBundle) -> ParityFixture {
+        self.model = Some(bundle);
+        self
+    }
+
+    /// The weights of model `sparse` (global) or `dense` (local): the
+    /// recipe's, or those of the bundle given to [`Self::with_bundle`].
     pub fn weights(&self, model: &str) -> Result<VarBuilder<'static>, ParityError> {
+        if let Some(bundle) = &self.model {
+            let weights = if model == "dense" {
+                &bundle.dense
+            } else {
+                &bundle.global
+            };
+            return Ok(VarBuilder::from_tensors(
+                weights.clone(),
+                candle_core::DType::F32,
+                &self.device,
+            ));
+        }
         let manifest = self.dir.join("weights_manifest.json");
         let weights =
             fixture_weights(&manifest, model, &self.device).map_err(|e| ParityError::Fixture {
@@ -380,11 +416,7 @@ impl ParityFixture {
                 source,
             }
         };
-        let path = self.dir.join("hierarchy.safetensors");
-        let hierarchy = MeshHierarchy::load(&path).map_err(|e| ParityError::Fixture {
-            path: path.display().to_string(),
-            problem: e.problem,
-        })?;
+        let hierarchy = self.hierarchy()?;
         let upsampler = Upsampler::new(&hierarchy, &self.device).map_err(compute("hierarchy"))?;
         let weights = self.weights("dense")?;
         let features = self.all_view_features(&weights)?;

@@ -93,8 +93,83 @@ impl Conv3d {
     }
 }
 
+impl Conv3d {
+    /// The convolution of a whole (C, D, H, W) volume as one (C·V, O·V)
+    /// matrix (V = D·H·W voxels), rows (channel, input voxel), columns
+    /// (output channel, output voxel): entry = the kernel tap joining the two
+    /// voxels, zero where none does. Built from the weight by one gather, so
+    /// it trains like the weight itself.
+    fn unrolled(&self, depth: usize, height: usize, width: usize) -> Result<Tensor> {
+        let (out_channels, in_channels, k, _, _) = self.weight.dims5()?;
+        let taps = k * k * k;
+        let voxels = depth * height * width;
+        let pad = (k - 1) / 2;
+        let coords = |v: usize| (v / (height * width), (v / width) % height, v % width);
+        // Tap index for every (input voxel, output voxel); `taps` = none.
+        let mut index = Vec::with_capacity(voxels * voxels);
+        for input in 0..voxels {
+            let (zi, yi, xi) = coords(input);
+            for output in 0..voxels {
+                let (zo, yo, xo) = coords(output);
+                // Input = output + tap − pad, per axis.
+                let tap = |i: usize, o: usize| (i + pad).checked_sub(o).filter(|&t| t < k);
+                let flat = match (tap(zi, zo), tap(yi, yo), tap(xi, xo)) {
+                    (Some(a), Some(b), Some(c)) => (a * k + b) * k + c,
+                    _ => taps,
+                };
+                index.push(flat as u32);
+            }
+        }
+        let index = Tensor::from_vec(index, voxels * voxels, self.weight.device())?;
+        let weight = self.weight.reshape((out_channels, in_channels, taps))?;
+        let zero = weight.narrow(2, 0, 1)?.zeros_like()?;
+        Tensor::cat(&[&weight, &zero], 2)?
+            .index_select(&index, 2)? // (O, C, Vin·Vout)
+            .reshape((out_channels, in_channels, voxels, voxels))?
+            .permute((1, 2, 0, 3))?
+            .reshape((in_channels * voxels, out_channels * voxels))
+    }
+
+    /// Whether the whole-volume matrix is the cheaper form: small volumes
+    /// (the local grids) with few channels, where im2col copies would cost
+    /// more than the zeros of the dense matrix.
+    fn unrolls(&self, voxels: usize) -> bool {
+        let (out_channels, in_channels, _, _, _) = self.weight.dims5().unwrap_or_default();
+        self.kernel > 1
+            && voxels <= 64
+            && voxels * voxels * in_channels * out_channels <= UNROLL_BUDGET
+    }
+}
+
+/// Largest whole-volume convolution matrix, in elements (4 Mi floats = 16 MiB).
+const UNROLL_BUDGET: usize = 4 << 20;
+
 impl Module for Conv3d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let (_, _, depth, height, width) = xs.dims5()?;
+        if self.unrolls(depth * height * width) {
+            self.forward_unrolled(xs)
+        } else {
+            self.forward_columns(xs)
+        }
+    }
+}
+
+impl Conv3d {
+    /// One matrix product of the flattened volumes with [`Self::unrolled`]:
+    /// no layout changes at all.
+    fn forward_unrolled(&self, xs: &Tensor) -> Result<Tensor> {
+        let (batch, channels, depth, height, width) = xs.dims5()?;
+        let out_channels = self.weight.dim(0)?;
+        xs.contiguous()?
+            .reshape((batch, channels * depth * height * width))?
+            .matmul(&self.unrolled(depth, height, width)?)?
+            .reshape((batch, out_channels, depth, height, width))?
+            .broadcast_add(&self.bias.reshape((1, out_channels, 1, 1, 1))?)
+    }
+
+    /// im2col over channels-last volumes, in chunks, and matrix products.
+    fn forward_columns(&self, xs: &Tensor) -> Result<Tensor> {
         let (batch, channels, depth, height, width) = xs.dims5()?;
         let k = self.kernel;
         let input = xs.permute((0, 2, 3, 4, 1))?.contiguous()?;
@@ -483,6 +558,61 @@ mod column_tests {
     use super::*;
     use candle_core::{Device, Var};
 
+    fn max_diff(x: &Tensor, y: &Tensor) -> f32 {
+        (x - y)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    }
+
+    /// The whole-volume matrix form and the im2col form give the same
+    /// outputs and the same gradients for input and weight.
+    #[test]
+    fn unrolled_and_column_convolutions_agree() {
+        let device = Device::Cpu;
+        for (shape, in_channels, out_channels) in [((4, 4, 4), 5, 3), ((2, 3, 2), 2, 4)] {
+            let (depth, height, width) = shape;
+            let input =
+                Var::randn(0f32, 1f32, (3, in_channels, depth, height, width), &device).unwrap();
+            let weight =
+                Var::randn(0f32, 1f32, (out_channels, in_channels, 3, 3, 3), &device).unwrap();
+            let conv = Conv3d {
+                weight: weight.as_tensor().clone(),
+                bias: Tensor::randn(0f32, 1f32, out_channels, &device).unwrap(),
+                kernel: 3,
+            };
+            assert!(conv.unrolls(depth * height * width));
+            let unrolled = conv.forward_unrolled(input.as_tensor()).unwrap();
+            let columns = conv.forward_columns(input.as_tensor()).unwrap();
+            assert!(max_diff(&unrolled, &columns) < 1e-4);
+            let probe = Tensor::randn(0f32, 1f32, unrolled.dims(), &device).unwrap();
+            let grads = |ys: Tensor| {
+                (ys * &probe)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
+                    .unwrap()
+            };
+            let (ga, gb) = (grads(unrolled), grads(columns));
+            for var in [&input, &weight] {
+                let (a, b) = (
+                    ga.get(var.as_tensor()).unwrap(),
+                    gb.get(var.as_tensor()).unwrap(),
+                );
+                assert!(
+                    max_diff(a, b) < 1e-3,
+                    "gradients differ by {}",
+                    max_diff(a, b)
+                );
+            }
+        }
+    }
+
     /// The CPU gather and the tensor-operation columns agree, values and
     /// gradients, including a depth window.
     #[test]
@@ -506,16 +636,6 @@ mod column_tests {
             let ours = a.as_tensor().apply_op1(op).unwrap();
             let theirs = tensor_columns(b.as_tensor(), k, d0, out_depth).unwrap();
             assert_eq!(ours.dims(), theirs.dims());
-            let max_diff = |x: &Tensor, y: &Tensor| -> f32 {
-                (x - y)
-                    .unwrap()
-                    .abs()
-                    .unwrap()
-                    .max_all()
-                    .unwrap()
-                    .to_scalar()
-                    .unwrap()
-            };
             assert_eq!(max_diff(&ours, &theirs), 0.0);
             let weights = Tensor::randn(0f32, 1f32, ours.dims(), &device).unwrap();
             let ga = (ours * &weights)
