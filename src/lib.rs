@@ -16,6 +16,7 @@
 //!   recordings with ground truth).
 #![deny(missing_docs)]
 
+pub mod colour;
 pub mod eval;
 pub mod export;
 pub mod frame;
@@ -26,6 +27,7 @@ pub mod recording;
 pub mod rig;
 pub mod sync;
 pub mod synth;
+pub mod texture;
 pub mod train;
 pub mod transport;
 pub mod viz;

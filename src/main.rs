@@ -39,6 +39,8 @@ enum Command {
     Train(TrainArgs),
     /// Measure a model on the held-out synthetic set; writes a markdown report.
     Eval(EvalArgs),
+    /// Bake textures on the held-out synthetic set and score them against the ground-truth albedo.
+    EvalTexture(EvalTextureArgs),
     /// Check this port against a reference-parity fixture folder; non-zero exit if any output is over its tolerance.
     Parity {
         /// Fixture folder (cameras.json, views, weights_manifest.json, outputs.safetensors, parity_report.json).
@@ -117,6 +119,15 @@ struct ReplayArgs {
     /// Frame sets buffered between stages.
     #[arg(long, default_value_t = 2)]
     queue: usize,
+    /// Bake an albedo texture per frame set into this folder (PNG in the mesh's UV layout; logged to rerun on the mesh).
+    #[arg(long)]
+    texture: Option<PathBuf>,
+    /// Texture side, texels.
+    #[arg(long, default_value_t = 1024)]
+    texture_size: u32,
+    /// With --texture, also write the geometry map (world position per texel, metres, OpenEXR).
+    #[arg(long)]
+    geometry_map: bool,
 }
 
 #[derive(Args)]
@@ -142,6 +153,37 @@ struct EvalArgs {
     /// Markdown report to write (printed too).
     #[arg(long)]
     report: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct EvalTextureArgs {
+    /// Model bundle.
+    #[arg(long, default_value = "models/tofu-lite.safetensors")]
+    model: PathBuf,
+    /// Rig whose cameras render the evaluation views.
+    #[arg(long, default_value = "rig-config/synthetic-8cam.toml")]
+    rig: PathBuf,
+    /// ICT-FaceKit folder [default: $TOFU_FACE_MODEL, else ../shared/facemodel/ict-facekit].
+    #[arg(long)]
+    face_model: Option<PathBuf>,
+    /// Views per frame set.
+    #[arg(long, default_value_t = 8)]
+    views: usize,
+    /// Frame sets.
+    #[arg(long, default_value_t = 4)]
+    frames: usize,
+    /// Texture side, texels.
+    #[arg(long, default_value_t = 2048)]
+    size: u32,
+    /// Seed of the held-out poses.
+    #[arg(long, default_value_t = 2024)]
+    seed: u64,
+    /// Markdown report to write (printed too).
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// PNG contact sheet of the first frame.
+    #[arg(long)]
+    sheet: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -399,6 +441,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(args) => train(args),
         Command::Replay(args) => replay(args),
         Command::Eval(args) => eval(args),
+        Command::EvalTexture(args) => eval_texture(args),
         Command::Parity { dir, bundle } => parity(&dir, bundle.as_deref()),
         Command::ConvertReference(args) => convert_reference(args),
     }
@@ -413,8 +456,9 @@ fn load_face_model(
 }
 
 fn replay(args: ReplayArgs) -> anyhow::Result<()> {
-    use tofu_rig::pipeline::replay::{ReplaySettings, replay};
+    use tofu_rig::pipeline::replay::{ReplaySettings, TextureOutput, replay};
     use tofu_rig::recording::{Recording, TimeRange};
+    use tofu_rig::texture::TextureSettings;
     use tofu_rig::viz::RerunTarget;
 
     let given = args.rig.as_deref().map(Rig::load).transpose()?;
@@ -442,6 +486,14 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         obj_dir: args.out.clone(),
         usd: args.usd.clone(),
         queue: args.queue,
+        texture: args.texture.clone().map(|dir| TextureOutput {
+            dir,
+            settings: TextureSettings {
+                size: args.texture_size,
+                ..TextureSettings::default()
+            },
+            geometry_map: args.geometry_map,
+        }),
     };
     let expected = recording.image_counts().into_iter().max().unwrap_or(0);
     let expected = args.max_sets.map_or(expected, |m| m.min(expected));
@@ -614,6 +666,67 @@ fn seconds(value: Option<f64>, flag: &str) -> anyhow::Result<Option<std::time::D
             })
         })
         .transpose()
+}
+
+fn eval_texture(args: EvalTextureArgs) -> anyhow::Result<()> {
+    use tofu_rig::eval::texture::{TextureEvalSettings, evaluate_texture, markdown};
+    use tofu_rig::texture::TextureSettings;
+    let rig = Rig::load(&args.rig)?;
+    if args.views < 2 || args.views > rig.cameras.len() {
+        bail!(
+            "--views {}: the rig {} has {} cameras (at least 2 views needed)",
+            args.views,
+            args.rig.display(),
+            rig.cameras.len()
+        );
+    }
+    let model = load_face_model(args.face_model.as_deref())?;
+    let bundle =
+        tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
+    let bake = TextureSettings {
+        size: args.size,
+        ..TextureSettings::default()
+    };
+    let started = std::time::Instant::now();
+    let result = evaluate_texture(
+        &model,
+        &rig,
+        &bundle,
+        &TextureEvalSettings {
+            frames: args.frames.max(1),
+            views: args.views,
+            bake: bake.clone(),
+            seed: args.seed,
+        },
+    )?;
+    let seconds = started.elapsed().as_secs_f64();
+    let command: Vec<String> = std::env::args().collect();
+    let text = format!(
+        "# Texture evaluation of {}\n\nCommand: `{}`\n\nHeld-out synthetic set: {} frame sets of {} views, rig {}, subjects 1–{}, pose seed {}; textures of {}² texels (face UV square). Bake settings: {:?}. On-surface texels seen by some view (ground-truth mesh): {:.1} %. Scores over those texels, 8-bit sRGB, against the subject's ground-truth albedo resampled at the texel centres; averages over the frame sets. Bake time: one bake from all the frame set's views. Whole run {:.1} s.\n\n{}",
+        args.model.display(),
+        command.join(" "),
+        args.frames,
+        args.views,
+        args.rig.display(),
+        tofu_rig::eval::EVAL_SUBJECTS,
+        args.seed,
+        args.size,
+        bake,
+        100.0 * result.seen_fraction,
+        seconds,
+        markdown(&result)
+    );
+    println!("{text}");
+    if let Some(path) = &args.report {
+        std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = &args.sheet {
+        result
+            .contact_sheet
+            .save(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
 }
 
 fn convert_reference(args: ConvertReferenceArgs) -> anyhow::Result<()> {

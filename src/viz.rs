@@ -83,6 +83,8 @@ pub struct LoggedSet<'a> {
     pub levels: &'a [Vec<Point3<f32>>],
     /// True vertices, metres, when the recording has them.
     pub ground_truth: Option<&'a [Point3<f32>]>,
+    /// Albedo texture in the mesh's UV layout, when baked.
+    pub texture: Option<&'a image::RgbImage>,
     /// Named scalars under `metrics/`.
     pub metrics: &'a [(&'static str, f64)],
 }
@@ -181,6 +183,12 @@ impl RerunLog {
                 &rerun::Points3D::new(truth.iter().map(|p| [p.x, p.y, p.z]))
                     .with_radii([0.0004f32]),
             )?;
+        }
+        if let Some(texture) = set.texture {
+            mesh = mesh.with_albedo_texture(
+                rerun::components::ImageFormat::rgb8([texture.width(), texture.height()]),
+                texture.as_raw().clone(),
+            );
         }
         s.log("world/face", &mesh)?;
         for (l, level) in set.levels.iter().enumerate() {

@@ -5,8 +5,9 @@
 mod common;
 
 use tofu_rig::model::bundle::ModelBundle;
-use tofu_rig::pipeline::replay::{ReplaySettings, replay};
+use tofu_rig::pipeline::replay::{ReplaySettings, TextureOutput, replay};
 use tofu_rig::recording::Recording;
+use tofu_rig::texture::TextureSettings;
 use tofu_rig::viz::RerunTarget;
 
 fn sample() -> Recording {
@@ -38,6 +39,14 @@ fn sample_replays_into_rerun_obj_and_usd() {
         obj_dir: Some(dir.path().join("obj")),
         usd: Some(dir.path().join("face.usda")),
         queue: 2,
+        texture: Some(TextureOutput {
+            dir: dir.path().join("texture"),
+            settings: TextureSettings {
+                size: 128,
+                ..TextureSettings::default()
+            },
+            geometry_map: true,
+        }),
         ..Default::default()
     };
     let summary = replay(&recording, &bundle, &settings, &|_| {}).expect("replay");
@@ -56,6 +65,17 @@ fn sample_replays_into_rerun_obj_and_usd() {
         assert_eq!(obj.positions.len(), vertices);
         assert_eq!(obj.polygons.len(), bundle.hierarchy.levels[0].faces.len());
         assert!(obj.positions.iter().flatten().all(|v| v.is_finite()));
+        let albedo = image::open(
+            dir.path()
+                .join(format!("texture/frame_{index:06}_albedo.png")),
+        )
+        .expect("albedo png");
+        assert_eq!((albedo.width(), albedo.height()), (128, 128));
+        assert!(
+            dir.path()
+                .join(format!("texture/frame_{index:06}_geometry.exr"))
+                .is_file()
+        );
     }
     let usda = std::fs::read_to_string(dir.path().join("face.usda")).expect("usda");
     assert!(usda.contains("        0: [") && usda.contains("        1: ["));

@@ -4,6 +4,7 @@
 
 pub mod hierarchy;
 pub mod obj;
+pub mod raster;
 pub mod simplify;
 
 use std::ops::Range;

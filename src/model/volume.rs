@@ -130,13 +130,15 @@ impl Conv3d {
             .reshape((in_channels * voxels, out_channels * voxels))
     }
 
-    /// Whether the whole-volume matrix is the cheaper form: small volumes
-    /// (the local grids) with few channels, where im2col copies would cost
-    /// more than the zeros of the dense matrix.
-    fn unrolls(&self, voxels: usize) -> bool {
+    /// Whether the whole-volume matrix is the cheaper form: many small
+    /// volumes (the local grids of a batch of vertices) with few channels,
+    /// where im2col copies would cost more than the dense matrix's zeros and
+    /// building the matrix is shared by the batch.
+    fn unrolls(&self, batch: usize, voxels: usize) -> bool {
         let (out_channels, in_channels, _, _, _) = self.weight.dims5().unwrap_or_default();
         self.kernel > 1
             && voxels <= 64
+            && batch >= UNROLL_MIN_BATCH
             && voxels * voxels * in_channels * out_channels <= UNROLL_BUDGET
     }
 }
@@ -144,10 +146,13 @@ impl Conv3d {
 /// Largest whole-volume convolution matrix, in elements (4 Mi floats = 16 MiB).
 const UNROLL_BUDGET: usize = 4 << 20;
 
+/// Fewest volumes in a batch for the whole-volume matrix form.
+const UNROLL_MIN_BATCH: usize = 16;
+
 impl Module for Conv3d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let (_, _, depth, height, width) = xs.dims5()?;
-        if self.unrolls(depth * height * width) {
+        let (batch, _, depth, height, width) = xs.dims5()?;
+        if self.unrolls(batch, depth * height * width) {
             self.forward_unrolled(xs)
         } else {
             self.forward_columns(xs)
@@ -585,7 +590,7 @@ mod column_tests {
                 bias: Tensor::randn(0f32, 1f32, out_channels, &device).unwrap(),
                 kernel: 3,
             };
-            assert!(conv.unrolls(depth * height * width));
+            assert!(conv.unrolls(UNROLL_MIN_BATCH, depth * height * width));
             let unrolled = conv.forward_unrolled(input.as_tensor()).unwrap();
             let columns = conv.forward_columns(input.as_tensor()).unwrap();
             assert!(max_diff(&unrolled, &columns) < 1e-4);

@@ -25,6 +25,7 @@ use crate::model::tofu::Tofu;
 use crate::recording::{RecordedMessage, Recording, RecordingReadError, TimeRange};
 use crate::rig::{Distortion, Rig};
 use crate::sync::{FrameSet, SkippedSet, SyncConfig, SyncEvent, SyncReport, Synchronizer};
+use crate::texture::{TextureSettings, View, bake};
 use crate::viz::{LoggedSet, RerunLog, RerunTarget};
 
 /// What to replay and where the results go.
@@ -48,6 +49,19 @@ pub struct ReplaySettings {
     pub usd: Option<PathBuf>,
     /// Frame sets buffered between stages.
     pub queue: usize,
+    /// Per-frame textures, if any.
+    pub texture: Option<TextureOutput>,
+}
+
+/// Where and how per-frame textures are baked.
+#[derive(Debug, Clone)]
+pub struct TextureOutput {
+    /// Folder of `frame_NNNNNN_albedo.png` (and `_geometry.exr`).
+    pub dir: PathBuf,
+    /// Bake settings.
+    pub settings: TextureSettings,
+    /// Also write the geometry map (world position per texel, OpenEXR).
+    pub geometry_map: bool,
 }
 
 /// Latency percentiles of one stage, ms.
@@ -141,6 +155,8 @@ struct Prepared {
     emitted: Instant,
     cameras: Vec<usize>,
     jpegs: Vec<(usize, Vec<u8>)>,
+    /// Decoded images of `cameras`, kept when textures are baked.
+    images: Vec<image::RgbImage>,
     inputs: Tensor,
     projections: Tensor,
     ground_truth: Option<Vec<Point3<f32>>>,
@@ -205,7 +221,11 @@ pub fn replay(
         .as_ref()
         .map(|target| RerunLog::open(target, rig, &topology.triangles, &topology.uvs))
         .transpose()?;
-    if let Some(dir) = &settings.obj_dir {
+    for dir in settings
+        .obj_dir
+        .iter()
+        .chain(settings.texture.as_ref().map(|t| &t.dir))
+    {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let mut usd = settings
@@ -246,6 +266,10 @@ pub fn replay(
                 if let Some(m) = median_mm {
                     totals.v2v_medians.push(m);
                 }
+                let texture = match &settings.texture {
+                    Some(output) => Some(write_texture(output, &done, rig, &topology)?),
+                    None => None,
+                };
                 if let Some(log) = &rerun {
                     let normals = vertex_normals(finest, &topology.triangles);
                     let mut metrics = vec![
@@ -273,6 +297,7 @@ pub fn replay(
                         normals: &normals,
                         levels,
                         ground_truth: truth.as_deref(),
+                        texture: texture.as_ref(),
                         metrics: &metrics,
                     })?;
                 }
@@ -489,7 +514,10 @@ impl Reader<'_> {
                 self.bundle,
                 set,
                 truth,
-                self.settings.log_images,
+                Keep {
+                    jpegs: self.settings.log_images,
+                    images: self.settings.texture.is_some(),
+                },
                 self.device,
             );
             if self.out.send(stage).is_err() {
@@ -537,7 +565,7 @@ fn prepare(
     bundle: &ModelBundle,
     set: FrameSet<ImageData>,
     ground_truth: Option<Vec<Point3<f32>>>,
-    keep_jpegs: bool,
+    keep: Keep,
     device: &Device,
 ) -> Stage<Prepared> {
     use rayon::prelude::*;
@@ -567,7 +595,7 @@ fn prepare(
                     size.1
                 ));
             }
-            let jpeg = match (keep_jpegs, data) {
+            let jpeg = match (keep.jpegs, data) {
                 (false, _) => None,
                 (true, ImageData::Jpeg(bytes)) => Some(bytes.clone()),
                 (true, _) => {
@@ -620,14 +648,68 @@ fn prepare(
         emitted,
         cameras: good.iter().map(|(c, _, _)| *c).collect(),
         jpegs: good
-            .into_iter()
-            .filter_map(|(c, _, jpeg)| jpeg.map(|j| (c, j)))
+            .iter_mut()
+            .filter_map(|(c, _, jpeg)| jpeg.take().map(|j| (*c, j)))
             .collect(),
+        images: if keep.images {
+            good.into_iter().map(|(_, rgb, _)| rgb).collect()
+        } else {
+            Vec::new()
+        },
         inputs,
         projections,
         ground_truth,
         prepare_ms: started.elapsed().as_secs_f64() * 1e3,
     })
+}
+
+/// Bakes a reconstructed set's texture from its views and writes it
+/// (albedo PNG, optional geometry EXR); returns the albedo for rerun.
+fn write_texture(
+    output: &TextureOutput,
+    done: &Reconstructed,
+    rig: &Rig,
+    topology: &ExportTopology,
+) -> Result<image::RgbImage> {
+    let views: Vec<View> = done
+        .prepared
+        .cameras
+        .iter()
+        .zip(&done.prepared.images)
+        .map(|(&c, image)| View {
+            camera: &rig.cameras[c],
+            image,
+        })
+        .collect();
+    let baked = bake(
+        &done.levels[0],
+        &topology.triangles,
+        &topology.uvs,
+        &views,
+        None,
+        &output.settings,
+    )
+    .with_context(|| format!("texture of frame set {}", done.prepared.index))?;
+    let albedo = baked.albedo_image();
+    let index = done.prepared.index;
+    let png = output.dir.join(format!("frame_{index:06}_albedo.png"));
+    albedo
+        .save(&png)
+        .with_context(|| format!("writing {}", png.display()))?;
+    if output.geometry_map {
+        let exr = output.dir.join(format!("frame_{index:06}_geometry.exr"));
+        baked.write_geometry_exr(&exr)?;
+    }
+    Ok(albedo)
+}
+
+/// What a prepared set keeps for the sinks besides the network inputs.
+#[derive(Debug, Clone, Copy)]
+struct Keep {
+    /// JPEG bytes of every view (rerun images).
+    jpegs: bool,
+    /// Decoded images (texture baking).
+    images: bool,
 }
 
 /// The model on one set: every level in metres.

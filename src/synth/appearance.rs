@@ -13,7 +13,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::face_model::FaceModel;
-use super::raster::{ScreenVertex, rasterize};
+use crate::colour::srgb_u8;
+use crate::mesh::raster::{ScreenVertex, rasterize};
 
 /// Linear RGB in [0, 1].
 pub type Rgb = [f32; 3];
@@ -141,17 +142,6 @@ impl Appearance {
             image::Rgb(self.albedo[(y * width + x) as usize].map(srgb_u8))
         })
     }
-}
-
-/// Linear [0, 1] → 8-bit sRGB.
-pub fn srgb_u8(linear: f32) -> u8 {
-    let l = linear.clamp(0.0, 1.0);
-    let s = if l <= 0.003_130_8 {
-        12.92 * l
-    } else {
-        1.055 * l.powf(1.0 / 2.4) - 0.055
-    };
-    (s * 255.0 + 0.5) as u8
 }
 
 /// Where the facial features are on this subject's head.
@@ -349,12 +339,5 @@ mod tests {
             signed_distance_to_polygon(&Point2::new(2.0, 0.5), &square),
             1.0
         );
-    }
-
-    #[test]
-    fn srgb_endpoints() {
-        assert_eq!(srgb_u8(0.0), 0);
-        assert_eq!(srgb_u8(1.0), 255);
-        assert_eq!(srgb_u8(0.25), 137);
     }
 }

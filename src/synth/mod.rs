@@ -4,7 +4,6 @@
 pub mod appearance;
 pub mod face_model;
 pub mod faults;
-mod raster;
 pub mod record;
 pub mod render;
 pub mod sample;

@@ -11,11 +11,10 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 
-use super::appearance::{
-    Appearance, Rgb, SKIN_MATERIALS, is_hidden_material, material_colour, srgb_u8,
-};
+use super::appearance::{Appearance, Rgb, SKIN_MATERIALS, is_hidden_material, material_colour};
 use super::face_model::{EYES, FaceModel};
-use super::raster::{ScreenVertex, rasterize};
+use crate::colour::srgb_u8;
+use crate::mesh::raster::{ScreenVertex, rasterize};
 use crate::mesh::vertex_normals;
 use crate::rig::Camera;
 
@@ -31,6 +30,18 @@ pub struct Lighting {
     pub ambient: f32,
     /// Direction towards each light (world) and its intensity.
     pub lights: Vec<(Vector3<f32>, f32)>,
+}
+
+impl Lighting {
+    /// Diffuse irradiance of a surface with unit `normal` (Lambert, no shadows).
+    pub fn irradiance(&self, normal: &Vector3<f32>) -> f32 {
+        self.ambient
+            + self
+                .lights
+                .iter()
+                .map(|(direction, intensity)| intensity * normal.dot(direction).max(0.0))
+                .sum::<f32>()
+    }
 }
 
 impl Default for Lighting {
@@ -228,12 +239,7 @@ fn render_view(
             let normal = (n[0] * w[0] + n[1] * w[1] + n[2] * w[2])
                 .try_normalize(1e-12)
                 .unwrap_or_else(Vector3::z);
-            let irradiance = lighting.ambient
-                + lighting
-                    .lights
-                    .iter()
-                    .map(|(direction, intensity)| intensity * normal.dot(direction).max(0.0))
-                    .sum::<f32>();
+            let irradiance = lighting.irradiance(&normal);
             *pixel = Pixel {
                 depth: f.depth,
                 colour: albedo.map(|a| a * irradiance),

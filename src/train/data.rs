@@ -16,6 +16,8 @@ pub const TRAINING_SEED_BASE: u64 = 1_000_000;
 
 /// One synthetic frame set with its ground truth.
 pub struct Sample {
+    /// Index of the subject in the source's pool.
+    pub subject: usize,
     /// Indices of the rig cameras used, ascending.
     pub cameras: Vec<usize>,
     /// One image per used camera.
@@ -51,10 +53,16 @@ impl<'a> SampleSource<'a> {
         }
     }
 
+    /// The subject of a sample (its appearance is the ground-truth albedo).
+    pub fn subject(&self, index: usize) -> &Subject {
+        &self.subjects[index]
+    }
+
     /// A random sample seen by `views` cameras chosen at random (all if
     /// `views` ≥ the rig's camera count).
     pub fn sample(&self, views: usize, rng: &mut impl Rng) -> Sample {
-        let subject = &self.subjects[rng.random_range(0..self.subjects.len())];
+        let subject_index = rng.random_range(0..self.subjects.len());
+        let subject = &self.subjects[subject_index];
         let params = sample_still(self.model, subject, rng);
         let count = self.rig.cameras.len();
         let mut cameras: Vec<usize> = sample_indices(rng, count, views.clamp(1, count)).into_vec();
@@ -81,6 +89,7 @@ impl<'a> SampleSource<'a> {
         );
         let scale = (1.0 / self.metres_per_unit) as f32;
         Sample {
+            subject: subject_index,
             cameras,
             images: views.into_iter().map(|v| v.image).collect(),
             face_vertices: vertices[FACE_VERTICES].iter().map(|p| p * scale).collect(),

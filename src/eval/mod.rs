@@ -10,6 +10,8 @@
 //!   lies there unless the prediction folds far over itself);
 //! - landmarks: v2v of the face model's 68 landmark vertices.
 
+pub mod texture;
+
 use std::fmt::Write as _;
 
 use anyhow::{Context, Result};
