@@ -60,9 +60,10 @@ pub struct TextureEval {
     pub rows: Vec<TextureRow>,
     /// Share of on-surface texels seen by some view (ground-truth mesh), mean.
     pub seen_fraction: f64,
-    /// First frame: [ground truth | baked on GT mesh | baked on reconstruction |
-    /// |error| ×4], delit, and a view of the textured reconstruction beside
-    /// the camera image.
+    /// First frame, delit: [true albedo | baked on the true mesh | baked on the
+    /// reconstruction | its error (green 0 … red ≥ 0.25 linear)], then the
+    /// camera image that sees most of the face, the textured true mesh and the
+    /// textured reconstruction seen by that camera.
     pub contact_sheet: image::RgbImage,
 }
 
@@ -164,16 +165,15 @@ pub fn evaluate_texture(
             bakes.push(baked);
         }
         if frame == 0 {
+            let meshes = [(&truth, &bakes[0]), (&predicted, &bakes[2])];
             contact_sheet = Some(sheet(
                 &reference,
-                &bakes[0],
-                &bakes[2],
+                &meshes,
                 &mask,
                 size,
-                &predicted,
                 &level0.faces,
                 &level0.uvs,
-                &views[0],
+                &views,
             ));
         }
     }
@@ -214,31 +214,31 @@ fn reference_texture(appearance: &Appearance, size: usize) -> Vec<[f32; 3]> {
 /// Side of a contact-sheet tile, pixels.
 const SHEET_TILE: u32 = 512;
 
-/// The contact sheet of the first frame (see [`TextureEval::contact_sheet`]).
-#[allow(clippy::too_many_arguments)]
+/// The contact sheet of the first frame (see [`TextureEval::contact_sheet`]):
+/// `meshes` = [(ground-truth mesh, its bake), (reconstruction, its bake)].
 fn sheet(
     reference: &[[f32; 3]],
-    on_truth: &BakedTexture,
-    on_prediction: &BakedTexture,
+    meshes: &[(&Vec<Point3<f32>>, &BakedTexture); 2],
     mask: &[bool],
     size: usize,
-    predicted: &[Point3<f32>],
     faces: &[[u32; 3]],
     uvs: &[[f32; 2]],
-    view: &View,
+    views: &[View],
 ) -> image::RgbImage {
+    use image::imageops::{FilterType, replace, resize};
     let tile = |texels: &dyn Fn(usize) -> [u8; 3]| {
         image::RgbImage::from_fn(size as u32, size as u32, |x, y| {
             image::Rgb(texels(y as usize * size + x as usize))
         })
     };
     let srgb = |c: [f32; 3]| c.map(srgb_u8);
+    let predicted = meshes[1].1;
     let error = |i: usize| {
         if !mask[i] {
             return [0, 0, 0];
         }
         let e: f32 = (0..3)
-            .map(|k| (on_prediction.albedo[i][k] - reference[i][k]).abs())
+            .map(|k| (predicted.albedo[i][k] - reference[i][k]).abs())
             .sum::<f32>()
             / 3.0;
         let e = (e * 4.0).clamp(0.0, 1.0);
@@ -246,16 +246,30 @@ fn sheet(
     };
     let tiles = [
         tile(&|i| srgb(reference[i])),
-        tile(&|i| srgb(on_truth.albedo[i])),
-        tile(&|i| srgb(on_prediction.albedo[i])),
+        tile(&|i| srgb(meshes[0].1.albedo[i])),
+        tile(&|i| srgb(predicted.albedo[i])),
         tile(&error),
     ];
-    use image::imageops::{FilterType, replace, resize};
-    let rendered = render_textured(predicted, faces, uvs, on_prediction, view.camera);
+    // The view that sees most of the true face.
+    let renders: Vec<Vec<image::RgbImage>> = views
+        .iter()
+        .map(|view| {
+            meshes
+                .iter()
+                .map(|(positions, baked)| {
+                    render_textured(positions, faces, uvs, baked, view.camera)
+                })
+                .collect()
+        })
+        .collect();
+    let covered = |image: &image::RgbImage| image.pixels().filter(|p| p.0 != [0, 0, 0]).count();
+    let best = (0..views.len())
+        .max_by_key(|&v| covered(&renders[v][0]))
+        .unwrap_or(0);
     let side = (size as u32).min(SHEET_TILE);
-    let (vw, vh) = view.image.dimensions();
+    let (vw, vh) = views[best].image.dimensions();
     let rw = ((vw as f32 * side as f32 / vh as f32) as u32).max(1);
-    let mut out = image::RgbImage::new(4 * side + 2 * rw, side);
+    let mut out = image::RgbImage::new(4 * side + 3 * rw, side);
     for (k, t) in tiles.iter().enumerate() {
         replace(
             &mut out,
@@ -264,10 +278,16 @@ fn sheet(
             0,
         );
     }
-    let camera_image = resize(view.image, rw, side, FilterType::Triangle);
-    replace(&mut out, &camera_image, (4 * side) as i64, 0);
-    let rendered = resize(&rendered, rw, side, FilterType::Triangle);
-    replace(&mut out, &rendered, (4 * side + rw) as i64, 0);
+    let pictures = [views[best].image, &renders[best][0], &renders[best][1]];
+    for (k, picture) in pictures.iter().enumerate() {
+        let x = 4 * side + k as u32 * rw;
+        replace(
+            &mut out,
+            &resize(*picture, rw, side, FilterType::Triangle),
+            x as i64,
+            0,
+        );
+    }
     out
 }
 
