@@ -27,6 +27,7 @@ pub mod recording;
 pub mod rig;
 pub mod sync;
 pub mod synth;
+pub mod temporal;
 pub mod texture;
 pub mod train;
 pub mod transport;

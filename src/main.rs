@@ -39,6 +39,8 @@ enum Command {
     Train(TrainArgs),
     /// Measure a model on the held-out synthetic set; writes a markdown report.
     Eval(EvalArgs),
+    /// Temporal stability on a synthetic 30 fps sequence: frame by frame vs the One-Euro filter vs the smoother.
+    EvalTemporal(EvalTemporalArgs),
     /// Bake textures on the held-out synthetic set and score them against the ground-truth albedo.
     EvalTexture(EvalTextureArgs),
     /// Check this port against a reference-parity fixture folder; non-zero exit if any output is over its tolerance.
@@ -68,6 +70,15 @@ struct ConvertReferenceArgs {
     /// Bundle to write.
     #[arg(long, default_value = "models/tofu-reference.safetensors")]
     out: PathBuf,
+}
+
+/// Temporal filters selectable on the command line.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum MeshFilter {
+    /// Every frame set reconstructed independently.
+    None,
+    /// The causal One-Euro filter (`tofu_rig::temporal`).
+    OneEuro,
 }
 
 #[derive(Args)]
@@ -119,6 +130,9 @@ struct ReplayArgs {
     /// Frame sets buffered between stages.
     #[arg(long, default_value_t = 2)]
     queue: usize,
+    /// Temporal filter of the output mesh: none (each frame set on its own) or one-euro (causal; defaults from docs/eval-temporal.md).
+    #[arg(long, value_enum, default_value_t = MeshFilter::None)]
+    filter: MeshFilter,
     /// Bake an albedo texture per frame set into this folder (PNG in the mesh's UV layout; logged to rerun on the mesh).
     #[arg(long)]
     texture: Option<PathBuf>,
@@ -153,6 +167,37 @@ struct EvalArgs {
     /// Markdown report to write (printed too).
     #[arg(long)]
     report: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct EvalTemporalArgs {
+    /// Model bundle.
+    #[arg(long, default_value = "models/tofu-lite.safetensors")]
+    model: PathBuf,
+    /// Rig whose cameras render the sequence.
+    #[arg(long, default_value = "rig-config/synthetic-8cam.toml")]
+    rig: PathBuf,
+    /// ICT-FaceKit folder [default: $TOFU_FACE_MODEL, else ../shared/facemodel/ict-facekit].
+    #[arg(long)]
+    face_model: Option<PathBuf>,
+    /// Frames of the performance.
+    #[arg(long, default_value_t = 60)]
+    frames: usize,
+    /// Frames of the held still pose (jitter).
+    #[arg(long, default_value_t = 20)]
+    hold_frames: usize,
+    /// Held-out subject seed (1…8).
+    #[arg(long, default_value_t = 1)]
+    subject: u64,
+    /// Seed of the performance and the sensor noise.
+    #[arg(long, default_value_t = 2024)]
+    seed: u64,
+    /// Markdown report to write (printed too).
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// PNG of a few vertex trajectories (truth black, frame by frame red, best One-Euro blue, best smoother green).
+    #[arg(long)]
+    plot: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -442,6 +487,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Replay(args) => replay(args),
         Command::Eval(args) => eval(args),
         Command::EvalTexture(args) => eval_texture(args),
+        Command::EvalTemporal(args) => eval_temporal(args),
         Command::Parity { dir, bundle } => parity(&dir, bundle.as_deref()),
         Command::ConvertReference(args) => convert_reference(args),
     }
@@ -486,6 +532,10 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         obj_dir: args.out.clone(),
         usd: args.usd.clone(),
         queue: args.queue,
+        filter: match args.filter {
+            MeshFilter::None => None,
+            MeshFilter::OneEuro => Some(tofu_rig::temporal::OneEuroSettings::default()),
+        },
         texture: args.texture.clone().map(|dir| TextureOutput {
             dir,
             settings: TextureSettings {
@@ -666,6 +716,103 @@ fn seconds(value: Option<f64>, flag: &str) -> anyhow::Result<Option<std::time::D
             })
         })
         .transpose()
+}
+
+fn eval_temporal(args: EvalTemporalArgs) -> anyhow::Result<()> {
+    use tofu_rig::eval::temporal::{
+        REGIONS, TemporalEvalSettings, evaluate_temporal, markdown, reconstruct_sequences,
+    };
+    use tofu_rig::temporal::OneEuroSettings;
+    if !(1..=tofu_rig::eval::EVAL_SUBJECTS).contains(&args.subject) {
+        bail!(
+            "--subject {}: held-out subjects are 1…{}",
+            args.subject,
+            tofu_rig::eval::EVAL_SUBJECTS
+        );
+    }
+    let rig = Rig::load(&args.rig)?;
+    let model = load_face_model(args.face_model.as_deref())?;
+    let bundle =
+        tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
+    let mut one_euro = Vec::new();
+    for min_cutoff_hz in [0.5, 1.0, 2.0, 4.0] {
+        for beta in [0.0, 1.0, 5.0, 20.0] {
+            one_euro.push(OneEuroSettings {
+                min_cutoff_hz,
+                beta,
+                derivative_cutoff_hz: 1.0,
+            });
+        }
+    }
+    let settings = TemporalEvalSettings {
+        frames: args.frames.max(4),
+        hold_frames: args.hold_frames.max(2),
+        fps: rig.fps,
+        subject_seed: args.subject,
+        seed: args.seed,
+        one_euro,
+        smoothers: vec![(2, 1.0), (4, 2.0), (6, 3.0)],
+    };
+    let sequences = reconstruct_sequences(&model, &rig, &bundle, &settings)?;
+    let rows = evaluate_temporal(&sequences, &settings);
+    // Per method, the mean over regions; the choice: the lowest acceleration
+    // error among the methods within 5 % of frame-by-frame v2v.
+    let mut methods: Vec<(String, f64, f64)> = Vec::new();
+    for chunk in rows.chunks(REGIONS.len()) {
+        let n = chunk.len() as f64;
+        methods.push((
+            chunk[0].method.clone(),
+            chunk.iter().map(|r| r.v2v_mm).sum::<f64>() / n,
+            chunk.iter().map(|r| r.acceleration_error).sum::<f64>() / n,
+        ));
+    }
+    let (raw_v2v, raw_acceleration) = (methods[0].1, methods[0].2);
+    let best = |prefix: &str| {
+        methods
+            .iter()
+            .filter(|(name, v2v, _)| name.starts_with(prefix) && *v2v <= 1.05 * raw_v2v)
+            .min_by(|a, b| a.2.total_cmp(&b.2))
+    };
+    let describe = |prefix: &str| match best(prefix) {
+        Some((name, v2v, acceleration)) => format!(
+            "{name}: acceleration error {:.0} % of frame by frame, v2v {:+.1} %",
+            100.0 * acceleration / raw_acceleration,
+            100.0 * (v2v / raw_v2v - 1.0)
+        ),
+        None => format!("no {prefix} setting within 5 % of frame-by-frame v2v"),
+    };
+    if let Some(path) = &args.plot {
+        let chosen: Vec<String> = ["One-Euro", "smoother"]
+            .iter()
+            .filter_map(|p| best(p).map(|(name, _, _)| name.clone()))
+            .collect();
+        tofu_rig::eval::temporal::plot_trajectories(&sequences, &settings, &chosen)
+            .save(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    let command: Vec<String> = std::env::args().collect();
+    let text = format!(
+        "# Temporal evaluation of {}\n\nCommand: `{}`\n\nSynthetic sequence on rig {} ({} cameras, {} fps): held-out subject {}, a {}-frame performance (speech, blinks, gaze, head motion; seed {}) and a {}-frame still pose under fresh sensor noise per frame. Every frame reconstructed independently, then each method applied; every output frame rigidly aligned to its true frame before measuring. Regions: lips / eyes = output vertices within 1.5 cm of a mouth / eye landmark on the neutral face, rest = the others. Lag: the delay that best aligns a causal output with the smoother (±4 frames, σ 2). Means over regions, frame by frame: v2v {:.2} mm, acceleration error {:.2} mm/frame².\n\nBest One-Euro: {}.\n\nBest smoother: {}.\n\n{}",
+        args.model.display(),
+        command.join(" "),
+        args.rig.display(),
+        rig.cameras.len(),
+        rig.fps,
+        args.subject,
+        settings.frames,
+        args.seed,
+        settings.hold_frames,
+        raw_v2v,
+        raw_acceleration,
+        describe("One-Euro"),
+        describe("smoother"),
+        markdown(&rows)
+    );
+    println!("{text}");
+    if let Some(path) = &args.report {
+        std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
 }
 
 fn eval_texture(args: EvalTextureArgs) -> anyhow::Result<()> {

@@ -1,6 +1,7 @@
 //! Replay of the shipped sample recording end to end with the shipped model:
 //! every emitted frame set is reconstructed, the rerun log is written, the
-//! OBJ and USD exports hold the mesh of every set in the model's topology.
+//! OBJ and USD exports hold the (One-Euro filtered) mesh of every set in the
+//! model's topology, and a texture is baked per set.
 
 mod common;
 
@@ -47,6 +48,7 @@ fn sample_replays_into_rerun_obj_and_usd() {
             },
             geometry_map: true,
         }),
+        filter: Some(tofu_rig::temporal::OneEuroSettings::default()),
         ..Default::default()
     };
     let summary = replay(&recording, &bundle, &settings, &|_| {}).expect("replay");

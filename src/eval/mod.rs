@@ -10,6 +10,7 @@
 //!   lies there unless the prediction folds far over itself);
 //! - landmarks: v2v of the face model's 68 landmark vertices.
 
+pub mod temporal;
 pub mod texture;
 
 use std::fmt::Write as _;

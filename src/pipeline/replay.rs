@@ -25,6 +25,7 @@ use crate::model::tofu::Tofu;
 use crate::recording::{RecordedMessage, Recording, RecordingReadError, TimeRange};
 use crate::rig::{Distortion, Rig};
 use crate::sync::{FrameSet, SkippedSet, SyncConfig, SyncEvent, SyncReport, Synchronizer};
+use crate::temporal::{OneEuroMeshFilter, OneEuroSettings};
 use crate::texture::{TextureSettings, View, bake};
 use crate::viz::{LoggedSet, RerunLog, RerunTarget};
 
@@ -51,6 +52,8 @@ pub struct ReplaySettings {
     pub queue: usize,
     /// Per-frame textures, if any.
     pub texture: Option<TextureOutput>,
+    /// Causal temporal filter of the finest mesh before every sink, if any.
+    pub filter: Option<OneEuroSettings>,
 }
 
 /// Where and how per-frame textures are baked.
@@ -247,6 +250,8 @@ pub fn replay(
         });
         let sinks = scope.spawn(|| -> Result<SinkTotals> {
             let mut totals = SinkTotals::default();
+            let mut filter = settings.filter.map(OneEuroMeshFilter::new);
+            let mut previous_ns: Option<u64> = None;
             for stage in from_model {
                 let done = match stage {
                     Stage::Failed(failed) => {
@@ -256,6 +261,16 @@ pub fn replay(
                     Stage::Item(done) => done,
                 };
                 let sink_started = Instant::now();
+                let capture_ns = done.prepared.reference_ns;
+                let dt_s = previous_ns
+                    .map(|p| capture_ns.saturating_sub(p) as f32 * 1e-9)
+                    .filter(|&dt| dt > 0.0)
+                    .unwrap_or(1.0 / rig.fps as f32);
+                previous_ns = Some(capture_ns);
+                let mut done = done;
+                if let Some(filter) = filter.as_mut() {
+                    done.levels[0] = filter.filter(&done.levels[0], dt_s);
+                }
                 let finest = &done.levels[0];
                 let truth = done
                     .prepared

@@ -1,0 +1,429 @@
+//! Temporal stability on synthetic 30 fps sequences with ground truth: a
+//! held-out subject performs (speech, blinks, gaze, head motion), and holds
+//! a still pose under changing sensor noise; every frame is reconstructed,
+//! then compared frame by frame, after the One-Euro filter and after the
+//! non-causal smoother, per region (lips, eyes, rest). Each predicted frame is
+//! first rigidly aligned to its true frame (Kabsch), so the figures measure
+//! shape, not pose.
+
+use std::fmt::Write as _;
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use nalgebra::Point3;
+
+use super::to_points;
+use crate::model::bundle::ModelBundle;
+use crate::model::preprocess::network_views;
+use crate::model::tofu::Tofu;
+use crate::rig::Rig;
+use crate::synth::sequence::{PerformanceSpec, performance};
+use crate::synth::{Exposure, FaceModel, FaceParams, Lighting, Subject, render_frame};
+use crate::temporal::{OneEuroMeshFilter, OneEuroSettings, rigid_pose, smooth_sequence};
+
+/// What to evaluate.
+#[derive(Debug, Clone)]
+pub struct TemporalEvalSettings {
+    /// Frames of the performance.
+    pub frames: usize,
+    /// Frames of the held pose.
+    pub hold_frames: usize,
+    /// Frames per second.
+    pub fps: f64,
+    /// Subject seed (held out: 1 … [`super::EVAL_SUBJECTS`]).
+    pub subject_seed: u64,
+    /// Seed of the performance and the noise.
+    pub seed: u64,
+    /// One-Euro settings to compare.
+    pub one_euro: Vec<OneEuroSettings>,
+    /// Smoother (radius, σ) in frames to compare.
+    pub smoothers: Vec<(usize, f32)>,
+}
+
+/// Regions of the face the figures are split by.
+pub const REGIONS: [&str; 3] = ["lips", "eyes", "rest"];
+
+/// Figures of one method in one region.
+#[derive(Debug, Clone)]
+pub struct TemporalRow {
+    /// "frame by frame", "One-Euro …", "smoother …".
+    pub method: String,
+    /// Region.
+    pub region: &'static str,
+    /// Mean vertex distance, mm.
+    pub v2v_mm: f64,
+    /// Mean |velocity − true velocity|, mm/frame.
+    pub velocity_error: f64,
+    /// Mean |acceleration − true acceleration|, mm/frame².
+    pub acceleration_error: f64,
+    /// RMS of the second difference of the output, mm/frame².
+    pub rms_second_difference: f64,
+    /// Mean over vertices of the standard deviation over the held pose, mm.
+    pub jitter_mm: f64,
+    /// Delay against the smoother's output, ms (causal methods).
+    pub lag_ms: f64,
+}
+
+/// The evaluated sequences, reconstructed once; methods are applied after.
+pub struct Sequences {
+    /// Performance: predicted and true frames, metres.
+    pub performance: (Vec<Vec<Point3<f32>>>, Vec<Vec<Point3<f32>>>),
+    /// Held pose: predicted and true frames, metres.
+    pub hold: (Vec<Vec<Point3<f32>>>, Vec<Vec<Point3<f32>>>),
+    /// Region of each output vertex (index into [`REGIONS`]).
+    pub regions: Vec<usize>,
+    /// Mean reconstruction time per frame, s.
+    pub seconds_per_frame: f64,
+}
+
+/// Renders and reconstructs the performance and the held pose.
+pub fn reconstruct_sequences(
+    model: &FaceModel,
+    rig: &Rig,
+    bundle: &ModelBundle,
+    settings: &TemporalEvalSettings,
+) -> Result<Sequences> {
+    let device = Device::Cpu;
+    let config = &bundle.config;
+    let mut tofu = Tofu::new(bundle, &device)?;
+    if config.global_on_capture_volume {
+        let centre = rig.capture_volume.centre_in_world() / config.metres_per_unit;
+        tofu.centre_global_grid([centre.x as f32, centre.y as f32, centre.z as f32])?;
+    }
+    let ids = bundle.hierarchy.levels[0]
+        .template_ids
+        .as_ref()
+        .context("the bundle's finest level has no template indices: no ground truth to compare")?;
+    let subject = Subject::sample(model, settings.subject_seed);
+    let spec = PerformanceSpec {
+        fps: settings.fps,
+        frames: settings.frames,
+        seed: settings.seed,
+    };
+    let acting = performance(model, &subject, &spec);
+    let held = vec![acting[0].clone(); settings.hold_frames];
+    let cameras = &rig.cameras;
+    let metres = config.metres_per_unit as f32;
+    let started = std::time::Instant::now();
+    let run = |params: &[FaceParams],
+               offset: u64|
+     -> Result<(Vec<Vec<Point3<f32>>>, Vec<Vec<Point3<f32>>>)> {
+        let mut predicted = Vec::new();
+        let mut truth = Vec::new();
+        for (frame, p) in params.iter().enumerate() {
+            let exposures: Vec<Exposure> = (0..cameras.len() as u64)
+                .map(|c| Exposure::for_frame(settings.seed, offset + frame as u64, c))
+                .collect();
+            let (vertices, views) = render_frame(
+                model,
+                &subject.appearance,
+                p,
+                cameras,
+                &Lighting::default(),
+                &exposures,
+            );
+            let images: Vec<_> = views.iter().map(|v| &v.image).collect();
+            let camera_refs: Vec<_> = cameras.iter().collect();
+            let (inputs, projections) = network_views(&images, &camera_refs, config, &device)?;
+            let levels = tofu.reconstruct(&inputs, &projections)?;
+            predicted.push(
+                to_points(&levels[0])?
+                    .into_iter()
+                    .map(|q| q * metres)
+                    .collect(),
+            );
+            truth.push(ids.iter().map(|&t| vertices[t as usize]).collect());
+        }
+        Ok((predicted, truth))
+    };
+    let performance = run(&acting, 0)?;
+    let hold = run(&held, 1 << 20)?;
+    let frames = (settings.frames + settings.hold_frames).max(1);
+    Ok(Sequences {
+        performance,
+        hold,
+        regions: regions(model, ids),
+        seconds_per_frame: started.elapsed().as_secs_f64() / frames as f64,
+    })
+}
+
+/// Lips: within 1.5 cm of a mouth landmark (48–67) on the neutral face;
+/// eyes: within 1.5 cm of an eye landmark (36–47); the rest otherwise.
+fn regions(model: &FaceModel, ids: &[u32]) -> Vec<usize> {
+    let neutral = model.evaluate(&FaceParams::neutral());
+    let near = |t: u32, landmarks: std::ops::Range<usize>| {
+        model.landmarks[landmarks]
+            .iter()
+            .any(|&l| (neutral[t as usize] - neutral[l as usize]).norm() < 0.015)
+    };
+    ids.iter()
+        .map(|&t| {
+            if near(t, 48..68) {
+                0
+            } else if near(t, 36..48) {
+                1
+            } else {
+                2
+            }
+        })
+        .collect()
+}
+
+/// Each frame of `predicted` rigidly aligned to the same frame of `truth`.
+fn aligned(predicted: &[Vec<Point3<f32>>], truth: &[Vec<Point3<f32>>]) -> Vec<Vec<Point3<f32>>> {
+    predicted
+        .iter()
+        .zip(truth)
+        .map(|(p, t)| {
+            let pose = rigid_pose(p, t);
+            p.iter()
+                .map(|v| pose.rotation * v + pose.translation)
+                .collect()
+        })
+        .collect()
+}
+
+/// The methods compared: name and what it does to a sequence.
+type Method = (
+    String,
+    Box<dyn Fn(&[Vec<Point3<f32>>]) -> Vec<Vec<Point3<f32>>>>,
+    bool,
+);
+
+fn methods(settings: &TemporalEvalSettings) -> Vec<Method> {
+    let dt = (1.0 / settings.fps) as f32;
+    let mut out: Vec<Method> = vec![(
+        "frame by frame".into(),
+        Box::new(|f: &[Vec<Point3<f32>>]| f.to_vec()),
+        true,
+    )];
+    for &s in &settings.one_euro {
+        out.push((
+            format!(
+                "One-Euro (min cutoff {} Hz, β {}, derivative cutoff {} Hz)",
+                s.min_cutoff_hz, s.beta, s.derivative_cutoff_hz
+            ),
+            Box::new(move |frames: &[Vec<Point3<f32>>]| {
+                let mut filter = OneEuroMeshFilter::new(s);
+                frames.iter().map(|f| filter.filter(f, dt)).collect()
+            }),
+            true,
+        ));
+    }
+    for &(radius, sigma) in &settings.smoothers {
+        out.push((
+            format!("smoother (±{radius} frames, σ {sigma})"),
+            Box::new(move |frames: &[Vec<Point3<f32>>]| smooth_sequence(frames, radius, sigma)),
+            false,
+        ));
+    }
+    out
+}
+
+/// Every method's figures per region.
+pub fn evaluate_temporal(
+    sequences: &Sequences,
+    settings: &TemporalEvalSettings,
+) -> Vec<TemporalRow> {
+    let (predicted, truth) = &sequences.performance;
+    let (held, held_truth) = &sequences.hold;
+    let reference = aligned(&smooth_sequence(predicted, 4, 2.0), truth);
+    let fps = settings.fps;
+    let mut rows = Vec::new();
+    for (name, apply, causal) in methods(settings) {
+        let out = aligned(&apply(predicted), truth);
+        let held_out = aligned(&apply(held), held_truth);
+        let lag_ms = if causal {
+            lag_frames(&out, &reference) * 1000.0 / fps
+        } else {
+            0.0
+        };
+        for (r, region) in REGIONS.iter().enumerate() {
+            let vertices: Vec<usize> = (0..sequences.regions.len())
+                .filter(|&v| sequences.regions[v] == r)
+                .collect();
+            rows.push(TemporalRow {
+                method: name.clone(),
+                region,
+                v2v_mm: mean_over(&vertices, 0..out.len(), |v, t| {
+                    (out[t][v] - truth[t][v]).norm()
+                }),
+                velocity_error: mean_over(&vertices, 1..out.len(), |v, t| {
+                    ((out[t][v] - out[t - 1][v]) - (truth[t][v] - truth[t - 1][v])).norm()
+                }),
+                acceleration_error: mean_over(&vertices, 1..out.len().saturating_sub(1), |v, t| {
+                    (second(&out, v, t) - second(truth, v, t)).norm()
+                }),
+                rms_second_difference: mean_over(
+                    &vertices,
+                    1..out.len().saturating_sub(1),
+                    |v, t| second(&out, v, t).norm_squared(),
+                )
+                .sqrt()
+                    * 1e3f64.sqrt(),
+                jitter_mm: jitter_mm(&held_out, &vertices),
+                lag_ms,
+            });
+        }
+    }
+    rows
+}
+
+fn second(frames: &[Vec<Point3<f32>>], v: usize, t: usize) -> nalgebra::Vector3<f32> {
+    frames[t + 1][v].coords - 2.0 * frames[t][v].coords + frames[t - 1][v].coords
+}
+
+/// Mean of `f(vertex, frame)` (metres) over vertices and frames, in mm.
+fn mean_over(
+    vertices: &[usize],
+    frames: std::ops::Range<usize>,
+    f: impl Fn(usize, usize) -> f32,
+) -> f64 {
+    let mut sum = 0.0;
+    let mut n = 0usize;
+    for t in frames {
+        for &v in vertices {
+            sum += f(v, t) as f64;
+            n += 1;
+        }
+    }
+    1000.0 * sum / n.max(1) as f64
+}
+
+/// Mean over vertices of the RMS distance to their mean position, mm.
+fn jitter_mm(frames: &[Vec<Point3<f32>>], vertices: &[usize]) -> f64 {
+    let n = frames.len().max(1) as f32;
+    let total: f64 = vertices
+        .iter()
+        .map(|&v| {
+            let mean = frames
+                .iter()
+                .fold(nalgebra::Vector3::zeros(), |s, f| s + f[v].coords)
+                / n;
+            let variance = frames
+                .iter()
+                .map(|f| (f[v].coords - mean).norm_squared())
+                .sum::<f32>()
+                / n;
+            variance.sqrt() as f64
+        })
+        .sum();
+    1000.0 * total / vertices.len().max(1) as f64
+}
+
+/// The delay (frames, sub-frame by a parabola through the best three) that
+/// best aligns `output` with `reference`.
+fn lag_frames(output: &[Vec<Point3<f32>>], reference: &[Vec<Point3<f32>>]) -> f64 {
+    let cost = |d: usize| -> f64 {
+        let mut sum = 0.0;
+        let mut n = 0usize;
+        for t in (d + 4)..output.len().saturating_sub(4) {
+            for (a, b) in output[t].iter().zip(&reference[t - d]) {
+                sum += (a - b).norm_squared() as f64;
+                n += 1;
+            }
+        }
+        sum / n.max(1) as f64
+    };
+    let costs: Vec<f64> = (0..6).map(cost).collect();
+    let best = (0..costs.len())
+        .min_by(|&a, &b| costs[a].total_cmp(&costs[b]))
+        .unwrap_or(0);
+    if best == 0 || best + 1 >= costs.len() {
+        return best as f64;
+    }
+    let (l, c, r) = (costs[best - 1], costs[best], costs[best + 1]);
+    let curvature = l - 2.0 * c + r;
+    if curvature <= 0.0 {
+        best as f64
+    } else {
+        best as f64 + 0.5 * (l - r) / curvature
+    }
+}
+
+/// The report table.
+pub fn markdown(rows: &[TemporalRow]) -> String {
+    let mut out = String::from(
+        "| method | region | v2v (mm) | velocity error (mm/frame) | acceleration error (mm/frame²) | RMS 2nd difference (mm/frame²) | still jitter (mm) | lag (ms) |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        let _ = writeln!(
+            out,
+            "| {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.0} |",
+            r.method,
+            r.region,
+            r.v2v_mm,
+            r.velocity_error,
+            r.acceleration_error,
+            r.rms_second_difference,
+            r.jitter_mm,
+            r.lag_ms
+        );
+    }
+    out
+}
+
+/// Trajectories of one vertex per region (the one whose true position moves
+/// most, along its most-moving axis) over the performance, after rigid
+/// alignment: truth in black, frame by frame in red, then the methods named
+/// in `chosen` (blue, green). Panels stacked top to bottom as in [`REGIONS`].
+pub fn plot_trajectories(
+    sequences: &Sequences,
+    settings: &TemporalEvalSettings,
+    chosen: &[String],
+) -> image::RgbImage {
+    const W: u32 = 900;
+    const H: u32 = 260;
+    let (predicted, truth) = &sequences.performance;
+    let mut curves: Vec<Vec<Vec<Point3<f32>>>> = vec![truth.clone()];
+    for (name, apply, _) in methods(settings) {
+        if name == "frame by frame" || chosen.contains(&name) {
+            curves.push(aligned(&apply(predicted), truth));
+        }
+    }
+    let colours = [[0u8, 0, 0], [220, 40, 40], [40, 80, 220], [30, 160, 60]];
+    let mut image =
+        image::RgbImage::from_pixel(W, H * REGIONS.len() as u32, image::Rgb([255, 255, 255]));
+    for r in 0..REGIONS.len() {
+        let range = |v: usize, k: usize| {
+            let values = truth.iter().map(|f| f[v][k]);
+            values.clone().fold(f32::MIN, f32::max) - values.fold(f32::MAX, f32::min)
+        };
+        let Some((vertex, axis)) = (0..sequences.regions.len())
+            .filter(|&v| sequences.regions[v] == r)
+            .flat_map(|v| (0..3).map(move |k| (v, k)))
+            .max_by(|a, b| range(a.0, a.1).total_cmp(&range(b.0, b.1)))
+        else {
+            continue;
+        };
+        let series: Vec<Vec<f32>> = curves
+            .iter()
+            .map(|c| c.iter().map(|f| f[vertex][axis]).collect())
+            .collect();
+        let lo = series.iter().flatten().copied().fold(f32::MAX, f32::min);
+        let hi = series.iter().flatten().copied().fold(f32::MIN, f32::max);
+        let top = r as u32 * H;
+        let to_pixel = |t: usize, value: f32| {
+            let x = 10.0 + t as f32 / (truth.len().max(2) - 1) as f32 * (W - 20) as f32;
+            let y = top as f32 + 10.0 + (hi - value) / (hi - lo).max(1e-6) * (H - 20) as f32;
+            (x, y)
+        };
+        for x in 0..W {
+            image.put_pixel(x, top, image::Rgb([160, 160, 160]));
+        }
+        for (s, values) in series.iter().enumerate() {
+            for t in 1..values.len() {
+                let (a, b) = (to_pixel(t - 1, values[t - 1]), to_pixel(t, values[t]));
+                let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
+                for i in 0..=steps {
+                    let f = i as f32 / steps as f32;
+                    let (x, y) = (a.0 + f * (b.0 - a.0), a.1 + f * (b.1 - a.1));
+                    if x >= 0.0 && y >= 0.0 && (x as u32) < W && (y as u32) < image.height() {
+                        image.put_pixel(x as u32, y as u32, image::Rgb(colours[s.min(3)]));
+                    }
+                }
+            }
+        }
+    }
+    image
+}

@@ -1,0 +1,327 @@
+//! Temporal stability of a reconstructed mesh sequence (same topology every
+//! frame): a causal One-Euro filter for live use and a non-causal Gaussian
+//! smoother for replay. Both separate the rigid head motion (the Kabsch pose
+//! of each frame against the first) from the deformation, filter each on its
+//! own, and recombine: fast head turns then need not blur the expression, and
+//! a still face under a moving head does not lag.
+
+use nalgebra::{Matrix3, Point3, Rotation3, UnitQuaternion, Vector3};
+
+/// One-Euro parameters (Casiez et al., CHI 2012): the cutoff frequency rises
+/// with speed, `min_cutoff_hz + beta · |speed|`, so slow motion (jitter) is
+/// smoothed hard and fast motion passes with little lag.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OneEuroSettings {
+    /// Cutoff at rest, Hz.
+    pub min_cutoff_hz: f32,
+    /// Cutoff increase per unit of speed (per metre per second for positions).
+    pub beta: f32,
+    /// Cutoff of the speed estimate, Hz.
+    pub derivative_cutoff_hz: f32,
+}
+
+impl Default for OneEuroSettings {
+    fn default() -> Self {
+        OneEuroSettings {
+            min_cutoff_hz: 1.0,
+            beta: 20.0,
+            derivative_cutoff_hz: 1.0,
+        }
+    }
+}
+
+/// The One-Euro filter of one scalar.
+#[derive(Debug, Clone, Copy, Default)]
+struct OneEuro {
+    /// Last filtered value and speed, once started.
+    state: Option<(f32, f32)>,
+}
+
+fn smoothing(cutoff_hz: f32, dt_s: f32) -> f32 {
+    let tau = 1.0 / (2.0 * std::f32::consts::PI * cutoff_hz.max(1e-6));
+    1.0 / (1.0 + tau / dt_s)
+}
+
+impl OneEuro {
+    fn filter(&mut self, x: f32, dt_s: f32, s: &OneEuroSettings) -> f32 {
+        let Some((previous, speed)) = self.state else {
+            self.state = Some((x, 0.0));
+            return x;
+        };
+        let raw_speed = (x - previous) / dt_s;
+        let a = smoothing(s.derivative_cutoff_hz, dt_s);
+        let speed = speed + a * (raw_speed - speed);
+        let cutoff = s.min_cutoff_hz + s.beta * speed.abs();
+        let filtered = previous + smoothing(cutoff, dt_s) * (x - previous);
+        self.state = Some((filtered, speed));
+        filtered
+    }
+}
+
+/// A rigid pose: `world = rotation · head + translation`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pose {
+    /// Rotation.
+    pub rotation: UnitQuaternion<f32>,
+    /// Translation, metres.
+    pub translation: Vector3<f32>,
+}
+
+impl Pose {
+    fn apply(&self, p: &Point3<f32>) -> Point3<f32> {
+        self.rotation * p + self.translation
+    }
+
+    fn inverse_apply(&self, p: &Point3<f32>) -> Point3<f32> {
+        self.rotation.inverse() * (p - self.translation)
+    }
+}
+
+/// The least-squares rigid pose taking `from` onto `to` (Kabsch).
+pub fn rigid_pose(from: &[Point3<f32>], to: &[Point3<f32>]) -> Pose {
+    let n = from.len().max(1) as f32;
+    let centre = |points: &[Point3<f32>]| {
+        points
+            .iter()
+            .fold(Vector3::zeros(), |sum, p| sum + p.coords)
+            / n
+    };
+    let (cf, ct) = (centre(from), centre(to));
+    let covariance: Matrix3<f32> = from
+        .iter()
+        .zip(to)
+        .map(|(a, b)| (b.coords - ct) * (a.coords - cf).transpose())
+        .sum();
+    let svd = covariance.svd(true, true);
+    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
+        return Pose {
+            rotation: UnitQuaternion::identity(),
+            translation: ct - cf,
+        };
+    };
+    let d = (u * v_t).determinant().signum();
+    let rotation = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * v_t;
+    let rotation =
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(rotation));
+    Pose {
+        rotation,
+        translation: ct - rotation * cf,
+    }
+}
+
+/// Causal filter of a live mesh stream.
+#[derive(Debug, Clone)]
+pub struct OneEuroMeshFilter {
+    settings: OneEuroSettings,
+    /// The first frame: the head frame the deformation is expressed in.
+    reference: Option<Vec<Point3<f32>>>,
+    pose: [OneEuro; 7],
+    shape: Vec<[OneEuro; 3]>,
+}
+
+impl OneEuroMeshFilter {
+    /// A filter with `settings` for deformation and pose alike.
+    pub fn new(settings: OneEuroSettings) -> OneEuroMeshFilter {
+        OneEuroMeshFilter {
+            settings,
+            reference: None,
+            pose: [OneEuro::default(); 7],
+            shape: Vec::new(),
+        }
+    }
+
+    /// Filters the next frame, `dt_s` after the previous one. A frame with a
+    /// different vertex count restarts the filter.
+    pub fn filter(&mut self, vertices: &[Point3<f32>], dt_s: f32) -> Vec<Point3<f32>> {
+        let dt_s = dt_s.max(1e-4);
+        if self
+            .reference
+            .as_ref()
+            .is_none_or(|r| r.len() != vertices.len())
+        {
+            self.reference = Some(vertices.to_vec());
+            self.pose = [OneEuro::default(); 7];
+            self.shape = vec![[OneEuro::default(); 3]; vertices.len()];
+        }
+        let reference = self.reference.as_ref().expect("set above");
+        let pose = rigid_pose(reference, vertices);
+        let s = self.settings;
+        // The quaternion's sign follows the previous filtered one (q ≡ −q).
+        let mut q = pose.rotation.into_inner().coords;
+        if let Some((previous, _)) = self.pose[3].state
+            && previous * q[3] < 0.0
+        {
+            q = -q;
+        }
+        let raw = [
+            pose.translation.x,
+            pose.translation.y,
+            pose.translation.z,
+            q[3],
+            q[0],
+            q[1],
+            q[2],
+        ];
+        let f: Vec<f32> = raw
+            .iter()
+            .zip(self.pose.iter_mut())
+            .map(|(&x, filter)| filter.filter(x, dt_s, &s))
+            .collect();
+        let filtered_pose = Pose {
+            translation: Vector3::new(f[0], f[1], f[2]),
+            rotation: UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                f[3], f[4], f[5], f[6],
+            )),
+        };
+        vertices
+            .iter()
+            .zip(self.shape.iter_mut())
+            .map(|(v, filters)| {
+                let local = pose.inverse_apply(v);
+                let smoothed = Point3::new(
+                    filters[0].filter(local.x, dt_s, &s),
+                    filters[1].filter(local.y, dt_s, &s),
+                    filters[2].filter(local.z, dt_s, &s),
+                );
+                filtered_pose.apply(&smoothed)
+            })
+            .collect()
+    }
+}
+
+/// Non-causal smoothing of a whole sequence: every frame becomes the
+/// Gaussian-weighted mean (σ = `sigma_frames`, window ±`radius` frames, cut
+/// at the ends) of its neighbours, deformation in the head frame and pose
+/// (translation, sign-aligned quaternion) separately.
+pub fn smooth_sequence(
+    frames: &[Vec<Point3<f32>>],
+    radius: usize,
+    sigma_frames: f32,
+) -> Vec<Vec<Point3<f32>>> {
+    let Some(reference) = frames.first() else {
+        return Vec::new();
+    };
+    let poses: Vec<Pose> = frames.iter().map(|f| rigid_pose(reference, f)).collect();
+    let locals: Vec<Vec<Point3<f32>>> = frames
+        .iter()
+        .zip(&poses)
+        .map(|(f, pose)| f.iter().map(|v| pose.inverse_apply(v)).collect())
+        .collect();
+    (0..frames.len())
+        .map(|t| {
+            let window = t.saturating_sub(radius)..(t + radius + 1).min(frames.len());
+            let weights: Vec<(usize, f32)> = window
+                .map(|s| {
+                    let d = s as f32 - t as f32;
+                    (
+                        s,
+                        (-0.5 * d * d / (sigma_frames * sigma_frames).max(1e-6)).exp(),
+                    )
+                })
+                .collect();
+            let total: f32 = weights.iter().map(|(_, w)| w).sum();
+            let anchor = poses[t].rotation.into_inner().coords;
+            let mut translation = Vector3::zeros();
+            let mut q = nalgebra::Vector4::zeros();
+            for &(s, w) in &weights {
+                translation += poses[s].translation * w;
+                let qs = poses[s].rotation.into_inner().coords;
+                q += if qs.dot(&anchor) < 0.0 { -qs } else { qs } * w;
+            }
+            let pose = Pose {
+                translation: translation / total,
+                rotation: UnitQuaternion::from_quaternion(nalgebra::Quaternion::from(q)),
+            };
+            (0..frames[t].len())
+                .map(|v| {
+                    let mean = weights.iter().fold(Vector3::zeros(), |sum, &(s, w)| {
+                        sum + locals[s][v].coords * w
+                    }) / total;
+                    pose.apply(&Point3::from(mean))
+                })
+                .collect()
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cloud() -> Vec<Point3<f32>> {
+        (0..20)
+            .map(|i| {
+                let f = i as f32;
+                Point3::new((f * 0.37).sin() * 0.1, (f * 0.91).cos() * 0.08, f * 0.004)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn kabsch_recovers_a_rigid_motion() {
+        let from = cloud();
+        let truth = Pose {
+            rotation: UnitQuaternion::from_euler_angles(0.2, -0.4, 0.1),
+            translation: Vector3::new(0.01, -0.02, 0.5),
+        };
+        let to: Vec<_> = from.iter().map(|p| truth.apply(p)).collect();
+        let pose = rigid_pose(&from, &to);
+        assert!(pose.rotation.angle_to(&truth.rotation) < 1e-4);
+        assert!((pose.translation - truth.translation).norm() < 1e-5);
+    }
+
+    #[test]
+    fn one_euro_smooths_jitter_and_follows_a_step() {
+        let s = OneEuroSettings::default();
+        let mut f = OneEuro::default();
+        let dt = 1.0 / 30.0;
+        // Alternating ±1 mm jitter around 0: attenuated.
+        let mut out = Vec::new();
+        for i in 0..60 {
+            out.push(f.filter(if i % 2 == 0 { 0.001 } else { -0.001 }, dt, &s));
+        }
+        assert!(out[30..].iter().all(|x| x.abs() < 0.0006), "{out:?}");
+        // A 5 cm step is followed within a few frames (speed raises the cutoff).
+        let mut g = OneEuro::default();
+        g.filter(0.0, dt, &s);
+        let after: Vec<f32> = (0..6).map(|_| g.filter(0.05, dt, &s)).collect();
+        assert!(after[5] > 0.045, "{after:?}");
+    }
+
+    #[test]
+    fn filters_leave_a_rigidly_moving_still_face_intact() {
+        let face = cloud();
+        let frames: Vec<Vec<Point3<f32>>> = (0..30)
+            .map(|t| {
+                let pose = Pose {
+                    rotation: UnitQuaternion::from_euler_angles(0.0, 0.01 * t as f32, 0.0),
+                    translation: Vector3::new(0.001 * t as f32, 0.0, 0.0),
+                };
+                face.iter().map(|p| pose.apply(p)).collect()
+            })
+            .collect();
+        let smoothed = smooth_sequence(&frames, 3, 1.5);
+        let mut live = OneEuroMeshFilter::new(OneEuroSettings::default());
+        for (t, frame) in frames.iter().enumerate() {
+            let filtered = live.filter(frame, 1.0 / 30.0);
+            // The shape is never deformed; the pose lags a little at most.
+            let shape_error = rigid_pose(&face, &filtered);
+            let aligned: Vec<_> = face.iter().map(|p| shape_error.apply(p)).collect();
+            let deformation = aligned
+                .iter()
+                .zip(&filtered)
+                .map(|(a, b)| (a - b).norm())
+                .fold(0.0f32, f32::max);
+            assert!(deformation < 1e-4, "frame {t}: {deformation}");
+            // Away from the ends a linear motion is reproduced by the smoother.
+            if (3..27).contains(&t) {
+                let error = smoothed[t]
+                    .iter()
+                    .zip(frame)
+                    .map(|(a, b)| (a - b).norm())
+                    .fold(0.0f32, f32::max);
+                assert!(error < 2e-4, "frame {t}: {error}");
+            }
+        }
+    }
+}
