@@ -534,7 +534,7 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         queue: args.queue,
         filter: match args.filter {
             MeshFilter::None => None,
-            MeshFilter::OneEuro => Some(tofu_rig::temporal::OneEuroSettings::default()),
+            MeshFilter::OneEuro => Some(tofu_rig::temporal::MeshFilterSettings::default()),
         },
         texture: args.texture.clone().map(|dir| TextureOutput {
             dir,
@@ -718,11 +718,15 @@ fn seconds(value: Option<f64>, flag: &str) -> anyhow::Result<Option<std::time::D
         .transpose()
 }
 
+/// A filter may move the true motion by at most this much (mean, mm) to be
+/// chosen: smoothing must not cost fast motion.
+const MAX_TRUE_MOTION_ERROR_MM: f64 = 1.0;
+
 fn eval_temporal(args: EvalTemporalArgs) -> anyhow::Result<()> {
     use tofu_rig::eval::temporal::{
         REGIONS, TemporalEvalSettings, evaluate_temporal, markdown, reconstruct_sequences,
     };
-    use tofu_rig::temporal::OneEuroSettings;
+    use tofu_rig::temporal::{MeshFilterSettings, OneEuroSettings};
     if !(1..=tofu_rig::eval::EVAL_SUBJECTS).contains(&args.subject) {
         bail!(
             "--subject {}: held-out subjects are 1…{}",
@@ -735,13 +739,19 @@ fn eval_temporal(args: EvalTemporalArgs) -> anyhow::Result<()> {
     let bundle =
         tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
     let mut one_euro = Vec::new();
-    for min_cutoff_hz in [0.5, 1.0, 2.0, 4.0] {
-        for beta in [0.0, 1.0, 5.0, 20.0] {
-            one_euro.push(OneEuroSettings {
-                min_cutoff_hz,
-                beta,
-                derivative_cutoff_hz: 1.0,
-            });
+    let one = |min_cutoff_hz, beta| OneEuroSettings {
+        min_cutoff_hz,
+        beta,
+        derivative_cutoff_hz: 1.0,
+    };
+    for pose in [one(4.0, 80.0), one(8.0, 80.0)] {
+        for min_cutoff_hz in [0.5, 1.0, 2.0, 4.0] {
+            for beta in [0.0, 5.0, 20.0] {
+                one_euro.push(MeshFilterSettings {
+                    shape: one(min_cutoff_hz, beta),
+                    pose,
+                });
+            }
         }
     }
     let settings = TemporalEvalSettings {
@@ -757,34 +767,44 @@ fn eval_temporal(args: EvalTemporalArgs) -> anyhow::Result<()> {
     let rows = evaluate_temporal(&sequences, &settings);
     // Per method, the mean over regions; the choice: the lowest acceleration
     // error among the methods within 5 % of frame-by-frame v2v.
-    let mut methods: Vec<(String, f64, f64)> = Vec::new();
+    let mut methods: Vec<(String, f64, f64, f64)> = Vec::new();
     for chunk in rows.chunks(REGIONS.len()) {
         let n = chunk.len() as f64;
+        let mean = |f: fn(&tofu_rig::eval::temporal::TemporalRow) -> f64| {
+            chunk.iter().map(f).sum::<f64>() / n
+        };
         methods.push((
             chunk[0].method.clone(),
-            chunk.iter().map(|r| r.v2v_mm).sum::<f64>() / n,
-            chunk.iter().map(|r| r.acceleration_error).sum::<f64>() / n,
+            mean(|r| r.v2v_mm),
+            mean(|r| r.acceleration_error),
+            mean(|r| r.true_motion_error_mm),
         ));
     }
     let (raw_v2v, raw_acceleration) = (methods[0].1, methods[0].2);
     let best = |prefix: &str| {
         methods
             .iter()
-            .filter(|(name, v2v, _)| name.starts_with(prefix) && *v2v <= 1.05 * raw_v2v)
+            .filter(|(name, v2v, _, on_truth)| {
+                name.starts_with(prefix)
+                    && *v2v <= 1.05 * raw_v2v
+                    && *on_truth <= MAX_TRUE_MOTION_ERROR_MM
+            })
             .min_by(|a, b| a.2.total_cmp(&b.2))
     };
     let describe = |prefix: &str| match best(prefix) {
-        Some((name, v2v, acceleration)) => format!(
-            "{name}: acceleration error {:.0} % of frame by frame, v2v {:+.1} %",
+        Some((name, v2v, acceleration, on_truth)) => format!(
+            "{name}: acceleration error {:.0} % of frame by frame, v2v {:+.1} %, {on_truth:.2} mm from the true motion when applied to it",
             100.0 * acceleration / raw_acceleration,
             100.0 * (v2v / raw_v2v - 1.0)
         ),
-        None => format!("no {prefix} setting within 5 % of frame-by-frame v2v"),
+        None => format!(
+            "no {prefix} setting within 5 % of frame-by-frame v2v and {MAX_TRUE_MOTION_ERROR_MM} mm of the true motion"
+        ),
     };
     if let Some(path) = &args.plot {
         let chosen: Vec<String> = ["One-Euro", "smoother"]
             .iter()
-            .filter_map(|p| best(p).map(|(name, _, _)| name.clone()))
+            .filter_map(|p| best(p).map(|(name, ..)| name.clone()))
             .collect();
         tofu_rig::eval::temporal::plot_trajectories(&sequences, &settings, &chosen)
             .save(path)
@@ -792,7 +812,7 @@ fn eval_temporal(args: EvalTemporalArgs) -> anyhow::Result<()> {
     }
     let command: Vec<String> = std::env::args().collect();
     let text = format!(
-        "# Temporal evaluation of {}\n\nCommand: `{}`\n\nSynthetic sequence on rig {} ({} cameras, {} fps): held-out subject {}, a {}-frame performance (speech, blinks, gaze, head motion; seed {}) and a {}-frame still pose under fresh sensor noise per frame. Every frame reconstructed independently, then each method applied; every output frame rigidly aligned to its true frame before measuring. Regions: lips / eyes = output vertices within 1.5 cm of a mouth / eye landmark on the neutral face, rest = the others. Lag: the delay that best aligns a causal output with the smoother (±4 frames, σ 2). Means over regions, frame by frame: v2v {:.2} mm, acceleration error {:.2} mm/frame².\n\nBest One-Euro: {}.\n\nBest smoother: {}.\n\n{}",
+        "# Temporal evaluation of {}\n\nCommand: `{}`\n\nSynthetic sequence on rig {} ({} cameras, {} fps): held-out subject {}, a {}-frame performance (speech, blinks, gaze, head motion; seed {}) and a {}-frame still pose under fresh sensor noise per frame. Every frame reconstructed independently, then each method applied; every output frame rigidly aligned to its true frame before measuring. Regions: lips / eyes = output vertices within 1.5 cm of a mouth / eye landmark on the neutral face, rest = the others. On true motion: each method applied to the true sequence itself, its mean distance from the truth and the delay that best aligns it with the truth (what the filter alone costs on this motion). Means over regions, frame by frame: v2v {:.2} mm, acceleration error {:.2} mm/frame². Choice per family: the lowest acceleration error (mean over regions) among the settings within 5 % of frame-by-frame v2v and at most 1 mm (mean) from the true motion when applied to it.\n\nBest One-Euro: {}.\n\nBest smoother: {}.\n\n{}",
         args.model.display(),
         command.join(" "),
         args.rig.display(),

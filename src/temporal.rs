@@ -20,16 +20,6 @@ pub struct OneEuroSettings {
     pub derivative_cutoff_hz: f32,
 }
 
-impl Default for OneEuroSettings {
-    fn default() -> Self {
-        OneEuroSettings {
-            min_cutoff_hz: 1.0,
-            beta: 20.0,
-            derivative_cutoff_hz: 1.0,
-        }
-    }
-}
-
 /// The One-Euro filter of one scalar.
 #[derive(Debug, Clone, Copy, Default)]
 struct OneEuro {
@@ -109,10 +99,40 @@ pub fn rigid_pose(from: &[Point3<f32>], to: &[Point3<f32>]) -> Pose {
     }
 }
 
+/// One-Euro settings of a mesh stream: the deformation (per vertex, in the
+/// head frame) and the rigid head pose (translation, quaternion) apart, since
+/// the head moves fast and is well determined by thousands of vertices while
+/// per-vertex deformation is where the reconstruction's noise lives.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeshFilterSettings {
+    /// Per-vertex deformation.
+    pub shape: OneEuroSettings,
+    /// Rigid head pose.
+    pub pose: OneEuroSettings,
+}
+
+impl Default for MeshFilterSettings {
+    /// The choice of docs/eval-temporal.md.
+    fn default() -> Self {
+        MeshFilterSettings {
+            shape: OneEuroSettings {
+                min_cutoff_hz: 1.0,
+                beta: 0.0,
+                derivative_cutoff_hz: 1.0,
+            },
+            pose: OneEuroSettings {
+                min_cutoff_hz: 8.0,
+                beta: 80.0,
+                derivative_cutoff_hz: 1.0,
+            },
+        }
+    }
+}
+
 /// Causal filter of a live mesh stream.
 #[derive(Debug, Clone)]
 pub struct OneEuroMeshFilter {
-    settings: OneEuroSettings,
+    settings: MeshFilterSettings,
     /// The first frame: the head frame the deformation is expressed in.
     reference: Option<Vec<Point3<f32>>>,
     pose: [OneEuro; 7],
@@ -120,8 +140,8 @@ pub struct OneEuroMeshFilter {
 }
 
 impl OneEuroMeshFilter {
-    /// A filter with `settings` for deformation and pose alike.
-    pub fn new(settings: OneEuroSettings) -> OneEuroMeshFilter {
+    /// A filter with `settings`.
+    pub fn new(settings: MeshFilterSettings) -> OneEuroMeshFilter {
         OneEuroMeshFilter {
             settings,
             reference: None,
@@ -145,7 +165,7 @@ impl OneEuroMeshFilter {
         }
         let reference = self.reference.as_ref().expect("set above");
         let pose = rigid_pose(reference, vertices);
-        let s = self.settings;
+        let MeshFilterSettings { shape: s, pose: p } = self.settings;
         // The quaternion's sign follows the previous filtered one (q ≡ −q).
         let mut q = pose.rotation.into_inner().coords;
         if let Some((previous, _)) = self.pose[3].state
@@ -165,7 +185,7 @@ impl OneEuroMeshFilter {
         let f: Vec<f32> = raw
             .iter()
             .zip(self.pose.iter_mut())
-            .map(|(&x, filter)| filter.filter(x, dt_s, &s))
+            .map(|(&x, filter)| filter.filter(x, dt_s, &p))
             .collect();
         let filtered_pose = Pose {
             translation: Vector3::new(f[0], f[1], f[2]),
@@ -272,7 +292,11 @@ mod tests {
 
     #[test]
     fn one_euro_smooths_jitter_and_follows_a_step() {
-        let s = OneEuroSettings::default();
+        let s = OneEuroSettings {
+            min_cutoff_hz: 1.0,
+            beta: 20.0,
+            derivative_cutoff_hz: 1.0,
+        };
         let mut f = OneEuro::default();
         let dt = 1.0 / 30.0;
         // Alternating ±1 mm jitter around 0: attenuated.
@@ -301,7 +325,7 @@ mod tests {
             })
             .collect();
         let smoothed = smooth_sequence(&frames, 3, 1.5);
-        let mut live = OneEuroMeshFilter::new(OneEuroSettings::default());
+        let mut live = OneEuroMeshFilter::new(MeshFilterSettings::default());
         for (t, frame) in frames.iter().enumerate() {
             let filtered = live.filter(frame, 1.0 / 30.0);
             // The shape is never deformed; the pose lags a little at most.

@@ -48,7 +48,7 @@ fn sample_replays_into_rerun_obj_and_usd() {
             },
             geometry_map: true,
         }),
-        filter: Some(tofu_rig::temporal::OneEuroSettings::default()),
+        filter: Some(tofu_rig::temporal::MeshFilterSettings::default()),
         ..Default::default()
     };
     let summary = replay(&recording, &bundle, &settings, &|_| {}).expect("replay");

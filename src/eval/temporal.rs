@@ -19,7 +19,7 @@ use crate::model::tofu::Tofu;
 use crate::rig::Rig;
 use crate::synth::sequence::{PerformanceSpec, performance};
 use crate::synth::{Exposure, FaceModel, FaceParams, Lighting, Subject, render_frame};
-use crate::temporal::{OneEuroMeshFilter, OneEuroSettings, rigid_pose, smooth_sequence};
+use crate::temporal::{MeshFilterSettings, OneEuroMeshFilter, rigid_pose, smooth_sequence};
 
 /// What to evaluate.
 #[derive(Debug, Clone)]
@@ -35,7 +35,7 @@ pub struct TemporalEvalSettings {
     /// Seed of the performance and the noise.
     pub seed: u64,
     /// One-Euro settings to compare.
-    pub one_euro: Vec<OneEuroSettings>,
+    pub one_euro: Vec<MeshFilterSettings>,
     /// Smoother (radius, σ) in frames to compare.
     pub smoothers: Vec<(usize, f32)>,
 }
@@ -60,7 +60,11 @@ pub struct TemporalRow {
     pub rms_second_difference: f64,
     /// Mean over vertices of the standard deviation over the held pose, mm.
     pub jitter_mm: f64,
-    /// Delay against the smoother's output, ms (causal methods).
+    /// The method applied to the true sequence: its mean distance from the
+    /// truth, mm (what the filter alone costs on real motion).
+    pub true_motion_error_mm: f64,
+    /// The method applied to the true sequence: the delay that best aligns
+    /// it with the truth, ms.
     pub lag_ms: f64,
 }
 
@@ -187,7 +191,6 @@ fn aligned(predicted: &[Vec<Point3<f32>>], truth: &[Vec<Point3<f32>>]) -> Vec<Ve
 type Method = (
     String,
     Box<dyn Fn(&[Vec<Point3<f32>>]) -> Vec<Vec<Point3<f32>>>>,
-    bool,
 );
 
 fn methods(settings: &TemporalEvalSettings) -> Vec<Method> {
@@ -195,26 +198,23 @@ fn methods(settings: &TemporalEvalSettings) -> Vec<Method> {
     let mut out: Vec<Method> = vec![(
         "frame by frame".into(),
         Box::new(|f: &[Vec<Point3<f32>>]| f.to_vec()),
-        true,
     )];
     for &s in &settings.one_euro {
         out.push((
             format!(
-                "One-Euro (min cutoff {} Hz, β {}, derivative cutoff {} Hz)",
-                s.min_cutoff_hz, s.beta, s.derivative_cutoff_hz
+                "One-Euro (shape {} Hz, β {}; pose {} Hz, β {})",
+                s.shape.min_cutoff_hz, s.shape.beta, s.pose.min_cutoff_hz, s.pose.beta
             ),
             Box::new(move |frames: &[Vec<Point3<f32>>]| {
                 let mut filter = OneEuroMeshFilter::new(s);
                 frames.iter().map(|f| filter.filter(f, dt)).collect()
             }),
-            true,
         ));
     }
     for &(radius, sigma) in &settings.smoothers {
         out.push((
             format!("smoother (±{radius} frames, σ {sigma})"),
             Box::new(move |frames: &[Vec<Point3<f32>>]| smooth_sequence(frames, radius, sigma)),
-            false,
         ));
     }
     out
@@ -227,17 +227,13 @@ pub fn evaluate_temporal(
 ) -> Vec<TemporalRow> {
     let (predicted, truth) = &sequences.performance;
     let (held, held_truth) = &sequences.hold;
-    let reference = aligned(&smooth_sequence(predicted, 4, 2.0), truth);
     let fps = settings.fps;
     let mut rows = Vec::new();
-    for (name, apply, causal) in methods(settings) {
+    for (name, apply) in methods(settings) {
         let out = aligned(&apply(predicted), truth);
         let held_out = aligned(&apply(held), held_truth);
-        let lag_ms = if causal {
-            lag_frames(&out, &reference) * 1000.0 / fps
-        } else {
-            0.0
-        };
+        let on_truth = apply(truth);
+        let lag_ms = lag_frames(&on_truth, truth) * 1000.0 / fps;
         for (r, region) in REGIONS.iter().enumerate() {
             let vertices: Vec<usize> = (0..sequences.regions.len())
                 .filter(|&v| sequences.regions[v] == r)
@@ -262,6 +258,9 @@ pub fn evaluate_temporal(
                 .sqrt()
                     * 1e3f64.sqrt(),
                 jitter_mm: jitter_mm(&held_out, &vertices),
+                true_motion_error_mm: mean_over(&vertices, 0..on_truth.len(), |v, t| {
+                    (on_truth[t][v] - truth[t][v]).norm()
+                }),
                 lag_ms,
             });
         }
@@ -344,12 +343,12 @@ fn lag_frames(output: &[Vec<Point3<f32>>], reference: &[Vec<Point3<f32>>]) -> f6
 /// The report table.
 pub fn markdown(rows: &[TemporalRow]) -> String {
     let mut out = String::from(
-        "| method | region | v2v (mm) | velocity error (mm/frame) | acceleration error (mm/frame²) | RMS 2nd difference (mm/frame²) | still jitter (mm) | lag (ms) |\n|---|---|---|---|---|---|---|---|\n",
+        "| method | region | v2v (mm) | velocity error (mm/frame) | acceleration error (mm/frame²) | RMS 2nd difference (mm/frame²) | still jitter (mm) | on true motion: error (mm) | lag (ms) |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         let _ = writeln!(
             out,
-            "| {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.0} |",
+            "| {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.0} |",
             r.method,
             r.region,
             r.v2v_mm,
@@ -357,6 +356,7 @@ pub fn markdown(rows: &[TemporalRow]) -> String {
             r.acceleration_error,
             r.rms_second_difference,
             r.jitter_mm,
+            r.true_motion_error_mm,
             r.lag_ms
         );
     }
@@ -376,7 +376,7 @@ pub fn plot_trajectories(
     const H: u32 = 260;
     let (predicted, truth) = &sequences.performance;
     let mut curves: Vec<Vec<Vec<Point3<f32>>>> = vec![truth.clone()];
-    for (name, apply, _) in methods(settings) {
+    for (name, apply) in methods(settings) {
         if name == "frame by frame" || chosen.contains(&name) {
             curves.push(aligned(&apply(predicted), truth));
         }

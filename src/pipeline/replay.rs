@@ -25,7 +25,7 @@ use crate::model::tofu::Tofu;
 use crate::recording::{RecordedMessage, Recording, RecordingReadError, TimeRange};
 use crate::rig::{Distortion, Rig};
 use crate::sync::{FrameSet, SkippedSet, SyncConfig, SyncEvent, SyncReport, Synchronizer};
-use crate::temporal::{OneEuroMeshFilter, OneEuroSettings};
+use crate::temporal::{MeshFilterSettings, OneEuroMeshFilter};
 use crate::texture::{TextureSettings, View, bake};
 use crate::viz::{LoggedSet, RerunLog, RerunTarget};
 
@@ -53,7 +53,7 @@ pub struct ReplaySettings {
     /// Per-frame textures, if any.
     pub texture: Option<TextureOutput>,
     /// Causal temporal filter of the finest mesh before every sink, if any.
-    pub filter: Option<OneEuroSettings>,
+    pub filter: Option<MeshFilterSettings>,
 }
 
 /// Where and how per-frame textures are baked.
