@@ -91,11 +91,7 @@ pub fn evaluate(
 ) -> Result<Vec<Row>> {
     let device = Device::Cpu;
     let config = &bundle.config;
-    let mut tofu = Tofu::new(bundle, &device)?;
-    if config.global_on_capture_volume {
-        let centre = rig.capture_volume.centre_in_world() / config.metres_per_unit;
-        tofu.centre_global_grid([centre.x as f32, centre.y as f32, centre.z as f32])?;
-    }
+    let tofu = Tofu::for_rig(bundle, rig, &device)?;
     let source = SampleSource::new(model, rig, 1..=EVAL_SUBJECTS, config.metres_per_unit);
     let mm_per_unit = config.metres_per_unit * 1000.0;
     let hierarchy = &bundle.hierarchy;

@@ -76,11 +76,7 @@ pub fn evaluate_texture(
 ) -> Result<TextureEval> {
     let device = Device::Cpu;
     let config = &bundle.config;
-    let mut tofu = Tofu::new(bundle, &device)?;
-    if config.global_on_capture_volume {
-        let centre = rig.capture_volume.centre_in_world() / config.metres_per_unit;
-        tofu.centre_global_grid([centre.x as f32, centre.y as f32, centre.z as f32])?;
-    }
+    let tofu = Tofu::for_rig(bundle, rig, &device)?;
     let level0 = &bundle.hierarchy.levels[0];
     let template_ids = level0
         .template_ids

@@ -13,6 +13,7 @@ use super::local::LocalStage;
 use super::upsample::Upsampler;
 use super::v2v::V2v;
 use crate::mesh::hierarchy::MeshHierarchy;
+use crate::rig::Rig;
 
 /// A built model.
 pub struct Tofu {
@@ -95,6 +96,25 @@ impl Tofu {
             upsampler: Upsampler::new(hierarchy, device)?,
             levels,
         })
+    }
+
+    /// The networks of a bundle on `device`, the global grid placed for `rig`
+    /// ([`Tofu::place_on_rig`]).
+    pub fn for_rig(bundle: &ModelBundle, rig: &Rig, device: &Device) -> Result<Tofu> {
+        let mut tofu = Tofu::new(bundle, device)?;
+        tofu.place_on_rig(&bundle.config, rig)?;
+        Ok(tofu)
+    }
+
+    /// Centres the global grid on `rig`'s capture volume when `config` says
+    /// so (`global_on_capture_volume`); otherwise it stays at the config's
+    /// centre.
+    pub fn place_on_rig(&mut self, config: &ModelConfig, rig: &Rig) -> Result<()> {
+        if !config.global_on_capture_volume {
+            return Ok(());
+        }
+        let centre = rig.capture_volume.centre_in_world() / config.metres_per_unit;
+        self.centre_global_grid([centre.x as f32, centre.y as f32, centre.z as f32])
     }
 
     /// Moves the global grid to `centre` (model world units), e.g. the

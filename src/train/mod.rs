@@ -132,10 +132,7 @@ pub fn train(
         initialise(&varmap, settings.seed)?;
         0
     };
-    if config.global_on_capture_volume {
-        let centre = rig.capture_volume.centre_in_world() / config.metres_per_unit;
-        tofu.centre_global_grid([centre.x as f32, centre.y as f32, centre.z as f32])?;
-    }
+    tofu.place_on_rig(&config, rig)?;
     let source = SampleSource::new(
         model,
         rig,
