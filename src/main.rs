@@ -33,6 +33,8 @@ enum Command {
     Record(LiveRecordArgs),
     /// Reconstruct every frame set of a recording: rerun log, exports, summary.
     Replay(ReplayArgs),
+    /// Reconstruct a running rig (iceoryx2 shared memory), newest frame set first: rerun, exports, summary.
+    Live(LiveArgs),
     /// Summarise a recording and how its frames synchronize into frame sets.
     Inspect(InspectArgs),
     /// Train the lite model on the synthetic rig (resumes from the run folder).
@@ -91,6 +93,64 @@ struct ReplayArgs {
     /// Rig TOML [default: the recording's rig.toml attachment].
     #[arg(long)]
     rig: Option<PathBuf>,
+    /// Stop after this many frame sets.
+    #[arg(long)]
+    max_sets: Option<u64>,
+    /// Start, seconds from the first message.
+    #[arg(long)]
+    start_s: Option<f64>,
+    /// End, seconds from the first message.
+    #[arg(long)]
+    end_s: Option<f64>,
+    /// Reconstruct only complete frame sets.
+    #[arg(long)]
+    complete_only: bool,
+    /// Machine-readable summary (JSON).
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Frame sets buffered between stages.
+    #[arg(long, default_value_t = 2)]
+    queue: usize,
+    #[command(flatten)]
+    sinks: SinkArgs,
+}
+
+#[derive(Args)]
+struct LiveArgs {
+    /// Rig description (names the services to subscribe to).
+    #[arg(long)]
+    rig: PathBuf,
+    /// Model bundle.
+    #[arg(long, default_value = "models/tofu-lite.safetensors")]
+    model: PathBuf,
+    /// Also record every received frame (raw, LZ4) into this MCAP file.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Stop this many seconds after the first frame.
+    #[arg(long)]
+    seconds: Option<f64>,
+    /// Stop when no frame arrived for this many seconds.
+    #[arg(long)]
+    idle_timeout_s: Option<f64>,
+    /// Stop once every camera delivered this many frames.
+    #[arg(long)]
+    frames: Option<u64>,
+    /// Reconstruct only complete frame sets.
+    #[arg(long)]
+    complete_only: bool,
+    /// Seconds between samples of counters and memory (in the report).
+    #[arg(long, default_value_t = 10.0)]
+    sample_every_s: f64,
+    /// Machine-readable summary (JSON).
+    #[arg(long)]
+    report: Option<PathBuf>,
+    #[command(flatten)]
+    sinks: SinkArgs,
+}
+
+/// Where reconstructed meshes go (replay and live).
+#[derive(Args)]
+struct SinkArgs {
     /// Write the rerun log to this .rrd file.
     #[arg(long)]
     rrd: Option<PathBuf>,
@@ -106,30 +166,12 @@ struct ReplayArgs {
     /// USD ASCII point cache (.usda) of all frame sets.
     #[arg(long)]
     usd: Option<PathBuf>,
-    /// Stop after this many frame sets.
-    #[arg(long)]
-    max_sets: Option<u64>,
-    /// Start, seconds from the first message.
-    #[arg(long)]
-    start_s: Option<f64>,
-    /// End, seconds from the first message.
-    #[arg(long)]
-    end_s: Option<f64>,
-    /// Reconstruct only complete frame sets.
-    #[arg(long)]
-    complete_only: bool,
     /// Leave the camera images out of the rerun log.
     #[arg(long)]
     no_images: bool,
     /// Log the coarser hierarchy levels too.
     #[arg(long)]
     levels: bool,
-    /// Machine-readable summary (JSON).
-    #[arg(long)]
-    report: Option<PathBuf>,
-    /// Frame sets buffered between stages.
-    #[arg(long, default_value_t = 2)]
-    queue: usize,
     /// Temporal filter of the output mesh: none (each frame set on its own) or one-euro (causal; defaults from docs/eval-temporal.md).
     #[arg(long, value_enum, default_value_t = MeshFilter::None)]
     filter: MeshFilter,
@@ -485,6 +527,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Inspect(args) => inspect(args),
         Command::Train(args) => train(args),
         Command::Replay(args) => replay(args),
+        Command::Live(args) => live(args),
         Command::Eval(args) => eval(args),
         Command::EvalTexture(args) => eval_texture(args),
         Command::EvalTemporal(args) => eval_temporal(args),
@@ -502,10 +545,8 @@ fn load_face_model(
 }
 
 fn replay(args: ReplayArgs) -> anyhow::Result<()> {
-    use tofu_rig::pipeline::replay::{ReplaySettings, TextureOutput, replay};
+    use tofu_rig::pipeline::replay::{ReplaySettings, replay};
     use tofu_rig::recording::{Recording, TimeRange};
-    use tofu_rig::texture::TextureSettings;
-    use tofu_rig::viz::RerunTarget;
 
     let given = args.rig.as_deref().map(Rig::load).transpose()?;
     let recording = Recording::open(&args.recording, given.as_ref())?;
@@ -513,12 +554,6 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
     let (first_ns, _) = recording.time_span_ns().unwrap_or((0, 0));
     let at = |s: Option<f64>| s.map(|s| first_ns.saturating_add((s * 1e9).max(0.0) as u64));
-    let rerun = match (&args.rrd, args.spawn, &args.connect) {
-        (Some(path), _, _) => Some(RerunTarget::Save(path.clone())),
-        (None, true, _) => Some(RerunTarget::Spawn),
-        (None, false, Some(url)) => Some(RerunTarget::Connect(url.clone())),
-        (None, false, None) => None,
-    };
     let settings = ReplaySettings {
         range: TimeRange {
             start_ns: at(args.start_s),
@@ -526,24 +561,8 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         },
         max_sets: args.max_sets,
         complete_only: args.complete_only,
-        rerun,
-        log_images: !args.no_images,
-        log_levels: args.levels,
-        obj_dir: args.out.clone(),
-        usd: args.usd.clone(),
         queue: args.queue,
-        filter: match args.filter {
-            MeshFilter::None => None,
-            MeshFilter::OneEuro => Some(tofu_rig::temporal::MeshFilterSettings::default()),
-        },
-        texture: args.texture.clone().map(|dir| TextureOutput {
-            dir,
-            settings: TextureSettings {
-                size: args.texture_size,
-                ..TextureSettings::default()
-            },
-            geometry_map: args.geometry_map,
-        }),
+        sinks: sink_settings(&args.sinks),
     };
     let expected = recording.image_counts().into_iter().max().unwrap_or(0);
     let expected = args.max_sets.map_or(expected, |m| m.min(expected));
@@ -559,7 +578,7 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     })?;
     bar.finish_and_clear();
     print_replay_summary(&summary, recording.rig());
-    if let Some(path) = &args.rrd {
+    if let Some(path) = &args.sinks.rrd {
         println!("rerun log: {}", path.display());
     }
     if let Some(path) = &args.report {
@@ -567,6 +586,37 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+fn sink_settings(args: &SinkArgs) -> tofu_rig::pipeline::stages::SinkSettings {
+    use tofu_rig::pipeline::stages::{SinkSettings, TextureOutput};
+    use tofu_rig::texture::TextureSettings;
+    use tofu_rig::viz::RerunTarget;
+
+    SinkSettings {
+        rerun: match (&args.rrd, args.spawn, &args.connect) {
+            (Some(path), _, _) => Some(RerunTarget::Save(path.clone())),
+            (None, true, _) => Some(RerunTarget::Spawn),
+            (None, false, Some(url)) => Some(RerunTarget::Connect(url.clone())),
+            (None, false, None) => None,
+        },
+        log_images: !args.no_images,
+        log_levels: args.levels,
+        obj_dir: args.out.clone(),
+        usd: args.usd.clone(),
+        filter: match args.filter {
+            MeshFilter::None => None,
+            MeshFilter::OneEuro => Some(tofu_rig::temporal::MeshFilterSettings::default()),
+        },
+        texture: args.texture.clone().map(|dir| TextureOutput {
+            dir,
+            settings: TextureSettings {
+                size: args.texture_size,
+                ..TextureSettings::default()
+            },
+            geometry_map: args.geometry_map,
+        }),
+    }
 }
 
 fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig) {
@@ -606,11 +656,124 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
         println!("  unreadable: {e}");
     }
     println!("{:.2} frame sets/s over {:.1} s", s.fps, s.seconds);
+    print_latencies(&s.latency);
+    if let Some(m) = s.median_v2v_mm {
+        println!(
+            "error against ground truth ({} sets): median v2v {m:.2} mm",
+            s.sets_with_ground_truth
+        );
+    }
+}
+
+fn live(args: LiveArgs) -> anyhow::Result<()> {
+    use tofu_rig::pipeline::live::{LiveSettings, run_live};
+    use tofu_rig::pipeline::record::StopWhen;
+
+    let rig = Rig::load(&args.rig)?;
+    let bundle =
+        tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
+    let sample_every = seconds(Some(args.sample_every_s), "--sample-every-s")?
+        .unwrap_or(std::time::Duration::from_secs(10));
+    let settings = LiveSettings {
+        stop: StopWhen {
+            frames_per_camera: args.frames,
+            duration: seconds(args.seconds, "--seconds")?,
+            idle: seconds(args.idle_timeout_s, "--idle-timeout-s")?,
+        },
+        complete_only: args.complete_only,
+        sinks: sink_settings(&args.sinks),
+        record: args.record.clone(),
+        sample_every,
+        ..LiveSettings::default()
+    };
+    eprintln!(
+        "live: rig `{}` ({} cameras){}; Ctrl-C stops",
+        rig.name,
+        rig.cameras.len(),
+        args.record
+            .as_ref()
+            .map(|p| format!(", recording into {}", p.display()))
+            .unwrap_or_default()
+    );
+    let summary = run_live(&rig, &bundle, &settings)?;
+    print_live_summary(&summary);
+    if let Some(path) = &args.report {
+        std::fs::write(path, serde_json::to_string_pretty(&summary)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary) {
+    println!(
+        "live rig `{}`: {:.1} s, stopped by {:?}",
+        s.rig, s.seconds, s.stopped_by
+    );
+    println!(
+        "frame sets: {} emitted ({} complete, {} incomplete), {} skipped by the synchronizer; {} reconstructed, {} replaced by newer sets, {} failed",
+        s.sets_emitted,
+        s.sync.complete_sets,
+        s.sync.incomplete_sets,
+        s.sync.skipped_sets,
+        s.sets_reconstructed,
+        s.sets_replaced,
+        s.failed.len()
+    );
+    println!(
+        "{:<10} {:>9} {:>8} {:>8} {:>10} {:>6} {:>9} {:>10} {:>9}",
+        "camera",
+        "received",
+        "in sets",
+        "missing",
+        "duplicate",
+        "late",
+        "unmatched",
+        "trig gaps",
+        "recorded"
+    );
+    for (camera, counts) in s.cameras.iter().zip(&s.sync.cameras) {
+        println!(
+            "{:<10} {:>9} {:>8} {:>8} {:>10} {:>6} {:>9} {:>10} {:>9}",
+            camera.name,
+            counts.received,
+            counts.in_sets,
+            counts.missing,
+            counts.duplicate,
+            counts.late,
+            counts.unmatched,
+            camera.trigger_gaps,
+            camera.recorded
+        );
+    }
+    for f in &s.failed {
+        println!(
+            "  failed set {} at {} ns: {}",
+            f.index, f.reference_ns, f.reason
+        );
+    }
+    let views: Vec<String> = s
+        .views_used
+        .iter()
+        .map(|(views, sets)| format!("{sets} with {views} views"))
+        .collect();
+    println!("reconstructed: {}", views.join(", "));
+    println!("{:.2} frame sets/s", s.fps);
+    print_latencies(&s.latency);
+    if let Some(last) = s.samples.last().and_then(|l| l.rss_mib) {
+        let first = s.samples.iter().find_map(|l| l.rss_mib).unwrap_or(last);
+        println!("resident memory: {first:.0} MiB at start, {last:.0} MiB at the end");
+    }
+    if let Some(path) = &s.recording {
+        println!("frames recorded into {path}");
+    }
+}
+
+fn print_latencies(latency: &tofu_rig::pipeline::stages::StageLatencies) {
     for (name, latency) in [
-        ("prepare", s.prepare),
-        ("reconstruct", s.reconstruct),
-        ("sinks", s.sinks),
-        ("end to end", s.end_to_end),
+        ("prepare", latency.prepare),
+        ("reconstruct", latency.reconstruct),
+        ("sinks", latency.sinks),
+        ("end to end", latency.end_to_end),
     ] {
         if let Some(l) = latency {
             println!(
@@ -618,12 +781,6 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
                 l.p50_ms, l.p95_ms
             );
         }
-    }
-    if let Some(m) = s.median_v2v_mm {
-        println!(
-            "error against ground truth ({} sets): median v2v {m:.2} mm",
-            s.sets_with_ground_truth
-        );
     }
 }
 

@@ -115,7 +115,7 @@ pub enum SyncEvent<T> {
 
 /// Per-camera frame accounting. After [`Synchronizer::finish`],
 /// `received = in_sets + duplicate + late + unmatched`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub struct CameraCounts {
     /// Frames pushed.
     pub received: u64,
@@ -132,7 +132,7 @@ pub struct CameraCounts {
 }
 
 /// Everything the synchronizer saw.
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Eq, Default, serde::Serialize)]
 pub struct SyncReport {
     /// Per camera, rig order.
     pub cameras: Vec<CameraCounts>,

@@ -5,55 +5,16 @@
 mod common;
 
 use std::collections::BTreeSet;
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Command, Stdio};
+use std::time::Duration;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
+use common::{Reaped, wait_with_deadline};
 use tofu_rig::recording::{RecordedMessage, Recording, TimeRange};
 use tofu_rig::rig::Rig;
 use tofu_rig::sync::{SyncConfig, SyncEvent, Synchronizer};
 
 const TRIGGERS: u64 = 24;
-
-/// Kills a child left running when the test fails.
-struct Reaped(Child);
-
-impl Drop for Reaped {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Waits for a child with a deadline (a watchdog: never hang CI).
-fn wait_with_deadline(
-    child: &mut Reaped,
-    limit: Duration,
-    what: &str,
-) -> Result<std::process::Output> {
-    let deadline = Instant::now() + limit;
-    while child.0.try_wait()?.is_none() {
-        if Instant::now() > deadline {
-            bail!("{what} did not finish within {limit:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let mut stdout = String::new();
-    let mut stderr = String::new();
-    use std::io::Read;
-    if let Some(mut out) = child.0.stdout.take() {
-        out.read_to_string(&mut stdout)?;
-    }
-    if let Some(mut err) = child.0.stderr.take() {
-        err.read_to_string(&mut stderr)?;
-    }
-    let status = child.0.wait()?;
-    Ok(std::process::Output {
-        status,
-        stdout: stdout.into_bytes(),
-        stderr: stderr.into_bytes(),
-    })
-}
 
 /// (camera, trigger, exposure, content hash) of every frame.
 type FrameKey = (usize, u64, u64, u64);
@@ -91,13 +52,7 @@ fn sets_of(rig: &Rig, frames: &[FrameKey]) -> Vec<(Option<u64>, Vec<usize>)> {
 fn rig_sim_to_record_to_replay_round_trip() -> Result<()> {
     let dir = tempfile::tempdir()?;
     // A rig name of its own: this test's services cannot meet another run's.
-    let mut rig = Rig::load(&common::rig_config("sparse-4cam.toml"))?;
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)?
-        .as_nanos();
-    rig.name = format!("roundtrip-{}-{nanos}", std::process::id());
-    let rig_path = dir.path().join("rig.toml");
-    rig.save(&rig_path)?;
+    let (rig, rig_path) = common::rig_of_its_own("sparse-4cam.toml", "roundtrip", dir.path())?;
     let recording_path = dir.path().join("live.mcap");
     let manifest_path = dir.path().join("sent.jsonl");
 

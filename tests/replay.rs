@@ -6,7 +6,8 @@
 mod common;
 
 use tofu_rig::model::bundle::ModelBundle;
-use tofu_rig::pipeline::replay::{ReplaySettings, TextureOutput, replay};
+use tofu_rig::pipeline::replay::{ReplaySettings, replay};
+use tofu_rig::pipeline::stages::{SinkSettings, TextureOutput};
 use tofu_rig::recording::Recording;
 use tofu_rig::texture::TextureSettings;
 use tofu_rig::viz::RerunTarget;
@@ -34,21 +35,23 @@ fn sample_replays_into_rerun_obj_and_usd() {
     let dir = tempfile::tempdir().expect("temp dir");
     let settings = ReplaySettings {
         max_sets: Some(2),
-        rerun: Some(RerunTarget::Save(dir.path().join("out.rrd"))),
-        log_images: true,
-        log_levels: true,
-        obj_dir: Some(dir.path().join("obj")),
-        usd: Some(dir.path().join("face.usda")),
         queue: 2,
-        texture: Some(TextureOutput {
-            dir: dir.path().join("texture"),
-            settings: TextureSettings {
-                size: 128,
-                ..TextureSettings::default()
-            },
-            geometry_map: true,
-        }),
-        filter: Some(tofu_rig::temporal::MeshFilterSettings::default()),
+        sinks: SinkSettings {
+            rerun: Some(RerunTarget::Save(dir.path().join("out.rrd"))),
+            log_images: true,
+            log_levels: true,
+            obj_dir: Some(dir.path().join("obj")),
+            usd: Some(dir.path().join("face.usda")),
+            texture: Some(TextureOutput {
+                dir: dir.path().join("texture"),
+                settings: TextureSettings {
+                    size: 128,
+                    ..TextureSettings::default()
+                },
+                geometry_map: true,
+            }),
+            filter: Some(tofu_rig::temporal::MeshFilterSettings::default()),
+        },
         ..Default::default()
     };
     let summary = replay(&recording, &bundle, &settings, &|_| {}).expect("replay");
@@ -58,7 +61,7 @@ fn sample_replays_into_rerun_obj_and_usd() {
     assert!(summary.stopped_at_max_sets);
     assert_eq!(summary.sets_with_ground_truth, 2);
     assert!(summary.median_v2v_mm.is_some_and(|m| m.is_finite()));
-    assert!(summary.reconstruct.is_some() && summary.end_to_end.is_some());
+    assert!(summary.latency.reconstruct.is_some() && summary.latency.end_to_end.is_some());
 
     let vertices = bundle.hierarchy.levels[0].vertex_count;
     for index in 0..2 {

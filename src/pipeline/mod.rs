@@ -2,5 +2,7 @@
 
 pub mod inspect;
 pub mod latest;
+pub mod live;
 pub mod record;
 pub mod replay;
+pub mod stages;

@@ -44,7 +44,7 @@ pub struct LiveRecordOptions {
 }
 
 /// Why recording stopped.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 pub enum StopReason {
     /// Every camera delivered the requested frames.
     FrameLimit,
@@ -54,6 +54,8 @@ pub enum StopReason {
     Idle,
     /// SIGINT or SIGTERM.
     Signal,
+    /// The stage frames are handed to stopped on an error, which it reports.
+    ConsumerFailed,
 }
 
 /// Per-camera accounting of a live recording.
@@ -106,31 +108,44 @@ pub fn record_live(
     std::thread::scope(|scope| {
         let writing = scope
             .spawn(move || write_frames(path, rig, format, options.chunk_compression, receiver));
-        let (stopped_by, seconds, pixel_bytes, mut counts) =
-            receive_frames(&node, &mut subscriber, rig, &options.stop, &sender);
+        let received = receive_frames(&node, &mut subscriber, &options.stop, &mut |frame| {
+            sender.send(frame).is_ok()
+        });
         drop(sender);
         let written = writing.join().expect("the writer thread does not panic")?;
+        let mut counts = received.counts;
         for (camera, count) in counts.iter_mut().enumerate() {
             count.written = written[camera];
             count.malformed = subscriber.counts()[camera].malformed;
         }
         Ok(LiveRecordReport {
             cameras: counts,
-            stopped_by,
-            seconds,
-            pixel_bytes,
+            stopped_by: received.stopped_by,
+            seconds: received.seconds,
+            pixel_bytes: received.pixel_bytes,
         })
     })
 }
 
-fn receive_frames(
+/// What a receive loop saw.
+pub(crate) struct Received {
+    pub stopped_by: StopReason,
+    /// From the first frame to the last, seconds.
+    pub seconds: f64,
+    pub pixel_bytes: u64,
+    /// Per camera: trigger gaps (`written` and `malformed` left to the caller).
+    pub counts: Vec<LiveCameraCounts>,
+}
+
+/// Drains the rig's shared-memory queues into `on_frame` until `stop` says
+/// so, a signal arrives, or `on_frame` returns false (its consumer is gone).
+pub(crate) fn receive_frames(
     node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
     subscriber: &mut RigSubscriber,
-    rig: &Rig,
     stop: &StopWhen,
-    sender: &crossbeam_channel::Sender<Frame>,
-) -> (StopReason, f64, u64, Vec<LiveCameraCounts>) {
-    let cameras = rig.cameras.len();
+    on_frame: &mut dyn FnMut(Frame) -> bool,
+) -> Received {
+    let cameras = subscriber.counts().len();
     let mut counts = vec![LiveCameraCounts::default(); cameras];
     let mut received = vec![0u64; cameras];
     let mut last_trigger: Vec<Option<u64>> = vec![None; cameras];
@@ -138,15 +153,14 @@ fn receive_frames(
     let mut last_frame = Instant::now();
     let mut pixel_bytes = 0u64;
     let mut batch = Vec::new();
-    let mut writer_gone = false;
+    let mut consumer_gone = false;
     let reason = loop {
         // Also the place where SIGINT / SIGTERM are noticed.
         if node.wait(Duration::from_millis(1)).is_err() {
             break StopReason::Signal;
         }
-        if writer_gone {
-            // The writer stopped on an error, which it reports.
-            break StopReason::Signal;
+        if consumer_gone {
+            break StopReason::ConsumerFailed;
         }
         if subscriber.receive_into(&mut batch) > 0 {
             last_frame = Instant::now();
@@ -162,9 +176,8 @@ fn receive_frames(
             if let crate::frame::ImageData::Raw { data, .. } = &frame.image {
                 pixel_bytes += data.len() as u64;
             }
-            if sender.send(frame).is_err() {
-                writer_gone = true;
-                break;
+            if !consumer_gone && !on_frame(frame) {
+                consumer_gone = true;
             }
         }
         let Some(first) = first_frame else { continue };
@@ -181,13 +194,17 @@ fn receive_frames(
             break StopReason::Idle;
         }
     };
-    let seconds = first_frame.map_or(0.0, |f| (last_frame - f).as_secs_f64());
-    (reason, seconds, pixel_bytes, counts)
+    Received {
+        stopped_by: reason,
+        seconds: first_frame.map_or(0.0, |f| (last_frame - f).as_secs_f64()),
+        pixel_bytes,
+        counts,
+    }
 }
 
 /// Writes frames as they come. The file is created at the first frame, which
 /// says whether frames carry trigger counters (else at the end, empty).
-fn write_frames(
+pub(crate) fn write_frames(
     path: &Path,
     rig: &Rig,
     format: ImageFormat,

@@ -1,7 +1,12 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::process::Child;
+use std::time::{Duration, Instant};
+
+use anyhow::{Result, bail};
+use tofu_rig::rig::Rig;
 
 /// The repository root.
 pub fn repo_root() -> PathBuf {
@@ -36,4 +41,57 @@ pub fn face_model() -> &'static tofu_rig::synth::FaceModel {
 /// The reference-parity fixture folder (beside the repository).
 pub fn parity_fixture_dir() -> PathBuf {
     repo_root().join("../shared/fixtures/tofu-reference-parity")
+}
+
+/// A shipped rig under a name of its own, saved into `dir`: a test's
+/// iceoryx2 services cannot meet another run's.
+pub fn rig_of_its_own(shipped: &str, purpose: &str, dir: &Path) -> Result<(Rig, PathBuf)> {
+    let mut rig = Rig::load(&rig_config(shipped))?;
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)?
+        .as_nanos();
+    rig.name = format!("{purpose}-{}-{nanos}", std::process::id());
+    let path = dir.join("rig.toml");
+    rig.save(&path)?;
+    Ok((rig, path))
+}
+
+/// Kills a child left running when the test fails.
+pub struct Reaped(pub Child);
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Waits for a child with a deadline (a watchdog: never hang CI).
+pub fn wait_with_deadline(
+    child: &mut Reaped,
+    limit: Duration,
+    what: &str,
+) -> Result<std::process::Output> {
+    let deadline = Instant::now() + limit;
+    while child.0.try_wait()?.is_none() {
+        if Instant::now() > deadline {
+            bail!("{what} did not finish within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut stdout = String::new();
+    let mut stderr = String::new();
+    use std::io::Read;
+    if let Some(mut out) = child.0.stdout.take() {
+        out.read_to_string(&mut stdout)?;
+    }
+    if let Some(mut err) = child.0.stderr.take() {
+        err.read_to_string(&mut stderr)?;
+    }
+    let status = child.0.wait()?;
+    Ok(std::process::Output {
+        status,
+        stdout: stdout.into_bytes(),
+        stderr: stderr.into_bytes(),
+    })
 }

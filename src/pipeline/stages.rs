@@ -1,0 +1,549 @@
+//! The stages every reconstruction program shares, whatever the source:
+//! prepare (decode, check and resize a frame set's views into network inputs),
+//! reconstruct (the model), and the sinks (temporal filter, rerun, OBJ, USD,
+//! textures), with the accounting of what each set became.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor};
+use nalgebra::Point3;
+use serde::Serialize;
+
+use crate::export::{ExportTopology, UsdPointCache, write_obj_frame};
+use crate::frame::ImageData;
+use crate::mesh::vertex_normals;
+use crate::model::bundle::ModelBundle;
+use crate::model::preprocess::network_views;
+use crate::model::tofu::Tofu;
+use crate::rig::{Distortion, Rig};
+use crate::sync::FrameSet;
+use crate::temporal::{MeshFilterSettings, OneEuroMeshFilter};
+use crate::texture::{TextureSettings, View, bake};
+use crate::viz::{LoggedSet, RerunLog, RerunTarget};
+
+/// Where reconstructed meshes go.
+#[derive(Debug, Clone, Default)]
+pub struct SinkSettings {
+    /// rerun output, if any.
+    pub rerun: Option<RerunTarget>,
+    /// Log the camera images to rerun (JPEG).
+    pub log_images: bool,
+    /// Log the coarser levels to rerun.
+    pub log_levels: bool,
+    /// Folder for an OBJ per frame set.
+    pub obj_dir: Option<PathBuf>,
+    /// USD ASCII point cache to write.
+    pub usd: Option<PathBuf>,
+    /// Per-frame textures, if any.
+    pub texture: Option<TextureOutput>,
+    /// Causal temporal filter of the finest mesh before every sink, if any.
+    pub filter: Option<MeshFilterSettings>,
+}
+
+/// Where and how per-frame textures are baked.
+#[derive(Debug, Clone)]
+pub struct TextureOutput {
+    /// Folder of `frame_NNNNNN_albedo.png` (and `_geometry.exr`).
+    pub dir: PathBuf,
+    /// Bake settings.
+    pub settings: TextureSettings,
+    /// Also write the geometry map (world position per texel, OpenEXR).
+    pub geometry_map: bool,
+}
+
+/// Latency percentiles of one stage, ms.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Latency {
+    /// Median.
+    pub p50_ms: f64,
+    /// 95th percentile.
+    pub p95_ms: f64,
+}
+
+impl Latency {
+    /// Percentiles of `ms`; none for no samples.
+    pub fn of(mut ms: Vec<f64>) -> Option<Latency> {
+        if ms.is_empty() {
+            return None;
+        }
+        ms.sort_by(f64::total_cmp);
+        let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
+        Some(Latency {
+            p50_ms: at(0.5),
+            p95_ms: at(0.95),
+        })
+    }
+}
+
+/// Per-stage latencies over the reconstructed sets.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct StageLatencies {
+    /// Decode and network-input preparation per set.
+    pub prepare: Option<Latency>,
+    /// The model per set.
+    pub reconstruct: Option<Latency>,
+    /// rerun and exports per set.
+    pub sinks: Option<Latency>,
+    /// From the set's emission by the synchronizer to its sinks being done.
+    pub end_to_end: Option<Latency>,
+}
+
+/// A frame set that was emitted but not reconstructed.
+#[derive(Debug, Clone, Serialize)]
+pub struct FailedSet {
+    /// Frame-set index.
+    pub index: u64,
+    /// Exposure time of its first frame, ns.
+    pub reference_ns: u64,
+    /// Why.
+    pub reason: String,
+}
+
+/// A set ready for the model.
+pub(crate) struct Prepared {
+    pub index: u64,
+    pub reference_ns: u64,
+    /// When the synchronizer emitted it.
+    pub emitted: Instant,
+    pub cameras: Vec<usize>,
+    pub jpegs: Vec<(usize, Vec<u8>)>,
+    /// Decoded images of `cameras`, kept when textures are baked.
+    pub images: Vec<image::RgbImage>,
+    pub inputs: Tensor,
+    pub projections: Tensor,
+    pub ground_truth: Option<Vec<Point3<f32>>>,
+    pub prepare_ms: f64,
+}
+
+/// A reconstructed set on its way to the sinks.
+pub(crate) struct Reconstructed {
+    pub prepared: Prepared,
+    /// Per level, metres (0 finest).
+    pub levels: Vec<Vec<Point3<f32>>>,
+    pub reconstruct_ms: f64,
+}
+
+/// What a prepared set keeps for the sinks besides the network inputs.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Keep {
+    /// JPEG bytes of every view (rerun images).
+    pub jpegs: bool,
+    /// Decoded images (texture baking).
+    pub images: bool,
+}
+
+impl Keep {
+    /// What `settings` need.
+    pub fn for_sinks(settings: &SinkSettings) -> Keep {
+        Keep {
+            jpegs: settings.log_images && settings.rerun.is_some(),
+            images: settings.texture.is_some(),
+        }
+    }
+}
+
+/// The model placed on a rig, refusing rigs it cannot run on yet.
+pub(crate) fn model_for_rig(bundle: &ModelBundle, rig: &Rig, origin: &str) -> Result<Tofu> {
+    if let Some(camera) = rig
+        .cameras
+        .iter()
+        .find(|c| !matches!(c.distortion, Distortion::None))
+    {
+        anyhow::bail!(
+            "{origin}: camera `{}` has lens distortion; reconstruction needs undistorted images (undistortion is not implemented yet)",
+            camera.name
+        );
+    }
+    Ok(Tofu::for_rig(bundle, rig, &Device::Cpu)?)
+}
+
+/// Decodes the views of a set (in parallel) into network inputs; views that
+/// cannot be used are named in the failure when too few are left.
+pub(crate) fn prepare(
+    rig: &Rig,
+    bundle: &ModelBundle,
+    set: FrameSet<ImageData>,
+    emitted: Instant,
+    ground_truth: Option<Vec<Point3<f32>>>,
+    keep: Keep,
+) -> Result<Prepared, FailedSet> {
+    use rayon::prelude::*;
+    let started = Instant::now();
+    let views: Vec<(usize, ImageData)> = set
+        .views
+        .into_iter()
+        .enumerate()
+        .filter_map(|(camera, view)| view.map(|(_, image)| (camera, image)))
+        .collect();
+    let decoded: Vec<_> = views
+        .par_iter()
+        .map(|(camera, data)| decode_view(&rig.cameras[*camera], data, keep.jpegs))
+        .collect();
+    let fail = |reason: String| FailedSet {
+        index: set.index,
+        reference_ns: set.reference_ns,
+        reason,
+    };
+    let mut good = Vec::new();
+    let mut problems = Vec::new();
+    for ((camera, _), result) in views.iter().zip(decoded) {
+        match result {
+            Ok((rgb, jpeg)) => good.push((*camera, rgb, jpeg)),
+            Err(problem) => problems.push(problem),
+        }
+    }
+    let needed = rig.min_views.max(2);
+    if good.len() < needed {
+        let detail = if problems.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", problems.join("; "))
+        };
+        return Err(fail(format!(
+            "{} usable views, the rig needs {needed}{detail}",
+            good.len()
+        )));
+    }
+    let images: Vec<_> = good.iter().map(|(_, rgb, _)| rgb).collect();
+    let cameras: Vec<_> = good.iter().map(|(c, _, _)| &rig.cameras[*c]).collect();
+    let (inputs, projections) = network_views(&images, &cameras, &bundle.config, &Device::Cpu)
+        .map_err(|e| fail(format!("network input: {e}")))?;
+    Ok(Prepared {
+        index: set.index,
+        reference_ns: set.reference_ns,
+        emitted,
+        cameras: good.iter().map(|(c, _, _)| *c).collect(),
+        jpegs: good
+            .iter_mut()
+            .filter_map(|(c, _, jpeg)| jpeg.take().map(|j| (*c, j)))
+            .collect(),
+        images: if keep.images {
+            good.into_iter().map(|(_, rgb, _)| rgb).collect()
+        } else {
+            Vec::new()
+        },
+        inputs,
+        projections,
+        ground_truth,
+        prepare_ms: started.elapsed().as_secs_f64() * 1e3,
+    })
+}
+
+/// One view decoded and checked against its calibration (and its JPEG for
+/// rerun when asked); the error names the camera.
+fn decode_view(
+    camera: &crate::rig::Camera,
+    data: &ImageData,
+    keep_jpeg: bool,
+) -> Result<(image::RgbImage, Option<Vec<u8>>), String> {
+    let named = |e: &dyn std::fmt::Display| format!("camera `{}`: {e}", camera.name);
+    let rgb = data.to_rgb().map_err(|e| named(&e))?;
+    let size = (camera.resolution.width, camera.resolution.height);
+    if rgb.dimensions() != size {
+        return Err(named(&format!(
+            "image is {}×{}, its calibration {}×{}",
+            rgb.width(),
+            rgb.height(),
+            size.0,
+            size.1
+        )));
+    }
+    let jpeg = match (keep_jpeg, data) {
+        (false, _) => None,
+        (true, ImageData::Jpeg(bytes)) => Some(bytes.clone()),
+        (true, _) => {
+            let mut bytes = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 85)
+                .encode_image(&rgb)
+                .map_err(|e| named(&e))?;
+            Some(bytes)
+        }
+    };
+    Ok((rgb, jpeg))
+}
+
+/// The model on one prepared set: every level in metres.
+pub(crate) fn reconstruct(
+    tofu: &Tofu,
+    prepared: Prepared,
+    metres_per_unit: f32,
+) -> Result<Reconstructed, FailedSet> {
+    let started = Instant::now();
+    let levels: Result<Vec<Vec<Point3<f32>>>> = tofu
+        .reconstruct(&prepared.inputs, &prepared.projections)
+        .map_err(anyhow::Error::from)
+        .and_then(|levels| {
+            levels
+                .iter()
+                .map(|level| {
+                    Ok(level
+                        .to_vec2::<f32>()?
+                        .into_iter()
+                        .map(|p| Point3::new(p[0], p[1], p[2]) * metres_per_unit)
+                        .collect())
+                })
+                .collect()
+        });
+    match levels {
+        Ok(levels) => Ok(Reconstructed {
+            reconstruct_ms: started.elapsed().as_secs_f64() * 1e3,
+            prepared,
+            levels,
+        }),
+        Err(e) => Err(FailedSet {
+            index: prepared.index,
+            reference_ns: prepared.reference_ns,
+            reason: format!("reconstruction: {e}"),
+        }),
+    }
+}
+
+/// What the sinks saw.
+#[derive(Default)]
+pub(crate) struct SinkTotals {
+    pub reconstructed: u64,
+    pub failed: Vec<FailedSet>,
+    pub prepare_ms: Vec<f64>,
+    pub reconstruct_ms: Vec<f64>,
+    pub sink_ms: Vec<f64>,
+    pub end_to_end_ms: Vec<f64>,
+    pub v2v_medians: Vec<f64>,
+    /// Reconstructed sets by the number of views they used.
+    pub views_used: std::collections::BTreeMap<usize, u64>,
+}
+
+impl SinkTotals {
+    /// Percentiles of every stage.
+    pub fn latencies(&self) -> StageLatencies {
+        StageLatencies {
+            prepare: Latency::of(self.prepare_ms.clone()),
+            reconstruct: Latency::of(self.reconstruct_ms.clone()),
+            sinks: Latency::of(self.sink_ms.clone()),
+            end_to_end: Latency::of(self.end_to_end_ms.clone()),
+        }
+    }
+
+    /// Median over sets with ground truth of their median v2v, mm.
+    pub fn median_v2v_mm(&self) -> Option<f64> {
+        Latency::of(self.v2v_medians.clone()).map(|l| l.p50_ms)
+    }
+}
+
+/// The sinks of one run, in the order a mesh visits them.
+pub(crate) struct Sinks<'a> {
+    settings: &'a SinkSettings,
+    rig: &'a Rig,
+    topology: ExportTopology,
+    template_ids: Option<Vec<u32>>,
+    rerun: Option<RerunLog>,
+    usd: Option<UsdPointCache>,
+    filter: Option<OneEuroMeshFilter>,
+    previous_ns: Option<u64>,
+    pub totals: SinkTotals,
+}
+
+impl<'a> Sinks<'a> {
+    /// Opens every sink `settings` ask for (folders created, rerun connected,
+    /// static scene logged).
+    pub fn open(settings: &'a SinkSettings, rig: &'a Rig, bundle: &ModelBundle) -> Result<Self> {
+        let level0 = &bundle.hierarchy.levels[0];
+        let topology = ExportTopology {
+            triangles: level0.faces.clone(),
+            uvs: level0.uvs.clone(),
+        };
+        let rerun = settings
+            .rerun
+            .as_ref()
+            .map(|target| RerunLog::open(target, rig, &topology.triangles, &topology.uvs))
+            .transpose()?;
+        for dir in settings
+            .obj_dir
+            .iter()
+            .chain(settings.texture.as_ref().map(|t| &t.dir))
+        {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        Ok(Sinks {
+            settings,
+            rig,
+            usd: settings
+                .usd
+                .as_ref()
+                .map(|_| UsdPointCache::new(topology.clone(), rig.fps)),
+            topology,
+            template_ids: level0.template_ids.clone(),
+            rerun,
+            filter: settings.filter.map(OneEuroMeshFilter::new),
+            previous_ns: None,
+            totals: SinkTotals::default(),
+        })
+    }
+
+    /// Records a set that was not reconstructed.
+    pub fn fail(&mut self, failed: FailedSet) {
+        self.totals.failed.push(failed);
+    }
+
+    /// Filters a reconstructed set and hands it to every sink; `metrics` are
+    /// logged to rerun beside the per-set ones.
+    pub fn push(&mut self, mut done: Reconstructed, metrics: &[(&'static str, f64)]) -> Result<()> {
+        let started = Instant::now();
+        let capture_ns = done.prepared.reference_ns;
+        let dt_s = self
+            .previous_ns
+            .map(|p| capture_ns.saturating_sub(p) as f32 * 1e-9)
+            .filter(|&dt| dt > 0.0)
+            .unwrap_or(1.0 / self.rig.fps as f32);
+        self.previous_ns = Some(capture_ns);
+        if let Some(filter) = self.filter.as_mut() {
+            done.levels[0] = filter.filter(&done.levels[0], dt_s);
+        }
+        let finest = &done.levels[0];
+        let truth = done
+            .prepared
+            .ground_truth
+            .as_deref()
+            .and_then(|gt| match_truth(gt, self.template_ids.as_deref(), finest.len()));
+        let median_mm = truth.as_ref().map(|t| median_distance_mm(finest, t));
+        let texture = match &self.settings.texture {
+            Some(output) => Some(write_texture(output, &done, self.rig, &self.topology)?),
+            None => None,
+        };
+        if let Some(log) = &self.rerun {
+            let normals = vertex_normals(finest, &self.topology.triangles);
+            let mut all_metrics = vec![
+                ("latency/prepare_ms", done.prepared.prepare_ms),
+                ("latency/reconstruct_ms", done.reconstruct_ms),
+                ("views", done.prepared.cameras.len() as f64),
+                (
+                    "end_to_end_ms",
+                    done.prepared.emitted.elapsed().as_secs_f64() * 1e3,
+                ),
+            ];
+            all_metrics.extend_from_slice(metrics);
+            if let Some(m) = median_mm {
+                all_metrics.push(("error/median_v2v_mm", m));
+            }
+            let levels = if self.settings.log_levels {
+                &done.levels[1..]
+            } else {
+                &[]
+            };
+            log.log(&LoggedSet {
+                index: done.prepared.index,
+                capture_ns,
+                images: &done.prepared.jpegs,
+                vertices: finest,
+                normals: &normals,
+                levels,
+                ground_truth: truth.as_deref(),
+                texture: texture.as_ref(),
+                metrics: &all_metrics,
+            })?;
+        }
+        if let Some(dir) = &self.settings.obj_dir {
+            write_obj_frame(dir, done.prepared.index, &self.topology, finest)?;
+        }
+        if let Some(cache) = self.usd.as_mut() {
+            cache.push(done.prepared.index, finest);
+        }
+        let totals = &mut self.totals;
+        if let Some(m) = median_mm {
+            totals.v2v_medians.push(m);
+        }
+        totals.prepare_ms.push(done.prepared.prepare_ms);
+        totals.reconstruct_ms.push(done.reconstruct_ms);
+        totals.sink_ms.push(started.elapsed().as_secs_f64() * 1e3);
+        totals
+            .end_to_end_ms
+            .push(done.prepared.emitted.elapsed().as_secs_f64() * 1e3);
+        *totals
+            .views_used
+            .entry(done.prepared.cameras.len())
+            .or_default() += 1;
+        totals.reconstructed += 1;
+        Ok(())
+    }
+
+    /// Writes what is written at the end (USD) and flushes rerun.
+    pub fn finish(self) -> Result<SinkTotals> {
+        if let (Some(cache), Some(path)) = (&self.usd, &self.settings.usd) {
+            cache.write(path)?;
+        }
+        if let Some(log) = &self.rerun {
+            log.flush()?;
+        }
+        let mut totals = self.totals;
+        totals.failed.sort_by_key(|f| f.index);
+        Ok(totals)
+    }
+}
+
+/// Bakes a reconstructed set's texture from its views and writes it
+/// (albedo PNG, optional geometry EXR); returns the albedo for rerun.
+fn write_texture(
+    output: &TextureOutput,
+    done: &Reconstructed,
+    rig: &Rig,
+    topology: &ExportTopology,
+) -> Result<image::RgbImage> {
+    let views: Vec<View> = done
+        .prepared
+        .cameras
+        .iter()
+        .zip(&done.prepared.images)
+        .map(|(&c, image)| View {
+            camera: &rig.cameras[c],
+            image,
+        })
+        .collect();
+    let baked = bake(
+        &done.levels[0],
+        &topology.triangles,
+        &topology.uvs,
+        &views,
+        None,
+        &output.settings,
+    )
+    .with_context(|| format!("texture of frame set {}", done.prepared.index))?;
+    let albedo = baked.albedo_image();
+    let index = done.prepared.index;
+    let png = output.dir.join(format!("frame_{index:06}_albedo.png"));
+    albedo
+        .save(&png)
+        .with_context(|| format!("writing {}", png.display()))?;
+    if output.geometry_map {
+        let exr = output.dir.join(format!("frame_{index:06}_geometry.exr"));
+        baked.write_geometry_exr(&exr)?;
+    }
+    Ok(albedo)
+}
+
+/// Ground truth per predicted vertex: through the level's template indices
+/// when it has them, else directly when the counts agree.
+fn match_truth(
+    truth: &[Point3<f32>],
+    template_ids: Option<&[u32]>,
+    vertices: usize,
+) -> Option<Vec<Point3<f32>>> {
+    match template_ids {
+        Some(ids) if ids.len() == vertices => ids
+            .iter()
+            .map(|&i| truth.get(i as usize).copied())
+            .collect(),
+        None if truth.len() == vertices => Some(truth.to_vec()),
+        _ => None,
+    }
+}
+
+fn median_distance_mm(a: &[Point3<f32>], b: &[Point3<f32>]) -> f64 {
+    let mut d: Vec<f64> = a
+        .iter()
+        .zip(b)
+        .map(|(p, q)| (p - q).norm() as f64 * 1000.0)
+        .collect();
+    d.sort_by(f64::total_cmp);
+    d.get(d.len() / 2).copied().unwrap_or(f64::NAN)
+}
