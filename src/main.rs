@@ -585,6 +585,16 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         std::fs::write(path, serde_json::to_string_pretty(&summary)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
+    if summary.sets_reconstructed == 0 {
+        anyhow::bail!(
+            "{}: no frame set reconstructed ({} emitted, {} failed, {} skipped by the synchronizer, {} frames read)",
+            summary.recording,
+            summary.sets_emitted,
+            summary.failed.len(),
+            summary.skipped.len(),
+            summary.frames_per_camera.iter().sum::<u64>()
+        );
+    }
     Ok(())
 }
 
@@ -621,6 +631,9 @@ fn sink_settings(args: &SinkArgs) -> tofu_rig::pipeline::stages::SinkSettings {
 
 fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig) {
     println!("{}: rig `{}`", s.recording, rig.name);
+    if let Some(truncation) = &s.truncated {
+        println!("truncated: {truncation}");
+    }
     let frames: Vec<String> = rig
         .cameras
         .iter()
@@ -646,6 +659,7 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
             f.index, f.reference_ns, f.reason
         );
     }
+    print_left_out(&s.views_left_out);
     for k in &s.skipped {
         println!(
             "  skipped set at {} ns (trigger {:?}, cameras {:?}): {}",
@@ -751,6 +765,7 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary) {
             f.index, f.reference_ns, f.reason
         );
     }
+    print_left_out(&s.views_left_out);
     let views: Vec<String> = s
         .views_used
         .iter()
@@ -765,6 +780,15 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary) {
     }
     if let Some(path) = &s.recording {
         println!("frames recorded into {path}");
+    }
+}
+
+fn print_left_out(left_out: &[tofu_rig::pipeline::stages::LeftOutViews]) {
+    for l in left_out {
+        println!(
+            "  view left out of {} reconstructed sets (first: set {}): {}",
+            l.sets, l.first_set, l.reason
+        );
     }
 }
 
@@ -1156,6 +1180,9 @@ fn inspect(args: InspectArgs) -> anyhow::Result<()> {
         last_ns.saturating_sub(first_ns) as f64 / 1e9,
         result.ground_truth
     );
+    if let Some(truncation) = recording.truncation() {
+        println!("truncated: {truncation}");
+    }
     println!(
         "frame sets: {} complete, {} incomplete, {} skipped (tolerance {} ms, min views {})",
         report.complete_sets,

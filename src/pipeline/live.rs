@@ -21,8 +21,8 @@ use serde::Serialize;
 use super::latest::{LatestSlot, Taken};
 use super::record::{StopReason, StopWhen, receive_frames, write_frames};
 use super::stages::{
-    FailedSet, Keep, SinkSettings, SinkTotals, Sinks, StageLatencies, model_for_rig, prepare,
-    reconstruct,
+    FailedSet, Keep, LeftOutViews, SinkSettings, SinkTotals, Sinks, StageLatencies, model_for_rig,
+    prepare, reconstruct,
 };
 use crate::frame::{Frame, ImageData};
 use crate::model::bundle::ModelBundle;
@@ -114,6 +114,8 @@ pub struct LiveSummary {
     pub sets_reconstructed: u64,
     /// Emitted sets that could not be reconstructed, with reasons.
     pub failed: Vec<FailedSet>,
+    /// Views left out of reconstructed sets (bad image, wrong size…), by reason.
+    pub views_left_out: Vec<LeftOutViews>,
     /// Reconstructed sets by the number of views they used.
     pub views_used: std::collections::BTreeMap<usize, u64>,
     /// Reconstructed sets per second.
@@ -250,6 +252,7 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
             latency: totals.latencies(),
             recording: settings.record.as_ref().map(|p| p.display().to_string()),
             samples,
+            views_left_out: totals.left_out,
             failed: totals.failed,
         })
     })

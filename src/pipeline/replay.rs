@@ -15,12 +15,12 @@ use nalgebra::Point3;
 use serde::Serialize;
 
 use super::stages::{
-    FailedSet, Keep, Prepared, Reconstructed, SinkSettings, Sinks, StageLatencies, model_for_rig,
-    prepare, reconstruct,
+    FailedSet, Keep, LeftOutViews, Prepared, Reconstructed, SinkSettings, Sinks, StageLatencies,
+    model_for_rig, prepare, reconstruct,
 };
 use crate::frame::ImageData;
 use crate::model::bundle::ModelBundle;
-use crate::recording::{RecordedMessage, Recording, RecordingReadError, TimeRange};
+use crate::recording::{RecordedMessage, Recording, RecordingReadError, TimeRange, Truncation};
 use crate::rig::Rig;
 use crate::sync::{FrameSet, SkippedSet, SyncConfig, SyncEvent, SyncReport, Synchronizer};
 
@@ -70,16 +70,23 @@ pub struct ReplaySummary {
     pub recording: String,
     /// Frames read per camera (rig order).
     pub frames_per_camera: Vec<u64>,
+    /// The synchronizer's accounting: per camera received = in sets +
+    /// duplicate + late + unmatched; complete, incomplete and skipped sets.
+    pub sync: SyncReport,
     /// Frame sets emitted by the synchronizer.
     pub sets_emitted: u64,
     /// Frame sets reconstructed.
     pub sets_reconstructed: u64,
     /// Emitted sets not reconstructed.
     pub failed: Vec<FailedSet>,
+    /// Views left out of reconstructed sets (bad image, wrong size…), by reason.
+    pub views_left_out: Vec<LeftOutViews>,
     /// Sets the synchronizer skipped.
     pub skipped: Vec<SkippedEntry>,
-    /// Messages that could not be decoded.
+    /// Messages that could not be decoded, and damaged chunks skipped.
     pub unreadable_messages: Vec<String>,
+    /// Set when the file had no usable summary: how much of it was read.
+    pub truncated: Option<Truncation>,
     /// Reading stopped at `max_sets`.
     pub stopped_at_max_sets: bool,
     /// Wall time, s.
@@ -167,16 +174,19 @@ pub fn replay(
     Ok(ReplaySummary {
         recording: recording.path().to_string(),
         frames_per_camera: outcome.report.cameras.iter().map(|c| c.received).collect(),
+        sync: outcome.report,
         sets_emitted: outcome.emitted,
         sets_reconstructed: totals.reconstructed,
         skipped: outcome.skipped.iter().map(SkippedEntry::from).collect(),
         unreadable_messages: outcome.read_errors.iter().map(|e| e.to_string()).collect(),
         stopped_at_max_sets: outcome.stopped,
+        truncated: recording.truncation().cloned(),
         seconds,
         fps: totals.reconstructed as f64 / seconds.max(1e-9),
         latency: totals.latencies(),
         median_v2v_mm: totals.median_v2v_mm(),
         sets_with_ground_truth: totals.v2v_medians.len() as u64,
+        views_left_out: totals.left_out,
         failed: totals.failed,
     })
 }

@@ -101,6 +101,17 @@ pub struct FailedSet {
     pub reason: String,
 }
 
+/// Views of reconstructed sets that were left out for one reason.
+#[derive(Debug, Clone, Serialize)]
+pub struct LeftOutViews {
+    /// Why (names the camera).
+    pub reason: String,
+    /// Sets it happened in.
+    pub sets: u64,
+    /// The first of them.
+    pub first_set: u64,
+}
+
 /// A set ready for the model.
 pub(crate) struct Prepared {
     pub index: u64,
@@ -114,6 +125,8 @@ pub(crate) struct Prepared {
     pub inputs: Tensor,
     pub projections: Tensor,
     pub ground_truth: Option<Vec<Point3<f32>>>,
+    /// Views that could not be used, with reasons.
+    pub left_out: Vec<String>,
     pub prepare_ms: f64,
 }
 
@@ -227,6 +240,7 @@ pub(crate) fn prepare(
         inputs,
         projections,
         ground_truth,
+        left_out: problems,
         prepare_ms: started.elapsed().as_secs_f64() * 1e3,
     })
 }
@@ -312,6 +326,8 @@ pub(crate) struct SinkTotals {
     pub v2v_medians: Vec<f64>,
     /// Reconstructed sets by the number of views they used.
     pub views_used: std::collections::BTreeMap<usize, u64>,
+    /// Views left out of reconstructed sets, by reason.
+    pub left_out: Vec<LeftOutViews>,
 }
 
 impl SinkTotals {
@@ -459,6 +475,16 @@ impl<'a> Sinks<'a> {
         totals
             .end_to_end_ms
             .push(done.prepared.emitted.elapsed().as_secs_f64() * 1e3);
+        for reason in &done.prepared.left_out {
+            match totals.left_out.iter_mut().find(|l| &l.reason == reason) {
+                Some(known) => known.sets += 1,
+                None => totals.left_out.push(LeftOutViews {
+                    reason: reason.clone(),
+                    sets: 1,
+                    first_set: done.prepared.index,
+                }),
+            }
+        }
         *totals
             .views_used
             .entry(done.prepared.cameras.len())

@@ -1,10 +1,12 @@
 //! MCAP recordings of a rig with Foxglove protobuf schemas: what `tofu synth
 //! record` writes and what replay reads.
 
+mod chunks;
 mod reader;
 pub mod schemas;
 mod writer;
 
+pub use chunks::Truncation;
 pub use reader::{
     RecordedMessage, RecordedMessages, Recording, RecordingOpenError, RecordingReadError, TimeRange,
 };

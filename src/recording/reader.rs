@@ -6,15 +6,15 @@
 
 use std::collections::HashMap;
 use std::fs::File;
-use std::io::{Read, Seek, SeekFrom};
+use std::io::{Read, Seek};
 use std::path::Path;
 
-use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedReaderOptions};
 use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader};
 use prost::Message;
 
 use nalgebra::Isometry3;
 
+use super::chunks::{ChunkMessages, Truncation, read_at, salvage_summary};
 use super::schemas::{
     CameraCalibration, CompressedImage, FaceGroundTruth, FrameTransforms, RawImage,
 };
@@ -120,6 +120,7 @@ pub struct Recording {
     rig: Rig,
     roles: HashMap<u16, ChannelRole>,
     sequence_is_trigger: bool,
+    truncation: Option<Truncation>,
 }
 
 impl Recording {
@@ -135,9 +136,16 @@ impl Recording {
             path: origin.clone(),
             problem,
         };
-        let summary = read_summary(&mut file)
-            .map_err(|e| format(format!("not a readable MCAP file: {e}")))?
-            .ok_or_else(|| format("no summary section: the file is truncated or was not closed; recover it with `mcap recover`".into()))?;
+        // Without a usable summary (a recorder killed, a copy cut short) the
+        // index is rebuilt from the records that are whole.
+        let (summary, truncation) = match read_summary(&mut file) {
+            Ok(Some(summary)) => (summary, None),
+            Ok(None) | Err(_) => {
+                let (summary, truncation) = salvage_summary(&mut file)
+                    .map_err(|e| format(format!("not a readable MCAP file: {e}")))?;
+                (summary, Some(truncation))
+            }
+        };
         let attached = read_rig_attachment(&mut file, &summary, &origin)?;
         let rig = match (rig, attached) {
             (Some(given), _) => given.clone(),
@@ -185,6 +193,7 @@ impl Recording {
             rig,
             roles,
             sequence_is_trigger,
+            truncation,
         };
         recording.check_rig(&mut file)?;
         Ok(recording)
@@ -193,6 +202,11 @@ impl Recording {
     /// The rig the recording is read with.
     pub fn rig(&self) -> &Rig {
         &self.rig
+    }
+
+    /// Where a file without a usable summary ends, and what could be read.
+    pub fn truncation(&self) -> Option<&Truncation> {
+        self.truncation.as_ref()
     }
 
     /// The file path.
@@ -227,31 +241,10 @@ impl Recording {
             path: self.path.clone(),
             source,
         })?;
-        let mut options = IndexedReaderOptions::new();
-        if let Some(start) = range.start_ns {
-            options = options.starting_at(start);
-        }
-        if let Some(end) = range.end_ns {
-            options = options.ending_before(end);
-        }
-        let topics: Vec<String> = self
-            .summary
-            .channels
-            .iter()
-            .filter(|(id, _)| self.roles.contains_key(id))
-            .map(|(_, c)| c.topic.clone())
-            .collect();
-        let reader = IndexedReader::new_with_options(&self.summary, options.include_topics(topics))
-            .map_err(|e| RecordingOpenError::Format {
-                path: self.path.clone(),
-                problem: format!("unusable index: {e}"),
-            })?;
+        let channels = self.roles.keys().copied().collect();
         Ok(RecordedMessages {
             recording: self,
-            reader,
-            file,
-            buffer: Vec::new(),
-            failed: false,
+            chunks: ChunkMessages::new(file, &self.summary, channels, range),
         })
     }
 
@@ -399,77 +392,35 @@ fn raw_image(raw: RawImage) -> Result<ImageData, String> {
 }
 
 /// Iterator over a recording's frames and ground truth; see [`Recording::messages`].
+/// A damaged chunk is one error item; the chunks after it are still read.
 pub struct RecordedMessages<'r> {
     recording: &'r Recording,
-    reader: IndexedReader,
-    file: File,
-    buffer: Vec<u8>,
-    failed: bool,
+    chunks: ChunkMessages,
 }
 
 impl Iterator for RecordedMessages<'_> {
     type Item = Result<RecordedMessage, RecordingReadError>;
 
     fn next(&mut self) -> Option<Self::Item> {
-        if self.failed {
-            return None;
-        }
         let recording = self.recording;
-        let fail = |problem: String| RecordingReadError {
-            path: recording.path.clone(),
-            topic: String::new(),
-            log_time_ns: 0,
-            problem,
-        };
         loop {
-            let event = match self.reader.next_event()? {
-                Ok(event) => event,
-                Err(e) => {
-                    // A broken chunk ends the read: the index can no longer be trusted.
-                    self.failed = true;
-                    return Some(Err(fail(format!("corrupt data: {e}"))));
-                }
-            };
-            match event {
-                IndexedReadEvent::ReadChunkRequest { offset, length } => {
-                    let inserted = read_at(&mut self.file, offset, length, &mut self.buffer)
-                        .map_err(|e| e.to_string())
-                        .and_then(|()| {
-                            self.reader
-                                .insert_chunk_record_data(offset, &self.buffer)
-                                .map_err(|e| e.to_string())
-                        });
-                    if let Err(problem) = inserted {
-                        self.failed = true;
-                        return Some(Err(fail(format!("chunk at byte {offset}: {problem}"))));
-                    }
-                }
-                IndexedReadEvent::Message { header, data } => {
-                    match recording.decode(
-                        header.channel_id,
-                        header.sequence,
-                        header.log_time,
-                        data,
-                    ) {
-                        Ok(Some(message)) => return Some(Ok(message)),
-                        Ok(None) => continue,
-                        Err(e) => return Some(Err(e)),
-                    }
+            match self.chunks.next()? {
+                Ok(m) => match recording.decode(m.channel_id, m.sequence, m.log_time, &m.data) {
+                    Ok(Some(message)) => return Some(Ok(message)),
+                    Ok(None) => continue,
+                    Err(e) => return Some(Err(e)),
+                },
+                Err(failure) => {
+                    return Some(Err(RecordingReadError {
+                        path: recording.path.clone(),
+                        topic: String::new(),
+                        log_time_ns: failure.start_ns,
+                        problem: failure.to_string(),
+                    }));
                 }
             }
         }
     }
-}
-
-fn read_at(
-    file: &mut File,
-    offset: u64,
-    length: usize,
-    buffer: &mut Vec<u8>,
-) -> std::io::Result<()> {
-    file.seek(SeekFrom::Start(offset))?;
-    buffer.resize(length, 0);
-    file.read_exact(buffer)
 }
 
 fn read_summary(file: &mut File) -> mcap::McapResult<Option<mcap::Summary>> {
@@ -561,31 +512,21 @@ fn first_messages(
     if wanted.is_empty() {
         return Ok(found);
     }
-    let mut reader = IndexedReader::new_with_options(
-        summary,
-        IndexedReaderOptions::new().include_topics(wanted.clone()),
-    )
-    .map_err(|e| format!("unusable index: {e}"))?;
-    let mut buffer = Vec::new();
-    while let Some(event) = reader.next_event() {
-        match event.map_err(|e| e.to_string())? {
-            IndexedReadEvent::ReadChunkRequest { offset, length } => {
-                read_at(file, offset, length, &mut buffer).map_err(|e| e.to_string())?;
-                reader
-                    .insert_chunk_record_data(offset, &buffer)
-                    .map_err(|e| e.to_string())?;
-            }
-            IndexedReadEvent::Message { header, data } => {
-                let Some(channel) = summary.channels.get(&header.channel_id) else {
-                    continue;
-                };
-                found
-                    .entry(channel.topic.clone())
-                    .or_insert_with(|| data.to_vec());
-                if found.len() == wanted.len() {
-                    break;
-                }
-            }
+    let channels = summary
+        .channels
+        .iter()
+        .filter(|(_, c)| wanted.contains(&c.topic))
+        .map(|(&id, _)| id)
+        .collect();
+    let file = file.try_clone().map_err(|e| e.to_string())?;
+    // A damaged chunk here is reported when the messages are read.
+    for message in ChunkMessages::new(file, summary, channels, TimeRange::default()).flatten() {
+        let Some(channel) = summary.channels.get(&message.channel_id) else {
+            continue;
+        };
+        found.entry(channel.topic.clone()).or_insert(message.data);
+        if found.len() == wanted.len() {
+            break;
         }
     }
     Ok(found)
@@ -757,8 +698,8 @@ fn read_rig_attachment(
         path: origin.to_string(),
         problem,
     };
-    let mut buffer = Vec::new();
-    read_at(file, index.offset, index.length as usize, &mut buffer)
+    let mut buffer = vec![0; index.length as usize];
+    read_at(file, index.offset, &mut buffer)
         .map_err(|e| format(format!("attachment `{RIG_ATTACHMENT}`: {e}")))?;
     let local = mcap::records::AttachmentIndex {
         offset: 0,
@@ -782,8 +723,8 @@ fn read_metadata_flag(file: &mut File, summary: &mcap::Summary, key: &str, value
     else {
         return false;
     };
-    let mut buffer = Vec::new();
-    if read_at(file, index.offset, index.length as usize, &mut buffer).is_err() {
+    let mut buffer = vec![0; index.length as usize];
+    if read_at(file, index.offset, &mut buffer).is_err() {
         return false;
     }
     let local = mcap::records::MetadataIndex {
