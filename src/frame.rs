@@ -150,6 +150,26 @@ impl ImageData {
     }
 }
 
+impl ImageData {
+    /// Width and height, from the header alone for JPEG and PNG (so a
+    /// corrupt header claiming a huge image is caught before decoding).
+    pub fn dimensions(&self) -> Result<(u32, u32), DecodeError> {
+        let header = |bytes: &[u8], format, name| {
+            image::ImageReader::with_format(std::io::Cursor::new(bytes), format)
+                .into_dimensions()
+                .map_err(|e| DecodeError::Codec {
+                    format: name,
+                    message: e.to_string(),
+                })
+        };
+        match self {
+            ImageData::Raw { width, height, .. } => Ok((*width, *height)),
+            ImageData::Jpeg(bytes) => header(bytes, image::ImageFormat::Jpeg, "JPEG"),
+            ImageData::Png(bytes) => header(bytes, image::ImageFormat::Png, "PNG"),
+        }
+    }
+}
+
 fn decode(
     bytes: &[u8],
     format: image::ImageFormat,

@@ -8,7 +8,7 @@
 //! - [`frame`]: frames (camera, trigger, exposure time, pixels).
 //! - [`sync`]: the sans-io frame-set synchronizer.
 //! - [`transport`]: live frames over iceoryx2 shared memory.
-//! - [`pipeline`]: the programs: live recording.
+//! - [`pipeline`]: the programs: live recording, replay, live reconstruction.
 //! - [`mesh`]: topology, normals, OBJ reading.
 //! - [`model`]: the ToFu network in candle.
 //! - [`recording`]: MCAP recordings with Foxglove protobuf schemas.
@@ -32,3 +32,18 @@ pub mod texture;
 pub mod train;
 pub mod transport;
 pub mod viz;
+
+/// An error and its causes on one line, each cause once: a message that
+/// already quotes its cause (`{path}: cannot read: {source}`) is not
+/// followed by it again.
+pub fn error_report(error: &anyhow::Error) -> String {
+    let mut report = error.to_string();
+    for cause in error.chain().skip(1) {
+        let cause = cause.to_string();
+        if !report.contains(&cause) {
+            report.push_str(": ");
+            report.push_str(&cause);
+        }
+    }
+    report
+}

@@ -501,13 +501,18 @@ fn parse_vector(text: &str) -> Result<Vector3<f64>, String> {
 }
 
 fn main() -> ExitCode {
+    // Output piped into `head` ends the program quietly, as with other tools.
+    // SAFETY: done first, before any thread exists; SIG_DFL is a valid handler.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     // iceoryx2 warns about its missing optional config file on every start.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(error) => {
-            eprintln!("error: {error:#}");
+            eprintln!("error: {}", tofu_rig::error_report(&error));
             ExitCode::FAILURE
         }
     }

@@ -212,13 +212,25 @@ impl ModelBundle {
 
     /// Reads a bundle; every problem names the tensor or field.
     pub fn load(path: &Path, device: &Device) -> Result<ModelBundle, BundleError> {
-        let fail = |problem: String| BundleError {
+        let bytes = std::fs::read(path).map_err(|e| BundleError {
             path: path.display().to_string(),
+            problem: format!("cannot read: {e}"),
+        })?;
+        ModelBundle::from_bytes(&bytes, &path.display().to_string(), device)
+    }
+
+    /// A bundle from the bytes of a file; `origin` names it in errors.
+    pub fn from_bytes(
+        bytes: &[u8],
+        origin: &str,
+        device: &Device,
+    ) -> Result<ModelBundle, BundleError> {
+        let fail = |problem: String| BundleError {
+            path: origin.to_string(),
             problem,
         };
-        let bytes = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
         let (_, header) =
-            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| fail(e.to_string()))?;
+            safetensors::SafeTensors::read_metadata(bytes).map_err(|e| fail(e.to_string()))?;
         let config_text = header
             .metadata()
             .as_ref()
@@ -226,7 +238,7 @@ impl ModelBundle {
             .ok_or_else(|| fail(format!("no `{CONFIG_KEY}` metadata")))?;
         let config: ModelConfig =
             serde_json::from_str(config_text).map_err(|e| fail(format!("`{CONFIG_KEY}`: {e}")))?;
-        let all = candle_core::safetensors::load_buffer(&bytes, device)
+        let all = candle_core::safetensors::load_buffer(bytes, device)
             .map_err(|e| fail(e.to_string()))?;
         let mut global = HashMap::new();
         let mut dense = HashMap::new();

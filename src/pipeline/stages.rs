@@ -253,17 +253,16 @@ fn decode_view(
     keep_jpeg: bool,
 ) -> Result<(image::RgbImage, Option<Vec<u8>>), String> {
     let named = |e: &dyn std::fmt::Display| format!("camera `{}`: {e}", camera.name);
-    let rgb = data.to_rgb().map_err(|e| named(&e))?;
+    // The size is checked from the header before anything is decoded.
+    let (width, height) = data.dimensions().map_err(|e| named(&e))?;
     let size = (camera.resolution.width, camera.resolution.height);
-    if rgb.dimensions() != size {
+    if (width, height) != size {
         return Err(named(&format!(
-            "image is {}×{}, its calibration {}×{}",
-            rgb.width(),
-            rgb.height(),
-            size.0,
-            size.1
+            "image is {width}×{height}, its calibration {}×{}",
+            size.0, size.1
         )));
     }
+    let rgb = data.to_rgb().map_err(|e| named(&e))?;
     let jpeg = match (keep_jpeg, data) {
         (false, _) => None,
         (true, ImageData::Jpeg(bytes)) => Some(bytes.clone()),

@@ -18,6 +18,9 @@ use super::reader::TimeRange;
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 /// Opcode and length in front of every record.
 const RECORD_PREFIX: u64 = 9;
+/// Largest decompressed chunk accepted: far above what any recorder writes
+/// (about 1 MiB), far below what a corrupt size field could make us allocate.
+const MAX_CHUNK_BYTES: u64 = 1 << 30;
 
 /// How much of a file without a usable summary could be read.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
@@ -143,6 +146,9 @@ impl Scan {
         };
         match record {
             Record::Chunk { header, data } => {
+                if header.uncompressed_size > MAX_CHUNK_BYTES {
+                    return;
+                }
                 let Ok(records) = ChunkReader::new(header.clone(), &data)
                     .and_then(|reader| reader.collect::<Result<Vec<_>, _>>())
                 else {
@@ -283,6 +289,7 @@ impl std::fmt::Display for ChunkFailure {
 /// order of their first log time, each chunk's messages in log-time order.
 pub(crate) struct ChunkMessages {
     file: File,
+    file_bytes: u64,
     chunks: VecDeque<ChunkIndex>,
     channels: HashSet<u16>,
     range: TimeRange,
@@ -313,6 +320,7 @@ impl ChunkMessages {
             .collect();
         chunks.sort_by_key(|c| (c.message_start_time, c.chunk_start_offset));
         ChunkMessages {
+            file_bytes: file.metadata().map_or(0, |m| m.len()),
             file,
             chunks: chunks.into(),
             channels,
@@ -324,6 +332,16 @@ impl ChunkMessages {
 
     /// Reads and decompresses one chunk into `pending`.
     fn load(&mut self, chunk: &ChunkIndex) -> Result<(), String> {
+        let inside = chunk
+            .chunk_start_offset
+            .checked_add(chunk.chunk_length)
+            .is_some_and(|end| end <= self.file_bytes);
+        if !inside {
+            return Err(format!(
+                "the index gives it {} bytes, past the end of the file",
+                chunk.chunk_length
+            ));
+        }
         let length = usize::try_from(chunk.chunk_length).map_err(|e| e.to_string())?;
         self.buffer.resize(length, 0);
         read_at(&mut self.file, chunk.chunk_start_offset, &mut self.buffer)
@@ -343,6 +361,12 @@ impl ChunkMessages {
         else {
             return Err("not a chunk".into());
         };
+        if header.uncompressed_size > MAX_CHUNK_BYTES {
+            return Err(format!(
+                "claims {} bytes decompressed",
+                header.uncompressed_size
+            ));
+        }
         let start = self.range.start_ns.unwrap_or(0);
         let end = self.range.end_ns.unwrap_or(u64::MAX);
         let mut messages = Vec::new();

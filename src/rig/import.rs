@@ -136,9 +136,17 @@ pub fn assemble_rig(cameras: Vec<Camera>, settings: &RigSettings, origin: &str) 
 /// Cameras come out sorted by name; translations are converted from `unit`
 /// (the reference uses centimetres) to metres.
 pub fn cameras_from_reference_json(path: &Path, unit: LengthUnit) -> Result<Vec<Camera>> {
-    let origin = path.display().to_string();
-    let text = read(path)?;
-    let root: Value = serde_json::from_str(&text).map_err(|e| RigError::Syntax {
+    cameras_from_reference_json_str(&read(path)?, &path.display().to_string(), unit)
+}
+
+/// [`cameras_from_reference_json`] on text already read; `origin` names it in errors.
+pub fn cameras_from_reference_json_str(
+    text: &str,
+    origin: &str,
+    unit: LengthUnit,
+) -> Result<Vec<Camera>> {
+    let origin = origin.to_string();
+    let root: Value = serde_json::from_str(text).map_err(|e| RigError::Syntax {
         origin: origin.clone(),
         location: Location::Rig,
         message: e.to_string(),
@@ -185,9 +193,17 @@ pub fn cameras_from_reference_json(path: &Path, unit: LengthUnit) -> Result<Vec<
 /// Reads one camera from an OpenCV or ROS CameraInfo YAML file (see the
 /// module docs for the keys). Translations are converted from `unit` to metres.
 pub fn camera_from_camera_info_yaml(path: &Path, unit: LengthUnit) -> Result<Camera> {
-    let origin = path.display().to_string();
-    let text = read(path)?;
-    let yaml: serde_yaml_ng::Value = serde_yaml_ng::from_str(&opencv_yaml_as_plain_yaml(&text))
+    camera_from_camera_info_yaml_str(&read(path)?, &path.display().to_string(), unit)
+}
+
+/// [`camera_from_camera_info_yaml`] on text already read; `origin` names it in errors.
+pub fn camera_from_camera_info_yaml_str(
+    text: &str,
+    origin: &str,
+    unit: LengthUnit,
+) -> Result<Camera> {
+    let origin = origin.to_string();
+    let yaml: serde_yaml_ng::Value = serde_yaml_ng::from_str(&opencv_yaml_as_plain_yaml(text))
         .map_err(|e| RigError::Syntax {
             origin: origin.clone(),
             location: Location::Rig,
@@ -198,7 +214,8 @@ pub fn camera_from_camera_info_yaml(path: &Path, unit: LengthUnit) -> Result<Cam
         location: Location::Rig,
         message: format!("unsupported YAML structure: {e}"),
     })?;
-    let stem = path
+    // Unnamed cameras are named after their file.
+    let stem = Path::new(&origin)
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();

@@ -83,7 +83,7 @@ fn main() -> std::process::ExitCode {
     match run(Args::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(error) => {
-            eprintln!("error: {error:#}");
+            eprintln!("error: {}", tofu_rig::error_report(&error));
             std::process::ExitCode::FAILURE
         }
     }
