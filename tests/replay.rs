@@ -87,3 +87,75 @@ fn sample_replays_into_rerun_obj_and_usd() {
     let rrd = std::fs::metadata(dir.path().join("out.rrd")).expect("rrd");
     assert!(rrd.len() > 100_000, "rrd of {} bytes", rrd.len());
 }
+
+/// A rig with lens distortion: its images are undistorted before the model,
+/// which then sees what a pinhole rig with the same intrinsics and poses
+/// sees: the meshes agree with those of the same performance recorded
+/// through ideal lenses. Measured: 0.76 mm apart (median; what is left is the
+/// network's response to resampled pixels), 1.52 mm without undistortion.
+#[test]
+fn a_rig_with_lens_distortion_reconstructs_like_its_pinhole_twin() {
+    use tofu_rig::recording::ImageFormat;
+    use tofu_rig::rig::Rig;
+    use tofu_rig::synth::faults::TimingFaults;
+    use tofu_rig::synth::record::{RecordSpec, record_synthetic};
+    use tofu_rig::synth::sequence::PerformanceSpec;
+
+    let dir = tempfile::tempdir().expect("temp dir");
+    // The sample rig's lenses, made strongly barrel-shaped.
+    let mut distorted = Rig::load(&common::rig_config("sparse-4cam.toml")).expect("rig");
+    for camera in &mut distorted.cameras {
+        camera.distortion = tofu_rig::rig::Distortion::PlumbBob {
+            k1: -1.0,
+            k2: 0.0,
+            p1: 0.0,
+            p2: 0.0,
+            k3: 0.0,
+        };
+    }
+    let pinhole = distorted.undistorted();
+    let spec = RecordSpec {
+        performance: PerformanceSpec {
+            fps: 30.0,
+            frames: 1,
+            seed: 11,
+        },
+        subject_seed: 4,
+        image_format: ImageFormat::Png,
+        faults: TimingFaults::default(),
+        noise_sigma: 0.0,
+        triggers: true,
+        exposure_spread: 0.0,
+    };
+    let bundle = shipped_model();
+    let mut meshes = Vec::new();
+    for (name, rig) in [("distorted", &distorted), ("pinhole", &pinhole)] {
+        let path = dir.path().join(format!("{name}.mcap"));
+        record_synthetic(common::face_model(), rig, &spec, &path, |_| {}).expect("record");
+        let recording = Recording::open(&path, None).expect("open");
+        let obj_dir = dir.path().join(name);
+        let settings = ReplaySettings {
+            sinks: SinkSettings {
+                obj_dir: Some(obj_dir.clone()),
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let summary = replay(&recording, &bundle, &settings, &|_| {}).expect("replay");
+        assert_eq!(summary.sets_reconstructed, 1, "{name}: {:?}", summary.failed);
+        let obj = tofu_rig::mesh::read_obj(&obj_dir.join("frame_000000.obj")).expect("obj");
+        meshes.push(obj.positions);
+    }
+    let mut apart_mm: Vec<f32> = meshes[0]
+        .iter()
+        .zip(&meshes[1])
+        .map(|(a, b)| {
+            let d: f32 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
+            d.sqrt() * 1000.0
+        })
+        .collect();
+    apart_mm.sort_by(f32::total_cmp);
+    let median = apart_mm[apart_mm.len() / 2];
+    eprintln!("distorted rig vs pinhole twin: median {median:.3} mm apart");
+    assert!(median < 1.1, "meshes {median:.3} mm apart");
+}

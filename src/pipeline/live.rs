@@ -21,8 +21,8 @@ use serde::Serialize;
 use super::latest::{LatestSlot, Taken};
 use super::record::{StopReason, StopWhen, receive_frames, write_frames};
 use super::stages::{
-    FailedSet, Keep, LeftOutViews, SinkSettings, SinkTotals, Sinks, StageLatencies, model_for_rig,
-    prepare, reconstruct,
+    FailedSet, Keep, LeftOutViews, Preparation, SinkSettings, SinkTotals, Sinks, StageLatencies,
+    reconstruct,
 };
 use crate::frame::{Frame, ImageData};
 use crate::model::bundle::ModelBundle;
@@ -141,10 +141,11 @@ struct Shared {
 
 /// Runs the live pipeline on `rig` until `settings.stop` says so.
 pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Result<LiveSummary> {
-    let tofu = model_for_rig(bundle, rig, &format!("rig `{}`", rig.name))?;
+    let preparation = Preparation::new(rig, bundle, Keep::for_sinks(&settings.sinks));
+    let tofu = preparation.model()?;
     let node = ipc::create_node(&format!("tofu-live-{}", std::process::id()))?;
     let mut subscriber = RigSubscriber::open(&node, rig)?;
-    let mut sinks = Sinks::open(&settings.sinks, rig, bundle)?;
+    let mut sinks = Sinks::open(&settings.sinks, &preparation.rig, bundle)?;
     let mut sync_config = SyncConfig::for_rig(rig);
     sync_config.emit_incomplete = !settings.complete_only;
     let mut sync = Synchronizer::<ImageData>::new(sync_config);
@@ -152,7 +153,6 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
     let shared = Shared::default();
     let started = Instant::now();
     let metres_per_unit = bundle.config.metres_per_unit as f32;
-    let keep = Keep::for_sinks(&settings.sinks);
     let (to_recorder, from_receiver) =
         crossbeam_channel::bounded::<Frame>(settings.record_queue.max(1));
 
@@ -181,7 +181,8 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
                     Taken::Empty => continue,
                     Taken::Closed => break,
                 };
-                let done = prepare(rig, bundle, set, emitted, None, keep)
+                let done = preparation
+                    .prepare(set, emitted, None)
                     .and_then(|prepared| reconstruct(&tofu, prepared, metres_per_unit));
                 match done {
                     Ok(done) => {

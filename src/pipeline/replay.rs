@@ -15,13 +15,12 @@ use nalgebra::Point3;
 use serde::Serialize;
 
 use super::stages::{
-    FailedSet, Keep, LeftOutViews, Prepared, Reconstructed, SinkSettings, Sinks, StageLatencies,
-    model_for_rig, prepare, reconstruct,
+    FailedSet, Keep, LeftOutViews, Preparation, Prepared, Reconstructed, SinkSettings, Sinks,
+    StageLatencies, reconstruct,
 };
 use crate::frame::ImageData;
 use crate::model::bundle::ModelBundle;
 use crate::recording::{RecordedMessage, Recording, RecordingReadError, TimeRange, Truncation};
-use crate::rig::Rig;
 use crate::sync::{FrameSet, SkippedSet, SyncConfig, SyncEvent, SyncReport, Synchronizer};
 
 /// What to replay and where the results go.
@@ -124,8 +123,9 @@ pub fn replay(
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<ReplaySummary> {
     let rig = recording.rig();
-    let tofu = model_for_rig(bundle, rig, recording.path())?;
-    let mut sinks = Sinks::open(&settings.sinks, rig, bundle)?;
+    let preparation = Preparation::new(rig, bundle, Keep::for_sinks(&settings.sinks));
+    let tofu = preparation.model()?;
+    let mut sinks = Sinks::open(&settings.sinks, &preparation.rig, bundle)?;
     let mut sync_config = SyncConfig::for_rig(rig);
     sync_config.emit_incomplete = !settings.complete_only;
     let queue = settings.queue.max(1);
@@ -135,8 +135,8 @@ pub fn replay(
     let metres_per_unit = bundle.config.metres_per_unit as f32;
 
     let (outcome, sink_result) = std::thread::scope(|scope| {
-        let reader =
-            scope.spawn(|| read_and_prepare(recording, bundle, sync_config, settings, to_model));
+        let reader = scope
+            .spawn(|| read_and_prepare(recording, &preparation, sync_config, settings, to_model));
         let sinking = scope.spawn(move || -> Result<_> {
             for stage in from_model {
                 match stage {
@@ -196,16 +196,14 @@ pub fn replay(
 /// because a recording logs a trigger's ground truth after its images.
 fn read_and_prepare(
     recording: &Recording,
-    bundle: &ModelBundle,
+    preparation: &Preparation,
     sync_config: SyncConfig,
     settings: &ReplaySettings,
     out: crossbeam_channel::Sender<Stage<Prepared>>,
 ) -> Result<ReadOutcome> {
     let rig = recording.rig();
     let mut reader = Reader {
-        rig,
-        bundle,
-        keep: Keep::for_sinks(&settings.sinks),
+        preparation,
         out,
         tolerance_ns: (rig.sync_tolerance_ms * 1e6) as u64,
         limit: settings.max_sets.unwrap_or(u64::MAX),
@@ -257,9 +255,7 @@ fn read_and_prepare(
 
 /// State of the reader stage.
 struct Reader<'a> {
-    rig: &'a Rig,
-    bundle: &'a ModelBundle,
-    keep: Keep,
+    preparation: &'a Preparation<'a>,
     out: crossbeam_channel::Sender<Stage<Prepared>>,
     tolerance_ns: u64,
     limit: u64,
@@ -295,8 +291,7 @@ impl Reader<'_> {
         };
         for set in self.pending.drain(..=last).collect::<Vec<_>>() {
             let truth = take_truth(&mut self.truths, &set, self.tolerance_ns);
-            let stage = match prepare(self.rig, self.bundle, set, Instant::now(), truth, self.keep)
-            {
+            let stage = match self.preparation.prepare(set, Instant::now(), truth) {
                 Ok(prepared) => Stage::Item(prepared),
                 Err(failed) => Stage::Failed(failed),
             };

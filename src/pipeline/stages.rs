@@ -1,5 +1,6 @@
 //! The stages every reconstruction program shares, whatever the source:
-//! prepare (decode, check and resize a frame set's views into network inputs),
+//! prepare (decode, check, undistort and resize a frame set's views into
+//! network inputs),
 //! reconstruct (the model), and the sinks (temporal filter, rerun, OBJ, USD,
 //! textures), with the accounting of what each set became.
 
@@ -17,7 +18,7 @@ use crate::mesh::vertex_normals;
 use crate::model::bundle::ModelBundle;
 use crate::model::preprocess::network_views;
 use crate::model::tofu::Tofu;
-use crate::rig::{Distortion, Rig};
+use crate::rig::{Camera, Rig, UndistortMap};
 use crate::sync::FrameSet;
 use crate::temporal::{MeshFilterSettings, OneEuroMeshFilter};
 use crate::texture::{TextureSettings, View, bake};
@@ -157,98 +158,121 @@ impl Keep {
     }
 }
 
-/// The model placed on a rig, refusing rigs it cannot run on yet.
-pub(crate) fn model_for_rig(bundle: &ModelBundle, rig: &Rig, origin: &str) -> Result<Tofu> {
-    if let Some(camera) = rig
-        .cameras
-        .iter()
-        .find(|c| !matches!(c.distortion, Distortion::None))
-    {
-        anyhow::bail!(
-            "{origin}: camera `{}` has lens distortion; reconstruction needs undistorted images (undistortion is not implemented yet)",
-            camera.name
-        );
-    }
-    Ok(Tofu::for_rig(bundle, rig, &Device::Cpu)?)
+/// How a run turns frame sets into network inputs: the rig seen as ideal
+/// pinhole cameras (what the model, the texture baker and rerun are given)
+/// and the undistortion maps of the cameras with lens distortion.
+pub(crate) struct Preparation<'a> {
+    /// The rig with every camera as a pinhole (same intrinsics and poses).
+    pub rig: Rig,
+    cameras: &'a [Camera],
+    maps: Vec<Option<UndistortMap>>,
+    bundle: &'a ModelBundle,
+    keep: Keep,
 }
 
-/// Decodes the views of a set (in parallel) into network inputs; views that
-/// cannot be used are named in the failure when too few are left.
-pub(crate) fn prepare(
-    rig: &Rig,
-    bundle: &ModelBundle,
-    set: FrameSet<ImageData>,
-    emitted: Instant,
-    ground_truth: Option<Vec<Point3<f32>>>,
-    keep: Keep,
-) -> Result<Prepared, FailedSet> {
-    use rayon::prelude::*;
-    let started = Instant::now();
-    let views: Vec<(usize, ImageData)> = set
-        .views
-        .into_iter()
-        .enumerate()
-        .filter_map(|(camera, view)| view.map(|(_, image)| (camera, image)))
-        .collect();
-    let decoded: Vec<_> = views
-        .par_iter()
-        .map(|(camera, data)| decode_view(&rig.cameras[*camera], data, keep.jpegs))
-        .collect();
-    let fail = |reason: String| FailedSet {
-        index: set.index,
-        reference_ns: set.reference_ns,
-        reason,
-    };
-    let mut good = Vec::new();
-    let mut problems = Vec::new();
-    for ((camera, _), result) in views.iter().zip(decoded) {
-        match result {
-            Ok((rgb, jpeg)) => good.push((*camera, rgb, jpeg)),
-            Err(problem) => problems.push(problem),
+impl<'a> Preparation<'a> {
+    /// For frames of `rig`'s cameras, for `bundle`, keeping what `keep` says.
+    pub fn new(rig: &'a Rig, bundle: &'a ModelBundle, keep: Keep) -> Preparation<'a> {
+        Preparation {
+            rig: rig.undistorted(),
+            cameras: &rig.cameras,
+            maps: rig.undistort_maps(),
+            bundle,
+            keep,
         }
     }
-    let needed = rig.min_views.max(2);
-    if good.len() < needed {
-        let detail = if problems.is_empty() {
-            String::new()
-        } else {
-            format!(" ({})", problems.join("; "))
-        };
-        return Err(fail(format!(
-            "{} usable views, the rig needs {needed}{detail}",
-            good.len()
-        )));
+
+    /// The model placed on the rig.
+    pub fn model(&self) -> Result<Tofu> {
+        Ok(Tofu::for_rig(self.bundle, &self.rig, &Device::Cpu)?)
     }
-    let images: Vec<_> = good.iter().map(|(_, rgb, _)| rgb).collect();
-    let cameras: Vec<_> = good.iter().map(|(c, _, _)| &rig.cameras[*c]).collect();
-    let (inputs, projections) = network_views(&images, &cameras, &bundle.config, &Device::Cpu)
-        .map_err(|e| fail(format!("network input: {e}")))?;
-    Ok(Prepared {
-        index: set.index,
-        reference_ns: set.reference_ns,
-        emitted,
-        cameras: good.iter().map(|(c, _, _)| *c).collect(),
-        jpegs: good
-            .iter_mut()
-            .filter_map(|(c, _, jpeg)| jpeg.take().map(|j| (*c, j)))
-            .collect(),
-        images: if keep.images {
-            good.into_iter().map(|(_, rgb, _)| rgb).collect()
-        } else {
-            Vec::new()
-        },
-        inputs,
-        projections,
-        ground_truth,
-        left_out: problems,
-        prepare_ms: started.elapsed().as_secs_f64() * 1e3,
-    })
+
+    /// Decodes (and undistorts) the views of a set in parallel into network
+    /// inputs; views that cannot be used are named, in the failure when too
+    /// few are left.
+    pub fn prepare(
+        &self,
+        set: FrameSet<ImageData>,
+        emitted: Instant,
+        ground_truth: Option<Vec<Point3<f32>>>,
+    ) -> Result<Prepared, FailedSet> {
+        use rayon::prelude::*;
+        let started = Instant::now();
+        let views: Vec<(usize, ImageData)> = set
+            .views
+            .into_iter()
+            .enumerate()
+            .filter_map(|(camera, view)| view.map(|(_, image)| (camera, image)))
+            .collect();
+        let decoded: Vec<_> = views
+            .par_iter()
+            .map(|(camera, data)| {
+                decode_view(
+                    &self.cameras[*camera],
+                    self.maps[*camera].as_ref(),
+                    data,
+                    self.keep.jpegs,
+                )
+            })
+            .collect();
+        let fail = |reason: String| FailedSet {
+            index: set.index,
+            reference_ns: set.reference_ns,
+            reason,
+        };
+        let mut good = Vec::new();
+        let mut problems = Vec::new();
+        for ((camera, _), result) in views.iter().zip(decoded) {
+            match result {
+                Ok((rgb, jpeg)) => good.push((*camera, rgb, jpeg)),
+                Err(problem) => problems.push(problem),
+            }
+        }
+        let needed = self.rig.min_views.max(2);
+        if good.len() < needed {
+            let detail = if problems.is_empty() {
+                String::new()
+            } else {
+                format!(" ({})", problems.join("; "))
+            };
+            return Err(fail(format!(
+                "{} usable views, the rig needs {needed}{detail}",
+                good.len()
+            )));
+        }
+        let images: Vec<_> = good.iter().map(|(_, rgb, _)| rgb).collect();
+        let cameras: Vec<_> = good.iter().map(|(c, _, _)| &self.rig.cameras[*c]).collect();
+        let (inputs, projections) =
+            network_views(&images, &cameras, &self.bundle.config, &Device::Cpu)
+                .map_err(|e| fail(format!("network input: {e}")))?;
+        Ok(Prepared {
+            index: set.index,
+            reference_ns: set.reference_ns,
+            emitted,
+            cameras: good.iter().map(|(c, _, _)| *c).collect(),
+            jpegs: good
+                .iter_mut()
+                .filter_map(|(c, _, jpeg)| jpeg.take().map(|j| (*c, j)))
+                .collect(),
+            images: if self.keep.images {
+                good.into_iter().map(|(_, rgb, _)| rgb).collect()
+            } else {
+                Vec::new()
+            },
+            inputs,
+            projections,
+            ground_truth,
+            left_out: problems,
+            prepare_ms: started.elapsed().as_secs_f64() * 1e3,
+        })
+    }
 }
 
-/// One view decoded and checked against its calibration (and its JPEG for
-/// rerun when asked); the error names the camera.
+/// One view decoded, checked against its calibration and undistorted (and
+/// its JPEG for rerun when asked); the error names the camera.
 fn decode_view(
-    camera: &crate::rig::Camera,
+    camera: &Camera,
+    undistort: Option<&UndistortMap>,
     data: &ImageData,
     keep_jpeg: bool,
 ) -> Result<(image::RgbImage, Option<Vec<u8>>), String> {
@@ -262,10 +286,13 @@ fn decode_view(
             size.0, size.1
         )));
     }
-    let rgb = data.to_rgb().map_err(|e| named(&e))?;
+    let mut rgb = data.to_rgb().map_err(|e| named(&e))?;
+    if let Some(map) = undistort {
+        rgb = map.apply(&rgb);
+    }
     let jpeg = match (keep_jpeg, data) {
         (false, _) => None,
-        (true, ImageData::Jpeg(bytes)) => Some(bytes.clone()),
+        (true, ImageData::Jpeg(bytes)) if undistort.is_none() => Some(bytes.clone()),
         (true, _) => {
             let mut bytes = Vec::new();
             image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 85)

@@ -11,6 +11,7 @@ mod error;
 mod file;
 pub mod import;
 mod report;
+mod undistort;
 mod volume;
 
 use std::path::Path;
@@ -21,6 +22,7 @@ pub use camera::{Camera, PinholeIntrinsics, Resolution, UndistortError};
 pub use distortion::{Distortion, DistortionError};
 pub use error::{Location, Result, RigError};
 pub use report::check_report;
+pub use undistort::UndistortMap;
 pub use volume::CaptureVolume;
 
 /// A validated capture rig.
