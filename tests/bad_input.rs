@@ -64,7 +64,10 @@ fn read_frames(recording: &Recording) -> Result<(Vec<(usize, u64, u64)>, Vec<Str
 fn error_of<T>(result: Result<T, impl std::fmt::Display>) -> String {
     match result {
         Ok(_) => panic!("expected an error"),
-        Err(e) => e.to_string(),
+        Err(e) => {
+            eprintln!("{e}");
+            e.to_string()
+        }
     }
 }
 
@@ -87,6 +90,7 @@ fn a_truncated_recording_reads_what_is_intact() -> Result<()> {
 
     let recording = Recording::open(&cut, None)?;
     let truncation = recording.truncation().context("reported as truncated")?;
+    eprintln!("{truncation}");
     assert_eq!(truncation.file_bytes, (bytes.len() * 3 / 5) as u64);
     assert!(truncation.intact_bytes <= truncation.file_bytes);
     assert!(truncation.problem.contains("byte"), "{truncation}");
@@ -143,6 +147,7 @@ fn a_damaged_chunk_is_reported_and_the_rest_is_read() -> Result<()> {
             Err(e) => errors.push(e.to_string()),
         }
     }
+    eprintln!("{errors:?}");
     assert!(!errors.is_empty(), "the damage is reported");
     assert!(
         errors

@@ -142,7 +142,11 @@ fn a_rig_with_lens_distortion_reconstructs_like_its_pinhole_twin() {
             ..Default::default()
         };
         let summary = replay(&recording, &bundle, &settings, &|_| {}).expect("replay");
-        assert_eq!(summary.sets_reconstructed, 1, "{name}: {:?}", summary.failed);
+        assert_eq!(
+            summary.sets_reconstructed, 1,
+            "{name}: {:?}",
+            summary.failed
+        );
         let obj = tofu_rig::mesh::read_obj(&obj_dir.join("frame_000000.obj")).expect("obj");
         meshes.push(obj.positions);
     }

@@ -69,13 +69,14 @@ pub enum RecordingOpenError {
     },
 }
 
-/// A message that could not be decoded; reading can go on after it.
+/// A message (or a chunk of them) that could not be read; reading can go
+/// on after it.
 #[derive(Debug, Clone, thiserror::Error)]
-#[error("{path}: topic `{topic}` at {log_time_ns} ns: {problem}")]
+#[error("{path}: {}{problem}", if topic.is_empty() { String::new() } else { format!("topic `{topic}` at {log_time_ns} ns: ") })]
 pub struct RecordingReadError {
     /// File path.
     pub path: String,
-    /// Channel topic.
+    /// Channel topic (empty for a damaged chunk, whose problem says where it is).
     pub topic: String,
     /// Message log time, ns.
     pub log_time_ns: u64,
