@@ -85,26 +85,14 @@ enum MeshFilter {
 
 #[derive(Args)]
 struct ReplayArgs {
-    /// MCAP recording.
-    recording: PathBuf,
+    #[command(flatten)]
+    source: RecordingArgs,
     /// Model bundle.
     #[arg(long, default_value = "models/tofu-lite.safetensors")]
     model: PathBuf,
-    /// Rig TOML [default: the recording's rig.toml attachment].
-    #[arg(long)]
-    rig: Option<PathBuf>,
     /// Stop after this many frame sets.
     #[arg(long)]
     max_sets: Option<u64>,
-    /// Start, seconds from the first message.
-    #[arg(long)]
-    start_s: Option<f64>,
-    /// End, seconds from the first message.
-    #[arg(long)]
-    end_s: Option<f64>,
-    /// Reconstruct only complete frame sets.
-    #[arg(long)]
-    complete_only: bool,
     /// Machine-readable summary (JSON).
     #[arg(long)]
     report: Option<PathBuf>,
@@ -312,6 +300,13 @@ struct TrainArgs {
 
 #[derive(Args)]
 struct InspectArgs {
+    #[command(flatten)]
+    source: RecordingArgs,
+}
+
+/// A recording, the part of it read, and which frame sets count.
+#[derive(Args)]
+struct RecordingArgs {
     /// MCAP recording.
     recording: PathBuf,
     /// Rig TOML [default: the recording's rig.toml attachment].
@@ -323,9 +318,30 @@ struct InspectArgs {
     /// End, seconds from the first message.
     #[arg(long)]
     end_s: Option<f64>,
-    /// Emit only complete frame sets (else sets with at least the rig's minimum views too).
+    /// Use only complete frame sets (else sets with at least the rig's minimum views too).
     #[arg(long)]
     complete_only: bool,
+}
+
+impl RecordingArgs {
+    /// The recording opened (checked against the rig when one is given).
+    fn open(&self) -> anyhow::Result<tofu_rig::recording::Recording> {
+        let given = self.rig.as_deref().map(Rig::load).transpose()?;
+        Ok(tofu_rig::recording::Recording::open(
+            &self.recording,
+            given.as_ref(),
+        )?)
+    }
+
+    /// The selected time range of `recording`.
+    fn range(&self, recording: &tofu_rig::recording::Recording) -> tofu_rig::recording::TimeRange {
+        let (first_ns, _) = recording.time_span_ns().unwrap_or((0, 0));
+        let at = |s: Option<f64>| s.map(|s| first_ns.saturating_add((s * 1e9).max(0.0) as u64));
+        tofu_rig::recording::TimeRange {
+            start_ns: at(self.start_s),
+            end_ns: at(self.end_s),
+        }
+    }
 }
 
 #[derive(Args)]
@@ -551,21 +567,14 @@ fn load_face_model(
 
 fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     use tofu_rig::pipeline::replay::{ReplaySettings, replay};
-    use tofu_rig::recording::{Recording, TimeRange};
 
-    let given = args.rig.as_deref().map(Rig::load).transpose()?;
-    let recording = Recording::open(&args.recording, given.as_ref())?;
+    let recording = args.source.open()?;
     let bundle =
         tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
-    let (first_ns, _) = recording.time_span_ns().unwrap_or((0, 0));
-    let at = |s: Option<f64>| s.map(|s| first_ns.saturating_add((s * 1e9).max(0.0) as u64));
     let settings = ReplaySettings {
-        range: TimeRange {
-            start_ns: at(args.start_s),
-            end_ns: at(args.end_s),
-        },
+        range: args.source.range(&recording),
         max_sets: args.max_sets,
-        complete_only: args.complete_only,
+        complete_only: args.source.complete_only,
         queue: args.queue,
         sinks: sink_settings(&args.sinks),
     };
@@ -1161,20 +1170,14 @@ fn parity(dir: &std::path::Path, bundle: Option<&std::path::Path>) -> anyhow::Re
 
 fn inspect(args: InspectArgs) -> anyhow::Result<()> {
     use tofu_rig::pipeline::inspect::synchronize_recording;
-    use tofu_rig::recording::{Recording, TimeRange};
     use tofu_rig::sync::SyncConfig;
 
-    let given = args.rig.as_deref().map(Rig::load).transpose()?;
-    let recording = Recording::open(&args.recording, given.as_ref())?;
+    let recording = args.source.open()?;
     let rig = recording.rig();
     let (first_ns, last_ns) = recording.time_span_ns().unwrap_or((0, 0));
-    let at = |s: Option<f64>| s.map(|s| first_ns.saturating_add((s * 1e9).max(0.0) as u64));
-    let range = TimeRange {
-        start_ns: at(args.start_s),
-        end_ns: at(args.end_s),
-    };
+    let range = args.source.range(&recording);
     let mut config = SyncConfig::for_rig(rig);
-    config.emit_incomplete = !args.complete_only;
+    config.emit_incomplete = !args.source.complete_only;
     let result = synchronize_recording(&recording, config, range)?;
     let report = &result.report;
     println!(

@@ -219,31 +219,36 @@ fn unknown_schemas_and_encodings_are_named_and_foreign_channels_ignored() -> Res
     synthetic(&path)?;
     let (all, _) = read_frames(&Recording::open(&path, None)?)?;
 
-    let schema = dir.path().join("schema.mcap");
-    rewrite(&path, &schema, true, |c, d| {
-        let c = if c.topic == "/cam02/image" {
-            with_schema(c, "acme.Image")
-        } else {
-            c.clone()
-        };
-        Some((c, d.to_vec()))
-    })?;
-    let message = error_of(Recording::open(&schema, None));
-    for part in ["schema.mcap", "/cam02/image", "acme.Image"] {
-        assert!(message.contains(part), "{message}");
-    }
-
-    let encoding = dir.path().join("encoding.mcap");
-    rewrite(&path, &encoding, true, |c, d| {
+    let unknown_schema = |c: &mcap::Channel<'static>| match c.topic.as_str() {
+        "/cam02/image" => with_schema(c, "acme.Image"),
+        _ => c.clone(),
+    };
+    let unknown_encoding = |c: &mcap::Channel<'static>| {
         let mut c = c.clone();
         if c.topic == "/cam01/image" {
             c.message_encoding = "cbor".into();
         }
-        Some((c, d.to_vec()))
-    })?;
-    let message = error_of(Recording::open(&encoding, None));
-    for part in ["encoding.mcap", "/cam01/image", "cbor"] {
-        assert!(message.contains(part), "{message}");
+        c
+    };
+    let cases: [(
+        &str,
+        &dyn Fn(&mcap::Channel<'static>) -> mcap::Channel<'static>,
+        [&str; 2],
+    ); 2] = [
+        (
+            "schema.mcap",
+            &unknown_schema,
+            ["/cam02/image", "acme.Image"],
+        ),
+        ("encoding.mcap", &unknown_encoding, ["/cam01/image", "cbor"]),
+    ];
+    for (name, edit, parts) in cases {
+        let edited = dir.path().join(name);
+        rewrite(&path, &edited, true, |c, d| Some((edit(c), d.to_vec())))?;
+        let message = error_of(Recording::open(&edited, None));
+        for part in [name].iter().chain(&parts) {
+            assert!(message.contains(part), "{message}");
+        }
     }
 
     // A channel this program does not know (another tool's) is left alone.

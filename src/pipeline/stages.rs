@@ -102,6 +102,9 @@ pub struct FailedSet {
     pub reason: String,
 }
 
+const MAX_LEFT_OUT_REASONS: usize = 64;
+const OTHER_REASONS: &str = "other reasons";
+
 /// Views of reconstructed sets that were left out for one reason.
 #[derive(Debug, Clone, Serialize)]
 pub struct LeftOutViews {
@@ -502,10 +505,19 @@ impl<'a> Sinks<'a> {
             .end_to_end_ms
             .push(done.prepared.emitted.elapsed().as_secs_f64() * 1e3);
         for reason in &done.prepared.left_out {
-            match totals.left_out.iter_mut().find(|l| &l.reason == reason) {
+            // Distinct reasons are kept up to a bound (a live run may go on
+            // for days); the rest are counted together.
+            let reason = if totals.left_out.len() < MAX_LEFT_OUT_REASONS
+                || totals.left_out.iter().any(|l| &l.reason == reason)
+            {
+                reason.as_str()
+            } else {
+                OTHER_REASONS
+            };
+            match totals.left_out.iter_mut().find(|l| l.reason == reason) {
                 Some(known) => known.sets += 1,
                 None => totals.left_out.push(LeftOutViews {
-                    reason: reason.clone(),
+                    reason: reason.to_string(),
                     sets: 1,
                     first_set: done.prepared.index,
                 }),
