@@ -1,3 +1,4 @@
+#![allow(dead_code)] // each target uses one of these
 //! What each fuzz target does with one input, shared by the targets
 //! (`fuzz_targets/`) and the regression test that replays the seeds and every
 //! reproducer found (`tests/fuzz_regressions.rs`). Bad input must give an

@@ -9,8 +9,9 @@ use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::sync::Arc;
 
-use mcap::read::{ChunkReader, parse_record};
+use mcap::read::parse_record;
 use mcap::records::{AttachmentIndex, ChunkIndex, MetadataIndex, Record, Statistics, op};
+use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use serde::Serialize;
 
 use super::reader::TimeRange;
@@ -67,7 +68,7 @@ pub(crate) fn salvage_summary(file: &mut File) -> Result<(mcap::Summary, Truncat
     }
     let mut scan = Scan::default();
     let mut offset = MAGIC.len() as u64;
-    let mut body = Vec::new();
+    let mut record = Vec::new();
     let problem = loop {
         if offset == file_bytes {
             break "the file ends after its last whole record (never closed)".to_string();
@@ -93,11 +94,11 @@ pub(crate) fn salvage_summary(file: &mut File) -> Result<(mcap::Summary, Truncat
             opcode,
             op::CHUNK | op::SCHEMA | op::CHANNEL | op::ATTACHMENT | op::METADATA
         ) {
-            body.resize(length as usize, 0);
-            if read_at(file, offset + RECORD_PREFIX, &mut body).is_err() {
+            record.resize((end - offset) as usize, 0);
+            if read_at(file, offset, &mut record).is_err() {
                 break format!("the record at byte {offset} cannot be read");
             }
-            scan.record(opcode, &body, offset, end - offset);
+            scan.record(opcode, &record, offset);
         }
         offset = end;
     };
@@ -139,19 +140,16 @@ impl Default for Scan {
 }
 
 impl Scan {
-    /// Takes in one top-level record; a damaged one is left out of the index.
-    fn record(&mut self, opcode: u8, body: &[u8], offset: u64, length: u64) {
-        let Ok(record) = parse_record(opcode, body) else {
+    /// Takes in one top-level record (opcode, length, body) found at
+    /// `offset`; a damaged one is left out of the index.
+    fn record(&mut self, opcode: u8, record_bytes: &[u8], offset: u64) {
+        let length = record_bytes.len() as u64;
+        let Ok(record) = parse_record(opcode, &record_bytes[RECORD_PREFIX as usize..]) else {
             return;
         };
         match record {
-            Record::Chunk { header, data } => {
-                if header.uncompressed_size > MAX_CHUNK_BYTES {
-                    return;
-                }
-                let Ok(records) = ChunkReader::new(header.clone(), &data)
-                    .and_then(|reader| reader.collect::<Result<Vec<_>, _>>())
-                else {
+            Record::Chunk { header, .. } => {
+                let Ok(records) = chunk_records(&header, record_bytes) else {
                     return;
                 };
                 let mut counts: BTreeMap<u16, u64> = BTreeMap::new();
@@ -356,22 +354,16 @@ impl ChunkMessages {
                 prefix[0]
             ));
         }
-        let Record::Chunk { header, data } =
+        let Record::Chunk { header, .. } =
             parse_record(op::CHUNK, body).map_err(|e| e.to_string())?
         else {
             return Err("not a chunk".into());
         };
-        if header.uncompressed_size > MAX_CHUNK_BYTES {
-            return Err(format!(
-                "claims {} bytes decompressed",
-                header.uncompressed_size
-            ));
-        }
         let start = self.range.start_ns.unwrap_or(0);
         let end = self.range.end_ns.unwrap_or(u64::MAX);
         let mut messages = Vec::new();
-        for record in ChunkReader::new(header, &data).map_err(|e| e.to_string())? {
-            if let Record::Message { header, data } = record.map_err(|e| e.to_string())? {
+        for record in chunk_records(&header, &self.buffer)? {
+            if let Record::Message { header, data } = record {
                 let wanted = self.channels.contains(&header.channel_id)
                     && (start..end).contains(&header.log_time);
                 if wanted {
@@ -409,6 +401,46 @@ impl Iterator for ChunkMessages {
             }
         }
     }
+}
+
+/// The records inside one chunk record (opcode, length, body), decompressed
+/// with the chunk's CRC checked and no record longer than the chunk claims
+/// to hold: corrupt length fields give an error, not an allocation of their
+/// size.
+fn chunk_records(
+    header: &mcap::records::ChunkHeader,
+    record: &[u8],
+) -> Result<Vec<Record<'static>>, String> {
+    if header.uncompressed_size > MAX_CHUNK_BYTES {
+        return Err(format!(
+            "claims {} bytes decompressed",
+            header.uncompressed_size
+        ));
+    }
+    let options = LinearReaderOptions::default()
+        .with_skip_start_magic(true)
+        .with_skip_end_magic(true)
+        .with_validate_chunk_crcs(true)
+        .with_record_length_limit(header.uncompressed_size as usize);
+    let mut reader = LinearReader::new_with_options(options);
+    let mut rest = record;
+    let mut records = Vec::new();
+    while let Some(event) = reader.next_event() {
+        match event.map_err(|e| e.to_string())? {
+            LinearReadEvent::ReadRequest(wanted) => {
+                // Never more than is there: the hint comes from the file.
+                let n = wanted.min(rest.len());
+                reader.insert(n).copy_from_slice(&rest[..n]);
+                reader.notify_read(n);
+                rest = &rest[n..];
+            }
+            LinearReadEvent::Record { data, opcode } => {
+                let record = parse_record(opcode, data).map_err(|e| e.to_string())?;
+                records.push(record.into_owned());
+            }
+        }
+    }
+    Ok(records)
 }
 
 pub(crate) fn read_at(file: &mut File, offset: u64, into: &mut [u8]) -> std::io::Result<()> {
