@@ -1,16 +1,20 @@
 #!/usr/bin/env bash
-# Runs every fuzz target for SECONDS each (default 600) with cargo-fuzz on the
+# Runs the fuzz targets (default all) for SECONDS each (default 600) with cargo-fuzz on the
 # nightly toolchain, without a sanitizer (safe Rust: panics, aborts, hangs and
 # memory blow-ups are what is looked for). New inputs grow fuzz/corpus/<target>
 # (not committed); the committed seeds are fuzz/seeds/<target>; crashes land in
 # fuzz/artifacts/<target> and become regression tests (tests/fuzz_regressions.rs).
 # Prints one summary line per target; full logs in fuzz/logs/.
+# Usage: bash fuzz/run.sh [SECONDS] [TARGET...]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds=${1:-600}
+shift || true
+targets=("$@")
+[ ${#targets[@]} -gt 0 ] || targets=(mcap_ingest rig_files model_bundle)
 mkdir -p fuzz/logs
 cargo +nightly fuzz build -s none
-for target in mcap_ingest rig_files model_bundle; do
+for target in "${targets[@]}"; do
   mkdir -p "fuzz/corpus/$target"
   extra=()
   max_len=65536

@@ -287,12 +287,10 @@ impl std::fmt::Display for ChunkFailure {
 /// order of their first log time, each chunk's messages in log-time order.
 pub(crate) struct ChunkMessages {
     file: File,
-    file_bytes: u64,
     chunks: VecDeque<ChunkIndex>,
     channels: HashSet<u16>,
     range: TimeRange,
     pending: VecDeque<ChunkMessage>,
-    buffer: Vec<u8>,
 }
 
 impl ChunkMessages {
@@ -318,34 +316,19 @@ impl ChunkMessages {
             .collect();
         chunks.sort_by_key(|c| (c.message_start_time, c.chunk_start_offset));
         ChunkMessages {
-            file_bytes: file.metadata().map_or(0, |m| m.len()),
             file,
             chunks: chunks.into(),
             channels,
             range,
             pending: VecDeque::new(),
-            buffer: Vec::new(),
         }
     }
 
     /// Reads and decompresses one chunk into `pending`.
     fn load(&mut self, chunk: &ChunkIndex) -> Result<(), String> {
-        let inside = chunk
-            .chunk_start_offset
-            .checked_add(chunk.chunk_length)
-            .is_some_and(|end| end <= self.file_bytes);
-        if !inside {
-            return Err(format!(
-                "the index gives it {} bytes, past the end of the file",
-                chunk.chunk_length
-            ));
-        }
-        let length = usize::try_from(chunk.chunk_length).map_err(|e| e.to_string())?;
-        self.buffer.resize(length, 0);
-        read_at(&mut self.file, chunk.chunk_start_offset, &mut self.buffer)
+        let record = read_span(&mut self.file, chunk.chunk_start_offset, chunk.chunk_length)
             .map_err(|e| format!("cannot read it: {e}"))?;
-        let (prefix, body) = self
-            .buffer
+        let (prefix, body) = record
             .split_at_checked(RECORD_PREFIX as usize)
             .ok_or("shorter than a record")?;
         if prefix[0] != op::CHUNK {
@@ -362,8 +345,8 @@ impl ChunkMessages {
         let start = self.range.start_ns.unwrap_or(0);
         let end = self.range.end_ns.unwrap_or(u64::MAX);
         let mut messages = Vec::new();
-        for record in chunk_records(&header, &self.buffer)? {
-            if let Record::Message { header, data } = record {
+        for inner in chunk_records(&header, &record)? {
+            if let Record::Message { header, data } = inner {
                 let wanted = self.channels.contains(&header.channel_id)
                     && (start..end).contains(&header.log_time);
                 if wanted {
@@ -441,6 +424,26 @@ fn chunk_records(
         }
     }
     Ok(records)
+}
+
+/// `length` bytes from `offset`, refused when the span (from an index the
+/// file itself gives) reaches past the end of the file.
+pub(crate) fn read_span(file: &mut File, offset: u64, length: u64) -> std::io::Result<Vec<u8>> {
+    let file_bytes = file.metadata()?.len();
+    if offset
+        .checked_add(length)
+        .is_none_or(|end| end > file_bytes)
+    {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::UnexpectedEof,
+            format!(
+                "{length} bytes at byte {offset} reach past the end of the file ({file_bytes} bytes)"
+            ),
+        ));
+    }
+    let mut bytes = vec![0; length as usize];
+    read_at(file, offset, &mut bytes)?;
+    Ok(bytes)
 }
 
 pub(crate) fn read_at(file: &mut File, offset: u64, into: &mut [u8]) -> std::io::Result<()> {

@@ -14,7 +14,7 @@ use prost::Message;
 
 use nalgebra::Isometry3;
 
-use super::chunks::{ChunkMessages, Truncation, read_at, salvage_summary};
+use super::chunks::{ChunkMessages, Truncation, read_span, salvage_summary};
 use super::schemas::{
     CameraCalibration, CompressedImage, FaceGroundTruth, FrameTransforms, RawImage,
 };
@@ -699,8 +699,7 @@ fn read_rig_attachment(
         path: origin.to_string(),
         problem,
     };
-    let mut buffer = vec![0; index.length as usize];
-    read_at(file, index.offset, &mut buffer)
+    let buffer = read_span(file, index.offset, index.length)
         .map_err(|e| format(format!("attachment `{RIG_ATTACHMENT}`: {e}")))?;
     let local = mcap::records::AttachmentIndex {
         offset: 0,
@@ -724,10 +723,9 @@ fn read_metadata_flag(file: &mut File, summary: &mcap::Summary, key: &str, value
     else {
         return false;
     };
-    let mut buffer = vec![0; index.length as usize];
-    if read_at(file, index.offset, &mut buffer).is_err() {
+    let Ok(buffer) = read_span(file, index.offset, index.length) else {
         return false;
-    }
+    };
     let local = mcap::records::MetadataIndex {
         offset: 0,
         ..index.clone()
