@@ -337,6 +337,19 @@ fn grey(width: u32, height: u32) -> ImageData {
     }
 }
 
+/// `tofu replay REC --report` beside the recording: the output and the report.
+fn replay_with_report(path: &Path) -> Result<(std::process::Output, serde_json::Value)> {
+    let report = path.with_extension("json");
+    let out = tofu(&[
+        "replay",
+        path.to_str().context("path")?,
+        "--report",
+        report.to_str().context("path")?,
+    ])?;
+    let text = std::fs::read_to_string(&report).with_context(|| format!("{out:?}"))?;
+    Ok((out, serde_json::from_str(&text)?))
+}
+
 #[test]
 fn replay_accounts_for_bad_views_and_sets_exactly() -> Result<()> {
     let dir = tempfile::tempdir()?;
@@ -359,16 +372,9 @@ fn replay_accounts_for_bad_views_and_sets_exactly() -> Result<()> {
     let path = dir.path().join("bad-views.mcap");
     handmade(&path, &rig, &frames)?;
 
-    let report = dir.path().join("report.json");
-    let out = tofu(&[
-        "replay",
-        path.to_str().context("path")?,
-        "--report",
-        report.to_str().context("path")?,
-    ])?;
+    let (out, summary) = replay_with_report(&path)?;
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}\n{out:?}");
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report)?)?;
     let n = |v: &serde_json::Value| v.as_u64().unwrap_or(u64::MAX);
     assert_eq!(n(&summary["sets_emitted"]), 3, "{summary}");
     assert_eq!(n(&summary["sets_reconstructed"]), 2, "{summary}");
@@ -413,20 +419,13 @@ fn a_recording_without_frame_sets_is_a_clear_error() -> Result<()> {
         .collect();
     let path = dir.path().join("one-camera.mcap");
     handmade(&path, &rig, &frames)?;
-    let report = dir.path().join("report.json");
-    let out = tofu(&[
-        "replay",
-        path.to_str().context("path")?,
-        "--report",
-        report.to_str().context("path")?,
-    ])?;
+    let (out, summary) = replay_with_report(&path)?;
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(
         stderr.contains("one-camera.mcap") && stderr.contains("no frame set reconstructed"),
         "{stderr}"
     );
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report)?)?;
     assert_eq!(summary["skipped"].as_array().map(Vec::len), Some(3));
     Ok(())
 }
