@@ -81,6 +81,7 @@ fn stages(
                 model
                     .local()
                     .refine(&dense_features, projections, &up, level)
+                    .map(|refinement| refinement.points)
             },
         )?;
     }

@@ -14,6 +14,8 @@
 //! - [`recording`]: MCAP recordings with Foxglove protobuf schemas.
 //! - [`synth`]: the synthetic capture rig (face model, rendering, sequences,
 //!   recordings with ground truth).
+//! - [`temporal`], [`tracking`]: temporal filters of mesh sequences and the
+//!   tracking mode (local stages only, from the previous frame).
 #![deny(missing_docs)]
 
 pub mod colour;
@@ -29,6 +31,7 @@ pub mod sync;
 pub mod synth;
 pub mod temporal;
 pub mod texture;
+pub mod tracking;
 pub mod train;
 pub mod transport;
 pub mod viz;

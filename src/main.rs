@@ -17,6 +17,9 @@ use tofu_rig::rig::{self, Rig};
     about = "Multi-view face capture to a mesh in one topology (ToFu)"
 )]
 struct Cli {
+    /// More log output on stderr: -v progress of each stage, -vv every frame set.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
     #[command(subcommand)]
     command: Command,
 }
@@ -101,6 +104,8 @@ struct ReplayArgs {
     queue: usize,
     #[command(flatten)]
     sinks: SinkArgs,
+    #[command(flatten)]
+    tracking: TrackingArgs,
 }
 
 #[derive(Args)]
@@ -126,6 +131,9 @@ struct LiveArgs {
     /// Reconstruct only complete frame sets.
     #[arg(long)]
     complete_only: bool,
+    /// Write rerun's chunk manifest (the .rrd footer, for random access) into --rrd: rerun keeps it in memory until the file closes, so memory grows with the session; without it memory stays flat and `rerun rrd optimize` adds it afterwards.
+    #[arg(long, requires = "rrd")]
+    rrd_manifest: bool,
     /// Seconds between samples of counters and memory (in the report).
     #[arg(long, default_value_t = 10.0)]
     sample_every_s: f64,
@@ -134,6 +142,74 @@ struct LiveArgs {
     report: Option<PathBuf>,
     #[command(flatten)]
     sinks: SinkArgs,
+    #[command(flatten)]
+    tracking: TrackingArgs,
+}
+
+/// Tracking mode (replay and live); unset values come from the model bundle
+/// (`docs/temporal.md`).
+#[derive(Args)]
+struct TrackingArgs {
+    /// Track: start each frame set from the previous mesh and run only the local stages, falling back to the whole network when unsure, after a cut and at keyframes.
+    #[arg(long)]
+    tracking: bool,
+    /// Local levels refined when tracking (1: the coarsest refined level only, finer ones upsampled).
+    #[arg(long, requires = "tracking")]
+    tracking_levels: Option<usize>,
+    /// Whole network after this many tracked sets (0: only when needed).
+    #[arg(long, requires = "tracking")]
+    keyframe_every: Option<u32>,
+    /// Fall back when the tracked soft-argmax spread exceeds the last full set's by this factor.
+    #[arg(long, requires = "tracking")]
+    max_spread_ratio: Option<f32>,
+    /// Fall back when the views' disagreement at the tracked points differs from the last full set's by more than this share, either way.
+    #[arg(long, requires = "tracking")]
+    max_disagreement_change: Option<f32>,
+    /// A gap in capture time longer than this (s) is a cut: the whole network runs.
+    #[arg(long, requires = "tracking")]
+    max_gap_s: Option<f64>,
+}
+
+impl TrackingArgs {
+    /// The tracking settings, or `None` without `--tracking`.
+    fn settings(
+        &self,
+        bundle: &tofu_rig::model::bundle::ModelBundle,
+    ) -> anyhow::Result<Option<tofu_rig::tracking::TrackingSettings>> {
+        if !self.tracking {
+            return Ok(None);
+        }
+        let mut settings = bundle.config.tracking;
+        if let Some(levels) = self.tracking_levels {
+            let refinable = bundle.hierarchy.levels.len().saturating_sub(2);
+            if levels == 0 || levels > refinable {
+                bail!("--tracking-levels {levels}: the model refines 1 to {refinable} levels");
+            }
+            settings.refined_levels = levels;
+        }
+        if let Some(n) = self.keyframe_every {
+            settings.keyframe_every = n;
+        }
+        for (name, value) in [
+            ("--max-spread-ratio", self.max_spread_ratio),
+            ("--max-disagreement-change", self.max_disagreement_change),
+        ] {
+            if value.is_some_and(|v| !(v.is_finite() && v > 0.0)) {
+                bail!("{name} must be a positive number");
+            }
+        }
+        settings.max_spread_ratio = self.max_spread_ratio.unwrap_or(settings.max_spread_ratio);
+        settings.max_disagreement_change = self
+            .max_disagreement_change
+            .unwrap_or(settings.max_disagreement_change);
+        if let Some(gap) = self.max_gap_s {
+            if !(gap.is_finite() && gap > 0.0) {
+                bail!("--max-gap-s must be a positive number of seconds");
+            }
+            settings.max_gap_s = gap;
+        }
+        Ok(Some(settings))
+    }
 }
 
 /// Where reconstructed meshes go (replay and live).
@@ -160,6 +236,12 @@ struct SinkArgs {
     /// Log the coarser hierarchy levels too.
     #[arg(long)]
     levels: bool,
+    /// Log the face model's 68 landmarks on the mesh (their indices are read from the face model's vertex_indices.json).
+    #[arg(long)]
+    landmarks: bool,
+    /// ICT-FaceKit folder for --landmarks [default: $TOFU_FACE_MODEL, else ../shared/facemodel/ict-facekit].
+    #[arg(long, requires = "landmarks")]
+    face_model: Option<PathBuf>,
     /// Temporal filter of the output mesh: none (each frame set on its own) or one-euro (causal; defaults from docs/eval-temporal.md).
     #[arg(long, value_enum, default_value_t = MeshFilter::None)]
     filter: MeshFilter,
@@ -523,6 +605,16 @@ fn main() -> ExitCode {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
     let cli = Cli::parse();
+    let level = match cli.verbose {
+        0 => tracing::Level::WARN,
+        1 => tracing::Level::INFO,
+        _ => tracing::Level::DEBUG,
+    };
+    tracing_subscriber::fmt()
+        .with_max_level(level)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
     // iceoryx2 warns about its missing optional config file on every start.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     match run(cli) {
@@ -576,7 +668,8 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         max_sets: args.max_sets,
         complete_only: args.source.complete_only,
         queue: args.queue,
-        sinks: sink_settings(&args.sinks),
+        sinks: sink_settings(&args.sinks, true)?,
+        tracking: args.tracking.settings(&bundle)?,
     };
     let expected = recording.image_counts().into_iter().max().unwrap_or(0);
     let expected = args.max_sets.map_or(expected, |m| m.min(expected));
@@ -612,20 +705,36 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn sink_settings(args: &SinkArgs) -> tofu_rig::pipeline::stages::SinkSettings {
+/// The sinks `args` ask for; `rrd_manifest`: write rerun's chunk manifest
+/// into an .rrd (memory grows with the recording until it is closed).
+fn sink_settings(
+    args: &SinkArgs,
+    rrd_manifest: bool,
+) -> anyhow::Result<tofu_rig::pipeline::stages::SinkSettings> {
     use tofu_rig::pipeline::stages::{SinkSettings, TextureOutput};
     use tofu_rig::texture::TextureSettings;
     use tofu_rig::viz::RerunTarget;
 
-    SinkSettings {
+    Ok(SinkSettings {
         rerun: match (&args.rrd, args.spawn, &args.connect) {
-            (Some(path), _, _) => Some(RerunTarget::Save(path.clone())),
+            (Some(path), _, _) => Some(RerunTarget::Save {
+                path: path.clone(),
+                manifest: rrd_manifest,
+            }),
             (None, true, _) => Some(RerunTarget::Spawn),
             (None, false, Some(url)) => Some(RerunTarget::Connect(url.clone())),
             (None, false, None) => None,
         },
         log_images: !args.no_images,
         log_levels: args.levels,
+        landmarks: args
+            .landmarks
+            .then(|| {
+                tofu_rig::synth::face_model::landmark_indices(
+                    &tofu_rig::synth::face_model::face_model_dir(args.face_model.as_deref()),
+                )
+            })
+            .transpose()?,
         obj_dir: args.out.clone(),
         usd: args.usd.clone(),
         filter: match args.filter {
@@ -640,7 +749,7 @@ fn sink_settings(args: &SinkArgs) -> tofu_rig::pipeline::stages::SinkSettings {
             },
             geometry_map: args.geometry_map,
         }),
-    }
+    })
 }
 
 fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig) {
@@ -684,6 +793,7 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
         println!("  unreadable: {e}");
     }
     println!("{:.2} frame sets/s over {:.1} s", s.fps, s.seconds);
+    print_tracking(s.tracking);
     print_latencies(&s.latency);
     if let Some(m) = s.median_v2v_mm {
         println!(
@@ -709,7 +819,8 @@ fn live(args: LiveArgs) -> anyhow::Result<()> {
             idle: seconds(args.idle_timeout_s, "--idle-timeout-s")?,
         },
         complete_only: args.complete_only,
-        sinks: sink_settings(&args.sinks),
+        sinks: sink_settings(&args.sinks, args.rrd_manifest)?,
+        tracking: args.tracking.settings(&bundle)?,
         record: args.record.clone(),
         sample_every,
         ..LiveSettings::default()
@@ -787,6 +898,7 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary) {
         .collect();
     println!("reconstructed: {}", views.join(", "));
     println!("{:.2} frame sets/s", s.fps);
+    print_tracking(s.tracking);
     print_latencies(&s.latency);
     if let Some(last) = s.samples.last().and_then(|l| l.rss_mib) {
         let first = s.samples.iter().find_map(|l| l.rss_mib).unwrap_or(last);
@@ -806,10 +918,26 @@ fn print_left_out(left_out: &[tofu_rig::pipeline::stages::LeftOutViews]) {
     }
 }
 
+fn print_tracking(counts: Option<tofu_rig::tracking::TrackingCounts>) {
+    if let Some(c) = counts {
+        println!(
+            "tracking: {} sets tracked; whole network for {} (first {}, after a cut {}, keyframes {}, unsure when tracked {})",
+            c.tracked,
+            c.first + c.cut + c.keyframe + c.low_confidence,
+            c.first,
+            c.cut,
+            c.keyframe,
+            c.low_confidence
+        );
+    }
+}
+
 fn print_latencies(latency: &tofu_rig::pipeline::stages::StageLatencies) {
     for (name, latency) in [
         ("prepare", latency.prepare),
         ("reconstruct", latency.reconstruct),
+        ("  tracked", latency.reconstruct_tracked),
+        ("  full", latency.reconstruct_full),
         ("sinks", latency.sinks),
         ("end to end", latency.end_to_end),
     ] {
@@ -917,6 +1045,36 @@ fn seconds(value: Option<f64>, flag: &str) -> anyhow::Result<Option<std::time::D
 /// chosen: smoothing must not cost fast motion.
 const MAX_TRUE_MOTION_ERROR_MM: f64 = 1.0;
 
+/// Means over regions of one method's figures.
+#[derive(Clone)]
+struct MethodMeans {
+    name: String,
+    v2v: f64,
+    world_v2v: f64,
+    acceleration: f64,
+    on_truth: f64,
+    lag_ms: f64,
+}
+
+/// The tracking settings `eval-temporal` compares: the model's own, and
+/// it with other refined levels and keyframe intervals.
+fn tracking_variants(
+    own: tofu_rig::tracking::TrackingSettings,
+) -> Vec<tofu_rig::tracking::TrackingSettings> {
+    let mut variants = vec![own];
+    for (refined_levels, keyframe_every) in [(1, 0), (1, 5), (1, 10), (2, 10)] {
+        let variant = tofu_rig::tracking::TrackingSettings {
+            refined_levels,
+            keyframe_every,
+            ..own
+        };
+        if !variants.contains(&variant) {
+            variants.push(variant);
+        }
+    }
+    variants
+}
+
 fn eval_temporal(args: EvalTemporalArgs) -> anyhow::Result<()> {
     use tofu_rig::eval::temporal::{
         REGIONS, TemporalEvalSettings, evaluate_temporal, markdown, reconstruct_sequences,
@@ -957,40 +1115,45 @@ fn eval_temporal(args: EvalTemporalArgs) -> anyhow::Result<()> {
         seed: args.seed,
         one_euro,
         smoothers: vec![(2, 1.0), (4, 2.0), (6, 3.0)],
+        tracking: tracking_variants(bundle.config.tracking),
     };
     let sequences = reconstruct_sequences(&model, &rig, &bundle, &settings)?;
     let rows = evaluate_temporal(&sequences, &settings);
     // Per method, the mean over regions; the choice: the lowest acceleration
     // error among the methods within 5 % of frame-by-frame v2v.
-    let mut methods: Vec<(String, f64, f64, f64)> = Vec::new();
+    let mut methods: Vec<MethodMeans> = Vec::new();
     for chunk in rows.chunks(REGIONS.len()) {
         let n = chunk.len() as f64;
         let mean = |f: fn(&tofu_rig::eval::temporal::TemporalRow) -> f64| {
             chunk.iter().map(f).sum::<f64>() / n
         };
-        methods.push((
-            chunk[0].method.clone(),
-            mean(|r| r.v2v_mm),
-            mean(|r| r.acceleration_error),
-            mean(|r| r.true_motion_error_mm),
-        ));
+        methods.push(MethodMeans {
+            name: chunk[0].method.clone(),
+            v2v: mean(|r| r.v2v_mm),
+            world_v2v: mean(|r| r.world_v2v_mm),
+            acceleration: mean(|r| r.acceleration_error),
+            on_truth: mean(|r| r.true_motion_error_mm.unwrap_or(0.0)),
+            lag_ms: chunk[0].lag_ms,
+        });
     }
-    let (raw_v2v, raw_acceleration) = (methods[0].1, methods[0].2);
+    let raw = methods[0].clone();
     let best = |prefix: &str| {
         methods
             .iter()
-            .filter(|(name, v2v, _, on_truth)| {
-                name.starts_with(prefix)
-                    && *v2v <= 1.05 * raw_v2v
-                    && *on_truth <= MAX_TRUE_MOTION_ERROR_MM
+            .filter(|m| {
+                m.name.starts_with(prefix)
+                    && m.v2v <= 1.05 * raw.v2v
+                    && m.on_truth <= MAX_TRUE_MOTION_ERROR_MM
             })
-            .min_by(|a, b| a.2.total_cmp(&b.2))
+            .min_by(|a, b| a.acceleration.total_cmp(&b.acceleration))
     };
     let describe = |prefix: &str| match best(prefix) {
-        Some((name, v2v, acceleration, on_truth)) => format!(
-            "{name}: acceleration error {:.0} % of frame by frame, v2v {:+.1} %, {on_truth:.2} mm from the true motion when applied to it",
-            100.0 * acceleration / raw_acceleration,
-            100.0 * (v2v / raw_v2v - 1.0)
+        Some(m) => format!(
+            "{}: acceleration error {:.0} % of frame by frame, v2v {:+.1} %, {:.2} mm from the true motion when applied to it",
+            m.name,
+            100.0 * m.acceleration / raw.acceleration,
+            100.0 * (m.v2v / raw.v2v - 1.0),
+            m.on_truth
         ),
         None => format!(
             "no {prefix} setting within 5 % of frame-by-frame v2v and {MAX_TRUE_MOTION_ERROR_MM} mm of the true motion"
@@ -999,15 +1162,49 @@ fn eval_temporal(args: EvalTemporalArgs) -> anyhow::Result<()> {
     if let Some(path) = &args.plot {
         let chosen: Vec<String> = ["One-Euro", "smoother"]
             .iter()
-            .filter_map(|p| best(p).map(|(name, ..)| name.clone()))
+            .filter_map(|p| best(p).map(|m| m.name.clone()))
             .collect();
         tofu_rig::eval::temporal::plot_trajectories(&sequences, &settings, &chosen)
             .save(path)
             .with_context(|| format!("writing {}", path.display()))?;
     }
+    // Tracking: the fastest setting within 5 % of frame-by-frame v2v, both
+    // after alignment and in the world (tracking must follow the head too).
+    let tracking_runs: Vec<(String, &MethodMeans, f64)> = sequences
+        .tracked
+        .iter()
+        .filter_map(|run| {
+            let name = tofu_rig::eval::temporal::tracking_name(&run.settings);
+            let m = methods.iter().find(|m| m.name == name)?;
+            let speed_up = sequences.full_seconds_per_frame / run.seconds_per_frame.max(1e-9);
+            Some((name, m, speed_up))
+        })
+        .collect();
+    let mut tracking_summary: String = tracking_runs
+        .iter()
+        .map(|(name, m, speed_up)| {
+            format!(
+                "- {name}: v2v {:+.1} % and world v2v {:+.1} % against frame by frame, acceleration error {:.0} % of it, {:.0} ms behind it, {speed_up:.2}× faster\n",
+                100.0 * (m.v2v / raw.v2v - 1.0),
+                100.0 * (m.world_v2v / raw.world_v2v - 1.0),
+                100.0 * m.acceleration / raw.acceleration,
+                m.lag_ms
+            )
+        })
+        .collect();
+    let chosen = tracking_runs
+        .iter()
+        .filter(|(_, m, _)| m.v2v <= 1.05 * raw.v2v && m.world_v2v <= 1.05 * raw.world_v2v)
+        .max_by(|a, b| a.2.total_cmp(&b.2));
+    tracking_summary.push_str(&match chosen {
+        Some((name, _, speed_up)) => format!(
+            "\nChosen tracking setting (the fastest within 5 % of frame-by-frame v2v, aligned and in the world): {name}, {speed_up:.2}× faster.\n"
+        ),
+        None => "\nNo tracking setting stays within 5 % of frame-by-frame v2v (aligned and in the world).\n".to_string(),
+    });
     let command: Vec<String> = std::env::args().collect();
     let text = format!(
-        "# Temporal evaluation of {}\n\nCommand: `{}`\n\nSynthetic sequence on rig {} ({} cameras, {} fps): held-out subject {}, a {}-frame performance (speech, blinks, gaze, head motion; seed {}) and a {}-frame still pose under fresh sensor noise per frame. Every frame reconstructed independently, then each method applied; every output frame rigidly aligned to its true frame before measuring. Regions: lips / eyes = output vertices within 1.5 cm of a mouth / eye landmark on the neutral face, rest = the others. On true motion: each method applied to the true sequence itself, its mean distance from the truth and the delay that best aligns it with the truth (what the filter alone costs on this motion). Means over regions, frame by frame: v2v {:.2} mm, acceleration error {:.2} mm/frame². Choice per family: the lowest acceleration error (mean over regions) among the settings within 5 % of frame-by-frame v2v and at most 1 mm (mean) from the true motion when applied to it.\n\nBest One-Euro: {}.\n\nBest smoother: {}.\n\n{}",
+        "# Temporal evaluation of {}\n\nCommand: `{}`\n\nSynthetic sequence on rig {} ({} cameras, {} fps): held-out subject {}, a {}-frame performance (speech, blinks, gaze, head motion; seed {}) and a {}-frame still pose under fresh sensor noise per frame. Every frame reconstructed independently, then each method applied; every output frame rigidly aligned to its true frame before measuring. Regions: lips / eyes = output vertices within 1.5 cm of a mouth / eye landmark on the neutral face, rest = the others. On true motion: each method applied to the true sequence itself, its mean distance from the truth and the delay that best aligns it with the truth (what the filter alone costs on this motion). Means over regions, frame by frame: v2v {:.2} mm, acceleration error {:.2} mm/frame². Choice per family: the lowest acceleration error (mean over regions) among the settings within 5 % of frame-by-frame v2v and at most 1 mm (mean) from the true motion when applied to it.\n\nBest One-Euro: {}.\n\nBest smoother: {}.\n\nTracking (the same rendered frames; each run starts with the whole network; lag: against frame by frame; capture time and model time measured on this machine, rendering excluded):\n\n{}\n{}\n{}",
         args.model.display(),
         command.join(" "),
         args.rig.display(),
@@ -1017,10 +1214,12 @@ fn eval_temporal(args: EvalTemporalArgs) -> anyhow::Result<()> {
         settings.frames,
         args.seed,
         settings.hold_frames,
-        raw_v2v,
-        raw_acceleration,
+        raw.v2v,
+        raw.acceleration,
         describe("One-Euro"),
         describe("smoother"),
+        tracking_summary,
+        tofu_rig::eval::temporal::speed_markdown(&sequences),
         markdown(&rows)
     );
     println!("{text}");

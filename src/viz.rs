@@ -26,8 +26,16 @@ use crate::rig::Rig;
 /// Where the log goes.
 #[derive(Debug, Clone)]
 pub enum RerunTarget {
-    /// An .rrd file.
-    Save(PathBuf),
+    /// An .rrd file; `manifest`: with rerun's footer (a manifest of every
+    /// chunk, for random access), which rerun keeps in memory until the file
+    /// is closed, so it grows with the recording. Without it (long live
+    /// runs) memory stays flat; `rerun rrd optimize` adds it afterwards.
+    Save {
+        /// File path.
+        path: PathBuf,
+        /// Write the footer manifest.
+        manifest: bool,
+    },
     /// A viewer process started here.
     Spawn,
     /// A running viewer or server (gRPC URL, e.g. `rerun+http://127.0.0.1:9876/proxy`).
@@ -81,6 +89,8 @@ pub struct LoggedSet<'a> {
     pub normals: &'a [Vector3<f32>],
     /// Coarser levels (level 1 first), metres, when logged.
     pub levels: &'a [Vec<Point3<f32>>],
+    /// Landmark positions, metres (empty when not logged).
+    pub landmarks: &'a [Point3<f32>],
     /// True vertices, metres, when the recording has them.
     pub ground_truth: Option<&'a [Point3<f32>]>,
     /// Albedo texture in the mesh's UV layout, when baked.
@@ -105,9 +115,16 @@ impl RerunLog {
     ) -> Result<RerunLog> {
         let builder = rerun::RecordingStreamBuilder::new("tofu-rig");
         let stream = match target {
-            RerunTarget::Save(path) => builder
-                .save(path)
-                .with_context(|| format!("creating {}", path.display()))?,
+            RerunTarget::Save { path, manifest } => {
+                let options = rerun::sink::FileSinkOptions {
+                    write_footer: *manifest,
+                };
+                let sink = rerun::sink::FileSink::with_options(path, options)
+                    .with_context(|| format!("creating {}", path.display()))?;
+                let stream = builder.buffered()?;
+                stream.set_sink(Box::new(sink));
+                stream
+            }
             RerunTarget::Spawn => builder.spawn().context("starting the rerun viewer")?,
             RerunTarget::Connect(url) => builder
                 .connect_grpc_opts(url.clone())
@@ -191,6 +208,14 @@ impl RerunLog {
             );
         }
         s.log("world/face", &mesh)?;
+        if !set.landmarks.is_empty() {
+            s.log(
+                "world/face/landmarks",
+                &rerun::Points3D::new(set.landmarks.iter().map(|p| [p.x, p.y, p.z]))
+                    .with_radii([0.0015f32])
+                    .with_colors([rerun::Color::from_rgb(255, 200, 0)]),
+            )?;
+        }
         for (l, level) in set.levels.iter().enumerate() {
             s.log(
                 format!("world/levels/{}", l + 1),

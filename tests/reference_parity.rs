@@ -97,7 +97,9 @@ fn reference_bundle_reconstructs_the_reference_meshes() -> Result<()> {
     fixture.bundle()?.save(&path)?;
     let bundle = ModelBundle::load(&path, &Device::Cpu)?;
     let model = Tofu::new(&bundle, &Device::Cpu)?;
-    let levels = model.reconstruct(&fixture.inputs()?, &fixture.projections()?)?;
+    let levels = model
+        .reconstruct(&fixture.inputs()?, &fixture.projections()?)?
+        .levels;
     assert_eq!(levels.len(), 4);
     for (level, name) in [
         (3, "pts_global"),

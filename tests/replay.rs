@@ -37,7 +37,10 @@ fn sample_replays_into_rerun_obj_and_usd() {
         max_sets: Some(2),
         queue: 2,
         sinks: SinkSettings {
-            rerun: Some(RerunTarget::Save(dir.path().join("out.rrd"))),
+            rerun: Some(RerunTarget::Save {
+                path: dir.path().join("out.rrd"),
+                manifest: true,
+            }),
             log_images: true,
             log_levels: true,
             obj_dir: Some(dir.path().join("obj")),

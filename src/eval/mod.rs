@@ -120,7 +120,7 @@ pub fn evaluate(
             let images: Vec<_> = sample.images.iter().collect();
             let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
             let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
-            let levels = tofu.reconstruct(&inputs, &projections)?;
+            let levels = tofu.reconstruct(&inputs, &projections)?.levels;
             for (l, points) in levels.iter().enumerate() {
                 let predicted = to_points(points)?;
                 for (i, &t) in template_ids[l].iter().enumerate() {

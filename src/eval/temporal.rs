@@ -15,11 +15,13 @@ use nalgebra::Point3;
 use super::to_points;
 use crate::model::bundle::ModelBundle;
 use crate::model::preprocess::network_views;
+use crate::model::tofu::Reconstruction;
 use crate::model::tofu::Tofu;
 use crate::rig::Rig;
 use crate::synth::sequence::{PerformanceSpec, performance};
 use crate::synth::{Exposure, FaceModel, FaceParams, Lighting, Subject, render_frame};
 use crate::temporal::{MeshFilterSettings, OneEuroMeshFilter, rigid_pose, smooth_sequence};
+use crate::tracking::{FrameMode, Tracker, TrackingCounts, TrackingSettings};
 
 /// What to evaluate.
 #[derive(Debug, Clone)]
@@ -38,6 +40,8 @@ pub struct TemporalEvalSettings {
     pub one_euro: Vec<MeshFilterSettings>,
     /// Smoother (radius, σ) in frames to compare.
     pub smoothers: Vec<(usize, f32)>,
+    /// Tracking settings to compare (each run on the same frames).
+    pub tracking: Vec<TrackingSettings>,
 }
 
 /// Regions of the face the figures are split by.
@@ -50,8 +54,11 @@ pub struct TemporalRow {
     pub method: String,
     /// Region.
     pub region: &'static str,
-    /// Mean vertex distance, mm.
+    /// Mean vertex distance after rigid alignment per frame, mm.
     pub v2v_mm: f64,
+    /// Mean vertex distance in the world (no alignment: the head pose
+    /// counts), mm.
+    pub world_v2v_mm: f64,
     /// Mean |velocity − true velocity|, mm/frame.
     pub velocity_error: f64,
     /// Mean |acceleration − true acceleration|, mm/frame².
@@ -60,11 +67,13 @@ pub struct TemporalRow {
     pub rms_second_difference: f64,
     /// Mean over vertices of the standard deviation over the held pose, mm.
     pub jitter_mm: f64,
-    /// The method applied to the true sequence: its mean distance from the
-    /// truth, mm (what the filter alone costs on real motion).
-    pub true_motion_error_mm: f64,
-    /// The method applied to the true sequence: the delay that best aligns
-    /// it with the truth, ms.
+    /// A filter applied to the true sequence: its mean distance from the
+    /// truth, mm (what the filter alone costs on real motion); `None` for
+    /// tracking, which needs images.
+    pub true_motion_error_mm: Option<f64>,
+    /// A filter: the delay that best aligns it, applied to the true
+    /// sequence, with the truth; tracking: the delay that best aligns its
+    /// output with frame by frame, ms.
     pub lag_ms: f64,
 }
 
@@ -76,11 +85,74 @@ pub struct Sequences {
     pub hold: (Vec<Vec<Point3<f32>>>, Vec<Vec<Point3<f32>>>),
     /// Region of each output vertex (index into [`REGIONS`]).
     pub regions: Vec<usize>,
-    /// Mean reconstruction time per frame, s.
-    pub seconds_per_frame: f64,
+    /// Mean model time per frame reconstructed in full, s.
+    pub full_seconds_per_frame: f64,
+    /// Mean confidence of the first refined level over full frames.
+    pub full_confidence: Confidence,
+    /// The same frames tracked, one run per setting.
+    pub tracked: Vec<TrackedRun>,
 }
 
-/// Renders and reconstructs the performance and the held pose.
+/// The performance and the held pose reconstructed in tracking mode.
+pub struct TrackedRun {
+    /// How.
+    pub settings: TrackingSettings,
+    /// Performance frames, metres.
+    pub performance: Vec<Vec<Point3<f32>>>,
+    /// Held-pose frames, metres.
+    pub hold: Vec<Vec<Point3<f32>>>,
+    /// Mean model time per frame (tracked or not), s.
+    pub seconds_per_frame: f64,
+    /// Frames per mode, both sequences.
+    pub counts: TrackingCounts,
+    /// Mean confidence of the first refined level over tracked frames.
+    pub tracked_confidence: Confidence,
+}
+
+/// Mean soft-argmax spread and shift of a level over frames, mm.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Confidence {
+    /// Spread, mm.
+    pub spread_mm: f64,
+    /// Shift, mm.
+    pub shift_mm: f64,
+    /// View disagreement at the refined points.
+    pub disagreement: f64,
+    /// Frames.
+    pub frames: usize,
+}
+
+impl Confidence {
+    fn add(&mut self, reconstruction: &Reconstruction, mm_per_unit: f64) {
+        if let Some(first) = reconstruction.refined.first() {
+            let n = self.frames as f64;
+            self.spread_mm = (self.spread_mm * n + first.spread as f64 * mm_per_unit) / (n + 1.0);
+            self.shift_mm = (self.shift_mm * n + first.shift as f64 * mm_per_unit) / (n + 1.0);
+            self.disagreement = (self.disagreement * n + first.disagreement as f64) / (n + 1.0);
+            self.frames += 1;
+        }
+    }
+}
+
+/// Name of a tracking run in the report.
+pub fn tracking_name(settings: &TrackingSettings) -> String {
+    let keyframes = match settings.keyframe_every {
+        0 => "no keyframes".to_string(),
+        n => format!("keyframe every {n}"),
+    };
+    format!(
+        "tracking ({} refined level{}, {keyframes})",
+        settings.refined_levels,
+        if settings.refined_levels == 1 {
+            ""
+        } else {
+            "s"
+        }
+    )
+}
+
+/// Renders and reconstructs the performance and the held pose, frame by
+/// frame and with each tracking setting.
 pub fn reconstruct_sequences(
     model: &FaceModel,
     rig: &Rig,
@@ -104,12 +176,29 @@ pub fn reconstruct_sequences(
     let held = vec![acting[0].clone(); settings.hold_frames];
     let cameras = &rig.cameras;
     let metres = config.metres_per_unit as f32;
-    let started = std::time::Instant::now();
-    let run = |params: &[FaceParams],
-               offset: u64|
-     -> Result<(Vec<Vec<Point3<f32>>>, Vec<Vec<Point3<f32>>>)> {
+    let mm_per_unit = config.metres_per_unit * 1e3;
+    let to_metres = |points: &candle_core::Tensor| -> Result<Vec<Point3<f32>>> {
+        Ok(to_points(points)?.into_iter().map(|q| q * metres).collect())
+    };
+    let mut full_seconds = 0.0;
+    let mut full_confidence = Confidence::default();
+    let mut tracked: Vec<TrackedRun> = settings
+        .tracking
+        .iter()
+        .map(|&s| TrackedRun {
+            settings: s,
+            performance: Vec::new(),
+            hold: Vec::new(),
+            seconds_per_frame: 0.0,
+            counts: TrackingCounts::default(),
+            tracked_confidence: Confidence::default(),
+        })
+        .collect();
+    let mut run = |params: &[FaceParams], offset: u64, hold: bool| -> Result<Sequence> {
         let mut predicted = Vec::new();
         let mut truth = Vec::new();
+        let mut trackers: Vec<Tracker> =
+            settings.tracking.iter().map(|&s| Tracker::new(s)).collect();
         for (frame, p) in params.iter().enumerate() {
             let exposures: Vec<Exposure> = (0..cameras.len() as u64)
                 .map(|c| Exposure::for_frame(settings.seed, offset + frame as u64, c))
@@ -125,27 +214,58 @@ pub fn reconstruct_sequences(
             let images: Vec<_> = views.iter().map(|v| &v.image).collect();
             let camera_refs: Vec<_> = cameras.iter().collect();
             let (inputs, projections) = network_views(&images, &camera_refs, config, &device)?;
-            let levels = tofu.reconstruct(&inputs, &projections)?;
-            predicted.push(
-                to_points(&levels[0])?
-                    .into_iter()
-                    .map(|q| q * metres)
-                    .collect(),
-            );
+            let started = std::time::Instant::now();
+            let full = tofu.reconstruct(&inputs, &projections)?;
+            full_seconds += started.elapsed().as_secs_f64();
+            full_confidence.add(&full, mm_per_unit);
+            predicted.push(to_metres(&full.levels[0])?);
             truth.push(ids.iter().map(|&t| vertices[t as usize]).collect());
+            let capture_s = frame as f64 / settings.fps;
+            for (tracker, out) in trackers.iter_mut().zip(tracked.iter_mut()) {
+                let started = std::time::Instant::now();
+                let (result, mode) =
+                    tracker.reconstruct(&tofu, &inputs, &projections, capture_s)?;
+                out.seconds_per_frame += started.elapsed().as_secs_f64();
+                if mode == FrameMode::Tracked {
+                    out.tracked_confidence.add(&result, mm_per_unit);
+                }
+                let points = to_metres(&result.levels[0])?;
+                if hold {
+                    out.hold.push(points);
+                } else {
+                    out.performance.push(points);
+                }
+            }
+        }
+        for (tracker, out) in trackers.iter().zip(tracked.iter_mut()) {
+            let c = tracker.counts();
+            let total = &mut out.counts;
+            total.tracked += c.tracked;
+            total.first += c.first;
+            total.cut += c.cut;
+            total.keyframe += c.keyframe;
+            total.low_confidence += c.low_confidence;
         }
         Ok((predicted, truth))
     };
-    let performance = run(&acting, 0)?;
-    let hold = run(&held, 1 << 20)?;
-    let frames = (settings.frames + settings.hold_frames).max(1);
+    let performance = run(&acting, 0, false)?;
+    let hold = run(&held, 1 << 20, true)?;
+    let frames = (settings.frames + settings.hold_frames).max(1) as f64;
+    for out in &mut tracked {
+        out.seconds_per_frame /= frames;
+    }
     Ok(Sequences {
         performance,
         hold,
         regions: regions(model, ids),
-        seconds_per_frame: started.elapsed().as_secs_f64() / frames as f64,
+        full_seconds_per_frame: full_seconds / frames,
+        full_confidence,
+        tracked,
     })
 }
+
+/// Predicted and true frames, metres.
+type Sequence = (Vec<Vec<Point3<f32>>>, Vec<Vec<Point3<f32>>>);
 
 /// Lips: within 1.5 cm of a mouth landmark (48–67) on the neutral face;
 /// eyes: within 1.5 cm of an eye landmark (36–47); the rest otherwise.
@@ -216,7 +336,8 @@ fn methods(settings: &TemporalEvalSettings) -> Vec<Method> {
     out
 }
 
-/// Every method's figures per region.
+/// Every method's figures per region: frame by frame and the filters, then
+/// each tracking run, raw and through the default One-Euro filter.
 pub fn evaluate_temporal(
     sequences: &Sequences,
     settings: &TemporalEvalSettings,
@@ -226,42 +347,105 @@ pub fn evaluate_temporal(
     let fps = settings.fps;
     let mut rows = Vec::new();
     for (name, apply) in methods(settings) {
-        let out = aligned(&apply(predicted), truth);
-        let held_out = aligned(&apply(held), held_truth);
         let on_truth = apply(truth);
-        let lag_ms = lag_frames(&on_truth, truth) * 1000.0 / fps;
-        for (r, region) in REGIONS.iter().enumerate() {
-            let vertices: Vec<usize> = (0..sequences.regions.len())
-                .filter(|&v| sequences.regions[v] == r)
-                .collect();
-            rows.push(TemporalRow {
-                method: name.clone(),
-                region,
-                v2v_mm: mean_over(&vertices, 0..out.len(), |v, t| {
-                    (out[t][v] - truth[t][v]).norm()
-                }),
-                velocity_error: mean_over(&vertices, 1..out.len(), |v, t| {
-                    ((out[t][v] - out[t - 1][v]) - (truth[t][v] - truth[t - 1][v])).norm()
-                }),
-                acceleration_error: mean_over(&vertices, 1..out.len().saturating_sub(1), |v, t| {
-                    (second(&out, v, t) - second(truth, v, t)).norm()
-                }),
-                rms_second_difference: mean_over(
-                    &vertices,
-                    1..out.len().saturating_sub(1),
-                    |v, t| second(&out, v, t).norm_squared(),
-                )
-                .sqrt()
-                    * 1e3f64.sqrt(),
-                jitter_mm: jitter_mm(&held_out, &vertices),
-                true_motion_error_mm: mean_over(&vertices, 0..on_truth.len(), |v, t| {
-                    (on_truth[t][v] - truth[t][v]).norm()
-                }),
-                lag_ms,
-            });
+        let output = apply(predicted);
+        let measured = Measured {
+            output: aligned(&output, truth),
+            world: output,
+            held: aligned(&apply(held), held_truth),
+            on_truth: Some(&on_truth),
+            lag_ms: lag_frames(&on_truth, truth) * 1000.0 / fps,
+        };
+        rows.extend(measured.rows(&name, truth, &sequences.regions));
+    }
+    let dt = (1.0 / fps) as f32;
+    for run in &sequences.tracked {
+        let filtered = |frames: &[Vec<Point3<f32>>]| -> Vec<Vec<Point3<f32>>> {
+            let mut filter = OneEuroMeshFilter::new(MeshFilterSettings::default());
+            frames.iter().map(|f| filter.filter(f, dt)).collect()
+        };
+        let name = tracking_name(&run.settings);
+        for (name, performance, hold) in [
+            (name.clone(), run.performance.clone(), run.hold.clone()),
+            (
+                format!("{name} + One-Euro (default)"),
+                filtered(&run.performance),
+                filtered(&run.hold),
+            ),
+        ] {
+            let measured = Measured {
+                lag_ms: lag_frames(&performance, predicted) * 1000.0 / fps,
+                output: aligned(&performance, truth),
+                world: performance,
+                held: aligned(&hold, held_truth),
+                on_truth: None,
+            };
+            rows.extend(measured.rows(&name, truth, &sequences.regions));
         }
     }
     rows
+}
+
+/// One method's outputs, aligned to the truth.
+struct Measured<'a> {
+    output: Vec<Vec<Point3<f32>>>,
+    /// The output as it came, in the world.
+    world: Vec<Vec<Point3<f32>>>,
+    held: Vec<Vec<Point3<f32>>>,
+    /// The method applied to the truth, for a filter.
+    on_truth: Option<&'a Vec<Vec<Point3<f32>>>>,
+    lag_ms: f64,
+}
+
+impl Measured<'_> {
+    fn rows(
+        &self,
+        method: &str,
+        truth: &[Vec<Point3<f32>>],
+        regions: &[usize],
+    ) -> Vec<TemporalRow> {
+        let out = &self.output;
+        REGIONS
+            .iter()
+            .enumerate()
+            .map(|(r, region)| {
+                let vertices: Vec<usize> =
+                    (0..regions.len()).filter(|&v| regions[v] == r).collect();
+                TemporalRow {
+                    method: method.to_string(),
+                    region,
+                    v2v_mm: mean_over(&vertices, 0..out.len(), |v, t| {
+                        (out[t][v] - truth[t][v]).norm()
+                    }),
+                    world_v2v_mm: mean_over(&vertices, 0..out.len(), |v, t| {
+                        (self.world[t][v] - truth[t][v]).norm()
+                    }),
+                    velocity_error: mean_over(&vertices, 1..out.len(), |v, t| {
+                        ((out[t][v] - out[t - 1][v]) - (truth[t][v] - truth[t - 1][v])).norm()
+                    }),
+                    acceleration_error: mean_over(
+                        &vertices,
+                        1..out.len().saturating_sub(1),
+                        |v, t| (second(out, v, t) - second(truth, v, t)).norm(),
+                    ),
+                    rms_second_difference: mean_over(
+                        &vertices,
+                        1..out.len().saturating_sub(1),
+                        |v, t| second(out, v, t).norm_squared(),
+                    )
+                    .sqrt()
+                        * 1e3f64.sqrt(),
+                    jitter_mm: jitter_mm(&self.held, &vertices),
+                    true_motion_error_mm: self.on_truth.map(|on_truth| {
+                        mean_over(&vertices, 0..on_truth.len(), |v, t| {
+                            (on_truth[t][v] - truth[t][v]).norm()
+                        })
+                    }),
+                    lag_ms: self.lag_ms,
+                }
+            })
+            .collect()
+    }
 }
 
 fn second(frames: &[Vec<Point3<f32>>], v: usize, t: usize) -> nalgebra::Vector3<f32> {
@@ -336,23 +520,56 @@ fn lag_frames(output: &[Vec<Point3<f32>>], reference: &[Vec<Point3<f32>>]) -> f6
     }
 }
 
+/// Model time per frame and frames per mode of each tracking run, against
+/// reconstructing every frame in full.
+pub fn speed_markdown(sequences: &Sequences) -> String {
+    let full = sequences.full_seconds_per_frame;
+    let c = sequences.full_confidence;
+    let mut out = format!(
+        "| mode | model time per frame (s) | speed-up | tracked frames | whole network: first / cut / keyframe / unsure | first refined level: spread / shift (mm), view disagreement |\n|---|---|---|---|---|---|\n| frame by frame | {full:.3} | 1.00× | — | all | {:.2} / {:.2}, {:.4} |\n",
+        c.spread_mm, c.shift_mm, c.disagreement
+    );
+    for run in &sequences.tracked {
+        let k = run.counts;
+        let t = run.tracked_confidence;
+        let _ = writeln!(
+            out,
+            "| {} | {:.3} | {:.2}× | {} | {} / {} / {} / {} | {:.2} / {:.2}, {:.4} |",
+            tracking_name(&run.settings),
+            run.seconds_per_frame,
+            full / run.seconds_per_frame.max(1e-9),
+            k.tracked,
+            k.first,
+            k.cut,
+            k.keyframe,
+            k.low_confidence,
+            t.spread_mm,
+            t.shift_mm,
+            t.disagreement
+        );
+    }
+    out
+}
+
 /// The report table.
 pub fn markdown(rows: &[TemporalRow]) -> String {
     let mut out = String::from(
-        "| method | region | v2v (mm) | velocity error (mm/frame) | acceleration error (mm/frame²) | RMS 2nd difference (mm/frame²) | still jitter (mm) | on true motion: error (mm) | lag (ms) |\n|---|---|---|---|---|---|---|---|---|\n",
+        "| method | region | v2v (mm) | world v2v (mm) | velocity error (mm/frame) | acceleration error (mm/frame²) | RMS 2nd difference (mm/frame²) | still jitter (mm) | on true motion: error (mm) | lag (ms) |\n|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         let _ = writeln!(
             out,
-            "| {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.0} |",
+            "| {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {} | {:.0} |",
             r.method,
             r.region,
             r.v2v_mm,
+            r.world_v2v_mm,
             r.velocity_error,
             r.acceleration_error,
             r.rms_second_difference,
             r.jitter_mm,
-            r.true_motion_error_mm,
+            r.true_motion_error_mm
+                .map_or("—".to_string(), |e| format!("{e:.2}")),
             r.lag_ms
         );
     }

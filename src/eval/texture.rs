@@ -103,7 +103,7 @@ pub fn evaluate_texture(
         let cameras: Vec<&Camera> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
         let images: Vec<_> = sample.images.iter().collect();
         let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
-        let levels = tofu.reconstruct(&inputs, &projections)?;
+        let levels = tofu.reconstruct(&inputs, &projections)?.levels;
         let predicted: Vec<Point3<f32>> = to_points(&levels[0])?
             .into_iter()
             .map(|p| p * metres)

@@ -166,4 +166,19 @@ impl MeshHierarchy {
         }
         Ok(MeshHierarchy { levels, upsampling })
     }
+
+    /// For each vertex of level `coarse`, its index in level `fine`, when
+    /// the coarse level's vertices are a subset of the fine one's (by
+    /// template index); `None` otherwise. Positions of a coarse level are
+    /// then read off a finer one.
+    pub fn restriction(&self, fine: usize, coarse: usize) -> Option<Vec<u32>> {
+        let fine_ids = self.levels.get(fine)?.template_ids.as_ref()?;
+        let coarse_ids = self.levels.get(coarse)?.template_ids.as_ref()?;
+        let index: std::collections::HashMap<u32, u32> = fine_ids
+            .iter()
+            .enumerate()
+            .map(|(i, &t)| (t, i as u32))
+            .collect();
+        coarse_ids.iter().map(|t| index.get(t).copied()).collect()
+    }
 }

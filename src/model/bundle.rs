@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 use super::feature_net::FeatureNetConfig;
 use super::v2v::V2vConfig;
 use crate::mesh::hierarchy::MeshHierarchy;
+use crate::tracking::TrackingSettings;
 
 /// Metadata key of the configuration.
 pub const CONFIG_KEY: &str = "tofu_rig.config";
@@ -54,6 +55,10 @@ pub struct ModelConfig {
     /// `global_centre`.
     #[serde(default)]
     pub global_on_capture_volume: bool,
+    /// How this model tracks when asked to (its confidence thresholds are
+    /// its own).
+    #[serde(default)]
+    pub tracking: TrackingSettings,
 }
 
 fn full_size() -> f64 {
@@ -80,6 +85,7 @@ impl ModelConfig {
             shared_feature_net: false,
             input_scale: 1.0,
             global_on_capture_volume: false,
+            tracking: TrackingSettings::default(),
         }
     }
 
@@ -105,6 +111,7 @@ impl ModelConfig {
             shared_feature_net: true,
             input_scale: 0.5,
             global_on_capture_volume: true,
+            tracking: TrackingSettings::default(),
         }
     }
 }

@@ -7,12 +7,25 @@
 
 use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
 
-use super::sampler::{grid_offsets, sample_and_fuse, soft_argmax};
+use super::sampler::{grid_offsets, sample_and_fuse, soft_argmax, soft_argmax_with_spread};
 use super::v2v::V2v;
 use crate::mesh::hierarchy::MeshHierarchy;
 
 /// Vertices processed together (bounds the memory of sampling and V2V).
 const VERTEX_CHUNK: usize = 256;
+
+/// One level refined.
+#[derive(Debug, Clone)]
+pub struct Refinement {
+    /// (N, 3) refined points, world units.
+    pub points: Tensor,
+    /// Mean over vertices of the soft-argmax spread (the root mean square
+    /// distance of the offset distribution from its mean), world units: how
+    /// unsure the stage was; a confidence for tracking.
+    pub spread: f32,
+    /// Mean distance the vertices moved, world units.
+    pub shift: f32,
+}
 
 /// The local stage of one model.
 #[derive(Debug, Clone)]
@@ -21,6 +34,9 @@ pub struct LocalStage {
     /// (dim³, 3) grid offsets, world units.
     offsets: Tensor,
     dim: usize,
+    /// The largest offset along an axis, world units: how far one
+    /// refinement can move a vertex.
+    reach: f32,
     /// Per hierarchy level, (N_l, 2) vertex UVs.
     uvs: Vec<Tensor>,
 }
@@ -47,6 +63,7 @@ impl LocalStage {
             net,
             offsets: Tensor::from_vec(offsets, (dim * dim * dim, 3), device)?,
             dim,
+            reach: (dim / 2) as f32 * spacing,
             uvs,
         })
     }
@@ -58,6 +75,11 @@ impl LocalStage {
             offsets: self.offsets.matmul(&rotation.t()?)?,
             ..self.clone()
         })
+    }
+
+    /// The largest offset of the grid along an axis, world units.
+    pub fn reach(&self) -> f32 {
+        self.reach
     }
 
     /// (N_l, 2) UVs of level `level`'s vertices.
@@ -111,23 +133,36 @@ impl LocalStage {
         self.net.forward(volumes)
     }
 
-    /// Refines the upsampled points `up` (N, 3) of level `level`.
+    /// Refines the points `up` (N, 3) of level `level`: the refined points,
+    /// the mean soft-argmax spread and the mean shift over vertices.
     pub fn refine(
         &self,
         features: &Tensor,
         projections: &Tensor,
         up: &Tensor,
         level: usize,
-    ) -> Result<Tensor> {
+    ) -> Result<Refinement> {
         let total = up.dim(0)?;
         let mut refined = Vec::with_capacity(total.div_ceil(VERTEX_CHUNK));
+        let (mut spread_sum, mut shift_sum) = (0f64, 0f64);
         for first in (0..total).step_by(VERTEX_CHUNK) {
             let n = VERTEX_CHUNK.min(total - first);
             let vertices = up.narrow(0, first, n)?;
             let uv = self.uvs[level].narrow(0, first, n)?;
-            refined.push(self.refine_vertices(features, projections, &vertices, &uv)?);
+            let logits =
+                self.logits(&self.volumes_with_uv(features, projections, &vertices, &uv)?)?;
+            let (flow, spread) = soft_argmax_with_spread(&logits, &self.offsets)?;
+            let flow = flow.i((.., 0))?;
+            let sum = |t: &Tensor| t.to_dtype(DType::F64)?.sum_all()?.to_scalar::<f64>();
+            spread_sum += sum(&spread)?;
+            shift_sum += sum(&flow.sqr()?.sum(1)?.sqrt()?)?;
+            refined.push((vertices + flow)?);
         }
-        Tensor::cat(&refined, 0)?.to_dtype(DType::F32)
+        Ok(Refinement {
+            points: Tensor::cat(&refined, 0)?.to_dtype(DType::F32)?,
+            spread: (spread_sum / total.max(1) as f64) as f32,
+            shift: (shift_sum / total.max(1) as f64) as f32,
+        })
     }
 
     /// Refines `vertices` (n, 3) with UVs `uv` (n, 2) in one batch.

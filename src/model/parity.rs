@@ -455,7 +455,8 @@ impl ParityFixture {
             let pts_name = format!("pts_l{level}");
             points = stage
                 .refine(&features, &projections, &up, level)
-                .map_err(compute(&pts_name))?;
+                .map_err(compute(&pts_name))?
+                .points;
             checks.push(self.check(&pts_name, scope, &points)?);
         }
         let finest = upsampler.upsample(&points, 0).map_err(compute("pts_l0"))?;

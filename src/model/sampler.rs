@@ -38,6 +38,21 @@ pub fn sample_and_fuse(features: &Tensor, projections: &Tensor, points: &Tensor)
     Tensor::cat(&[mean, variance], 0)?.t()?.contiguous()
 }
 
+/// How much the views disagree at `points` (N, 3): the share of the fused
+/// feature energy that is variance over views, Σ var / Σ (mean² + var) over
+/// channels, averaged over points; 0 when every view sees the same
+/// features there. A point on the surface every view sees scores low.
+pub fn view_disagreement(features: &Tensor, projections: &Tensor, points: &Tensor) -> Result<f32> {
+    let fused = sample_and_fuse(features, projections, points)?;
+    let channels = fused.dim(1)? / 2;
+    let mean = fused.narrow(1, 0, channels)?;
+    let variance = fused.narrow(1, channels, channels)?.relu()?;
+    let spread = variance.sum(1)?;
+    let energy = (mean.sqr()?.sum(1)? + &spread)?;
+    let share = (spread / (energy + 1e-12)?)?;
+    share.mean_all()?.to_scalar::<f32>()
+}
+
 /// Bilinear read of `map` (F, H, W) at pixels (u, v) (N each, pixel-centre
 /// coordinates of the caller's convention), through the reference's
 /// normalise-then-`align_corners=False` round trip; taps off the map read 0.
@@ -102,17 +117,50 @@ pub fn grid_offsets(dim: usize, spacing: f32) -> Vec<[f32; 3]> {
 /// (B, C, 3).
 pub fn soft_argmax(logits: &Tensor, positions: &Tensor) -> Result<Tensor> {
     let (batch, channels) = (logits.dim(0)?, logits.dim(1)?);
-    let flat = logits.reshape((batch * channels, ()))?;
-    let probabilities = candle_nn::ops::softmax(&flat, D::Minus1)?;
-    probabilities
+    voxel_probabilities(logits)?
         .matmul(positions)?
         .reshape((batch, channels, 3))
+}
+
+/// [`soft_argmax`] and the spread of each distribution about its mean,
+/// √(E|x|² − |E x|²): (B, C) in the units of `positions`.
+pub fn soft_argmax_with_spread(logits: &Tensor, positions: &Tensor) -> Result<(Tensor, Tensor)> {
+    let (batch, channels) = (logits.dim(0)?, logits.dim(1)?);
+    let probabilities = voxel_probabilities(logits)?;
+    let mean = probabilities.matmul(positions)?;
+    let squared_norms = positions.sqr()?.sum_keepdim(1)?; // (voxels, 1)
+    let spread = (probabilities.matmul(&squared_norms)?.squeeze(1)? - mean.sqr()?.sum(1)?)?
+        .relu()?
+        .sqrt()?
+        .reshape((batch, channels))?;
+    Ok((mean.reshape((batch, channels, 3))?, spread))
+}
+
+/// (B·C, voxels) softmax over the voxels of each channel of `logits`.
+fn voxel_probabilities(logits: &Tensor) -> Result<Tensor> {
+    let (batch, channels) = (logits.dim(0)?, logits.dim(1)?);
+    candle_nn::ops::softmax(&logits.reshape((batch * channels, ()))?, D::Minus1)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    #[test]
+    fn spread_is_the_distance_from_the_mean() -> Result<()> {
+        // Two voxels 2 apart with equal logits: mean in between, spread 1;
+        // one voxel far more likely: spread near 0.
+        let device = Device::Cpu;
+        let positions = Tensor::new(&[[0f32, 0.0, 0.0], [2.0, 0.0, 0.0]], &device)?;
+        let logits = Tensor::new(&[[0f32, 0.0], [30.0, 0.0]], &device)?.reshape((2, 1, 2))?;
+        let (mean, spread) = soft_argmax_with_spread(&logits, &positions)?;
+        let mean = mean.to_vec3::<f32>()?;
+        let spread = spread.to_vec2::<f32>()?;
+        assert!((mean[0][0][0] - 1.0).abs() < 1e-6 && (spread[0][0] - 1.0).abs() < 1e-5);
+        assert!(mean[1][0][0].abs() < 1e-6 && spread[1][0] < 1e-5);
+        Ok(())
+    }
 
     #[test]
     fn variance_is_population_variance_over_views() -> Result<()> {

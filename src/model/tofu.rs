@@ -10,6 +10,7 @@ use super::bundle::{ModelBundle, ModelConfig};
 use super::feature_net::FeatureNet;
 use super::global::GlobalStage;
 use super::local::LocalStage;
+use super::sampler::view_disagreement;
 use super::upsample::Upsampler;
 use super::v2v::V2v;
 use crate::mesh::hierarchy::MeshHierarchy;
@@ -24,6 +25,8 @@ pub struct Tofu {
     local: LocalStage,
     upsampler: Upsampler,
     levels: usize,
+    /// `None` when the hierarchy's levels are not nested.
+    tracking: Option<TrackingIndices>,
 }
 
 impl Tofu {
@@ -95,6 +98,7 @@ impl Tofu {
             )?,
             upsampler: Upsampler::new(hierarchy, device)?,
             levels,
+            tracking: TrackingIndices::new(hierarchy, device)?,
         })
     }
 
@@ -157,24 +161,150 @@ impl Tofu {
     /// Reconstructs one frame set: `inputs` (V, 3, H, W) network inputs and
     /// `projections` (V, 3, 4) `K·[R|t]` in model world units. Returns the
     /// points of every level (index = level, 0 finest), model world units.
-    pub fn reconstruct(&self, inputs: &Tensor, projections: &Tensor) -> Result<Vec<Tensor>> {
+    pub fn reconstruct(&self, inputs: &Tensor, projections: &Tensor) -> Result<Reconstruction> {
         let (features, dense_features) = self.features(inputs)?;
         let volume = self.global.volume(&features, projections)?;
         let coarsest = self.global.points(&self.global.logits(&volume)?)?;
-        let mut levels = vec![coarsest];
-        for level in (1..self.levels - 1).rev() {
-            let coarse = levels.last().expect("levels start with the global points");
-            let up = self.upsampler.upsample(coarse, level)?;
-            levels.push(
-                self.local
-                    .refine(&dense_features, projections, &up, level)?,
-            );
+        let coarsest_level = self.levels - 1;
+        let below = coarsest_level - 1;
+        let up = self.upsampler.upsample(&coarsest, below)?;
+        let mut reconstruction =
+            self.descend(&dense_features, projections, up, below, usize::MAX)?;
+        reconstruction.levels.push(coarsest);
+        Ok(reconstruction)
+    }
+
+    /// Tracks one frame set from the previous frame's finest points
+    /// `previous` (N₀, 3): the coarsest refined level is read off them and
+    /// refined where the face is now, and the `refined_levels` levels from
+    /// there down are refined, the rest only upsampled; no global stage.
+    /// The coarsest level is read off the refined one. Needs nested levels
+    /// ([`MeshHierarchy::restriction`]).
+    pub fn track(
+        &self,
+        inputs: &Tensor,
+        projections: &Tensor,
+        previous: &Tensor,
+        refined_levels: usize,
+    ) -> Result<Reconstruction> {
+        let tracking = self.tracking.as_ref().ok_or_else(|| {
+            candle_core::Error::Msg(
+                "tracking needs a hierarchy whose coarser levels are subsets of the finer ones (template indices per level)".into(),
+            )
+        })?;
+        let dense_features = match &self.dense_features {
+            Some(net) => net.forward(inputs)?,
+            None => self.global_features.forward(inputs)?,
+        };
+        let start = previous.index_select(&tracking.from_finest, 0)?;
+        let mut reconstruction = self.descend(
+            &dense_features,
+            projections,
+            start,
+            self.levels - 2,
+            refined_levels.max(1),
+        )?;
+        let refined = &reconstruction.levels[self.levels - 2];
+        let coarsest = refined.index_select(&tracking.coarsest_from_refined, 0)?;
+        reconstruction.levels.push(coarsest);
+        Ok(reconstruction)
+    }
+
+    /// From `points` of level `level`: refines them (unless `level` is the
+    /// finest), then per finer level
+    /// upsamples and refines (`refined_levels` levels refined in all, the
+    /// rest upsampled only); the finest level is always upsampled only.
+    /// Levels `0..=level`, finest first.
+    fn descend(
+        &self,
+        dense_features: &Tensor,
+        projections: &Tensor,
+        points: Tensor,
+        level: usize,
+        refined_levels: usize,
+    ) -> Result<Reconstruction> {
+        let mut levels = Vec::with_capacity(level + 1);
+        let mut refined = Vec::new();
+        let mut current = points;
+        for l in (1..=level).rev() {
+            if l != level {
+                current = self.upsampler.upsample(&current, l)?;
+            }
+            if refined.len() < refined_levels {
+                let refinement = self
+                    .local
+                    .refine(dense_features, projections, &current, l)?;
+                refined.push(LevelConfidence {
+                    level: l,
+                    spread: refinement.spread,
+                    shift: refinement.shift,
+                    disagreement: view_disagreement(
+                        dense_features,
+                        projections,
+                        &refinement.points,
+                    )?,
+                });
+                current = refinement.points;
+            }
+            levels.push(current.clone());
         }
-        let finest = self
-            .upsampler
-            .upsample(levels.last().expect("at least one level"), 0)?;
-        levels.push(finest);
+        levels.push(if level > 0 {
+            self.upsampler.upsample(&current, 0)?
+        } else {
+            current
+        });
         levels.reverse();
-        Ok(levels)
+        Ok(Reconstruction { levels, refined })
+    }
+}
+
+/// One frame set reconstructed.
+#[derive(Debug, Clone)]
+pub struct Reconstruction {
+    /// Points of every level (index = level, 0 finest), model world units.
+    pub levels: Vec<Tensor>,
+    /// Each refined level's confidence, coarsest first.
+    pub refined: Vec<LevelConfidence>,
+}
+
+/// How sure the local stage was on one level (means over its vertices,
+/// world units).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LevelConfidence {
+    /// Level.
+    pub level: usize,
+    /// Soft-argmax spread ([`super::local::Refinement::spread`]).
+    pub spread: f32,
+    /// Distance moved.
+    pub shift: f32,
+    /// How much the views disagree at the refined points
+    /// ([`super::sampler::view_disagreement`]).
+    pub disagreement: f32,
+}
+
+/// Index maps of tracking (nested hierarchies only).
+struct TrackingIndices {
+    /// Rows of the finest level that are the coarsest refined level's vertices.
+    from_finest: Tensor,
+    /// Rows of the coarsest refined level that are the coarsest level's.
+    coarsest_from_refined: Tensor,
+}
+
+impl TrackingIndices {
+    fn new(hierarchy: &MeshHierarchy, device: &Device) -> Result<Option<TrackingIndices>> {
+        let levels = hierarchy.levels.len();
+        if levels < 3 {
+            return Ok(None); // no level between the global one and the finest to refine
+        }
+        let (Some(from_finest), Some(coarsest)) = (
+            hierarchy.restriction(0, levels - 2),
+            hierarchy.restriction(levels - 2, levels - 1),
+        ) else {
+            return Ok(None);
+        };
+        Ok(Some(TrackingIndices {
+            from_finest: Tensor::new(from_finest.as_slice(), device)?,
+            coarsest_from_refined: Tensor::new(coarsest.as_slice(), device)?,
+        }))
     }
 }

@@ -22,13 +22,13 @@ use super::latest::{LatestSlot, Taken};
 use super::record::{StopReason, StopWhen, receive_frames, write_frames};
 use super::stages::{
     FailedSet, Keep, LeftOutViews, Preparation, SinkSettings, SinkTotals, Sinks, StageLatencies,
-    reconstruct,
 };
 use crate::frame::{Frame, ImageData};
 use crate::model::bundle::ModelBundle;
 use crate::recording::ChunkCompression;
 use crate::rig::Rig;
 use crate::sync::{FrameSet, SyncConfig, SyncEvent, SyncReport, Synchronizer};
+use crate::tracking::{TrackingCounts, TrackingSettings};
 use crate::transport::ipc::{self, RigSubscriber};
 
 /// What to run and where the results go.
@@ -40,6 +40,9 @@ pub struct LiveSettings {
     pub complete_only: bool,
     /// Where the meshes go.
     pub sinks: SinkSettings,
+    /// Track from the previous reconstructed set when possible
+    /// (`crate::tracking`; a set too long after it is a cut).
+    pub tracking: Option<TrackingSettings>,
     /// Also record every received frame (raw, LZ4 chunks) into this MCAP file.
     pub record: Option<PathBuf>,
     /// Frames buffered for the recorder.
@@ -54,6 +57,7 @@ impl Default for LiveSettings {
             stop: StopWhen::default(),
             complete_only: false,
             sinks: SinkSettings::default(),
+            tracking: None,
             record: None,
             record_queue: 64,
             sample_every: Duration::from_secs(10),
@@ -76,6 +80,9 @@ pub struct LiveSample {
     pub sets_reconstructed: u64,
     /// Resident memory of this process, MiB (none where /proc is missing).
     pub rss_mib: Option<f64>,
+    /// Heap memory in use (allocated and not freed), MiB (glibc only): flat
+    /// while RSS grows means the allocator keeps freed memory, not a leak.
+    pub heap_mib: Option<f64>,
 }
 
 /// Per camera, what happened to its frames.
@@ -123,6 +130,9 @@ pub struct LiveSummary {
     /// Per-stage latencies.
     #[serde(flatten)]
     pub latency: StageLatencies,
+    /// Sets per reconstruction mode, when tracking.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tracking: Option<TrackingCounts>,
     /// The MCAP file the frames went to, if any.
     pub recording: Option<String>,
     /// Counters and memory over time.
@@ -142,7 +152,7 @@ struct Shared {
 /// Runs the live pipeline on `rig` until `settings.stop` says so.
 pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Result<LiveSummary> {
     let preparation = Preparation::new(rig, bundle, Keep::for_sinks(&settings.sinks));
-    let tofu = preparation.model()?;
+    let mut reconstructor = preparation.reconstructor(settings.tracking)?;
     let node = ipc::create_node(&format!("tofu-live-{}", std::process::id()))?;
     let mut subscriber = RigSubscriber::open(&node, rig)?;
     let mut sinks = Sinks::open(&settings.sinks, &preparation.rig, bundle)?;
@@ -152,7 +162,6 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
     let slot = LatestSlot::<Emitted>::default();
     let shared = Shared::default();
     let started = Instant::now();
-    let metres_per_unit = bundle.config.metres_per_unit as f32;
     let (to_recorder, from_receiver) =
         crossbeam_channel::bounded::<Frame>(settings.record_queue.max(1));
 
@@ -183,12 +192,13 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
                 };
                 let done = preparation
                     .prepare(set, emitted, None)
-                    .and_then(|prepared| reconstruct(&tofu, prepared, metres_per_unit));
+                    .and_then(|prepared| reconstructor.reconstruct(prepared));
                 match done {
                     Ok(done) => {
                         let metrics = [
                             ("sets/replaced", slot.replaced() as f64),
                             ("memory/rss_mib", resident_mib().unwrap_or(f64::NAN)),
+                            ("memory/heap_mib", heap_in_use_mib().unwrap_or(f64::NAN)),
                         ];
                         if let Err(e) = sinks.push(done, &metrics) {
                             slot.close();
@@ -251,6 +261,7 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
             views_used: totals.views_used.clone(),
             fps: totals.reconstructed as f64 / started.elapsed().as_secs_f64().max(1e-9),
             latency: totals.latencies(),
+            tracking: totals.tracking,
             recording: settings.record.as_ref().map(|p| p.display().to_string()),
             samples,
             views_left_out: totals.left_out,
@@ -272,6 +283,22 @@ fn sample(
         sets_replaced: slot.replaced(),
         sets_reconstructed: totals.reconstructed,
         rss_mib: resident_mib(),
+        heap_mib: heap_in_use_mib(),
+    }
+}
+
+/// Heap bytes in use by this process, MiB (glibc's `mallinfo2`: small
+/// blocks in use plus mmapped large ones).
+pub fn heap_in_use_mib() -> Option<f64> {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: mallinfo2 only reads the allocator's statistics.
+        let info = unsafe { libc::mallinfo2() };
+        Some((info.uordblks + info.hblkhd) as f64 / (1024.0 * 1024.0))
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        None
     }
 }
 

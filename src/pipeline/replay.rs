@@ -16,12 +16,13 @@ use serde::Serialize;
 
 use super::stages::{
     FailedSet, Keep, LeftOutViews, Preparation, Prepared, Reconstructed, SinkSettings, Sinks,
-    StageLatencies, reconstruct,
+    StageLatencies,
 };
 use crate::frame::ImageData;
 use crate::model::bundle::ModelBundle;
 use crate::recording::{RecordedMessage, Recording, RecordingReadError, TimeRange, Truncation};
 use crate::sync::{FrameSet, SkippedSet, SyncConfig, SyncEvent, SyncReport, Synchronizer};
+use crate::tracking::{TrackingCounts, TrackingSettings};
 
 /// What to replay and where the results go.
 #[derive(Debug, Clone, Default)]
@@ -36,6 +37,8 @@ pub struct ReplaySettings {
     pub queue: usize,
     /// Where the meshes go.
     pub sinks: SinkSettings,
+    /// Track from the previous set when possible (`crate::tracking`).
+    pub tracking: Option<TrackingSettings>,
 }
 
 /// A set the synchronizer closed without emitting.
@@ -95,6 +98,9 @@ pub struct ReplaySummary {
     /// Per-stage latencies.
     #[serde(flatten)]
     pub latency: StageLatencies,
+    /// Sets per reconstruction mode, when tracking.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tracking: Option<TrackingCounts>,
     /// Median over sets with ground truth of the per-set median v2v, mm.
     pub median_v2v_mm: Option<f64>,
     /// Sets that had ground truth.
@@ -124,7 +130,7 @@ pub fn replay(
 ) -> Result<ReplaySummary> {
     let rig = recording.rig();
     let preparation = Preparation::new(rig, bundle, Keep::for_sinks(&settings.sinks));
-    let tofu = preparation.model()?;
+    let mut reconstructor = preparation.reconstructor(settings.tracking)?;
     let mut sinks = Sinks::open(&settings.sinks, &preparation.rig, bundle)?;
     let mut sync_config = SyncConfig::for_rig(rig);
     sync_config.emit_incomplete = !settings.complete_only;
@@ -132,7 +138,6 @@ pub fn replay(
     let (to_model, from_reader) = bounded::<Stage<Prepared>>(queue);
     let (to_sinks, from_model) = bounded::<Stage<Reconstructed>>(queue);
     let started = Instant::now();
-    let metres_per_unit = bundle.config.metres_per_unit as f32;
 
     let (outcome, sink_result) = std::thread::scope(|scope| {
         let reader = scope
@@ -153,7 +158,7 @@ pub fn replay(
         for stage in from_reader {
             let out = match stage {
                 Stage::Failed(failed) => Stage::Failed(failed),
-                Stage::Item(prepared) => match reconstruct(&tofu, prepared, metres_per_unit) {
+                Stage::Item(prepared) => match reconstructor.reconstruct(prepared) {
                     Ok(done) => Stage::Item(done),
                     Err(failed) => Stage::Failed(failed),
                 },
@@ -184,6 +189,7 @@ pub fn replay(
         seconds,
         fps: totals.reconstructed as f64 / seconds.max(1e-9),
         latency: totals.latencies(),
+        tracking: totals.tracking,
         median_v2v_mm: totals.median_v2v_mm(),
         sets_with_ground_truth: totals.v2v_medians.len() as u64,
         views_left_out: totals.left_out,

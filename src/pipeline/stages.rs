@@ -22,6 +22,7 @@ use crate::rig::{Camera, Rig, UndistortMap};
 use crate::sync::FrameSet;
 use crate::temporal::{MeshFilterSettings, OneEuroMeshFilter};
 use crate::texture::{TextureSettings, View, bake};
+use crate::tracking::{FrameMode, Tracker, TrackingCounts, TrackingSettings};
 use crate::viz::{LoggedSet, RerunLog, RerunTarget};
 
 /// Where reconstructed meshes go.
@@ -33,6 +34,9 @@ pub struct SinkSettings {
     pub log_images: bool,
     /// Log the coarser levels to rerun.
     pub log_levels: bool,
+    /// Template vertex indices of landmarks to log to rerun (the face
+    /// model's 68), if any.
+    pub landmarks: Option<Vec<u32>>,
     /// Folder for an OBJ per frame set.
     pub obj_dir: Option<PathBuf>,
     /// USD ASCII point cache to write.
@@ -85,6 +89,10 @@ pub struct StageLatencies {
     pub prepare: Option<Latency>,
     /// The model per set.
     pub reconstruct: Option<Latency>,
+    /// The model per tracked set, when tracking.
+    pub reconstruct_tracked: Option<Latency>,
+    /// The model per set reconstructed in full, when tracking.
+    pub reconstruct_full: Option<Latency>,
     /// rerun and exports per set.
     pub sinks: Option<Latency>,
     /// From the set's emission by the synchronizer to its sinks being done.
@@ -140,6 +148,8 @@ pub(crate) struct Reconstructed {
     /// Per level, metres (0 finest).
     pub levels: Vec<Vec<Point3<f32>>>,
     pub reconstruct_ms: f64,
+    /// How, when tracking.
+    pub mode: Option<FrameMode>,
 }
 
 /// What a prepared set keeps for the sinks besides the network inputs.
@@ -185,9 +195,13 @@ impl<'a> Preparation<'a> {
         }
     }
 
-    /// The model placed on the rig.
-    pub fn model(&self) -> Result<Tofu> {
-        Ok(Tofu::for_rig(self.bundle, &self.rig, &Device::Cpu)?)
+    /// The model placed on the rig, tracking when `tracking` says how.
+    pub fn reconstructor(&self, tracking: Option<TrackingSettings>) -> Result<Reconstructor> {
+        Ok(Reconstructor {
+            tofu: Tofu::for_rig(self.bundle, &self.rig, &Device::Cpu)?,
+            tracker: tracking.map(Tracker::new),
+            metres_per_unit: self.bundle.config.metres_per_unit as f32,
+        })
     }
 
     /// Decodes (and undistorts) the views of a set in parallel into network
@@ -307,39 +321,59 @@ fn decode_view(
     Ok((rgb, jpeg))
 }
 
-/// The model on one prepared set: every level in metres.
-pub(crate) fn reconstruct(
-    tofu: &Tofu,
-    prepared: Prepared,
+/// The model, and the tracker when tracking: turns prepared sets into
+/// meshes, one after the other.
+pub(crate) struct Reconstructor {
+    tofu: Tofu,
+    tracker: Option<Tracker>,
     metres_per_unit: f32,
-) -> Result<Reconstructed, FailedSet> {
-    let started = Instant::now();
-    let levels: Result<Vec<Vec<Point3<f32>>>> = tofu
-        .reconstruct(&prepared.inputs, &prepared.projections)
-        .map_err(anyhow::Error::from)
-        .and_then(|levels| {
-            levels
+}
+
+impl Reconstructor {
+    /// Reconstructs one prepared set: every level in metres.
+    pub fn reconstruct(&mut self, prepared: Prepared) -> Result<Reconstructed, FailedSet> {
+        let started = Instant::now();
+        let (inputs, projections) = (&prepared.inputs, &prepared.projections);
+        let result = match self.tracker.as_mut() {
+            Some(tracker) => {
+                let capture_s = prepared.reference_ns as f64 * 1e-9;
+                tracker
+                    .reconstruct(&self.tofu, inputs, projections, capture_s)
+                    .map(|(r, mode)| (r, Some(mode)))
+            }
+            None => self
+                .tofu
+                .reconstruct(inputs, projections)
+                .map(|r| (r, None)),
+        };
+        let metres = self.metres_per_unit;
+        let levels = result.map_err(anyhow::Error::from).and_then(|(r, mode)| {
+            let levels = r
+                .levels
                 .iter()
                 .map(|level| {
                     Ok(level
                         .to_vec2::<f32>()?
                         .into_iter()
-                        .map(|p| Point3::new(p[0], p[1], p[2]) * metres_per_unit)
+                        .map(|p| Point3::new(p[0], p[1], p[2]) * metres)
                         .collect())
                 })
-                .collect()
+                .collect::<Result<Vec<Vec<Point3<f32>>>>>()?;
+            Ok((levels, mode))
         });
-    match levels {
-        Ok(levels) => Ok(Reconstructed {
-            reconstruct_ms: started.elapsed().as_secs_f64() * 1e3,
-            prepared,
-            levels,
-        }),
-        Err(e) => Err(FailedSet {
-            index: prepared.index,
-            reference_ns: prepared.reference_ns,
-            reason: format!("reconstruction: {e}"),
-        }),
+        match levels {
+            Ok((levels, mode)) => Ok(Reconstructed {
+                reconstruct_ms: started.elapsed().as_secs_f64() * 1e3,
+                prepared,
+                levels,
+                mode,
+            }),
+            Err(e) => Err(FailedSet {
+                index: prepared.index,
+                reference_ns: prepared.reference_ns,
+                reason: format!("reconstruction: {e}"),
+            }),
+        }
     }
 }
 
@@ -357,6 +391,12 @@ pub(crate) struct SinkTotals {
     pub views_used: std::collections::BTreeMap<usize, u64>,
     /// Views left out of reconstructed sets, by reason.
     pub left_out: Vec<LeftOutViews>,
+    /// Sets per mode, when tracking.
+    pub tracking: Option<TrackingCounts>,
+    /// Model time of tracked sets, when tracking.
+    pub tracked_ms: Vec<f64>,
+    /// Model time of sets reconstructed in full, when tracking.
+    pub full_ms: Vec<f64>,
 }
 
 impl SinkTotals {
@@ -365,6 +405,8 @@ impl SinkTotals {
         StageLatencies {
             prepare: Latency::of(self.prepare_ms.clone()),
             reconstruct: Latency::of(self.reconstruct_ms.clone()),
+            reconstruct_tracked: Latency::of(self.tracked_ms.clone()),
+            reconstruct_full: Latency::of(self.full_ms.clone()),
             sinks: Latency::of(self.sink_ms.clone()),
             end_to_end: Latency::of(self.end_to_end_ms.clone()),
         }
@@ -382,6 +424,8 @@ pub(crate) struct Sinks<'a> {
     rig: &'a Rig,
     topology: ExportTopology,
     template_ids: Option<Vec<u32>>,
+    /// Rows of the finest level logged as landmarks.
+    landmark_rows: Option<Vec<usize>>,
     rerun: Option<RerunLog>,
     usd: Option<UsdPointCache>,
     filter: Option<OneEuroMeshFilter>,
@@ -398,6 +442,11 @@ impl<'a> Sinks<'a> {
             triangles: level0.faces.clone(),
             uvs: level0.uvs.clone(),
         };
+        let landmark_rows = settings
+            .landmarks
+            .as_deref()
+            .map(|landmarks| landmark_rows(landmarks, level0.template_ids.as_deref()))
+            .transpose()?;
         let rerun = settings
             .rerun
             .as_ref()
@@ -419,6 +468,7 @@ impl<'a> Sinks<'a> {
                 .map(|_| UsdPointCache::new(topology.clone(), rig.fps)),
             topology,
             template_ids: level0.template_ids.clone(),
+            landmark_rows,
             rerun,
             filter: settings.filter.map(OneEuroMeshFilter::new),
             previous_ns: None,
@@ -468,9 +518,19 @@ impl<'a> Sinks<'a> {
                 ),
             ];
             all_metrics.extend_from_slice(metrics);
+            if let Some(mode) = done.mode {
+                let tracked = if mode == FrameMode::Tracked { 1.0 } else { 0.0 };
+                all_metrics.push(("tracking/tracked", tracked));
+            }
             if let Some(m) = median_mm {
                 all_metrics.push(("error/median_v2v_mm", m));
             }
+            let landmarks: Vec<Point3<f32>> = self
+                .landmark_rows
+                .iter()
+                .flatten()
+                .map(|&row| finest[row])
+                .collect();
             let levels = if self.settings.log_levels {
                 &done.levels[1..]
             } else {
@@ -483,6 +543,7 @@ impl<'a> Sinks<'a> {
                 vertices: finest,
                 normals: &normals,
                 levels,
+                landmarks: &landmarks,
                 ground_truth: truth.as_deref(),
                 texture: texture.as_ref(),
                 metrics: &all_metrics,
@@ -500,6 +561,13 @@ impl<'a> Sinks<'a> {
         }
         totals.prepare_ms.push(done.prepared.prepare_ms);
         totals.reconstruct_ms.push(done.reconstruct_ms);
+        if let Some(mode) = done.mode {
+            totals.tracking.get_or_insert_default().count(mode);
+            match mode {
+                FrameMode::Tracked => totals.tracked_ms.push(done.reconstruct_ms),
+                FrameMode::Full(_) => totals.full_ms.push(done.reconstruct_ms),
+            }
+        }
         totals.sink_ms.push(started.elapsed().as_secs_f64() * 1e3);
         totals
             .end_to_end_ms
@@ -543,6 +611,21 @@ impl<'a> Sinks<'a> {
         totals.failed.sort_by_key(|f| f.index);
         Ok(totals)
     }
+}
+
+/// Rows of the finest level that are the `landmarks` (template indices).
+fn landmark_rows(landmarks: &[u32], template_ids: Option<&[u32]>) -> Result<Vec<usize>> {
+    let ids = template_ids.context(
+        "the model's finest level has no template indices: its landmarks cannot be found",
+    )?;
+    landmarks
+        .iter()
+        .map(|&t| {
+            ids.iter()
+                .position(|&id| id == t)
+                .with_context(|| format!("landmark vertex {t} is not in the model's output mesh"))
+        })
+        .collect()
 }
 
 /// Bakes a reconstructed set's texture from its views and writes it

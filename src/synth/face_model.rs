@@ -127,6 +127,33 @@ pub struct FaceModel {
     expression: Vec<Vec<Vector3<f32>>>,
 }
 
+const LANDMARKS_PROBLEM: &str = "`idx_to_landmark_verts` must list 68 vertex indices";
+
+/// The 68 landmark vertex indices of `vertex_indices.json`.
+fn parse_landmarks(indices: &serde_json::Value) -> Option<Vec<u32>> {
+    indices["idx_to_landmark_verts"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|v| v.as_u64().and_then(|i| u32::try_from(i).ok()))
+                .collect::<Vec<u32>>()
+        })
+        .filter(|l| l.len() == 68)
+}
+
+/// The 68 Multi-PIE landmark vertices of the model in `dir` (template
+/// indices), read from its `vertex_indices.json` alone.
+pub fn landmark_indices(dir: &Path) -> Result<Vec<u32>, FaceModelError> {
+    let path = dir.join("vertex_indices.json");
+    let content = |problem: String| FaceModelError::Content {
+        path: path.display().to_string(),
+        problem,
+    };
+    let indices: serde_json::Value =
+        serde_json::from_slice(&read(&path)?).map_err(|e| content(e.to_string()))?;
+    parse_landmarks(&indices).ok_or_else(|| content(LANDMARKS_PROBLEM.into()))
+}
+
 impl FaceModel {
     /// Loads the model from its folder.
     pub fn load(dir: &Path) -> Result<FaceModel, FaceModelError> {
@@ -184,15 +211,9 @@ impl FaceModel {
             })
             .filter(|names: &Vec<String>| names.len() == EXPRESSION_COUNT)
             .ok_or_else(|| index_content("`expressions` must list 53 names"))?;
-        let landmarks: Vec<u32> = indices["idx_to_landmark_verts"]
-            .as_array()
-            .map(|a| {
-                a.iter()
-                    .filter_map(|v| v.as_u64().map(|i| i as u32))
-                    .collect()
-            })
-            .filter(|l: &Vec<u32>| l.len() == 68 && l.iter().all(|&i| (i as usize) < vertex_count))
-            .ok_or_else(|| index_content("`idx_to_landmark_verts` must list 68 vertex indices"))?;
+        let landmarks = parse_landmarks(&indices)
+            .filter(|l| l.iter().all(|&i| (i as usize) < vertex_count))
+            .ok_or_else(|| index_content(LANDMARKS_PROBLEM))?;
 
         Ok(FaceModel {
             topology,

@@ -1,0 +1,204 @@
+//! Tracking mode for sequences: after a full reconstruction, the next frame
+//! set starts from its mesh and runs only the local stages
+//! ([`Tofu::track`]): no global stage. Full inference comes back for the
+//! first frame, after a cut (a gap or a step back in capture time), every
+//! `keyframe_every` frames (bounds drift), and when the tracked frame's
+//! result is unsure; such a frame is then reconstructed again in full.
+//! Unsure, measured against the last full frame on the first refined level:
+//! the local stage's soft-argmax spread grew by more than `max_spread_ratio`,
+//! or how much the views disagree at the refined points changed by more than
+//! `max_disagreement_change` either way (a mesh left behind by a jump sits
+//! on background, where views often agree *more*). `docs/temporal.md` has
+//! the measurements behind the defaults.
+
+use candle_core::{Result, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::model::tofu::{LevelConfidence, Reconstruction, Tofu};
+
+/// When to track and when to reconstruct in full.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackingSettings {
+    /// Local levels refined when tracking, from the coarsest refined one
+    /// down; the finer ones are upsampled only.
+    pub refined_levels: usize,
+    /// Full inference after this many tracked frames (0: only when needed).
+    pub keyframe_every: u32,
+    /// Fall back when the tracked spread exceeds the last full frame's by
+    /// this factor.
+    pub max_spread_ratio: f32,
+    /// Fall back when the views' disagreement at the tracked points differs
+    /// from the last full frame's by more than this share, either way.
+    pub max_disagreement_change: f32,
+    /// A gap in capture time longer than this is a cut, s.
+    pub max_gap_s: f64,
+}
+
+impl Default for TrackingSettings {
+    fn default() -> Self {
+        TrackingSettings {
+            refined_levels: 1,
+            keyframe_every: 10,
+            max_spread_ratio: 1.2,
+            max_disagreement_change: 0.1,
+            max_gap_s: 0.1,
+        }
+    }
+}
+
+/// Why a frame set was reconstructed in full.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FullReason {
+    /// Nothing to track from.
+    First,
+    /// A gap or a step back in capture time.
+    Cut,
+    /// `keyframe_every` tracked frames since the last full one.
+    Keyframe,
+    /// The tracked result was unsure; it was discarded.
+    LowConfidence,
+}
+
+/// How one frame set was reconstructed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameMode {
+    /// Local stages from the previous frame.
+    Tracked,
+    /// The whole network.
+    Full(FullReason),
+}
+
+/// Frame sets per mode.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct TrackingCounts {
+    /// Tracked.
+    pub tracked: u64,
+    /// Full: the first.
+    pub first: u64,
+    /// Full: after a cut.
+    pub cut: u64,
+    /// Full: keyframes.
+    pub keyframe: u64,
+    /// Full: the tracked result was unsure (tracked, then redone).
+    pub low_confidence: u64,
+}
+
+impl TrackingCounts {
+    /// Counts one set reconstructed in `mode`.
+    pub fn count(&mut self, mode: FrameMode) {
+        let counter = match mode {
+            FrameMode::Tracked => &mut self.tracked,
+            FrameMode::Full(FullReason::First) => &mut self.first,
+            FrameMode::Full(FullReason::Cut) => &mut self.cut,
+            FrameMode::Full(FullReason::Keyframe) => &mut self.keyframe,
+            FrameMode::Full(FullReason::LowConfidence) => &mut self.low_confidence,
+        };
+        *counter += 1;
+    }
+}
+
+/// Tracking state over one sequence.
+pub struct Tracker {
+    settings: TrackingSettings,
+    /// The last result's finest points, model units.
+    previous: Option<Tensor>,
+    /// Confidence of the first refined level at the last full frame.
+    full: Option<LevelConfidence>,
+    tracked_since_full: u32,
+    last_capture_s: Option<f64>,
+    counts: TrackingCounts,
+}
+
+impl Tracker {
+    /// A tracker with nothing to track from yet.
+    pub fn new(settings: TrackingSettings) -> Tracker {
+        Tracker {
+            settings,
+            previous: None,
+            full: None,
+            tracked_since_full: 0,
+            last_capture_s: None,
+            counts: TrackingCounts::default(),
+        }
+    }
+
+    /// Reconstructs the frame set captured at `capture_s` (`inputs`,
+    /// `projections` as for [`Tofu::reconstruct`]), tracking when it can.
+    pub fn reconstruct(
+        &mut self,
+        tofu: &Tofu,
+        inputs: &Tensor,
+        projections: &Tensor,
+        capture_s: f64,
+    ) -> Result<(Reconstruction, FrameMode)> {
+        let cut = self
+            .last_capture_s
+            .is_some_and(|last| capture_s - last > self.settings.max_gap_s || capture_s < last);
+        self.last_capture_s = Some(capture_s);
+        let reason = match &self.previous {
+            None => FullReason::First,
+            Some(_) if cut => FullReason::Cut,
+            Some(_)
+                if self.settings.keyframe_every > 0
+                    && self.tracked_since_full >= self.settings.keyframe_every =>
+            {
+                FullReason::Keyframe
+            }
+            Some(previous) => {
+                let tracked =
+                    tofu.track(inputs, projections, previous, self.settings.refined_levels)?;
+                if let Some(c) = tracked.refined.first() {
+                    tracing::debug!(
+                        capture_s,
+                        spread = c.spread,
+                        shift = c.shift,
+                        disagreement = c.disagreement,
+                        "tracked"
+                    );
+                }
+                if self.confident(&tracked) {
+                    self.previous = Some(tracked.levels[0].clone());
+                    self.tracked_since_full += 1;
+                    self.counts.count(FrameMode::Tracked);
+                    return Ok((tracked, FrameMode::Tracked));
+                }
+                FullReason::LowConfidence
+            }
+        };
+        let mode = FrameMode::Full(reason);
+        let full = tofu.reconstruct(inputs, projections)?;
+        if let Some(c) = full.refined.first() {
+            tracing::debug!(
+                capture_s,
+                ?reason,
+                spread = c.spread,
+                shift = c.shift,
+                disagreement = c.disagreement,
+                "whole network"
+            );
+        }
+        self.full = full.refined.first().copied();
+        self.previous = Some(full.levels[0].clone());
+        self.tracked_since_full = 0;
+        self.counts.count(mode);
+        Ok((full, mode))
+    }
+
+    /// Whether a tracked result is as sure as the last full one.
+    fn confident(&self, tracked: &Reconstruction) -> bool {
+        let (Some(now), Some(full)) = (tracked.refined.first(), self.full) else {
+            return false;
+        };
+        let change = (now.disagreement / full.disagreement.max(f32::MIN_POSITIVE) - 1.0).abs();
+        now.spread <= full.spread * self.settings.max_spread_ratio
+            && change <= self.settings.max_disagreement_change
+    }
+
+    /// Frame sets per mode so far.
+    pub fn counts(&self) -> TrackingCounts {
+        self.counts
+    }
+}

@@ -1,0 +1,187 @@
+//! Tracking mode with the shipped model on the synthetic rig: when it tracks,
+//! when it falls back to the whole network, and what a tracked frame is.
+
+mod common;
+
+use anyhow::Result;
+use candle_core::{Device, Tensor};
+use nalgebra::{Point3, Translation3};
+use tofu_rig::model::bundle::ModelBundle;
+use tofu_rig::model::preprocess::network_views;
+use tofu_rig::model::tofu::Tofu;
+use tofu_rig::rig::Rig;
+use tofu_rig::synth::sequence::{PerformanceSpec, performance};
+use tofu_rig::synth::{Exposure, FaceParams, Lighting, Subject, render_frame};
+use tofu_rig::tracking::{FrameMode, FullReason, Tracker, TrackingCounts, TrackingSettings};
+
+struct Scene {
+    rig: Rig,
+    bundle: ModelBundle,
+    tofu: Tofu,
+    subject: Subject,
+}
+
+impl Scene {
+    fn new() -> Result<Scene> {
+        let rig = Rig::load(&common::rig_config("synthetic-8cam.toml"))?;
+        let bundle = ModelBundle::load(
+            &common::repo_root().join("models/tofu-lite.safetensors"),
+            &Device::Cpu,
+        )?;
+        let tofu = Tofu::for_rig(&bundle, &rig, &Device::Cpu)?;
+        let subject = Subject::sample(common::face_model(), 3);
+        Ok(Scene {
+            rig,
+            bundle,
+            tofu,
+            subject,
+        })
+    }
+
+    /// Network inputs of `params` seen by every camera.
+    fn views(&self, params: &FaceParams, frame: u64) -> Result<(Tensor, Tensor)> {
+        let cameras = &self.rig.cameras;
+        let exposures: Vec<Exposure> = (0..cameras.len() as u64)
+            .map(|c| Exposure::for_frame(7, frame, c))
+            .collect();
+        let (_, views) = render_frame(
+            common::face_model(),
+            &self.subject.appearance,
+            params,
+            cameras,
+            &Lighting::default(),
+            &exposures,
+        );
+        let images: Vec<_> = views.iter().map(|v| &v.image).collect();
+        let camera_refs: Vec<_> = cameras.iter().collect();
+        Ok(network_views(
+            &images,
+            &camera_refs,
+            &self.bundle.config,
+            &Device::Cpu,
+        )?)
+    }
+}
+
+fn points(tensor: &Tensor) -> Result<Vec<Point3<f32>>> {
+    Ok(tensor
+        .to_vec2::<f32>()?
+        .into_iter()
+        .map(|p| Point3::new(p[0], p[1], p[2]))
+        .collect())
+}
+
+#[test]
+fn tracks_between_keyframes_and_falls_back_after_a_cut_or_a_jump() -> Result<()> {
+    let _ = tracing_subscriber::fmt()
+        .with_max_level(tracing::Level::DEBUG)
+        .with_test_writer()
+        .try_init();
+    let scene = Scene::new()?;
+    let spec = PerformanceSpec {
+        fps: scene.rig.fps,
+        frames: 4,
+        seed: 11,
+    };
+    let acting = performance(common::face_model(), &scene.subject, &spec);
+    let settings = TrackingSettings {
+        keyframe_every: 2,
+        ..TrackingSettings::default()
+    };
+    let mut tracker = Tracker::new(settings);
+    let period = 1.0 / scene.rig.fps;
+    let mut step = |params: &FaceParams, frame: u64, capture_s: f64| -> Result<FrameMode> {
+        let (inputs, projections) = scene.views(params, frame)?;
+        Ok(tracker
+            .reconstruct(&scene.tofu, &inputs, &projections, capture_s)?
+            .1)
+    };
+    assert_eq!(
+        step(&acting[0], 0, 0.0)?,
+        FrameMode::Full(FullReason::First)
+    );
+    assert_eq!(step(&acting[1], 1, period)?, FrameMode::Tracked);
+    assert_eq!(step(&acting[2], 2, 2.0 * period)?, FrameMode::Tracked);
+    assert_eq!(
+        step(&acting[3], 3, 3.0 * period)?,
+        FrameMode::Full(FullReason::Keyframe)
+    );
+    // A second later: a cut.
+    assert_eq!(
+        step(&acting[3], 4, 1.0 + 3.0 * period)?,
+        FrameMode::Full(FullReason::Cut)
+    );
+    assert_eq!(step(&acting[3], 5, 1.0 + 4.0 * period)?, FrameMode::Tracked);
+    // The head 4 cm away one frame later: the tracked mesh is unsure.
+    let mut jumped = acting[3].clone();
+    jumped.world_from_head = Translation3::new(0.04, 0.0, 0.0) * jumped.world_from_head;
+    assert_eq!(
+        step(&jumped, 6, 1.0 + 5.0 * period)?,
+        FrameMode::Full(FullReason::LowConfidence)
+    );
+    assert_eq!(
+        tracker.counts(),
+        TrackingCounts {
+            tracked: 3,
+            first: 1,
+            cut: 1,
+            keyframe: 1,
+            low_confidence: 1,
+        }
+    );
+    Ok(())
+}
+
+#[test]
+fn a_tracked_frame_starts_from_the_previous_mesh_and_keeps_every_level() -> Result<()> {
+    let scene = Scene::new()?;
+    let params = performance(
+        common::face_model(),
+        &scene.subject,
+        &PerformanceSpec {
+            fps: scene.rig.fps,
+            frames: 1,
+            seed: 5,
+        },
+    )
+    .remove(0);
+    let (inputs, projections) = scene.views(&params, 0)?;
+    let full = scene.tofu.reconstruct(&inputs, &projections)?;
+    let tracked = scene
+        .tofu
+        .track(&inputs, &projections, &full.levels[0], 1)?;
+    let hierarchy = &scene.bundle.hierarchy;
+    assert_eq!(tracked.levels.len(), hierarchy.levels.len());
+    for (level, points) in tracked.levels.iter().enumerate() {
+        assert_eq!(points.dim(0)?, hierarchy.levels[level].vertex_count);
+    }
+    // One level refined (the coarsest local one), from the previous finest
+    // mesh read at that level's vertices: each vertex moves at most the
+    // local grid's reach along an axis.
+    assert_eq!(tracked.refined.len(), 1);
+    let refined = tracked.refined[0].level;
+    assert_eq!(refined, hierarchy.levels.len() - 2);
+    let rows = hierarchy.restriction(0, refined).expect("nested levels");
+    let previous = points(&full.levels[0])?;
+    let reach = scene.tofu.local().reach();
+    for (i, p) in points(&tracked.levels[refined])?.iter().enumerate() {
+        let start = previous[rows[i] as usize];
+        let moved = p - start;
+        assert!(
+            moved.iter().all(|d| d.abs() <= reach + 1e-4),
+            "vertex {i} moved {moved:?}, reach {reach}"
+        );
+    }
+    // The coarsest level is read off the refined one.
+    let coarse_rows = hierarchy
+        .restriction(refined, hierarchy.levels.len() - 1)
+        .expect("nested levels");
+    let refined_points = points(&tracked.levels[refined])?;
+    for (i, p) in points(&tracked.levels[hierarchy.levels.len() - 1])?
+        .iter()
+        .enumerate()
+    {
+        assert_eq!(*p, refined_points[coarse_rows[i] as usize]);
+    }
+    Ok(())
+}
