@@ -84,6 +84,8 @@ enum MeshFilter {
     None,
     /// The causal One-Euro filter (`tofu_rig::temporal`).
     OneEuro,
+    /// The non-causal Gaussian smoother, ±4 frames, σ 2 (replay only: each mesh comes out 4 sets later).
+    Smoother,
 }
 
 #[derive(Args)]
@@ -242,7 +244,7 @@ struct SinkArgs {
     /// ICT-FaceKit folder for --landmarks [default: $TOFU_FACE_MODEL, else ../shared/facemodel/ict-facekit].
     #[arg(long, requires = "landmarks")]
     face_model: Option<PathBuf>,
-    /// Temporal filter of the output mesh: none (each frame set on its own) or one-euro (causal; defaults from docs/eval-temporal.md).
+    /// Temporal filter of the output mesh: none (each frame set on its own), one-euro (causal) or smoother (non-causal, replay only); settings from docs/eval-temporal.md.
     #[arg(long, value_enum, default_value_t = MeshFilter::None)]
     filter: MeshFilter,
     /// Bake an albedo texture per frame set into this folder (PNG in the mesh's UV layout; logged to rerun on the mesh).
@@ -712,6 +714,7 @@ fn sink_settings(
     rrd_manifest: bool,
 ) -> anyhow::Result<tofu_rig::pipeline::stages::SinkSettings> {
     use tofu_rig::pipeline::stages::{SinkSettings, TextureOutput};
+    use tofu_rig::temporal::TemporalFilter;
     use tofu_rig::texture::TextureSettings;
     use tofu_rig::viz::RerunTarget;
 
@@ -739,7 +742,10 @@ fn sink_settings(
         usd: args.usd.clone(),
         filter: match args.filter {
             MeshFilter::None => None,
-            MeshFilter::OneEuro => Some(tofu_rig::temporal::MeshFilterSettings::default()),
+            MeshFilter::OneEuro => Some(TemporalFilter::OneEuro(
+                tofu_rig::temporal::MeshFilterSettings::default(),
+            )),
+            MeshFilter::Smoother => Some(TemporalFilter::DEFAULT_SMOOTHER),
         },
         texture: args.texture.clone().map(|dir| TextureOutput {
             dir,
@@ -1056,13 +1062,14 @@ struct MethodMeans {
     lag_ms: f64,
 }
 
-/// The tracking settings `eval-temporal` compares: the model's own, and
-/// it with other refined levels and keyframe intervals.
+/// The tracking settings `eval-temporal` compares: the model's own and
+/// variants of it (refined levels, keyframe interval), in one order
+/// whatever the model's own are.
 fn tracking_variants(
     own: tofu_rig::tracking::TrackingSettings,
 ) -> Vec<tofu_rig::tracking::TrackingSettings> {
     let mut variants = vec![own];
-    for (refined_levels, keyframe_every) in [(1, 0), (1, 5), (1, 10), (2, 10)] {
+    for (refined_levels, keyframe_every) in [(1, 0), (1, 2), (1, 3), (1, 5), (1, 10), (2, 10)] {
         let variant = tofu_rig::tracking::TrackingSettings {
             refined_levels,
             keyframe_every,
@@ -1072,6 +1079,7 @@ fn tracking_variants(
             variants.push(variant);
         }
     }
+    variants.sort_by_key(|v| (v.refined_levels, v.keyframe_every));
     variants
 }
 

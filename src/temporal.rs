@@ -209,6 +209,29 @@ impl OneEuroMeshFilter {
     }
 }
 
+/// A temporal filter of the output mesh.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum TemporalFilter {
+    /// Causal ([`OneEuroMeshFilter`]): live and replay.
+    OneEuro(MeshFilterSettings),
+    /// Non-causal ([`StreamingSmoother`]): replay only, each mesh comes
+    /// out `radius` frame sets later.
+    Smoother {
+        /// Window ±frames.
+        radius: usize,
+        /// Gaussian σ, frames.
+        sigma_frames: f32,
+    },
+}
+
+impl TemporalFilter {
+    /// The smoother `docs/eval-temporal.md` chose: ±4 frames, σ 2.
+    pub const DEFAULT_SMOOTHER: TemporalFilter = TemporalFilter::Smoother {
+        radius: 4,
+        sigma_frames: 2.0,
+    };
+}
+
 /// Non-causal smoothing of a whole sequence: every frame becomes the
 /// Gaussian-weighted mean (σ = `sigma_frames`, window ±`radius` frames, cut
 /// at the ends) of its neighbours, deformation in the head frame and pose
@@ -218,50 +241,113 @@ pub fn smooth_sequence(
     radius: usize,
     sigma_frames: f32,
 ) -> Vec<Vec<Point3<f32>>> {
-    let Some(reference) = frames.first() else {
-        return Vec::new();
-    };
-    let poses: Vec<Pose> = frames.iter().map(|f| rigid_pose(reference, f)).collect();
-    let locals: Vec<Vec<Point3<f32>>> = frames
-        .iter()
-        .zip(&poses)
-        .map(|(f, pose)| f.iter().map(|v| pose.inverse_apply(v)).collect())
-        .collect();
-    (0..frames.len())
-        .map(|t| {
-            let window = t.saturating_sub(radius)..(t + radius + 1).min(frames.len());
-            let weights: Vec<(usize, f32)> = window
-                .map(|s| {
-                    let d = s as f32 - t as f32;
-                    (
-                        s,
-                        (-0.5 * d * d / (sigma_frames * sigma_frames).max(1e-6)).exp(),
-                    )
-                })
-                .collect();
-            let total: f32 = weights.iter().map(|(_, w)| w).sum();
-            let anchor = poses[t].rotation.into_inner().coords;
-            let mut translation = Vector3::zeros();
-            let mut q = nalgebra::Vector4::zeros();
-            for &(s, w) in &weights {
-                translation += poses[s].translation * w;
-                let qs = poses[s].rotation.into_inner().coords;
-                q += if qs.dot(&anchor) < 0.0 { -qs } else { qs } * w;
-            }
-            let pose = Pose {
-                translation: translation / total,
-                rotation: UnitQuaternion::from_quaternion(nalgebra::Quaternion::from(q)),
-            };
-            (0..frames[t].len())
-                .map(|v| {
-                    let mean = weights.iter().fold(Vector3::zeros(), |sum, &(s, w)| {
-                        sum + locals[s][v].coords * w
-                    }) / total;
-                    pose.apply(&Point3::from(mean))
-                })
-                .collect()
-        })
-        .collect()
+    let mut smoother = StreamingSmoother::new(radius, sigma_frames);
+    let mut out: Vec<Vec<Point3<f32>>> = Vec::with_capacity(frames.len());
+    for frame in frames {
+        out.extend(
+            smoother
+                .push(frame.clone(), ())
+                .into_iter()
+                .map(|(f, ())| f),
+        );
+    }
+    out.extend(smoother.finish().into_iter().map(|(f, ())| f));
+    out
+}
+
+/// [`smooth_sequence`] frame by frame, for a stream: each frame comes out
+/// `radius` frames after it went in (with whatever `T` rides along), and
+/// [`StreamingSmoother::finish`] releases the last ones.
+pub struct StreamingSmoother<T> {
+    radius: usize,
+    sigma_frames: f32,
+    /// The first frame: every pose is measured against it.
+    reference: Option<Vec<Point3<f32>>>,
+    /// Frames not yet released and the `radius` before them: pose,
+    /// deformation in the head frame, payload (taken when released).
+    window: std::collections::VecDeque<(Pose, Vec<Point3<f32>>, Option<T>)>,
+    /// Index in `window` of the next frame to release.
+    next: usize,
+}
+
+impl<T> StreamingSmoother<T> {
+    /// A smoother over ±`radius` frames with σ `sigma_frames`.
+    pub fn new(radius: usize, sigma_frames: f32) -> Self {
+        StreamingSmoother {
+            radius,
+            sigma_frames,
+            reference: None,
+            window: std::collections::VecDeque::new(),
+            next: 0,
+        }
+    }
+
+    /// Takes the next frame; returns the frames now complete, smoothed.
+    pub fn push(&mut self, frame: Vec<Point3<f32>>, payload: T) -> Vec<(Vec<Point3<f32>>, T)> {
+        let reference = self.reference.get_or_insert_with(|| frame.clone());
+        let pose = rigid_pose(reference, &frame);
+        let local = frame.iter().map(|v| pose.inverse_apply(v)).collect();
+        self.window.push_back((pose, local, Some(payload)));
+        let mut ready = Vec::new();
+        while self.next + self.radius < self.window.len() {
+            ready.push(self.release());
+        }
+        ready
+    }
+
+    /// Releases the frames still held (their windows cut at the end).
+    pub fn finish(mut self) -> Vec<(Vec<Point3<f32>>, T)> {
+        let mut ready = Vec::new();
+        while self.next < self.window.len() {
+            ready.push(self.release());
+        }
+        ready
+    }
+
+    /// Smooths and releases frame `next`, dropping frames no window needs.
+    fn release(&mut self) -> (Vec<Point3<f32>>, T) {
+        let t = self.next;
+        let window = t.saturating_sub(self.radius)..(t + self.radius + 1).min(self.window.len());
+        let sigma2 = (self.sigma_frames * self.sigma_frames).max(1e-6);
+        let weights: Vec<(usize, f32)> = window
+            .map(|s| {
+                let d = s as f32 - t as f32;
+                (s, (-0.5 * d * d / sigma2).exp())
+            })
+            .collect();
+        let total: f32 = weights.iter().map(|(_, w)| w).sum();
+        let anchor = self.window[t].0.rotation.into_inner().coords;
+        let mut translation = Vector3::zeros();
+        let mut q = nalgebra::Vector4::zeros();
+        for &(s, w) in &weights {
+            let pose = &self.window[s].0;
+            translation += pose.translation * w;
+            let qs = pose.rotation.into_inner().coords;
+            q += if qs.dot(&anchor) < 0.0 { -qs } else { qs } * w;
+        }
+        let pose = Pose {
+            translation: translation / total,
+            rotation: UnitQuaternion::from_quaternion(nalgebra::Quaternion::from(q)),
+        };
+        let smoothed = (0..self.window[t].1.len())
+            .map(|v| {
+                let mean = weights.iter().fold(Vector3::zeros(), |sum, &(s, w)| {
+                    sum + self.window[s].1[v].coords * w
+                }) / total;
+                pose.apply(&Point3::from(mean))
+            })
+            .collect();
+        let payload = self.window[t]
+            .2
+            .take()
+            .expect("each frame is released once");
+        self.next += 1;
+        while self.next > self.radius {
+            self.window.pop_front();
+            self.next -= 1;
+        }
+        (smoothed, payload)
+    }
 }
 
 #[cfg(test)]
@@ -288,6 +374,34 @@ mod tests {
         let pose = rigid_pose(&from, &to);
         assert!(pose.rotation.angle_to(&truth.rotation) < 1e-4);
         assert!((pose.translation - truth.translation).norm() < 1e-5);
+    }
+
+    #[test]
+    fn the_streaming_smoother_releases_each_frame_radius_frames_later() {
+        let face = cloud();
+        let mut smoother = StreamingSmoother::new(2, 1.0);
+        let mut released = Vec::new();
+        for t in 0..7usize {
+            let frame: Vec<_> = face
+                .iter()
+                .map(|p| p + Vector3::new(0.0, 0.0, 0.001 * (t * t) as f32))
+                .collect();
+            let out = smoother.push(frame, t);
+            // Frame t − 2 comes out once frame t is in.
+            assert_eq!(
+                out.iter().map(|(_, i)| *i).collect::<Vec<_>>(),
+                t.checked_sub(2).into_iter().collect::<Vec<_>>()
+            );
+            released.extend(out);
+        }
+        let rest = smoother.finish();
+        assert_eq!(rest.iter().map(|(_, i)| *i).collect::<Vec<_>>(), vec![5, 6]);
+        released.extend(rest);
+        // A quadratic motion: the centre of a symmetric window is pulled
+        // towards the neighbours' mean, i.e. ahead (up) of the true frame.
+        let (frame, t) = &released[3];
+        let true_z = face[0].z + 0.001 * (t * t) as f32;
+        assert!(frame[0].z > true_z, "{} vs {true_z}", frame[0].z);
     }
 
     #[test]

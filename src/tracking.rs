@@ -36,10 +36,13 @@ pub struct TrackingSettings {
 }
 
 impl Default for TrackingSettings {
+    /// The setting `docs/eval-temporal.md` chose: one refined level and a
+    /// keyframe every 3 sets, the fastest within 5 % of frame-by-frame v2v
+    /// (aligned and in the world) with the shipped model.
     fn default() -> Self {
         TrackingSettings {
             refined_levels: 1,
-            keyframe_every: 10,
+            keyframe_every: 3,
             max_spread_ratio: 1.2,
             max_disagreement_change: 0.1,
             max_gap_s: 0.1,

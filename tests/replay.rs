@@ -1,6 +1,6 @@
 //! Replay of the shipped sample recording end to end with the shipped model:
 //! every emitted frame set is reconstructed, the rerun log is written, the
-//! OBJ and USD exports hold the (One-Euro filtered) mesh of every set in the
+//! OBJ and USD exports hold the (smoothed, held back and released at the end) mesh of every set in the
 //! model's topology, and a texture is baked per set.
 
 mod common;
@@ -43,6 +43,10 @@ fn sample_replays_into_rerun_obj_and_usd() {
             }),
             log_images: true,
             log_levels: true,
+            landmarks: Some(
+                tofu_rig::synth::face_model::landmark_indices(&common::face_model_dir())
+                    .expect("landmark indices"),
+            ),
             obj_dir: Some(dir.path().join("obj")),
             usd: Some(dir.path().join("face.usda")),
             texture: Some(TextureOutput {
@@ -53,7 +57,7 @@ fn sample_replays_into_rerun_obj_and_usd() {
                 },
                 geometry_map: true,
             }),
-            filter: Some(tofu_rig::temporal::MeshFilterSettings::default()),
+            filter: Some(tofu_rig::temporal::TemporalFilter::DEFAULT_SMOOTHER),
         },
         ..Default::default()
     };

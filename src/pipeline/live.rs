@@ -28,6 +28,7 @@ use crate::model::bundle::ModelBundle;
 use crate::recording::ChunkCompression;
 use crate::rig::Rig;
 use crate::sync::{FrameSet, SyncConfig, SyncEvent, SyncReport, Synchronizer};
+use crate::temporal::TemporalFilter;
 use crate::tracking::{TrackingCounts, TrackingSettings};
 use crate::transport::ipc::{self, RigSubscriber};
 
@@ -151,6 +152,11 @@ struct Shared {
 
 /// Runs the live pipeline on `rig` until `settings.stop` says so.
 pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Result<LiveSummary> {
+    if matches!(settings.sinks.filter, Some(TemporalFilter::Smoother { .. })) {
+        anyhow::bail!(
+            "the smoother needs later frame sets; a live run filters with one-euro (causal)"
+        );
+    }
     let preparation = Preparation::new(rig, bundle, Keep::for_sinks(&settings.sinks));
     let mut reconstructor = preparation.reconstructor(settings.tracking)?;
     let node = ipc::create_node(&format!("tofu-live-{}", std::process::id()))?;

@@ -20,7 +20,7 @@ use crate::model::preprocess::network_views;
 use crate::model::tofu::Tofu;
 use crate::rig::{Camera, Rig, UndistortMap};
 use crate::sync::FrameSet;
-use crate::temporal::{MeshFilterSettings, OneEuroMeshFilter};
+use crate::temporal::{OneEuroMeshFilter, StreamingSmoother, TemporalFilter};
 use crate::texture::{TextureSettings, View, bake};
 use crate::tracking::{FrameMode, Tracker, TrackingCounts, TrackingSettings};
 use crate::viz::{LoggedSet, RerunLog, RerunTarget};
@@ -43,8 +43,8 @@ pub struct SinkSettings {
     pub usd: Option<PathBuf>,
     /// Per-frame textures, if any.
     pub texture: Option<TextureOutput>,
-    /// Causal temporal filter of the finest mesh before every sink, if any.
-    pub filter: Option<MeshFilterSettings>,
+    /// Temporal filter of the finest mesh before every sink, if any.
+    pub filter: Option<TemporalFilter>,
 }
 
 /// Where and how per-frame textures are baked.
@@ -428,7 +428,9 @@ pub(crate) struct Sinks<'a> {
     landmark_rows: Option<Vec<usize>>,
     rerun: Option<RerunLog>,
     usd: Option<UsdPointCache>,
-    filter: Option<OneEuroMeshFilter>,
+    one_euro: Option<OneEuroMeshFilter>,
+    /// Sets held by the smoother, with their metrics.
+    smoother: Option<StreamingSmoother<(Reconstructed, Vec<(&'static str, f64)>)>>,
     previous_ns: Option<u64>,
     pub totals: SinkTotals,
 }
@@ -470,7 +472,17 @@ impl<'a> Sinks<'a> {
             template_ids: level0.template_ids.clone(),
             landmark_rows,
             rerun,
-            filter: settings.filter.map(OneEuroMeshFilter::new),
+            one_euro: match settings.filter {
+                Some(TemporalFilter::OneEuro(s)) => Some(OneEuroMeshFilter::new(s)),
+                _ => None,
+            },
+            smoother: match settings.filter {
+                Some(TemporalFilter::Smoother {
+                    radius,
+                    sigma_frames,
+                }) => Some(StreamingSmoother::new(radius, sigma_frames)),
+                _ => None,
+            },
             previous_ns: None,
             totals: SinkTotals::default(),
         })
@@ -484,7 +496,6 @@ impl<'a> Sinks<'a> {
     /// Filters a reconstructed set and hands it to every sink; `metrics` are
     /// logged to rerun beside the per-set ones.
     pub fn push(&mut self, mut done: Reconstructed, metrics: &[(&'static str, f64)]) -> Result<()> {
-        let started = Instant::now();
         let capture_ns = done.prepared.reference_ns;
         let dt_s = self
             .previous_ns
@@ -492,9 +503,24 @@ impl<'a> Sinks<'a> {
             .filter(|&dt| dt > 0.0)
             .unwrap_or(1.0 / self.rig.fps as f32);
         self.previous_ns = Some(capture_ns);
-        if let Some(filter) = self.filter.as_mut() {
+        if let Some(filter) = self.one_euro.as_mut() {
             done.levels[0] = filter.filter(&done.levels[0], dt_s);
         }
+        let Some(smoother) = self.smoother.as_mut() else {
+            return self.sink(done, metrics);
+        };
+        let finest = std::mem::take(&mut done.levels[0]);
+        for (smoothed, (mut done, metrics)) in smoother.push(finest, (done, metrics.to_vec())) {
+            done.levels[0] = smoothed;
+            self.sink(done, &metrics)?;
+        }
+        Ok(())
+    }
+
+    /// Hands a filtered set to every sink.
+    fn sink(&mut self, done: Reconstructed, metrics: &[(&'static str, f64)]) -> Result<()> {
+        let started = Instant::now();
+        let capture_ns = done.prepared.reference_ns;
         let finest = &done.levels[0];
         let truth = done
             .prepared
@@ -600,7 +626,13 @@ impl<'a> Sinks<'a> {
     }
 
     /// Writes what is written at the end (USD) and flushes rerun.
-    pub fn finish(self) -> Result<SinkTotals> {
+    pub fn finish(mut self) -> Result<SinkTotals> {
+        if let Some(smoother) = self.smoother.take() {
+            for (smoothed, (mut done, metrics)) in smoother.finish() {
+                done.levels[0] = smoothed;
+                self.sink(done, &metrics)?;
+            }
+        }
         if let (Some(cache), Some(path)) = (&self.usd, &self.settings.usd) {
             cache.write(path)?;
         }
