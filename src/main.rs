@@ -281,6 +281,12 @@ struct EvalArgs {
     /// Markdown report to write (printed too).
     #[arg(long)]
     report: Option<PathBuf>,
+    /// PNG of the cumulative level-0 v2v error curves (full face), one per view count.
+    #[arg(long)]
+    plot_cdf: Option<PathBuf>,
+    /// PNG of the mean per-vertex v2v error on the face, seen from the front, at the last view count of --views.
+    #[arg(long)]
+    heat_map: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -956,6 +962,11 @@ fn print_latencies(latency: &tofu_rig::pipeline::stages::StageLatencies) {
     }
 }
 
+/// Right end of the cumulative error curves, mm.
+const CDF_MAX_MM: f64 = 30.0;
+/// Error shown red in the heat map, mm.
+const HEAT_MAP_MAX_MM: f64 = 20.0;
+
 fn eval(args: EvalArgs) -> anyhow::Result<()> {
     use tofu_rig::eval::{EvalSettings, evaluate, markdown};
     let rig = Rig::load(&args.rig)?;
@@ -970,7 +981,7 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let bundle =
         tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
     let started = std::time::Instant::now();
-    let rows = evaluate(
+    let evaluation = evaluate(
         &model,
         &rig,
         &bundle,
@@ -981,10 +992,56 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
         },
     )?;
     let seconds = started.elapsed().as_secs_f64();
+    let mut pictures = String::new();
+    if let Some(path) = &args.plot_cdf {
+        let curves: Vec<&[f64]> = evaluation
+            .curves
+            .iter()
+            .map(|(_, d)| d.as_slice())
+            .collect();
+        tofu_rig::eval::plot::cumulative_curves(&curves, CDF_MAX_MM)
+            .save(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+        let colours = ["red", "blue", "green", "orange"];
+        let legend: Vec<String> = evaluation
+            .curves
+            .iter()
+            .zip(colours.iter().cycle())
+            .map(|((views, _), colour)| format!("{colour} {views} views"))
+            .collect();
+        pictures += &format!(
+            "Cumulative level-0 v2v error, full face: `{}` (x 0–{CDF_MAX_MM} mm, grid every 5 mm; y 0–100 %, grid every 25 %; {}).\n\n",
+            path.display(),
+            legend.join(", ")
+        );
+    }
+    if let (Some(path), Some((views, errors))) = (&args.heat_map, evaluation.per_vertex.last()) {
+        let neutral = model.evaluate(&tofu_rig::synth::FaceParams::neutral());
+        let level0 = &bundle.hierarchy.levels[0];
+        let ids = level0
+            .template_ids
+            .as_ref()
+            .context("the bundle's finest level has no template indices")?;
+        let vertices: Vec<Point3<f32>> = ids.iter().map(|&t| neutral[t as usize]).collect();
+        tofu_rig::eval::plot::error_heat_map(
+            &vertices,
+            &level0.faces,
+            errors,
+            HEAT_MAP_MAX_MM,
+            600,
+        )
+        .save(path)
+        .with_context(|| format!("writing {}", path.display()))?;
+        pictures += &format!(
+            "Mean per-vertex v2v error at {views} views on the neutral face, from the front: `{}` (blue 0 mm, cyan, green, yellow, red ≥ {HEAT_MAP_MAX_MM} mm).\n\n",
+            path.display()
+        );
+    }
+    let rows = evaluation.rows;
     let frame_sets = args.frames * args.views.len();
     let command: Vec<String> = std::env::args().collect();
     let text = format!(
-        "# Evaluation of {}\n\nCommand: `{}`\n\nHeld-out synthetic set: {} frame sets per view count, rig {}, subjects 1–{} (training uses seeds ≥ {}), pose seed {}. {} frame sets reconstructed in {:.1} s ({:.2} s each, CPU).\n\n{}",
+        "# Evaluation of {}\n\nCommand: `{}`\n\nHeld-out synthetic set: {} frame sets per view count, rig {}, subjects 1–{} (training uses seeds ≥ {}), pose seed {}. {} frame sets reconstructed in {:.1} s ({:.2} s each, CPU).\n\n{}{}",
         args.model.display(),
         command.join(" "),
         args.frames,
@@ -995,6 +1052,7 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
         frame_sets,
         seconds,
         seconds / frame_sets.max(1) as f64,
+        pictures,
         markdown(&rows)
     );
     println!("{text}");

@@ -51,7 +51,7 @@ fn training_checkpoints_resume_and_the_bundle_evaluates() {
 
     let bundle = ModelBundle::load(&bundle_path, &candle_core::Device::Cpu).expect("bundle");
     assert!(bundle.config.shared_feature_net);
-    let rows = evaluate(
+    let evaluation = evaluate(
         model,
         &rig,
         &bundle,
@@ -62,9 +62,17 @@ fn training_checkpoints_resume_and_the_bundle_evaluates() {
         },
     )
     .expect("evaluation");
+    let rows = &evaluation.rows;
     assert!(rows.iter().any(|r| r.metric == "level 0 s2m"));
     assert!(
         rows.iter()
             .all(|r| r.stats.median_mm.is_finite() && r.stats.median_mm > 0.0)
     );
+    // One curve and one per-vertex error list per view count, over every
+    // output vertex.
+    let vertices = bundle.hierarchy.levels[0].vertex_count;
+    assert_eq!(evaluation.curves.len(), 1);
+    assert_eq!(evaluation.curves[0].1.len(), vertices);
+    assert!(evaluation.curves[0].1.is_sorted());
+    assert_eq!(evaluation.per_vertex[0].1.len(), vertices);
 }

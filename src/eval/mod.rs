@@ -10,6 +10,7 @@
 //!   lies there unless the prediction folds far over itself);
 //! - landmarks: v2v of the face model's 68 landmark vertices.
 
+pub mod plot;
 pub mod temporal;
 pub mod texture;
 
@@ -71,6 +72,18 @@ pub struct Row {
     pub stats: Stats,
 }
 
+/// Everything `evaluate` measured.
+#[derive(Debug, Clone)]
+pub struct Evaluation {
+    /// The report's rows.
+    pub rows: Vec<Row>,
+    /// Per view count, every level-0 full-face v2v distance (mm), sorted:
+    /// the cumulative error curve.
+    pub curves: Vec<(usize, Vec<f64>)>,
+    /// Per view count, the mean v2v error of each output vertex (mm).
+    pub per_vertex: Vec<(usize, Vec<f64>)>,
+}
+
 /// Settings of an evaluation.
 #[derive(Debug, Clone)]
 pub struct EvalSettings {
@@ -88,7 +101,7 @@ pub fn evaluate(
     rig: &Rig,
     bundle: &ModelBundle,
     settings: &EvalSettings,
-) -> Result<Vec<Row>> {
+) -> Result<Evaluation> {
     let device = Device::Cpu;
     let config = &bundle.config;
     let tofu = Tofu::for_rig(bundle, rig, &device)?;
@@ -109,7 +122,10 @@ pub fn evaluate(
     let faces0 = &hierarchy.levels[0].faces;
     let rings = two_rings(hierarchy.levels[0].vertex_count, faces0);
     let mut rows = Vec::new();
+    let mut curves = Vec::new();
+    let mut per_vertex = Vec::new();
     for &views in &settings.view_counts {
+        let mut vertex_sums = vec![0f64; template_ids[0].len()];
         let mut rng = ChaCha8Rng::seed_from_u64(settings.seed ^ views as u64);
         // [level][region] distances; region 0 = narrow, 1 = full.
         let mut v2v = vec![[Vec::new(), Vec::new()]; hierarchy.levels.len()];
@@ -132,6 +148,7 @@ pub fn evaluate(
                     }
                     v2v[l][1].push(d);
                     if l == 0 {
+                        vertex_sums[i] += d;
                         let surface = surface_distance(
                             &sample.face_vertices[t as usize],
                             &predicted,
@@ -155,6 +172,11 @@ pub fn evaluate(
                 }
             }
         }
+        let frames = settings.frames.max(1) as f64;
+        per_vertex.push((views, vertex_sums.iter().map(|s| s / frames).collect()));
+        let mut full_face = v2v[0][1].clone();
+        full_face.sort_by(f64::total_cmp);
+        curves.push((views, full_face));
         const REGIONS: [&str; 2] = ["narrow face", "full face"];
         for (r, region) in REGIONS.iter().enumerate() {
             rows.push(Row {
@@ -179,7 +201,11 @@ pub fn evaluate(
             stats: Stats::of(landmarks),
         });
     }
-    Ok(rows)
+    Ok(Evaluation {
+        rows,
+        curves,
+        per_vertex,
+    })
 }
 
 fn to_points(points: &candle_core::Tensor) -> Result<Vec<Point3<f32>>> {

@@ -627,14 +627,7 @@ pub fn plot_trajectories(
         for (s, values) in series.iter().enumerate() {
             for t in 1..values.len() {
                 let (a, b) = (to_pixel(t - 1, values[t - 1]), to_pixel(t, values[t]));
-                let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
-                for i in 0..=steps {
-                    let f = i as f32 / steps as f32;
-                    let (x, y) = (a.0 + f * (b.0 - a.0), a.1 + f * (b.1 - a.1));
-                    if x >= 0.0 && y >= 0.0 && (x as u32) < W && (y as u32) < image.height() {
-                        image.put_pixel(x as u32, y as u32, image::Rgb(colours[s.min(3)]));
-                    }
-                }
+                super::plot::draw_line(&mut image, a, b, colours[s.min(3)]);
             }
         }
     }

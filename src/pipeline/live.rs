@@ -282,6 +282,7 @@ fn sample(
     slot: &LatestSlot<Emitted>,
     totals: &SinkTotals,
 ) -> LiveSample {
+    return_freed_memory();
     LiveSample {
         seconds: started.elapsed().as_secs_f64(),
         frames: shared.frames.load(Ordering::Relaxed),
@@ -290,6 +291,18 @@ fn sample(
         sets_reconstructed: totals.reconstructed,
         rss_mib: resident_mib(),
         heap_mib: heap_in_use_mib(),
+    }
+}
+
+/// Hands memory the allocator holds but nothing uses back to the system
+/// (glibc's `malloc_trim`): a long run's resident size then follows its heap
+/// instead of keeping the high-water mark of every arena, which grows in
+/// steps whenever the load changes (measured in `docs/soak.md`).
+fn return_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only releases free pages of the allocator's arenas.
+    unsafe {
+        libc::malloc_trim(0);
     }
 }
 
