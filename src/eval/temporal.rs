@@ -80,9 +80,9 @@ pub struct TemporalRow {
 /// The evaluated sequences, reconstructed once; methods are applied after.
 pub struct Sequences {
     /// Performance: predicted and true frames, metres.
-    pub performance: (Vec<Vec<Point3<f32>>>, Vec<Vec<Point3<f32>>>),
+    pub performance: Sequence,
     /// Held pose: predicted and true frames, metres.
-    pub hold: (Vec<Vec<Point3<f32>>>, Vec<Vec<Point3<f32>>>),
+    pub hold: Sequence,
     /// Region of each output vertex (index into [`REGIONS`]).
     pub regions: Vec<usize>,
     /// Mean model time per frame reconstructed in full, s.
@@ -265,7 +265,7 @@ pub fn reconstruct_sequences(
 }
 
 /// Predicted and true frames, metres.
-type Sequence = (Vec<Vec<Point3<f32>>>, Vec<Vec<Point3<f32>>>);
+pub type Sequence = (Vec<Vec<Point3<f32>>>, Vec<Vec<Point3<f32>>>);
 
 /// Lips: within 1.5 cm of a mouth landmark (48–67) on the neutral face;
 /// eyes: within 1.5 cm of an eye landmark (36–47); the rest otherwise.

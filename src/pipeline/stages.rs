@@ -377,6 +377,9 @@ impl Reconstructor {
     }
 }
 
+/// A set the smoother holds, with its metrics.
+type HeldSet = (Reconstructed, Vec<(&'static str, f64)>);
+
 /// What the sinks saw.
 #[derive(Default)]
 pub(crate) struct SinkTotals {
@@ -430,7 +433,7 @@ pub(crate) struct Sinks<'a> {
     usd: Option<UsdPointCache>,
     one_euro: Option<OneEuroMeshFilter>,
     /// Sets held by the smoother, with their metrics.
-    smoother: Option<StreamingSmoother<(Reconstructed, Vec<(&'static str, f64)>)>>,
+    smoother: Option<StreamingSmoother<HeldSet>>,
     previous_ns: Option<u64>,
     pub totals: SinkTotals,
 }
