@@ -377,6 +377,9 @@ impl Reconstructor {
     }
 }
 
+/// Sets over which the logged rate (`metrics/fps`) is measured.
+const RATE_WINDOW: usize = 10;
+
 /// A set the smoother holds, with its metrics.
 type HeldSet = (Reconstructed, Vec<(&'static str, f64)>);
 
@@ -435,6 +438,8 @@ pub(crate) struct Sinks<'a> {
     /// Sets held by the smoother, with their metrics.
     smoother: Option<StreamingSmoother<HeldSet>>,
     previous_ns: Option<u64>,
+    /// When the last sets reached the sinks (the rate over them is logged).
+    recent: std::collections::VecDeque<Instant>,
     pub totals: SinkTotals,
 }
 
@@ -487,6 +492,7 @@ impl<'a> Sinks<'a> {
                 _ => None,
             },
             previous_ns: None,
+            recent: std::collections::VecDeque::with_capacity(RATE_WINDOW + 1),
             totals: SinkTotals::default(),
         })
     }
@@ -520,9 +526,22 @@ impl<'a> Sinks<'a> {
         Ok(())
     }
 
+    /// Sets per second over the last [`RATE_WINDOW`] that reached the sinks,
+    /// this one included.
+    fn rate(&mut self) -> Option<f64> {
+        self.recent.push_back(Instant::now());
+        if self.recent.len() > RATE_WINDOW {
+            self.recent.pop_front();
+        }
+        let (first, last) = (self.recent.front()?, self.recent.back()?);
+        let seconds = last.duration_since(*first).as_secs_f64();
+        (self.recent.len() > 1 && seconds > 0.0).then(|| (self.recent.len() - 1) as f64 / seconds)
+    }
+
     /// Hands a filtered set to every sink.
     fn sink(&mut self, done: Reconstructed, metrics: &[(&'static str, f64)]) -> Result<()> {
         let started = Instant::now();
+        let fps = self.rate();
         let capture_ns = done.prepared.reference_ns;
         let finest = &done.levels[0];
         let truth = done
@@ -546,6 +565,9 @@ impl<'a> Sinks<'a> {
                     done.prepared.emitted.elapsed().as_secs_f64() * 1e3,
                 ),
             ];
+            if let Some(fps) = fps {
+                all_metrics.push(("fps", fps));
+            }
             all_metrics.extend_from_slice(metrics);
             if let Some(mode) = done.mode {
                 let tracked = if mode == FrameMode::Tracked { 1.0 } else { 0.0 };
