@@ -1,9 +1,10 @@
 //! Tracking mode for sequences: after a full reconstruction, the next frame
 //! set starts from its mesh and runs only the local stages
 //! ([`Tofu::track`]): no global stage. Full inference comes back for the
-//! first frame, after a cut (a gap or a step back in capture time), every
-//! `keyframe_every` frames (bounds drift), and when the tracked frame's
-//! result is unsure; such a frame is then reconstructed again in full.
+//! first frame, after a cut (a gap or a step back in capture time), after
+//! every `keyframe_every` tracked frames (a keyframe: bounds drift), and
+//! when the tracked frame's result is unsure; such a frame is then
+//! reconstructed again in full.
 //! Unsure, measured against the last full frame on the first refined level:
 //! the local stage's soft-argmax spread grew by more than `max_spread_ratio`,
 //! or how much the views disagree at the refined points changed by more than
