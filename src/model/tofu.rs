@@ -192,10 +192,11 @@ impl Tofu {
                 "tracking needs a hierarchy whose coarser levels are subsets of the finer ones (template indices per level)".into(),
             )
         })?;
-        let dense_features = match &self.dense_features {
-            Some(net) => net.forward(inputs)?,
-            None => self.global_features.forward(inputs)?,
-        };
+        let dense_features = self
+            .dense_features
+            .as_ref()
+            .unwrap_or(&self.global_features)
+            .forward(inputs)?;
         let start = previous.index_select(&tracking.from_finest, 0)?;
         let mut reconstruction = self.descend(
             &dense_features,
