@@ -1,6 +1,7 @@
 //! The trainer end to end on the synthetic rig: two steps, a resume to a
-//! third (same run folder), the bundle it writes loads and is evaluated on
-//! the held-out set.
+//! third (same run folder) that ends where three uninterrupted steps end
+//! (weights and optimiser state are both checkpointed), the bundle it
+//! writes loads and is evaluated on the held-out set.
 
 mod common;
 
@@ -47,6 +48,20 @@ fn training_checkpoints_resume_and_the_bundle_evaluates() {
     assert_ne!(
         weights_after_two, weights_after_three,
         "the third step changed no weight"
+    );
+    let straight = dir.path().join("straight");
+    train(
+        model,
+        &rig,
+        &settings,
+        &straight,
+        &dir.path().join("straight.safetensors"),
+    )
+    .expect("three steps in one go");
+    assert!(
+        weights_after_three
+            == std::fs::read(straight.join("checkpoint.safetensors")).expect("checkpoint"),
+        "a resumed run ended elsewhere than an uninterrupted one"
     );
 
     let bundle = ModelBundle::load(&bundle_path, &candle_core::Device::Cpu).expect("bundle");

@@ -6,6 +6,7 @@
 //! state) make a run resumable; every checkpoint also writes the model
 //! bundle.
 
+pub mod adam;
 pub mod data;
 
 use std::collections::HashMap;
@@ -15,7 +16,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{Optimizer, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
 use nalgebra::{Point3, UnitQuaternion, Vector4};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -30,6 +31,7 @@ use crate::model::tofu::Tofu;
 use crate::rig::Rig;
 use crate::synth::face_model::FACE_VERTICES;
 use crate::synth::{FaceModel, FaceParams};
+use adam::Adam;
 use data::{SampleSource, TRAINING_SEED_BASE};
 
 /// Vertex counts of the face hierarchy below the template (9409 vertices).
@@ -90,6 +92,7 @@ struct TrainState {
 /// Files of a run directory.
 struct RunFiles {
     weights: PathBuf,
+    optimiser: PathBuf,
     state: PathBuf,
     log: PathBuf,
 }
@@ -98,6 +101,7 @@ impl RunFiles {
     fn new(dir: &Path) -> RunFiles {
         RunFiles {
             weights: dir.join("checkpoint.safetensors"),
+            optimiser: dir.join("adam.safetensors"),
             state: dir.join("state.json"),
             log: dir.join("train-log.tsv"),
         }
@@ -139,14 +143,17 @@ pub fn train(
         (0..settings.subjects as u64).map(|i| TRAINING_SEED_BASE + i),
         config.metres_per_unit,
     );
-    let mut optimiser = candle_nn::AdamW::new(
-        varmap.all_vars(),
-        candle_nn::ParamsAdamW {
-            lr: settings.learning_rate,
-            weight_decay: 0.0,
-            ..Default::default()
-        },
-    )?;
+    let mut optimiser = Adam::new(&varmap, settings.learning_rate)?;
+    if first_step > 0 {
+        if files.optimiser.exists() {
+            optimiser.load(&files.optimiser)?;
+        } else {
+            tracing::warn!(
+                path = %files.optimiser.display(),
+                "no optimiser state: Adam's moments start afresh"
+            );
+        }
+    }
     let mut log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -202,6 +209,7 @@ pub fn train(
         if done % settings.checkpoint_every == 0 || done == settings.steps {
             save(
                 &varmap,
+                &optimiser,
                 &files,
                 done,
                 settings,
@@ -384,9 +392,12 @@ fn step_losses(
     })
 }
 
-/// Writes weights, state and the bundle (weights renamed to reference names).
+/// Writes weights, optimiser state, run state and the bundle (weights
+/// renamed to reference names).
+#[allow(clippy::too_many_arguments)]
 fn save(
     varmap: &VarMap,
+    optimiser: &Adam,
     files: &RunFiles,
     step: u64,
     settings: &TrainSettings,
@@ -395,6 +406,7 @@ fn save(
     bundle_path: &Path,
 ) -> Result<()> {
     varmap.save(&files.weights)?;
+    optimiser.save(&files.optimiser)?;
     let state = TrainState {
         step,
         settings: settings.clone(),
