@@ -1,5 +1,6 @@
 //! The trainer end to end on the synthetic rig: two steps, a resume to a
-//! third (same run folder) that ends where three uninterrupted steps end
+//! third (same run folder, a stale log row of an unfinished step dropped)
+//! that ends where three uninterrupted steps end
 //! (weights and optimiser state are both checkpointed), the bundle it
 //! writes loads and is evaluated on the held-out set.
 
@@ -28,6 +29,11 @@ fn training_checkpoints_resume_and_the_bundle_evaluates() {
     };
     train(model, &rig, &settings, &run, &bundle_path).expect("two steps");
     let weights_after_two = std::fs::read(run.join("checkpoint.safetensors")).expect("checkpoint");
+    // A run stopped after a third step but before its checkpoint: that
+    // step's log row goes, the resumed run logs it again.
+    let mut log = std::fs::read_to_string(run.join("train-log.tsv")).expect("log");
+    log.push_str("3\t4\t9.0\t9.0\t1.00\n");
+    std::fs::write(run.join("train-log.tsv"), log).expect("log");
     settings.steps = 3;
     train(model, &rig, &settings, &run, &bundle_path).expect("resumed to three");
     let log = std::fs::read_to_string(run.join("train-log.tsv")).expect("log");

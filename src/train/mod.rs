@@ -154,13 +154,7 @@ pub fn train(
             );
         }
     }
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&files.log)?;
-    if first_step == 0 {
-        writeln!(log, "step\tviews\tglobal_rmse_cm\tlocal_rmse_cm\tseconds")?;
-    }
+    let mut log = open_log(&files.log, first_step)?;
     let bar = indicatif::ProgressBar::new(settings.steps);
     bar.set_style(
         indicatif::ProgressStyle::with_template(
@@ -221,6 +215,41 @@ pub fn train(
     }
     bar.finish();
     Ok(())
+}
+
+/// Header of the training log.
+const LOG_HEADER: &str = "step\tviews\tglobal_rmse_cm\tlocal_rmse_cm\tseconds";
+
+/// The training log, ready to append the step after `checkpoint_step`: a
+/// new log gets its header; rows of steps past the checkpoint (a run
+/// stopped between checkpoints) are dropped, since those steps run again.
+fn open_log(path: &Path, checkpoint_step: u64) -> Result<std::fs::File> {
+    let context = || format!("training log {}", path.display());
+    let kept: Vec<String> = if checkpoint_step == 0 || !path.exists() {
+        vec![LOG_HEADER.to_string()]
+    } else {
+        std::fs::read_to_string(path)
+            .with_context(context)?
+            .lines()
+            .enumerate()
+            .filter(|(i, line)| {
+                *i == 0
+                    || line
+                        .split('\t')
+                        .next()
+                        .and_then(|step| step.parse::<u64>().ok())
+                        .is_some_and(|step| step <= checkpoint_step)
+            })
+            .map(|(_, line)| line.to_string())
+            .collect()
+    };
+    let mut text = kept.join("\n");
+    text.push('\n');
+    std::fs::write(path, text).with_context(context)?;
+    std::fs::OpenOptions::new()
+        .append(true)
+        .open(path)
+        .with_context(context)
 }
 
 /// The model over trainable variables: global-model names under `global.`,
