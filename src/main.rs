@@ -368,9 +368,12 @@ struct TrainArgs {
     /// Total steps.
     #[arg(long, default_value_t = 2000)]
     steps: u64,
-    /// Adam learning rate.
+    /// Adam learning rate from the first step.
     #[arg(long, default_value_t = 1e-3)]
     learning_rate: f64,
+    /// A later learning rate from a step on, STEP=RATE (e.g. 2100=3e-4); repeatable.
+    #[arg(long, value_name = "STEP=RATE")]
+    learning_rate_from: Vec<tofu_rig::train::RateChange>,
     /// Training subjects.
     #[arg(long, default_value_t = 32)]
     subjects: usize,
@@ -1074,6 +1077,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     let settings = tofu_rig::train::TrainSettings {
         steps: args.steps,
         learning_rate: args.learning_rate,
+        learning_rate_changes: args.learning_rate_from,
         subjects: args.subjects.max(1),
         min_views: args.min_views,
         local_vertices: args.local_vertices.max(1),

@@ -9,7 +9,7 @@ mod common;
 use tofu_rig::eval::{EvalSettings, evaluate};
 use tofu_rig::model::bundle::ModelBundle;
 use tofu_rig::rig::Rig;
-use tofu_rig::train::{TrainSettings, train};
+use tofu_rig::train::{RateChange, TrainSettings, train};
 
 #[test]
 fn training_checkpoints_resume_and_the_bundle_evaluates() {
@@ -21,6 +21,11 @@ fn training_checkpoints_resume_and_the_bundle_evaluates() {
     let mut settings = TrainSettings {
         steps: 2,
         learning_rate: 1e-3,
+        // The resumed third step runs at a lower rate.
+        learning_rate_changes: vec![RateChange {
+            from_step: 2,
+            learning_rate: 3e-4,
+        }],
         subjects: 1,
         min_views: 4,
         local_vertices: 16,

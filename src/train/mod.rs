@@ -68,8 +68,11 @@ pub fn face_hierarchy(model: &FaceModel, metres_per_unit: f64) -> Result<MeshHie
 pub struct TrainSettings {
     /// Steps to reach (a resumed run continues to this count).
     pub steps: u64,
-    /// Adam learning rate.
+    /// Adam learning rate from the first step.
     pub learning_rate: f64,
+    /// Later learning rates, each from its step on (ascending steps).
+    #[serde(default)]
+    pub learning_rate_changes: Vec<RateChange>,
     /// Training subjects (seeds from [`TRAINING_SEED_BASE`]).
     pub subjects: usize,
     /// Fewest views per sample (the most is the rig's camera count).
@@ -80,6 +83,52 @@ pub struct TrainSettings {
     pub seed: u64,
     /// Steps between checkpoints.
     pub checkpoint_every: u64,
+}
+
+/// A learning rate that applies from a step on.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RateChange {
+    /// First step (counted from 0) trained at `learning_rate`.
+    pub from_step: u64,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+}
+
+impl std::str::FromStr for RateChange {
+    type Err = String;
+
+    /// `STEP=RATE`, e.g. `2100=3e-4`.
+    fn from_str(text: &str) -> Result<RateChange, String> {
+        let (step, rate) = text
+            .split_once('=')
+            .ok_or_else(|| format!("`{text}` is not STEP=RATE"))?;
+        let from_step = step
+            .trim()
+            .parse()
+            .map_err(|_| format!("`{step}` is not a step number"))?;
+        let learning_rate: f64 = rate
+            .trim()
+            .parse()
+            .map_err(|_| format!("`{rate}` is not a learning rate"))?;
+        if !(learning_rate.is_finite() && learning_rate > 0.0) {
+            return Err(format!("learning rate {learning_rate} is not positive"));
+        }
+        Ok(RateChange {
+            from_step,
+            learning_rate,
+        })
+    }
+}
+
+impl TrainSettings {
+    /// The learning rate of step `step` (counted from 0).
+    pub fn learning_rate_at(&self, step: u64) -> f64 {
+        self.learning_rate_changes
+            .iter()
+            .filter(|change| change.from_step <= step)
+            .max_by_key(|change| change.from_step)
+            .map_or(self.learning_rate, |change| change.learning_rate)
+    }
 }
 
 /// Resumable state, next to the weights.
@@ -166,6 +215,7 @@ pub fn train(
     let coarsest = hierarchy.levels.len() - 1;
     for step in first_step..settings.steps {
         let started = Instant::now();
+        optimiser.learning_rate = settings.learning_rate_at(step);
         // Every step has its own generator: a resumed run draws the same data.
         let mut rng = ChaCha8Rng::seed_from_u64(settings.seed ^ step.wrapping_mul(0x9E37_79B9));
         let views = rng.random_range(settings.min_views..=rig.cameras.len());
@@ -459,4 +509,30 @@ fn save(
     }
     .save(bundle_path)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn learning_rate_follows_its_changes() {
+        let settings = TrainSettings {
+            steps: 10,
+            learning_rate: 1e-3,
+            learning_rate_changes: vec!["5=1e-4".parse().unwrap(), "2 = 3e-4".parse().unwrap()],
+            subjects: 1,
+            min_views: 4,
+            local_vertices: 1,
+            seed: 0,
+            checkpoint_every: 1,
+        };
+        let rates: Vec<f64> = [0, 1, 2, 4, 5, 9]
+            .map(|step| settings.learning_rate_at(step))
+            .to_vec();
+        assert_eq!(rates, [1e-3, 1e-3, 3e-4, 3e-4, 1e-4, 1e-4]);
+        for bad in ["2100", "x=1e-4", "10=fast", "10=-1e-4", "10=0"] {
+            assert!(bad.parse::<RateChange>().is_err(), "{bad} parsed");
+        }
+    }
 }
