@@ -389,6 +389,16 @@ struct TrainArgs {
     /// Steps between checkpoints.
     #[arg(long, default_value_t = 25)]
     checkpoint_every: u64,
+    /// Networks that learn (local: the local V2V alone, the rest frozen).
+    #[arg(long, value_enum, default_value_t = tofu_rig::train::TrainedStages::All)]
+    stages: tofu_rig::train::TrainedStages,
+    /// Start the local stage's chain at the true coarsest vertices plus
+    /// Gaussian noise of this σ per axis (cm) instead of the global output.
+    #[arg(long)]
+    local_start_noise_cm: Option<f64>,
+    /// Weights a new run starts from (a run's checkpoint.safetensors).
+    #[arg(long)]
+    init_from: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -1083,7 +1093,15 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         local_vertices: args.local_vertices.max(1),
         seed: args.seed,
         checkpoint_every: args.checkpoint_every.max(1),
+        stages: args.stages,
+        local_start_noise_cm: args.local_start_noise_cm,
+        init_from: args.init_from,
     };
+    if let Some(sigma) = settings.local_start_noise_cm
+        && !(sigma.is_finite() && sigma >= 0.0)
+    {
+        bail!("--local-start-noise-cm must be a non-negative number of cm, got {sigma}");
+    }
     if let Some(parent) = args.bundle.parent() {
         std::fs::create_dir_all(parent)?;
     }

@@ -9,7 +9,7 @@ mod common;
 use tofu_rig::eval::{EvalSettings, evaluate};
 use tofu_rig::model::bundle::ModelBundle;
 use tofu_rig::rig::Rig;
-use tofu_rig::train::{RateChange, TrainSettings, train};
+use tofu_rig::train::{RateChange, TrainSettings, TrainedStages, train};
 
 #[test]
 fn training_checkpoints_resume_and_the_bundle_evaluates() {
@@ -31,6 +31,9 @@ fn training_checkpoints_resume_and_the_bundle_evaluates() {
         local_vertices: 16,
         seed: 3,
         checkpoint_every: 2,
+        stages: TrainedStages::All,
+        local_start_noise_cm: None,
+        init_from: None,
     };
     train(model, &rig, &settings, &run, &bundle_path).expect("two steps");
     let weights_after_two = std::fs::read(run.join("checkpoint.safetensors")).expect("checkpoint");
@@ -74,6 +77,47 @@ fn training_checkpoints_resume_and_the_bundle_evaluates() {
             == std::fs::read(straight.join("checkpoint.safetensors")).expect("checkpoint"),
         "a resumed run ended elsewhere than an uninterrupted one"
     );
+
+    // The local stage alone, from the three-step weights, on noisy true
+    // starts: only the local V2V's weights move.
+    let local_run = dir.path().join("local");
+    let local_settings = TrainSettings {
+        steps: 1,
+        stages: TrainedStages::Local,
+        local_start_noise_cm: Some(0.3),
+        init_from: Some(run.join("checkpoint.safetensors")),
+        ..settings.clone()
+    };
+    train(
+        model,
+        &rig,
+        &local_settings,
+        &local_run,
+        &dir.path().join("local.safetensors"),
+    )
+    .expect("a local-only step");
+    let cpu = candle_core::Device::Cpu;
+    let before = candle_core::safetensors::load(run.join("checkpoint.safetensors"), &cpu)
+        .expect("checkpoint");
+    let after = candle_core::safetensors::load(local_run.join("checkpoint.safetensors"), &cpu)
+        .expect("checkpoint");
+    let moved: Vec<&String> = before
+        .iter()
+        .filter(|(name, tensor)| {
+            let diff = (*tensor - &after[*name]).unwrap().abs().unwrap();
+            diff.max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0
+        })
+        .map(|(name, _)| name)
+        .collect();
+    assert!(!moved.is_empty(), "the local step moved nothing");
+    assert!(
+        moved
+            .iter()
+            .all(|name| name.starts_with("dense.densify_net.local_net.")),
+        "{moved:?}"
+    );
+    let log = std::fs::read_to_string(local_run.join("train-log.tsv")).expect("log");
+    assert!(log.starts_with("step\tviews\tstart_rmse_cm\t"), "{log}");
 
     let bundle = ModelBundle::load(&bundle_path, &candle_core::Device::Cpu).expect("bundle");
     assert!(bundle.config.shared_feature_net);

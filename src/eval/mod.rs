@@ -129,6 +129,8 @@ pub fn evaluate(
         let mut rng = ChaCha8Rng::seed_from_u64(settings.seed ^ views as u64);
         // [level][region] distances; region 0 = narrow, 1 = full.
         let mut v2v = vec![[Vec::new(), Vec::new()]; hierarchy.levels.len()];
+        // The same for refined levels before their refinement (upsampled only).
+        let mut unrefined = vec![[Vec::new(), Vec::new()]; hierarchy.levels.len()];
         let mut s2m = [Vec::new(), Vec::new()];
         let mut landmarks = Vec::new();
         for _ in 0..settings.frames {
@@ -136,30 +138,28 @@ pub fn evaluate(
             let images: Vec<_> = sample.images.iter().collect();
             let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
             let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
-            let levels = tofu.reconstruct(&inputs, &projections)?.levels;
+            let reconstruction = tofu.reconstruct(&inputs, &projections)?;
+            let levels = &reconstruction.levels;
+            let truth = &sample.face_vertices;
+            for refined in &reconstruction.refined {
+                let l = refined.level;
+                let up = tofu.upsampler().upsample(&levels[l + 1], l)?;
+                vertex_distances(&to_points(&up)?, template_ids[l], truth, mm_per_unit)
+                    .for_each(|(_, narrow, d)| push_by_region(&mut unrefined[l], narrow, d));
+            }
             for (l, points) in levels.iter().enumerate() {
                 let predicted = to_points(points)?;
-                for (i, &t) in template_ids[l].iter().enumerate() {
-                    let d = (predicted[i] - sample.face_vertices[t as usize]).norm() as f64
-                        * mm_per_unit;
-                    let narrow = NARROW_FACE_VERTICES.contains(&(t as usize));
-                    if narrow {
-                        v2v[l][0].push(d);
-                    }
-                    v2v[l][1].push(d);
+                for (i, narrow, d) in
+                    vertex_distances(&predicted, template_ids[l], truth, mm_per_unit)
+                {
+                    push_by_region(&mut v2v[l], narrow, d);
                     if l == 0 {
+                        let t = template_ids[0][i] as usize;
                         vertex_sums[i] += d;
-                        let surface = surface_distance(
-                            &sample.face_vertices[t as usize],
-                            &predicted,
-                            faces0,
-                            &rings[i],
-                        ) as f64
+                        let surface = surface_distance(&truth[t], &predicted, faces0, &rings[i])
+                            as f64
                             * mm_per_unit;
-                        if narrow {
-                            s2m[0].push(surface);
-                        }
-                        s2m[1].push(surface);
+                        push_by_region(&mut s2m, narrow, surface);
                     }
                 }
                 if l == 0 {
@@ -192,6 +192,14 @@ pub fn evaluate(
                     region,
                     stats: Stats::of(std::mem::take(&mut per_region[r])),
                 });
+                if !unrefined[l][r].is_empty() {
+                    rows.push(Row {
+                        views,
+                        metric: format!("level {l} v2v upsampled only"),
+                        region,
+                        stats: Stats::of(std::mem::take(&mut unrefined[l][r])),
+                    });
+                }
             }
         }
         rows.push(Row {
@@ -206,6 +214,31 @@ pub fn evaluate(
         curves,
         per_vertex,
     })
+}
+
+/// Per predicted vertex of one level: its index, whether it lies in the
+/// narrow face, and its distance (mm) to the ground-truth vertex it stands
+/// for (`template_ids`).
+fn vertex_distances<'a>(
+    predicted: &'a [Point3<f32>],
+    template_ids: &'a [u32],
+    truth: &'a [Point3<f32>],
+    mm_per_unit: f64,
+) -> impl Iterator<Item = (usize, bool, f64)> + 'a {
+    template_ids.iter().enumerate().map(move |(i, &t)| {
+        let t = t as usize;
+        let d = (predicted[i] - truth[t]).norm() as f64 * mm_per_unit;
+        (i, NARROW_FACE_VERTICES.contains(&t), d)
+    })
+}
+
+/// Adds a distance to the full face (index 1) and, for narrow-face
+/// vertices, to the narrow face (index 0).
+fn push_by_region(regions: &mut [Vec<f64>; 2], narrow: bool, distance: f64) {
+    if narrow {
+        regions[0].push(distance);
+    }
+    regions[1].push(distance);
 }
 
 fn to_points(points: &candle_core::Tensor) -> Result<Vec<Point3<f32>>> {

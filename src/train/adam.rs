@@ -17,7 +17,7 @@ const EPSILON: f64 = 1e-8;
 /// Name of the step counter in the state file.
 const STEPS_KEY: &str = "adam.steps";
 
-/// Adam (no weight decay) over every variable of a [`VarMap`].
+/// Adam (no weight decay) over variables of a [`VarMap`].
 pub struct Adam {
     /// Variables by name, sorted, with their first and second moments.
     slots: Vec<Slot>,
@@ -35,10 +35,15 @@ struct Slot {
 }
 
 impl Adam {
-    /// Fresh moments for every variable of `varmap`.
-    pub fn new(varmap: &VarMap, learning_rate: f64) -> Result<Adam> {
+    /// Fresh moments for the variables of `varmap` whose names `trained`
+    /// accepts (the others stay as they are).
+    pub fn new(
+        varmap: &VarMap,
+        learning_rate: f64,
+        trained: impl Fn(&str) -> bool,
+    ) -> Result<Adam> {
         let data = varmap.data().lock().expect("variable map lock");
-        let mut names: Vec<&String> = data.keys().collect();
+        let mut names: Vec<&String> = data.keys().filter(|name| trained(name)).collect();
         names.sort();
         let slots = names
             .into_iter()
@@ -152,7 +157,7 @@ mod tests {
         let varmap = VarMap::new();
         varmap.get((1,), "x", Init::Const(0.0), DType::F32, &Device::Cpu)?;
         let x = varmap.data().lock().expect("variable map lock")["x"].clone();
-        let mut adam = Adam::new(&varmap, 0.1)?;
+        let mut adam = Adam::new(&varmap, 0.1, |_| true)?;
         let loss = |x: &Var| -> Result<GradStore> {
             Ok((x.as_tensor() - 3.0)?.sqr()?.sum_all()?.backward()?)
         };
@@ -165,7 +170,7 @@ mod tests {
         let dir = tempfile::tempdir()?;
         let path = dir.path().join("adam.safetensors");
         adam.save(&path)?;
-        let mut restored = Adam::new(&varmap, 0.1)?;
+        let mut restored = Adam::new(&varmap, 0.1, |_| true)?;
         restored.load(&path)?;
         assert_eq!(restored.steps(), 3);
         let grads = loss(&x)?;

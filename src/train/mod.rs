@@ -83,7 +83,34 @@ pub struct TrainSettings {
     pub seed: u64,
     /// Steps between checkpoints.
     pub checkpoint_every: u64,
+    /// Which networks learn.
+    #[serde(default)]
+    pub stages: TrainedStages,
+    /// Where the local stage's chain starts: `None`, the global stage's
+    /// (detached) output, as at inference; `Some(σ)`, the true coarsest
+    /// vertices plus Gaussian noise of σ cm per axis (the local stage then
+    /// learns on errors of a chosen size, independent of the global stage's).
+    #[serde(default)]
+    pub local_start_noise_cm: Option<f64>,
+    /// Weights a new run starts from (a run folder's `checkpoint.safetensors`
+    /// of the same architecture) instead of random initialisation.
+    #[serde(default)]
+    pub init_from: Option<PathBuf>,
 }
+
+/// The networks a run trains.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum TrainedStages {
+    /// Feature net, global and local V2V.
+    #[default]
+    All,
+    /// The local V2V only (feature net and global stage frozen).
+    Local,
+}
+
+/// Variable-name prefix of the local V2V.
+const LOCAL_NET_PREFIX: &str = "dense.densify_net.local_net.";
 
 /// A learning rate that applies from a step on.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -182,7 +209,12 @@ pub fn train(
         tracing::info!(step = state.step, "resuming");
         state.step
     } else {
-        initialise(&varmap, settings.seed)?;
+        match &settings.init_from {
+            Some(weights) => varmap
+                .load(weights)
+                .with_context(|| format!("loading initial weights {}", weights.display()))?,
+            None => initialise(&varmap, settings.seed)?,
+        }
         0
     };
     tofu.place_on_rig(&config, rig)?;
@@ -192,7 +224,10 @@ pub fn train(
         (0..settings.subjects as u64).map(|i| TRAINING_SEED_BASE + i),
         config.metres_per_unit,
     );
-    let mut optimiser = Adam::new(&varmap, settings.learning_rate)?;
+    let stages = settings.stages;
+    let mut optimiser = Adam::new(&varmap, settings.learning_rate, |name| {
+        stages == TrainedStages::All || name.starts_with(LOCAL_NET_PREFIX)
+    })?;
     if first_step > 0 {
         if files.optimiser.exists() {
             optimiser.load(&files.optimiser)?;
@@ -203,7 +238,7 @@ pub fn train(
             );
         }
     }
-    let mut log = open_log(&files.log, first_step)?;
+    let mut log = open_log(&files.log, log_header(settings), first_step)?;
     let bar = indicatif::ProgressBar::new(settings.steps);
     bar.set_style(
         indicatif::ProgressStyle::with_template(
@@ -212,7 +247,6 @@ pub fn train(
         .expect("valid template"),
     );
     bar.set_position(first_step);
-    let coarsest = hierarchy.levels.len() - 1;
     for step in first_step..settings.steps {
         let started = Instant::now();
         optimiser.learning_rate = settings.learning_rate_at(step);
@@ -231,22 +265,29 @@ pub fn train(
             &projections,
             &truth,
             &rotation,
-            settings.local_vertices,
-            coarsest,
+            settings,
             &mut rng,
         )?;
-        let total = (&losses.global + &losses.local)?;
+        let total = match (&losses.global, stages) {
+            (Some(global), TrainedStages::All) => (global + &losses.local)?,
+            _ => losses.local.clone(),
+        };
         optimiser.step(&total.backward()?)?;
-        let global = losses.global.to_scalar::<f32>()?.sqrt();
-        let local = losses.local_mean()?;
+        // The third column: the global stage's error, or in a local-only
+        // run the error of the refined levels before refinement.
+        let first = match (&losses.global, stages) {
+            (Some(global), TrainedStages::All) => global.to_scalar::<f32>()?.sqrt(),
+            _ => losses.level_mean(&losses.unrefined)?,
+        };
+        let local = losses.level_mean(&losses.local)?;
         let seconds = started.elapsed().as_secs_f64();
         writeln!(
             log,
-            "{}\t{views}\t{global:.4}\t{local:.4}\t{seconds:.2}",
+            "{}\t{views}\t{first:.4}\t{local:.4}\t{seconds:.2}",
             step + 1
         )?;
         bar.set_message(format!(
-            "global {global:.3} cm, local {local:.3} cm, {seconds:.1} s/step"
+            "{first:.3} cm → local {local:.3} cm, {seconds:.1} s/step"
         ));
         bar.inc(1);
         let done = step + 1;
@@ -267,16 +308,22 @@ pub fn train(
     Ok(())
 }
 
-/// Header of the training log.
-const LOG_HEADER: &str = "step\tviews\tglobal_rmse_cm\tlocal_rmse_cm\tseconds";
+/// Header of the training log: the third column is the global stage's RMS
+/// error, or in a local-only run that of the refined levels' starting points.
+fn log_header(settings: &TrainSettings) -> &'static str {
+    match settings.stages {
+        TrainedStages::All => "step\tviews\tglobal_rmse_cm\tlocal_rmse_cm\tseconds",
+        TrainedStages::Local => "step\tviews\tstart_rmse_cm\tlocal_rmse_cm\tseconds",
+    }
+}
 
 /// The training log, ready to append the step after `checkpoint_step`: a
 /// new log gets its header; rows of steps past the checkpoint (a run
 /// stopped between checkpoints) are dropped, since those steps run again.
-fn open_log(path: &Path, checkpoint_step: u64) -> Result<std::fs::File> {
+fn open_log(path: &Path, header: &str, checkpoint_step: u64) -> Result<std::fs::File> {
     let context = || format!("training log {}", path.display());
     let kept: Vec<String> = if checkpoint_step == 0 || !path.exists() {
-        vec![LOG_HEADER.to_string()]
+        vec![header.to_string()]
     } else {
         std::fs::read_to_string(path)
             .with_context(context)?
@@ -404,16 +451,19 @@ fn random_rotation(rng: &mut impl Rng, device: &Device) -> Result<Tensor> {
 
 /// Mean squared distances of one step.
 struct StepLosses {
-    global: Tensor,
+    /// The global stage's, when it ran.
+    global: Option<Tensor>,
     /// Sum over refined levels.
     local: Tensor,
+    /// Sum over refined levels of the points before refinement (no gradient).
+    unrefined: Tensor,
     levels: usize,
 }
 
 impl StepLosses {
-    /// RMS distance of the refined levels, mean over levels.
-    fn local_mean(&self) -> Result<f32> {
-        Ok((self.local.to_scalar::<f32>()? / self.levels.max(1) as f32).sqrt())
+    /// RMS distance from a sum over the refined levels, mean over levels.
+    fn level_mean(&self, sum: &Tensor) -> Result<f32> {
+        Ok((sum.to_scalar::<f32>()? / self.levels.max(1) as f32).sqrt())
     }
 }
 
@@ -422,53 +472,81 @@ fn mean_squared_distance(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     Ok((a - b)?.sqr()?.sum(1)?.mean(0)?)
 }
 
-/// Forward pass with the losses: the global stage on rotated grids, then
-/// per refined level a random vertex subset refined from the upsampled
-/// (unrefined) chain of the detached global points.
-#[allow(clippy::too_many_arguments)]
+/// Forward pass with the losses: the global stage on rotated grids (unless
+/// the local stage alone learns from noisy true starts), then per refined
+/// level a random vertex subset refined from the upsampled (unrefined) chain
+/// of the detached start points.
 fn step_losses(
     tofu: &Tofu,
     inputs: &Tensor,
     projections: &Tensor,
     truth: &[Tensor],
     rotation: &Tensor,
-    local_vertices: usize,
-    coarsest: usize,
+    settings: &TrainSettings,
     rng: &mut impl Rng,
 ) -> Result<StepLosses> {
-    let (features, dense_features) = tofu.features(inputs)?;
-    let global = tofu.global().rotated(rotation)?;
-    let volume = global.volume(&features, projections)?;
-    let coarse = global.points(&global.logits(&volume)?)?;
-    let global_loss = mean_squared_distance(&coarse, &truth[coarsest])?;
+    let coarsest = truth.len() - 1;
+    let (mut features, mut dense_features) = tofu.features(inputs)?;
+    if settings.stages == TrainedStages::Local {
+        (features, dense_features) = (features.detach(), dense_features.detach());
+    }
+    let needs_global =
+        settings.stages == TrainedStages::All || settings.local_start_noise_cm.is_none();
+    let coarse = if needs_global {
+        let global = tofu.global().rotated(rotation)?;
+        let volume = global.volume(&features, projections)?;
+        Some(global.points(&global.logits(&volume)?)?)
+    } else {
+        None
+    };
+    let global_loss = coarse
+        .as_ref()
+        .map(|coarse| mean_squared_distance(coarse, &truth[coarsest]))
+        .transpose()?;
+    let mut previous = match (settings.local_start_noise_cm, &coarse) {
+        (Some(sigma), _) => with_noise(&truth[coarsest], sigma, rng)?,
+        (None, Some(coarse)) => coarse.detach(),
+        (None, None) => unreachable!("the global stage runs without start noise"),
+    };
     let local = tofu.local().rotated(rotation)?;
-    let mut previous = coarse.detach();
     let mut local_loss = Tensor::zeros((), DType::F32, inputs.device())?;
+    let mut unrefined_loss = local_loss.clone();
     let mut levels = 0;
     for level in (1..coarsest).rev() {
         let up = tofu.upsampler().upsample(&previous, level)?;
         let n = up.dim(0)?;
-        let picked: Vec<u32> = rand::seq::index::sample(rng, n, local_vertices.min(n))
+        let picked: Vec<u32> = rand::seq::index::sample(rng, n, settings.local_vertices.min(n))
             .into_iter()
             .map(|i| i as u32)
             .collect();
         let index = Tensor::new(picked.as_slice(), inputs.device())?;
+        let start = up.index_select(&index, 0)?;
         let refined = local.refine_vertices(
             &dense_features,
             projections,
-            &up.index_select(&index, 0)?,
+            &start,
             &local.uvs(level).index_select(&index, 0)?,
         )?;
         let target = truth[level].index_select(&index, 0)?;
         local_loss = (local_loss + mean_squared_distance(&refined, &target)?)?;
+        unrefined_loss = (unrefined_loss + mean_squared_distance(&start, &target)?)?;
         levels += 1;
         previous = up;
     }
     Ok(StepLosses {
         global: global_loss,
         local: local_loss,
+        unrefined: unrefined_loss,
         levels,
     })
+}
+
+/// `points` (N, 3) plus independent Gaussian noise of `sigma` per axis.
+fn with_noise(points: &Tensor, sigma: f64, rng: &mut impl Rng) -> Result<Tensor> {
+    let noise: Vec<f32> = (0..points.elem_count())
+        .map(|_| (Distribution::<f64>::sample(&StandardNormal, rng) * sigma) as f32)
+        .collect();
+    Ok((points + Tensor::from_vec(noise, points.shape(), points.device())?)?)
 }
 
 /// Writes weights, optimiser state, run state and the bundle (weights
@@ -526,6 +604,9 @@ mod tests {
             local_vertices: 1,
             seed: 0,
             checkpoint_every: 1,
+            stages: TrainedStages::All,
+            local_start_noise_cm: None,
+            init_from: None,
         };
         let rates: Vec<f64> = [0, 1, 2, 4, 5, 9]
             .map(|step| settings.learning_rate_at(step))
