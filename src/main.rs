@@ -399,6 +399,9 @@ struct TrainArgs {
     /// Weights a new run starts from (a run's checkpoint.safetensors).
     #[arg(long)]
     init_from: Option<PathBuf>,
+    /// The local stage also samples the input colour (a new architecture).
+    #[arg(long)]
+    dense_colour: bool,
 }
 
 #[derive(Args)]
@@ -1096,6 +1099,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         stages: args.stages,
         local_start_noise_cm: args.local_start_noise_cm,
         init_from: args.init_from,
+        dense_colour: args.dense_colour,
     };
     if let Some(sigma) = settings.local_start_noise_cm
         && !(sigma.is_finite() && sigma >= 0.0)

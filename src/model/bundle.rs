@@ -59,6 +59,11 @@ pub struct ModelConfig {
     /// its own).
     #[serde(default)]
     pub tracking: TrackingSettings,
+    /// The local stage also samples the network input's colour (3 channels
+    /// after the dense features): a pixel-scale cue, the dense features
+    /// being bilinear upsamplings of an 8×-strided map.
+    #[serde(default)]
+    pub dense_colour: bool,
 }
 
 fn full_size() -> f64 {
@@ -86,6 +91,7 @@ impl ModelConfig {
             input_scale: 1.0,
             global_on_capture_volume: false,
             tracking: TrackingSettings::default(),
+            dense_colour: false,
         }
     }
 
@@ -112,7 +118,17 @@ impl ModelConfig {
             input_scale: 0.5,
             global_on_capture_volume: true,
             tracking: TrackingSettings::default(),
+            dense_colour: false,
         }
+    }
+
+    /// The lite architecture with colour sampled by the local stage: the
+    /// local V2V reads [mean, variance] of 8 features + 3 colours, and UV.
+    pub fn lite_with_dense_colour(coarse_vertices: usize) -> ModelConfig {
+        let mut config = ModelConfig::lite(coarse_vertices);
+        config.dense_colour = true;
+        config.local_v2v.in_channels = 2 * (config.feature_net.out_channels + 3) + 2;
+        config
     }
 }
 

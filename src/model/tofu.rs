@@ -27,6 +27,8 @@ pub struct Tofu {
     levels: usize,
     /// `None` when the hierarchy's levels are not nested.
     tracking: Option<TrackingIndices>,
+    /// The network input is appended to the dense features.
+    dense_colour: bool,
 }
 
 impl Tofu {
@@ -99,6 +101,7 @@ impl Tofu {
             upsampler: Upsampler::new(hierarchy, device)?,
             levels,
             tracking: TrackingIndices::new(hierarchy, device)?,
+            dense_colour: config.dense_colour,
         })
     }
 
@@ -128,14 +131,33 @@ impl Tofu {
         Ok(())
     }
 
-    /// Per-view features of both stages (the same tensor when shared).
+    /// Per-view features of both stages (the same net's when shared).
     pub fn features(&self, inputs: &Tensor) -> Result<(Tensor, Tensor)> {
         let global = self.global_features.forward(inputs)?;
         let dense = match &self.dense_features {
             Some(net) => net.forward(inputs)?,
             None => global.clone(),
         };
-        Ok((global, dense))
+        Ok((global, self.with_colour(dense, inputs)?))
+    }
+
+    /// Per-view features of the local stage alone.
+    fn dense_features(&self, inputs: &Tensor) -> Result<Tensor> {
+        let net = self
+            .dense_features
+            .as_ref()
+            .unwrap_or(&self.global_features);
+        self.with_colour(net.forward(inputs)?, inputs)
+    }
+
+    /// `dense` (V, F, H, W) with the input colour appended when the model
+    /// samples it.
+    fn with_colour(&self, dense: Tensor, inputs: &Tensor) -> Result<Tensor> {
+        if self.dense_colour {
+            Tensor::cat(&[&dense, inputs], 1)
+        } else {
+            Ok(dense)
+        }
     }
 
     /// The global stage.
@@ -192,11 +214,7 @@ impl Tofu {
                 "tracking needs a hierarchy whose coarser levels are subsets of the finer ones (template indices per level)".into(),
             )
         })?;
-        let dense_features = self
-            .dense_features
-            .as_ref()
-            .unwrap_or(&self.global_features)
-            .forward(inputs)?;
+        let dense_features = self.dense_features(inputs)?;
         let start = previous.index_select(&tracking.from_finest, 0)?;
         let mut reconstruction = self.descend(
             &dense_features,

@@ -81,8 +81,10 @@ impl Adam {
             let Some(grad) = grads.get(&slot.var) else {
                 continue;
             };
-            slot.first = ((&slot.first * BETA1)? + (grad * (1.0 - BETA1))?)?;
-            slot.second = ((&slot.second * BETA2)? + (grad.sqr()? * (1.0 - BETA2))?)?;
+            // Detached: the gradients carry their backward graph, which the
+            // moments would otherwise keep alive from step to step.
+            slot.first = ((&slot.first * BETA1)? + (grad * (1.0 - BETA1))?)?.detach();
+            slot.second = ((&slot.second * BETA2)? + (grad.sqr()? * (1.0 - BETA2))?)?.detach();
             let direction = ((&slot.first * first_scale)?
                 / ((&slot.second * second_scale)?.sqrt()? + EPSILON)?)?;
             slot.var

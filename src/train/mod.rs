@@ -92,8 +92,12 @@ pub struct TrainSettings {
     /// learns on errors of a chosen size, independent of the global stage's).
     #[serde(default)]
     pub local_start_noise_cm: Option<f64>,
+    /// The local stage also samples the input colour
+    /// ([`ModelConfig::lite_with_dense_colour`]).
+    #[serde(default)]
+    pub dense_colour: bool,
     /// Weights a new run starts from (a run folder's `checkpoint.safetensors`
-    /// of the same architecture) instead of random initialisation.
+    /// of the same architecture); variables the file lacks are initialised.
     #[serde(default)]
     pub init_from: Option<PathBuf>,
 }
@@ -196,7 +200,12 @@ pub fn train(
     std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let files = RunFiles::new(run_dir);
     let device = Device::Cpu;
-    let config = ModelConfig::lite(FACE_LEVEL_COUNTS[FACE_LEVEL_COUNTS.len() - 1]);
+    let coarse_vertices = FACE_LEVEL_COUNTS[FACE_LEVEL_COUNTS.len() - 1];
+    let config = if settings.dense_colour {
+        ModelConfig::lite_with_dense_colour(coarse_vertices)
+    } else {
+        ModelConfig::lite(coarse_vertices)
+    };
     let hierarchy = face_hierarchy(model, config.metres_per_unit)?;
     let mut varmap = VarMap::new();
     let mut tofu = build(&config, &hierarchy, &varmap, &device)?;
@@ -209,11 +218,9 @@ pub fn train(
         tracing::info!(step = state.step, "resuming");
         state.step
     } else {
-        match &settings.init_from {
-            Some(weights) => varmap
-                .load(weights)
-                .with_context(|| format!("loading initial weights {}", weights.display()))?,
-            None => initialise(&varmap, settings.seed)?,
+        initialise(&varmap, settings.seed)?;
+        if let Some(weights) = &settings.init_from {
+            load_present(&varmap, weights)?;
         }
         0
     };
@@ -365,6 +372,31 @@ fn build(
         vb.pp("dense"),
         device,
     )?)
+}
+
+/// Sets every variable that `path` holds; the others keep their values
+/// (a local stage can start afresh on trained feature and global nets).
+fn load_present(varmap: &VarMap, path: &Path) -> Result<()> {
+    let context = || format!("initial weights {}", path.display());
+    let stored = candle_core::safetensors::load(path, &Device::Cpu).with_context(context)?;
+    let data = varmap.data().lock().expect("variable map lock");
+    let mut fresh = Vec::new();
+    for (name, var) in data.iter() {
+        match stored.get(name) {
+            Some(tensor) => var
+                .set(tensor)
+                .with_context(|| format!("{}: `{name}`", context()))?,
+            None => fresh.push(name.as_str()),
+        }
+    }
+    fresh.sort_unstable();
+    tracing::info!(
+        loaded = data.len() - fresh.len(),
+        initialised = fresh.len(),
+        "initial weights from {}",
+        path.display()
+    );
+    Ok(())
 }
 
 /// He-normal weights (fan-in of everything but the first axis; for 2×2×2
@@ -607,6 +639,7 @@ mod tests {
             stages: TrainedStages::All,
             local_start_noise_cm: None,
             init_from: None,
+            dense_colour: false,
         };
         let rates: Vec<f64> = [0, 1, 2, 4, 5, 9]
             .map(|step| settings.learning_rate_at(step))
