@@ -48,10 +48,10 @@ fn ingest(path: &std::path::Path) {
         let Ok(RecordedMessage::Frame(frame)) = message else {
             continue;
         };
-        if let Ok((w, h)) = frame.image.dimensions() {
-            if u64::from(w) * u64::from(h) <= MAX_DECODED_PIXELS {
-                let _ = frame.image.to_rgb();
-            }
+        if let Ok((w, h)) = frame.image.dimensions()
+            && u64::from(w) * u64::from(h) <= MAX_DECODED_PIXELS
+        {
+            let _ = frame.image.to_rgb();
         }
         let _ = sync.push(frame.stamp, ());
     }

@@ -145,6 +145,9 @@ impl BakedTexture {
     }
 }
 
+/// Light arriving at a surface point as a function of its unit normal.
+pub type Irradiance<'a> = &'a (dyn Fn(&Vector3<f32>) -> f32 + Sync);
+
 /// Bakes the albedo and geometry maps of a mesh (`positions` in metres,
 /// world frame; one UV per vertex) from `views`. `irradiance`, when given,
 /// is divided out of the colours (a known lighting model, as a function of
@@ -154,7 +157,7 @@ pub fn bake(
     triangles: &[[u32; 3]],
     uvs: &[[f32; 2]],
     views: &[View],
-    irradiance: Option<&(dyn Fn(&Vector3<f32>) -> f32 + Sync)>,
+    irradiance: Option<Irradiance>,
     settings: &TextureSettings,
 ) -> Result<BakedTexture, TextureError> {
     check_inputs(positions, triangles, uvs, views, settings)?;
@@ -485,11 +488,12 @@ fn fill_holes(albedo: &mut [[f32; 3]], seen: &[bool], on_surface: &[bool], size:
                 let mut count = 0.0;
                 for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
                     let (fx, fy) = (2 * x + dx, 2 * y + dy);
-                    if fx < *n && fy < *n {
-                        if let Some(c) = fine[fy * n + fx] {
-                            (0..3).for_each(|k| sum[k] += c[k]);
-                            count += 1.0;
-                        }
+                    if fx < *n
+                        && fy < *n
+                        && let Some(c) = fine[fy * n + fx]
+                    {
+                        (0..3).for_each(|k| sum[k] += c[k]);
+                        count += 1.0;
                     }
                 }
                 (count > 0.0).then(|| sum.map(|s| s / count))

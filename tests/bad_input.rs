@@ -43,8 +43,11 @@ fn synthetic(path: &Path) -> Result<Rig> {
     Ok(rig)
 }
 
+/// (camera, trigger, exposure) of one frame.
+type FrameKey = (usize, u64, u64);
+
 /// (camera, trigger, exposure) of every frame, and the read errors.
-fn read_frames(recording: &Recording) -> Result<(Vec<(usize, u64, u64)>, Vec<String>)> {
+fn read_frames(recording: &Recording) -> Result<(Vec<FrameKey>, Vec<String>)> {
     let mut frames = Vec::new();
     let mut errors = Vec::new();
     for message in recording.messages(TimeRange::default())? {
@@ -230,11 +233,8 @@ fn unknown_schemas_and_encodings_are_named_and_foreign_channels_ignored() -> Res
         }
         c
     };
-    let cases: [(
-        &str,
-        &dyn Fn(&mcap::Channel<'static>) -> mcap::Channel<'static>,
-        [&str; 2],
-    ); 2] = [
+    type ChannelEdit<'a> = &'a dyn Fn(&mcap::Channel<'static>) -> mcap::Channel<'static>;
+    let cases: [(&str, ChannelEdit, [&str; 2]); 2] = [
         (
             "schema.mcap",
             &unknown_schema,

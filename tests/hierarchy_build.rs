@@ -42,10 +42,10 @@ fn face_hierarchy_reproduces_neutral_and_open_jaw_shapes() {
     // final step 1 → 0 matters most; coarser steps are refined afterwards.
     let limits_cm = [(0.1, 0.3), (0.25, 0.3), (1.2, 1.2)];
     let mut failures = Vec::new();
-    for l in 0..COUNTS.len() {
+    for (l, &(neutral_limit, open_limit)) in limits_cm.iter().enumerate() {
         for (shape, name, limit) in [
-            (&neutral, "neutral", limits_cm[l].0),
-            (&open, "jawOpen", limits_cm[l].1),
+            (&neutral, "neutral", neutral_limit),
+            (&open, "jawOpen", open_limit),
         ] {
             let at = |ids: &[u32]| -> Vec<Point3<f32>> {
                 ids.iter().map(|&t| shape[t as usize]).collect()

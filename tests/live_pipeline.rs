@@ -74,10 +74,10 @@ fn recorded_frames(path: &Path, rig: &Rig, camera: usize) -> Result<(Vec<u64>, V
     let recording = Recording::open(path, Some(rig))?;
     let mut triggers = Vec::new();
     for message in recording.messages(TimeRange::default())? {
-        if let RecordedMessage::Frame(frame) = message? {
-            if frame.stamp.camera == camera {
-                triggers.push(frame.stamp.trigger.context("trigger kept")?);
-            }
+        if let RecordedMessage::Frame(frame) = message?
+            && frame.stamp.camera == camera
+        {
+            triggers.push(frame.stamp.trigger.context("trigger kept")?);
         }
     }
     Ok((recording.image_counts(), triggers))

@@ -21,7 +21,7 @@ use crate::model::preprocess::network_views;
 use crate::model::tofu::Tofu;
 use crate::rig::{Camera, Rig};
 use crate::synth::{Appearance, FaceModel, Lighting};
-use crate::texture::{BakedTexture, TextureScore, TextureSettings, View, bake, score};
+use crate::texture::{BakedTexture, Irradiance, TextureScore, TextureSettings, View, bake, score};
 use crate::train::data::SampleSource;
 
 /// What to evaluate.
@@ -127,8 +127,7 @@ pub fn evaluate_texture(
             } else {
                 &predicted
             };
-            let shading: Option<&(dyn Fn(&Vector3<f32>) -> f32 + Sync)> =
-                if delit { Some(&irradiance) } else { None };
+            let shading: Option<Irradiance> = if delit { Some(&irradiance) } else { None };
             let started = Instant::now();
             let baked = bake(
                 positions,

@@ -267,11 +267,11 @@ impl Binding<'_> {
                 return Err(v);
             };
             let corners = self.coarse_faces[e.face];
-            for i in 0..3 {
-                if e.weights[i] != 0.0 {
-                    entries.push((v as u32, corners[i], e.weights[i]));
-                    let normal_column = n_coarse as u32 + corners[i];
-                    entries.push((v as u32, normal_column, e.weights[i] * e.offset));
+            for (&corner, &weight) in corners.iter().zip(&e.weights) {
+                if weight != 0.0 {
+                    entries.push((v as u32, corner, weight));
+                    let normal_column = n_coarse as u32 + corner;
+                    entries.push((v as u32, normal_column, weight * e.offset));
                 }
             }
         }

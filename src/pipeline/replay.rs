@@ -292,7 +292,7 @@ impl Reader<'_> {
     /// has gone.
     fn release(&mut self, ready: impl Fn(&FrameSet<ImageData>) -> bool) -> bool {
         let done = |reader: &Self| !(reader.outcome.stopped && reader.pending.is_empty());
-        let Some(last) = self.pending.iter().rposition(|s| ready(s)) else {
+        let Some(last) = self.pending.iter().rposition(ready) else {
             return done(self);
         };
         for set in self.pending.drain(..=last).collect::<Vec<_>>() {
@@ -326,10 +326,10 @@ fn take_truth(
     set: &FrameSet<ImageData>,
     tolerance_ns: u64,
 ) -> Option<Vec<Point3<f32>>> {
-    if let Some(trigger) = set.trigger {
-        if let Some((_, v)) = truths.remove(&trigger) {
-            return Some(v);
-        }
+    if let Some(trigger) = set.trigger
+        && let Some((_, v)) = truths.remove(&trigger)
+    {
+        return Some(v);
     }
     let key = truths
         .iter()
