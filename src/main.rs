@@ -399,9 +399,10 @@ struct TrainArgs {
     /// Weights a new run starts from (a run's checkpoint.safetensors).
     #[arg(long)]
     init_from: Option<PathBuf>,
-    /// The local stage also samples the input colour (a new architecture).
-    #[arg(long)]
-    dense_colour: bool,
+    /// Colour the local stage samples beside the features (raw: the network
+    /// input; contrast: normalised over each vertex's grid per view).
+    #[arg(long, value_enum, default_value_t = tofu_rig::model::bundle::DenseColour::None)]
+    dense_colour: tofu_rig::model::bundle::DenseColour,
 }
 
 #[derive(Args)]

@@ -8,7 +8,7 @@ use std::collections::HashMap;
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use tofu_rig::mesh::hierarchy::MeshHierarchy;
-use tofu_rig::model::bundle::{ModelBundle, ModelConfig};
+use tofu_rig::model::bundle::{DenseColour, ModelBundle, ModelConfig};
 use tofu_rig::model::tofu::Tofu;
 
 fn hierarchy() -> Result<MeshHierarchy> {
@@ -36,6 +36,29 @@ fn config_and_hierarchy_round_trip() -> Result<()> {
         back.global["a.weight"].to_vec1::<f32>()?,
         vec![1.0, 2.0, 3.0]
     );
+    Ok(())
+}
+
+#[test]
+fn dense_colour_reads_names_and_the_first_colour_models_flag() -> Result<()> {
+    // Bundles of the first colour models stored `"dense_colour": true`.
+    let mut json = serde_json::to_value(ModelConfig::lite_with_dense_colour(
+        341,
+        DenseColour::Contrast,
+    ))?;
+    assert_eq!(json["dense_colour"], "contrast");
+    for (stored, read) in [
+        (serde_json::json!(true), DenseColour::Raw),
+        (serde_json::json!(false), DenseColour::None),
+        (serde_json::json!("raw"), DenseColour::Raw),
+        (serde_json::json!("contrast"), DenseColour::Contrast),
+    ] {
+        json["dense_colour"] = stored;
+        let config: ModelConfig = serde_json::from_value(json.clone())?;
+        assert_eq!(config.dense_colour, read);
+    }
+    json["dense_colour"] = serde_json::json!("sepia");
+    assert!(serde_json::from_value::<ModelConfig>(json).is_err());
     Ok(())
 }
 

@@ -34,7 +34,7 @@ fn training_checkpoints_resume_and_the_bundle_evaluates() {
         stages: TrainedStages::All,
         local_start_noise_cm: None,
         init_from: None,
-        dense_colour: false,
+        dense_colour: Default::default(),
     };
     train(model, &rig, &settings, &run, &bundle_path).expect("two steps");
     let weights_after_two = std::fs::read(run.join("checkpoint.safetensors")).expect("checkpoint");

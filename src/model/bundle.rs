@@ -59,11 +59,68 @@ pub struct ModelConfig {
     /// its own).
     #[serde(default)]
     pub tracking: TrackingSettings,
-    /// The local stage also samples the network input's colour (3 channels
-    /// after the dense features): a pixel-scale cue, the dense features
-    /// being bilinear upsamplings of an 8×-strided map.
+    /// Colour the local stage samples beside the dense features (3 channels
+    /// after them): a pixel-scale cue, the dense features being bilinear
+    /// upsamplings of an 8×-strided map.
     #[serde(default)]
-    pub dense_colour: bool,
+    pub dense_colour: DenseColour,
+}
+
+/// Colour the local stage samples beside the dense features.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase", from = "DenseColourField")]
+pub enum DenseColour {
+    /// None: the dense features alone.
+    #[default]
+    None,
+    /// The network input's colour (ImageNet-normalised RGB).
+    Raw,
+    /// Local contrast: per view, the RGB (0…1) over a vertex's local grid
+    /// divided by its mean over that grid, minus one, ×10. A camera's gain
+    /// cancels, so the variance over views measures photo-consistency
+    /// rather than how differently the cameras expose.
+    Contrast,
+}
+
+impl DenseColour {
+    /// Channels it appends to the dense features.
+    pub fn channels(self) -> usize {
+        match self {
+            DenseColour::None => 0,
+            DenseColour::Raw | DenseColour::Contrast => 3,
+        }
+    }
+}
+
+/// How bundles store [`DenseColour`]: a name, or the flag of the first
+/// colour models (`true` = raw).
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum DenseColourField {
+    Flag(bool),
+    Name(DenseColourName),
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum DenseColourName {
+    None,
+    Raw,
+    Contrast,
+}
+
+impl From<DenseColourField> for DenseColour {
+    fn from(field: DenseColourField) -> DenseColour {
+        match field {
+            DenseColourField::Flag(false) | DenseColourField::Name(DenseColourName::None) => {
+                DenseColour::None
+            }
+            DenseColourField::Flag(true) | DenseColourField::Name(DenseColourName::Raw) => {
+                DenseColour::Raw
+            }
+            DenseColourField::Name(DenseColourName::Contrast) => DenseColour::Contrast,
+        }
+    }
 }
 
 fn full_size() -> f64 {
@@ -91,7 +148,7 @@ impl ModelConfig {
             input_scale: 1.0,
             global_on_capture_volume: false,
             tracking: TrackingSettings::default(),
-            dense_colour: false,
+            dense_colour: DenseColour::None,
         }
     }
 
@@ -118,16 +175,17 @@ impl ModelConfig {
             input_scale: 0.5,
             global_on_capture_volume: true,
             tracking: TrackingSettings::default(),
-            dense_colour: false,
+            dense_colour: DenseColour::None,
         }
     }
 
-    /// The lite architecture with colour sampled by the local stage: the
+    /// The lite architecture with `colour` sampled by the local stage: the
     /// local V2V reads [mean, variance] of 8 features + 3 colours, and UV.
-    pub fn lite_with_dense_colour(coarse_vertices: usize) -> ModelConfig {
+    pub fn lite_with_dense_colour(coarse_vertices: usize, colour: DenseColour) -> ModelConfig {
         let mut config = ModelConfig::lite(coarse_vertices);
-        config.dense_colour = true;
-        config.local_v2v.in_channels = 2 * (config.feature_net.out_channels + 3) + 2;
+        config.dense_colour = colour;
+        config.local_v2v.in_channels =
+            2 * (config.feature_net.out_channels + colour.channels()) + 2;
         config
     }
 }

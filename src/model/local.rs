@@ -3,16 +3,28 @@
 //! and the cube is off-centre, as in the reference) is sampled from all views
 //! into [mean, variance] features, the vertex's UV is appended as two
 //! constant channels, the local V2V scores the grid, and the vertex moves by
-//! the soft-argmax of the offsets.
+//! the soft-argmax of the offsets. A model sampling colour as contrast
+//! ([`DenseColour::Contrast`]) divides each view's colour by its mean over
+//! the vertex's grid before the views are fused.
 
 use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
 
-use super::sampler::{grid_offsets, sample_and_fuse, soft_argmax, soft_argmax_with_spread};
+use super::bundle::{DenseColour, GridConfig};
+use super::sampler::{grid_offsets, sample_and_fuse_with, soft_argmax, soft_argmax_with_spread};
 use super::v2v::V2v;
 use crate::mesh::hierarchy::MeshHierarchy;
 
 /// Vertices processed together (bounds the memory of sampling and V2V).
 const VERTEX_CHUNK: usize = 256;
+
+/// Added to a grid's mean colour before dividing by it (RGB in 0…1), so a
+/// grid no view sees reads a constant, not a division by zero.
+const CONTRAST_EPSILON: f64 = 1e-2;
+
+/// Contrast is scaled by this: a 10 % brightness step reads 1, the
+/// magnitude of the other input channels (skin contrast is a few per cent:
+/// unscaled, its variance over views would be ~100× smaller than theirs).
+const CONTRAST_SCALE: f64 = 10.0;
 
 /// One level refined.
 #[derive(Debug, Clone)]
@@ -39,18 +51,27 @@ pub struct LocalStage {
     reach: f32,
     /// Per hierarchy level, (N_l, 2) vertex UVs.
     uvs: Vec<Tensor>,
+    /// The trailing feature channels (RGB in 0…1) that become contrast
+    /// over each vertex's grid; 0 for none.
+    contrast_channels: usize,
 }
 
 impl LocalStage {
-    /// A stage with grid `dim`³ at `spacing` (world units) over `hierarchy`'s UVs.
+    /// A stage with `grid` (world units) over `hierarchy`'s UVs, sampling
+    /// `colour` after the dense features.
     pub fn new(
         net: V2v,
         hierarchy: &MeshHierarchy,
-        dim: usize,
-        spacing: f32,
+        grid: &GridConfig,
+        colour: DenseColour,
         device: &Device,
     ) -> Result<LocalStage> {
-        let offsets: Vec<f32> = grid_offsets(dim, spacing).into_iter().flatten().collect();
+        let dim = grid.dim;
+        let offsets: Vec<f32> = grid_offsets(dim, grid.spacing)
+            .into_iter()
+            .flatten()
+            .collect();
+        let reach = offsets.iter().fold(0f32, |reach, o| reach.max(o.abs()));
         let uvs = hierarchy
             .levels
             .iter()
@@ -63,8 +84,12 @@ impl LocalStage {
             net,
             offsets: Tensor::from_vec(offsets, (dim * dim * dim, 3), device)?,
             dim,
-            reach: (dim / 2) as f32 * spacing,
+            reach,
             uvs,
+            contrast_channels: match colour {
+                DenseColour::Contrast => colour.channels(),
+                DenseColour::None | DenseColour::Raw => 0,
+            },
         })
     }
 
@@ -115,7 +140,9 @@ impl LocalStage {
             .unsqueeze(1)?
             .broadcast_add(&self.offsets.unsqueeze(0)?)?
             .reshape((n * cells, 3))?;
-        let fused = sample_and_fuse(features, projections, &points)?; // (n·cells, 2F)
+        let fused = sample_and_fuse_with(features, projections, &points, |samples| {
+            self.with_contrast(samples, n)
+        })?; // (n·cells, 2F)
         let channels = fused.dim(1)?;
         let fused = fused.reshape((n, cells, channels))?.permute((0, 2, 1))?;
         let uv = uv.unsqueeze(2)?.broadcast_as((n, 2, cells))?;
@@ -126,6 +153,20 @@ impl LocalStage {
             self.dim,
             self.dim,
         ))
+    }
+
+    /// One view's samples (F, n·cells) of `n` vertex grids with the
+    /// trailing colour channels as contrast over each grid.
+    fn with_contrast(&self, samples: Tensor, n: usize) -> Result<Tensor> {
+        if self.contrast_channels == 0 {
+            return Ok(samples);
+        }
+        let plain = samples.dim(0)? - self.contrast_channels;
+        let colour = samples.narrow(0, plain, self.contrast_channels)?;
+        Tensor::cat(
+            &[samples.narrow(0, 0, plain)?, grid_contrast(&colour, n)?],
+            0,
+        )
     }
 
     /// Local V2V logits of input volumes: (n, C, d, d, d) → (n, 1, d, d, d).
@@ -176,5 +217,36 @@ impl LocalStage {
         let logits = self.logits(&self.volumes_with_uv(features, projections, vertices, uv)?)?;
         let flow = soft_argmax(&logits, &self.offsets)?.i((.., 0))?; // (n, 3)
         vertices + flow
+    }
+}
+
+/// Colour samples (C, n·cells) of `n` grids as contrast over each grid:
+/// divided by the grid's mean per channel, minus one, scaled.
+fn grid_contrast(colour: &Tensor, n: usize) -> Result<Tensor> {
+    let (channels, points) = colour.dims2()?;
+    let grids = colour.reshape((channels, n, points / n))?;
+    let mean = (grids.mean_keepdim(2)? + CONTRAST_EPSILON)?;
+    ((grids.broadcast_div(&mean)? - 1.0)? * CONTRAST_SCALE)?.reshape((channels, points))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn contrast_cancels_a_cameras_gain() -> Result<()> {
+        // Two grids of 4 cells; one view 30 % brighter reads (nearly) the
+        // same contrast, the grids stay apart, a flat grid reads 0.
+        let device = Device::Cpu;
+        let colour = Tensor::new(&[[0.2f32, 0.4, 0.6, 0.8, 0.5, 0.5, 0.5, 0.5]], &device)?;
+        let dim = grid_contrast(&colour, 2)?.to_vec2::<f32>()?;
+        let bright = grid_contrast(&(&colour * 1.3)?, 2)?.to_vec2::<f32>()?;
+        for (a, b) in dim[0].iter().zip(&bright[0]) {
+            assert!((a - b).abs() < 0.1, "{dim:?} vs {bright:?}");
+        }
+        let expected = (0.2 / 0.51 - 1.0) * CONTRAST_SCALE as f32;
+        assert!((dim[0][0] - expected).abs() < 1e-4, "{dim:?}");
+        assert!(dim[0][4..].iter().all(|c| c.abs() < 0.2), "{dim:?}");
+        Ok(())
     }
 }

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, IndexOp, Module, Tensor};
 use candle_nn::VarBuilder;
 
-use super::bundle::{ModelBundle, ModelConfig};
+use super::bundle::{DenseColour, ModelBundle, ModelConfig};
 use super::feature_net::{FeatureNet, FeatureNetConfig};
 use super::fixture::fixture_weights;
 use super::global::GlobalStage;
@@ -426,8 +426,14 @@ impl ParityFixture {
             weights.pp("densify_net.local_net"),
         )
         .map_err(compute("local V2V"))?;
-        let stage = LocalStage::new(net, &hierarchy, 8, 0.25, &self.device)
-            .map_err(compute("local stage"))?;
+        let stage = LocalStage::new(
+            net,
+            &hierarchy,
+            &ModelConfig::reference().local_grid,
+            DenseColour::None,
+            &self.device,
+        )
+        .map_err(compute("local stage"))?;
 
         let mut checks = Vec::new();
         let mut points = pts_global.clone();

@@ -15,6 +15,17 @@ use candle_core::{D, DType, IndexOp, Result, Tensor};
 ///
 /// Returns (N, 2F): channels [mean over views (F), variance over views (F)].
 pub fn sample_and_fuse(features: &Tensor, projections: &Tensor, points: &Tensor) -> Result<Tensor> {
+    sample_and_fuse_with(features, projections, points, Ok)
+}
+
+/// [`sample_and_fuse`] with every view's samples (F, N) passed through
+/// `per_view` before they are fused (a per-view normalisation).
+pub fn sample_and_fuse_with(
+    features: &Tensor,
+    projections: &Tensor,
+    points: &Tensor,
+    per_view: impl Fn(Tensor) -> Result<Tensor>,
+) -> Result<Tensor> {
     let (views, channels, height, width) = features.dims4()?;
     let n = points.dim(0)?;
     let device = points.device();
@@ -29,7 +40,13 @@ pub fn sample_and_fuse(features: &Tensor, projections: &Tensor, points: &Tensor)
         let w = projected.i((.., 2))?;
         let u = projected.i((.., 0))?.div(&w)?;
         let v = projected.i((.., 1))?.div(&w)?;
-        let sampled = bilinear_zero_padded(&features.i(view)?, &u, &v, width, height)?; // (F, N)
+        let sampled = per_view(bilinear_zero_padded(
+            &features.i(view)?,
+            &u,
+            &v,
+            width,
+            height,
+        )?)?; // (F, N)
         sum = (sum + &sampled)?;
         sum_sq = (sum_sq + sampled.sqr()?)?;
     }

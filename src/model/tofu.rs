@@ -6,10 +6,11 @@
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::bundle::{ModelBundle, ModelConfig};
+use super::bundle::{DenseColour, ModelBundle, ModelConfig};
 use super::feature_net::FeatureNet;
 use super::global::GlobalStage;
 use super::local::LocalStage;
+use super::preprocess::{IMAGENET_MEAN, IMAGENET_STD};
 use super::sampler::view_disagreement;
 use super::upsample::Upsampler;
 use super::v2v::V2v;
@@ -27,8 +28,8 @@ pub struct Tofu {
     levels: usize,
     /// `None` when the hierarchy's levels are not nested.
     tracking: Option<TrackingIndices>,
-    /// The network input is appended to the dense features.
-    dense_colour: bool,
+    /// The colour appended to the dense features.
+    dense_colour: DenseColour,
 }
 
 impl Tofu {
@@ -94,8 +95,8 @@ impl Tofu {
             local: LocalStage::new(
                 local_net,
                 hierarchy,
-                config.local_grid.dim,
-                config.local_grid.spacing,
+                &config.local_grid,
+                config.dense_colour,
                 device,
             )?,
             upsampler: Upsampler::new(hierarchy, device)?,
@@ -151,12 +152,20 @@ impl Tofu {
     }
 
     /// `dense` (V, F, H, W) with the input colour appended when the model
-    /// samples it.
+    /// samples it: the network input itself, or for contrast its RGB in
+    /// 0…1 (the ImageNet normalisation undone, so ratios mean something).
     fn with_colour(&self, dense: Tensor, inputs: &Tensor) -> Result<Tensor> {
-        if self.dense_colour {
-            Tensor::cat(&[&dense, inputs], 1)
-        } else {
-            Ok(dense)
+        match self.dense_colour {
+            DenseColour::None => Ok(dense),
+            DenseColour::Raw => Tensor::cat(&[&dense, inputs], 1),
+            DenseColour::Contrast => {
+                let per_channel =
+                    |values: [f32; 3]| Tensor::new(&values, inputs.device())?.reshape((1, 3, 1, 1));
+                let linear = inputs
+                    .broadcast_mul(&per_channel(IMAGENET_STD)?)?
+                    .broadcast_add(&per_channel(IMAGENET_MEAN)?)?;
+                Tensor::cat(&[&dense, &linear], 1)
+            }
         }
     }
 

@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::mesh::hierarchy::MeshHierarchy;
 use crate::mesh::simplify::build_hierarchy;
-use crate::model::bundle::{ModelBundle, ModelConfig};
+use crate::model::bundle::{DenseColour, ModelBundle, ModelConfig};
 use crate::model::preprocess::network_views;
 use crate::model::tofu::Tofu;
 use crate::rig::Rig;
@@ -92,10 +92,9 @@ pub struct TrainSettings {
     /// learns on errors of a chosen size, independent of the global stage's).
     #[serde(default)]
     pub local_start_noise_cm: Option<f64>,
-    /// The local stage also samples the input colour
-    /// ([`ModelConfig::lite_with_dense_colour`]).
+    /// Colour the local stage samples ([`ModelConfig::lite_with_dense_colour`]).
     #[serde(default)]
-    pub dense_colour: bool,
+    pub dense_colour: DenseColour,
     /// Weights a new run starts from (a run folder's `checkpoint.safetensors`
     /// of the same architecture); variables the file lacks are initialised.
     #[serde(default)]
@@ -201,10 +200,9 @@ pub fn train(
     let files = RunFiles::new(run_dir);
     let device = Device::Cpu;
     let coarse_vertices = FACE_LEVEL_COUNTS[FACE_LEVEL_COUNTS.len() - 1];
-    let config = if settings.dense_colour {
-        ModelConfig::lite_with_dense_colour(coarse_vertices)
-    } else {
-        ModelConfig::lite(coarse_vertices)
+    let config = match settings.dense_colour {
+        DenseColour::None => ModelConfig::lite(coarse_vertices),
+        colour => ModelConfig::lite_with_dense_colour(coarse_vertices, colour),
     };
     let hierarchy = face_hierarchy(model, config.metres_per_unit)?;
     let mut varmap = VarMap::new();
@@ -639,7 +637,7 @@ mod tests {
             stages: TrainedStages::All,
             local_start_noise_cm: None,
             init_from: None,
-            dense_colour: false,
+            dense_colour: DenseColour::None,
         };
         let rates: Vec<f64> = [0, 1, 2, 4, 5, 9]
             .map(|step| settings.learning_rate_at(step))
