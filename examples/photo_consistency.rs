@@ -105,7 +105,7 @@ fn main() -> Result<()> {
         }
     }
     println!(
-        "{frames} held-out frame sets, 8 views, {measured} vertex profiles (every {VERTEX_STRIDE}th finest vertex)"
+        "{frames} held-out frame sets, 8 views, {measured} vertex profiles (every {VERTEX_STRIDE}th finest vertex)\n"
     );
     println!(
         "| input scale, colour | variance at 0 mm | {} | minimum within ±1 mm |",
