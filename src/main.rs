@@ -164,6 +164,9 @@ struct TrackingArgs {
     /// Fall back when the tracked soft-argmax spread exceeds the last full set's by this factor.
     #[arg(long, requires = "tracking")]
     max_spread_ratio: Option<f32>,
+    /// Fall back when the tracked refinement moved the vertices farther than the last full set's by this factor.
+    #[arg(long, requires = "tracking")]
+    max_shift_ratio: Option<f32>,
     /// Fall back when the views' disagreement at the tracked points differs from the last full set's by more than this share, either way.
     #[arg(long, requires = "tracking")]
     max_disagreement_change: Option<f32>,
@@ -194,6 +197,7 @@ impl TrackingArgs {
         }
         for (name, value) in [
             ("--max-spread-ratio", self.max_spread_ratio),
+            ("--max-shift-ratio", self.max_shift_ratio),
             ("--max-disagreement-change", self.max_disagreement_change),
         ] {
             if value.is_some_and(|v| !(v.is_finite() && v > 0.0)) {
@@ -201,6 +205,7 @@ impl TrackingArgs {
             }
         }
         settings.max_spread_ratio = self.max_spread_ratio.unwrap_or(settings.max_spread_ratio);
+        settings.max_shift_ratio = self.max_shift_ratio.unwrap_or(settings.max_shift_ratio);
         settings.max_disagreement_change = self
             .max_disagreement_change
             .unwrap_or(settings.max_disagreement_change);

@@ -7,7 +7,10 @@
 //! reconstructed again in full.
 //! Unsure, measured against the last full frame on the first refined level:
 //! the local stage's soft-argmax spread grew by more than `max_spread_ratio`,
-//! or how much the views disagree at the refined points changed by more than
+//! its vertices moved more than `max_shift_ratio` times as far (a tracked
+//! start lies nearer the surface than the global stage's, so it should move
+//! less; moving as far means it started beyond the grid's reach), or how
+//! much the views disagree at the refined points changed by more than
 //! `max_disagreement_change` either way (a mesh left behind by a jump sits
 //! on background, where views often agree *more*). `docs/temporal.md` has
 //! the measurements behind the defaults.
@@ -29,6 +32,9 @@ pub struct TrackingSettings {
     /// Fall back when the tracked spread exceeds the last full frame's by
     /// this factor.
     pub max_spread_ratio: f32,
+    /// Fall back when the tracked refinement moved the vertices farther
+    /// than the last full frame's by this factor.
+    pub max_shift_ratio: f32,
     /// Fall back when the views' disagreement at the tracked points differs
     /// from the last full frame's by more than this share, either way.
     pub max_disagreement_change: f32,
@@ -45,6 +51,7 @@ impl Default for TrackingSettings {
             refined_levels: 1,
             keyframe_every: 3,
             max_spread_ratio: 1.2,
+            max_shift_ratio: 1.0,
             max_disagreement_change: 0.1,
             max_gap_s: 0.1,
         }
@@ -198,11 +205,47 @@ impl Tracker {
         };
         let change = (now.disagreement / full.disagreement.max(f32::MIN_POSITIVE) - 1.0).abs();
         now.spread <= full.spread * self.settings.max_spread_ratio
+            && now.shift <= full.shift * self.settings.max_shift_ratio
             && change <= self.settings.max_disagreement_change
     }
 
     /// Frame sets per mode so far.
     pub fn counts(&self) -> TrackingCounts {
         self.counts
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn confidence(spread: f32, shift: f32, disagreement: f32) -> LevelConfidence {
+        LevelConfidence {
+            level: 2,
+            spread,
+            shift,
+            disagreement,
+        }
+    }
+
+    #[test]
+    fn unsure_when_spread_shift_or_disagreement_leave_their_bounds() {
+        // The last full set: spread 0.26, shift 0.15, disagreement 0.21.
+        let mut tracker = Tracker::new(TrackingSettings::default());
+        tracker.full = Some(confidence(0.26, 0.15, 0.21));
+        let sure = |now| {
+            tracker.confident(&Reconstruction {
+                levels: Vec::new(),
+                refined: vec![now],
+            })
+        };
+        assert!(sure(confidence(0.27, 0.07, 0.21)));
+        assert!(!sure(confidence(0.33, 0.07, 0.21)), "spread 1.27×");
+        assert!(
+            !sure(confidence(0.27, 0.19, 0.21)),
+            "moved farther than the full set"
+        );
+        assert!(!sure(confidence(0.27, 0.07, 0.18)), "disagreement −14 %");
+        assert!(!sure(confidence(0.27, 0.07, 0.24)), "disagreement +14 %");
     }
 }
