@@ -5,7 +5,8 @@
 //! views as the local stage does, and the colour variance over views (summed
 //! over RGB) per offset, relative to its value at 0 mm. A sharp minimum at
 //! 0 mm is what the local stage can learn from. RGB is in 0…1; contrast is
-//! each view's RGB divided by its mean along the profile, minus one (a
+//! the local stage's (`grid_contrast`) over each profile instead of a grid:
+//! each view's RGB divided by its mean along the profile, minus one, ×10 (a
 //! camera's gain cancels).
 //!
 //! `cargo run --release --example photo_consistency [FRAMES]`
@@ -18,8 +19,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tofu_rig::mesh::vertex_normals;
 use tofu_rig::model::bundle::ModelConfig;
-use tofu_rig::model::preprocess::network_views;
-use tofu_rig::model::preprocess::{IMAGENET_MEAN, IMAGENET_STD};
+use tofu_rig::model::local::grid_contrast;
+use tofu_rig::model::preprocess::{network_views, unnormalized_rgb};
 use tofu_rig::model::sampler::sample_and_fuse_with;
 use tofu_rig::rig::Rig;
 use tofu_rig::synth::FaceModel;
@@ -73,18 +74,13 @@ fn main() -> Result<()> {
         for (s, &(scale, contrast)) in scales.iter().enumerate() {
             config.input_scale = scale;
             let (inputs, projections) = network_views(&images, &cameras, &config, &Device::Cpu)?;
-            let per_channel =
-                |values: [f32; 3]| Tensor::new(&values, &Device::Cpu)?.reshape((1, 3, 1, 1));
-            let colour = inputs
-                .broadcast_mul(&per_channel(IMAGENET_STD)?)?
-                .broadcast_add(&per_channel(IMAGENET_MEAN)?)?;
+            let colour = unnormalized_rgb(&inputs)?;
             let fused = sample_and_fuse_with(&colour, &projections, &probes, |samples| {
-                if !contrast {
-                    return Ok(samples);
+                if contrast {
+                    grid_contrast(&samples, vertices)
+                } else {
+                    Ok(samples)
                 }
-                let along = samples.reshape((3, vertices, OFFSETS_MM.len()))?;
-                let mean = (along.mean_keepdim(2)? + 1e-2)?;
-                (along.broadcast_div(&mean)? - 1.0)?.reshape((3, ()))
             })?;
             let variance = fused
                 .narrow(1, 3, 3)?

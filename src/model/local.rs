@@ -222,7 +222,7 @@ impl LocalStage {
 
 /// Colour samples (C, n·cells) of `n` grids as contrast over each grid:
 /// divided by the grid's mean per channel, minus one, scaled.
-fn grid_contrast(colour: &Tensor, n: usize) -> Result<Tensor> {
+pub fn grid_contrast(colour: &Tensor, n: usize) -> Result<Tensor> {
     let (channels, points) = colour.dims2()?;
     let grids = colour.reshape((channels, n, points / n))?;
     let mean = (grids.mean_keepdim(2)? + CONTRAST_EPSILON)?;

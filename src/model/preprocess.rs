@@ -27,6 +27,15 @@ pub fn normalized_input(image: &image::RgbImage, device: &Device) -> Result<Tens
     Tensor::from_vec(values, (3, height as usize, width as usize), device)
 }
 
+/// Network inputs (…, 3, H, W) back to RGB in 0…1 (the ImageNet
+/// normalisation undone).
+pub fn unnormalized_rgb(inputs: &Tensor) -> Result<Tensor> {
+    let per_channel = |values: [f32; 3]| Tensor::new(&values, inputs.device())?.reshape((3, 1, 1));
+    inputs
+        .broadcast_mul(&per_channel(IMAGENET_STD)?)?
+        .broadcast_add(&per_channel(IMAGENET_MEAN)?)
+}
+
 /// The network inputs (V, 3, H', W') and projections (V, 3, 4) `K·[R|t]`
 /// (model world units) of undistorted views for a model: each image resized
 /// by the model's input scale (triangle filter) with its camera.

@@ -10,7 +10,7 @@ use super::bundle::{DenseColour, ModelBundle, ModelConfig};
 use super::feature_net::FeatureNet;
 use super::global::GlobalStage;
 use super::local::LocalStage;
-use super::preprocess::{IMAGENET_MEAN, IMAGENET_STD};
+use super::preprocess::unnormalized_rgb;
 use super::sampler::view_disagreement;
 use super::upsample::Upsampler;
 use super::v2v::V2v;
@@ -158,14 +158,7 @@ impl Tofu {
         match self.dense_colour {
             DenseColour::None => Ok(dense),
             DenseColour::Raw => Tensor::cat(&[&dense, inputs], 1),
-            DenseColour::Contrast => {
-                let per_channel =
-                    |values: [f32; 3]| Tensor::new(&values, inputs.device())?.reshape((1, 3, 1, 1));
-                let linear = inputs
-                    .broadcast_mul(&per_channel(IMAGENET_STD)?)?
-                    .broadcast_add(&per_channel(IMAGENET_MEAN)?)?;
-                Tensor::cat(&[&dense, &linear], 1)
-            }
+            DenseColour::Contrast => Tensor::cat(&[&dense, &unnormalized_rgb(inputs)?], 1),
         }
     }
 
