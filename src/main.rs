@@ -44,6 +44,8 @@ enum Command {
     Train(TrainArgs),
     /// Measure a model on the held-out synthetic set; writes a markdown report.
     Eval(EvalArgs),
+    /// Give a trained model the coarsest level's shape prior and global grid rotations that measure best on validation subjects.
+    ShapePrior(ShapePriorArgs),
     /// Temporal stability on a synthetic 30 fps sequence: frame by frame vs the One-Euro filter vs the smoother.
     EvalTemporal(EvalTemporalArgs),
     /// Bake textures on the held-out synthetic set and score them against the ground-truth albedo.
@@ -292,6 +294,52 @@ struct EvalArgs {
     /// PNG of the mean per-vertex v2v error on the face, seen from the front, at the last view count of --views.
     #[arg(long)]
     heat_map: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct ShapePriorArgs {
+    /// Trained model bundle (any prior it has is replaced).
+    #[arg(long, default_value = "models/tofu-lite.safetensors")]
+    model: PathBuf,
+    /// Where to write the bundle with the chosen prior (may be --model).
+    #[arg(long)]
+    out: PathBuf,
+    /// Rig whose cameras render the validation views.
+    #[arg(long, default_value = "rig-config/synthetic-8cam.toml")]
+    rig: PathBuf,
+    /// ICT-FaceKit folder [default: $TOFU_FACE_MODEL, else ../shared/facemodel/ict-facekit].
+    #[arg(long)]
+    face_model: Option<PathBuf>,
+    /// Training-range identities whose shapes build the prior.
+    #[arg(long, default_value_t = 400)]
+    subjects: usize,
+    /// Random expressions per identity.
+    #[arg(long, default_value_t = 10)]
+    expressions: usize,
+    /// Component counts to try, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "10,20,40")]
+    components: Vec<usize>,
+    /// Noise variances to try (model units², per coordinate), comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0.3,1,3,10")]
+    noise_variances: Vec<f32>,
+    /// Global grid counts to try, comma-separated (1 = unrotated only).
+    #[arg(long, value_delimiter = ',', default_value = "1,4")]
+    rotations: Vec<usize>,
+    /// Validation subjects (seeds from 2 000 000).
+    #[arg(long, default_value_t = 8)]
+    validation_subjects: u64,
+    /// Rendered validation frame sets.
+    #[arg(long, default_value_t = 16)]
+    frames: usize,
+    /// Views per validation frame set.
+    #[arg(long, default_value_t = 8)]
+    views: usize,
+    /// Seed of the validation poses and views.
+    #[arg(long, default_value_t = 5)]
+    seed: u64,
+    /// Markdown report to write (printed too).
+    #[arg(long)]
+    report: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -672,6 +720,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Replay(args) => replay(args),
         Command::Live(args) => live(args),
         Command::Eval(args) => eval(args),
+        Command::ShapePrior(args) => shape_prior(args),
         Command::EvalTexture(args) => eval_texture(args),
         Command::EvalTemporal(args) => eval_temporal(args),
         Command::Parity { dir, bundle } => parity(&dir, bundle.as_deref()),
@@ -1076,6 +1125,67 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
         seconds / frame_sets.max(1) as f64,
         pictures,
         markdown(&rows)
+    );
+    println!("{text}");
+    if let Some(path) = &args.report {
+        std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn shape_prior(args: ShapePriorArgs) -> anyhow::Result<()> {
+    use tofu_rig::train::prior::{PriorSettings, markdown, select_shape_prior};
+    let rig = Rig::load(&args.rig)?;
+    if args.views < 2 || args.views > rig.cameras.len() {
+        bail!(
+            "--views {}: the rig {} has {} cameras (at least 2 views needed)",
+            args.views,
+            args.rig.display(),
+            rig.cameras.len()
+        );
+    }
+    let model = load_face_model(args.face_model.as_deref())?;
+    let bundle =
+        tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
+    let started = std::time::Instant::now();
+    let settings = PriorSettings {
+        subjects: args.subjects.max(1),
+        expressions: args.expressions.max(1),
+        components: args.components.clone(),
+        noise_variances: args.noise_variances.clone(),
+        rotations: args.rotations.clone(),
+        validation_subjects: args.validation_subjects.max(1),
+        validation_frames: args.frames.max(1),
+        views: args.views,
+        seed: args.seed,
+    };
+    let selection = select_shape_prior(&model, &rig, &bundle, &settings, |message| {
+        tracing::info!("{message}")
+    })?;
+    selection.bundle.save(&args.out)?;
+    let chosen = &selection.trials[selection.chosen];
+    let command: Vec<String> = std::env::args().collect();
+    let text = format!(
+        "# Shape prior and global grids of {}\n\nCommand: `{}`\n\nPrior: principal components of the coarsest level over {} training-range identities (seeds from {}) × {} random expressions, head frame, no rendering. Validation: {} frame sets of {} views rendered on rig {}, subjects {}–{} (never seen by the networks nor the evaluation), pose seed {}; error = coarsest-level v2v over all its vertices. Chosen (lowest median): {} grid(s), {}. Written to {}. {:.1} s on this machine (CPU).\n\n{}",
+        args.model.display(),
+        command.join(" "),
+        settings.subjects,
+        tofu_rig::train::data::TRAINING_SEED_BASE,
+        settings.expressions,
+        settings.validation_frames,
+        settings.views,
+        args.rig.display(),
+        tofu_rig::train::prior::VALIDATION_SEED_BASE,
+        tofu_rig::train::prior::VALIDATION_SEED_BASE + settings.validation_subjects - 1,
+        settings.seed,
+        chosen.rotations,
+        match chosen.prior {
+            Some((k, n)) => format!("a prior of {k} components with noise variance {n}"),
+            None => "no prior".into(),
+        },
+        args.out.display(),
+        started.elapsed().as_secs_f64(),
+        markdown(&selection)
     );
     println!("{text}");
     if let Some(path) = &args.report {

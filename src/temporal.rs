@@ -58,11 +58,13 @@ pub struct Pose {
 }
 
 impl Pose {
-    fn apply(&self, p: &Point3<f32>) -> Point3<f32> {
+    /// A head-frame point in the world.
+    pub fn apply(&self, p: &Point3<f32>) -> Point3<f32> {
         self.rotation * p + self.translation
     }
 
-    fn inverse_apply(&self, p: &Point3<f32>) -> Point3<f32> {
+    /// A world point in the head frame.
+    pub fn inverse_apply(&self, p: &Point3<f32>) -> Point3<f32> {
         self.rotation.inverse() * (p - self.translation)
     }
 }

@@ -27,6 +27,7 @@ fn config_and_hierarchy_round_trip() -> Result<()> {
         global: HashMap::from([("a.weight".to_string(), weight.clone())]),
         dense: HashMap::new(),
         hierarchy: hierarchy()?,
+        shape_prior: None,
     };
     bundle.save(&path)?;
     let back = ModelBundle::load(&path, &Device::Cpu)?;
@@ -69,6 +70,7 @@ fn missing_weights_name_the_tensor() -> Result<()> {
         global: HashMap::new(),
         dense: HashMap::new(),
         hierarchy: hierarchy()?,
+        shape_prior: None,
     };
     let message = Tofu::new(&bundle, &Device::Cpu)
         .err()
@@ -96,6 +98,7 @@ fn mis_shaped_weight_names_the_tensor_and_shapes() -> Result<()> {
         global,
         dense: HashMap::new(),
         hierarchy: hierarchy()?,
+        shape_prior: None,
     };
     let message = Tofu::new(&bundle, &Device::Cpu)
         .err()
@@ -143,6 +146,7 @@ fn a_hierarchy_that_does_not_fit_the_global_net_is_refused() -> Result<()> {
         global: HashMap::new(),
         dense: HashMap::new(),
         hierarchy: hierarchy()?,
+        shape_prior: None,
     };
     let message = Tofu::new(&bundle, &Device::Cpu)
         .err()
@@ -152,5 +156,57 @@ fn a_hierarchy_that_does_not_fit_the_global_net_is_refused() -> Result<()> {
         message.contains("341 vertices") && message.contains("predicts 100 points"),
         "{message}"
     );
+    Ok(())
+}
+
+#[test]
+fn shape_prior_round_trips_and_must_match_the_coarsest_level() -> Result<()> {
+    use nalgebra::Point3;
+    use tofu_rig::model::shape_prior::ShapePrior;
+    let dir = tempfile::tempdir()?;
+    let hierarchy = hierarchy()?;
+    let coarsest = hierarchy.levels.last().map_or(0, |l| l.vertex_count);
+    let shapes = |n: usize| -> Vec<Vec<Point3<f32>>> {
+        (0..6)
+            .map(|s| {
+                (0..n)
+                    .map(|i| Point3::new(i as f32, (i * s) as f32 * 0.01, (s * s) as f32 * 0.1))
+                    .collect()
+            })
+            .collect()
+    };
+    let mut bundle = ModelBundle {
+        config: ModelConfig::reference(),
+        global: HashMap::new(),
+        dense: HashMap::new(),
+        hierarchy,
+        shape_prior: Some(ShapePrior::from_shapes(&shapes(coarsest), 3, 0.5)),
+    };
+    bundle.config.global_rotations = 4;
+    let path = dir.path().join("prior.safetensors");
+    bundle.save(&path)?;
+    let back = ModelBundle::load(&path, &Device::Cpu)?;
+    assert_eq!(back.shape_prior, bundle.shape_prior);
+    assert_eq!(back.config.global_rotations, 4);
+
+    bundle.shape_prior = Some(ShapePrior::from_shapes(&shapes(coarsest + 1), 3, 0.5));
+    let wrong = dir.path().join("wrong.safetensors");
+    bundle.save(&wrong)?;
+    let error = ModelBundle::load(&wrong, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("wrong.safetensors") && error.contains("shape_prior.mean"),
+        "{error}"
+    );
+    Ok(())
+}
+
+#[test]
+fn bundles_without_grid_rotations_use_one_grid() -> Result<()> {
+    let mut json = serde_json::to_value(ModelConfig::lite(341))?;
+    json.as_object_mut().map(|o| o.remove("global_rotations"));
+    let config: ModelConfig = serde_json::from_value(json)?;
+    assert_eq!(config.global_rotations, 1);
     Ok(())
 }

@@ -2,7 +2,8 @@
 //! needs. Tensors: the global model's weights under `global.` and the dense
 //! model's under `dense.` (reference state-dict names after the prefix), and
 //! the mesh hierarchy (`hierarchy.faces_l{l}`, `hierarchy.uv_l{l}`,
-//! `hierarchy.U_l{l}_{rows,cols,vals,shape}`). Metadata `tofu_rig.config`:
+//! `hierarchy.U_l{l}_{rows,cols,vals,shape}`), and optionally the coarsest
+//! level's shape prior (`shape_prior.*`, [`ShapePrior`]). Metadata `tofu_rig.config`:
 //! the [`ModelConfig`] as JSON (architecture, grids, world unit).
 
 use std::collections::HashMap;
@@ -12,6 +13,7 @@ use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::feature_net::FeatureNetConfig;
+use super::shape_prior::ShapePrior;
 use super::v2v::V2vConfig;
 use crate::mesh::hierarchy::MeshHierarchy;
 use crate::tracking::TrackingSettings;
@@ -64,6 +66,16 @@ pub struct ModelConfig {
     /// upsamplings of an 8×-strided map.
     #[serde(default)]
     pub dense_colour: DenseColour,
+    /// The global stage runs on this many grids (the first unrotated, the
+    /// others turned by fixed random rotations) and averages the points:
+    /// the net was trained on rotated grids, and its error partly depends
+    /// on the rotation.
+    #[serde(default = "one_grid")]
+    pub global_rotations: usize,
+}
+
+fn one_grid() -> usize {
+    1
 }
 
 /// Colour the local stage samples beside the dense features.
@@ -149,6 +161,7 @@ impl ModelConfig {
             global_on_capture_volume: false,
             tracking: TrackingSettings::default(),
             dense_colour: DenseColour::None,
+            global_rotations: 1,
         }
     }
 
@@ -176,6 +189,7 @@ impl ModelConfig {
             global_on_capture_volume: true,
             tracking: TrackingSettings::default(),
             dense_colour: DenseColour::None,
+            global_rotations: 1,
         }
     }
 
@@ -211,6 +225,8 @@ pub struct ModelBundle {
     pub dense: HashMap<String, Tensor>,
     /// Mesh hierarchy, level 0 finest.
     pub hierarchy: MeshHierarchy,
+    /// Fitted to the global stage's points, when present.
+    pub shape_prior: Option<ShapePrior>,
 }
 
 impl ModelBundle {
@@ -227,10 +243,15 @@ impl ModelBundle {
             }
         }
         let device = Device::Cpu;
+        let tensor_error = |e: candle_core::Error| fail(e.to_string());
+        if let Some(prior) = &self.shape_prior {
+            for (name, tensor) in prior.to_tensors(&device).map_err(tensor_error)? {
+                tensors.insert(format!("shape_prior.{name}"), tensor);
+            }
+        }
         let ints = |values: Vec<i64>, shape: Vec<usize>| {
             Tensor::from_vec(values, shape, &device).and_then(|t| t.to_dtype(DType::I64))
         };
-        let tensor_error = |e: candle_core::Error| fail(e.to_string());
         let counts: Vec<i64> = self
             .hierarchy
             .levels
@@ -324,6 +345,7 @@ impl ModelBundle {
         let mut global = HashMap::new();
         let mut dense = HashMap::new();
         let mut hierarchy_tensors = HashMap::new();
+        let mut prior_tensors = HashMap::new();
         for (name, tensor) in all {
             if let Some(key) = name.strip_prefix("global.") {
                 global.insert(key.to_string(), tensor);
@@ -331,14 +353,31 @@ impl ModelBundle {
                 dense.insert(key.to_string(), tensor);
             } else if let Some(key) = name.strip_prefix("hierarchy.") {
                 hierarchy_tensors.insert(key.to_string(), tensor);
+            } else if let Some(key) = name.strip_prefix("shape_prior.") {
+                prior_tensors.insert(key.to_string(), tensor);
             }
         }
         let hierarchy = hierarchy_from_tensors(&hierarchy_tensors).map_err(fail)?;
+        let shape_prior = if prior_tensors.is_empty() {
+            None
+        } else {
+            Some(ShapePrior::from_tensors(&prior_tensors).map_err(fail)?)
+        };
+        let coarsest = hierarchy.levels.last().map_or(0, |l| l.vertex_count);
+        if let Some(prior) = &shape_prior
+            && prior.point_count() != coarsest
+        {
+            return Err(fail(format!(
+                "`shape_prior.mean` has {} points, the hierarchy's coarsest level {coarsest}",
+                prior.point_count()
+            )));
+        }
         Ok(ModelBundle {
             config,
             global,
             dense,
             hierarchy,
+            shape_prior,
         })
     }
 }

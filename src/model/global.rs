@@ -2,7 +2,10 @@
 //! capture volume, the global V2V, and a soft-argmax per output channel that
 //! gives the coarsest mesh level (one channel per vertex).
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{Device, Module, Result, Tensor};
+use nalgebra::{Quaternion, UnitQuaternion, Vector4};
+use rand::Rng;
+use rand_distr::{Distribution, StandardNormal};
 
 use super::sampler::{grid_offsets, sample_and_fuse, soft_argmax};
 use super::v2v::V2v;
@@ -84,8 +87,30 @@ impl GlobalStage {
         self.net.forward(volume)
     }
 
+    /// (dim³, 3) world positions of the grid points.
+    pub fn grid(&self) -> &Tensor {
+        &self.grid
+    }
+
     /// Soft-argmax positions of every channel: (C, 3), world units.
     pub fn points(&self, logits: &Tensor) -> Result<Tensor> {
         soft_argmax(logits, &self.grid)?.squeeze(0)
     }
+}
+
+/// A uniformly random rotation (3, 3): a normalised Gaussian quaternion.
+pub fn random_rotation(rng: &mut impl Rng, device: &Device) -> Result<Tensor> {
+    let mut gaussian = || -> f64 { StandardNormal.sample(rng) };
+    let q = UnitQuaternion::from_quaternion(Quaternion::from_vector(Vector4::new(
+        gaussian(),
+        gaussian(),
+        gaussian(),
+        gaussian(),
+    )));
+    let m = q.to_rotation_matrix();
+    let values: Vec<f32> = (0..3)
+        .flat_map(|r| (0..3).map(move |c| (r, c)))
+        .map(|(r, c)| m[(r, c)] as f32)
+        .collect();
+    Tensor::from_vec(values, (3, 3), device)
 }

@@ -22,3 +22,4 @@ pub mod volume;
 fn yes() -> bool {
     true
 }
+pub mod shape_prior;

@@ -197,6 +197,7 @@ impl ParityFixture {
             global: weights("sparse")?,
             dense: weights("dense")?,
             hierarchy,
+            shape_prior: None,
         })
     }
 

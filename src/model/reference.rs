@@ -94,6 +94,7 @@ pub fn convert(files: &ReferenceFiles) -> Result<Conversion, ReferenceError> {
         global: std::mem::take(&mut global.tensors),
         dense: std::mem::take(&mut dense.tensors),
         hierarchy,
+        shape_prior: None,
     };
     super::tofu::Tofu::new(&bundle, &Device::Cpu).map_err(|e| {
         let which = if e.to_string().contains("densify_net") {

@@ -1,17 +1,21 @@
 //! The whole ToFu reconstruction of one frame set: per-view features, the
-//! global stage (coarsest level), then per level upsampling and local
+//! global stage (coarsest level, optionally averaged over rotated grids and
+//! fitted by a shape prior), then per level upsampling and local
 //! refinement, and a final unrefined upsampling to the finest level, as the
 //! reference's two test scripts do one after the other.
 
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 use super::bundle::{DenseColour, ModelBundle, ModelConfig};
 use super::feature_net::FeatureNet;
-use super::global::GlobalStage;
+use super::global::{GlobalStage, random_rotation};
 use super::local::LocalStage;
 use super::preprocess::unnormalized_rgb;
 use super::sampler::view_disagreement;
+use super::shape_prior::ShapePrior;
 use super::upsample::Upsampler;
 use super::v2v::V2v;
 use crate::mesh::hierarchy::MeshHierarchy;
@@ -30,6 +34,10 @@ pub struct Tofu {
     tracking: Option<TrackingIndices>,
     /// The colour appended to the dense features.
     dense_colour: DenseColour,
+    /// Rotations of the global grid averaged besides the unrotated one.
+    global_rotations: Vec<Tensor>,
+    /// Fitted to the global stage's points, when the bundle has one.
+    shape_prior: Option<ShapePrior>,
 }
 
 impl Tofu {
@@ -37,13 +45,15 @@ impl Tofu {
     pub fn new(bundle: &ModelBundle, device: &Device) -> Result<Tofu> {
         let global_vb = VarBuilder::from_tensors(bundle.global.clone(), DType::F32, device);
         let dense_vb = VarBuilder::from_tensors(bundle.dense.clone(), DType::F32, device);
-        Tofu::from_weights(
+        let mut tofu = Tofu::from_weights(
             &bundle.config,
             &bundle.hierarchy,
             global_vb,
             dense_vb,
             device,
-        )
+        )?;
+        tofu.shape_prior = bundle.shape_prior.clone();
+        Ok(tofu)
     }
 
     /// Builds the networks from weights under reference names: the global
@@ -103,6 +113,8 @@ impl Tofu {
             levels,
             tracking: TrackingIndices::new(hierarchy, device)?,
             dense_colour: config.dense_colour,
+            global_rotations: fixed_rotations(config.global_rotations.saturating_sub(1), device)?,
+            shape_prior: None,
         })
     }
 
@@ -187,8 +199,7 @@ impl Tofu {
     /// points of every level (index = level, 0 finest), model world units.
     pub fn reconstruct(&self, inputs: &Tensor, projections: &Tensor) -> Result<Reconstruction> {
         let (features, dense_features) = self.features(inputs)?;
-        let volume = self.global.volume(&features, projections)?;
-        let coarsest = self.global.points(&self.global.logits(&volume)?)?;
+        let coarsest = self.coarsest_points(&features, projections)?;
         let coarsest_level = self.levels - 1;
         let below = coarsest_level - 1;
         let up = self.upsampler.upsample(&coarsest, below)?;
@@ -196,6 +207,31 @@ impl Tofu {
             self.descend(&dense_features, projections, up, below, usize::MAX)?;
         reconstruction.levels.push(coarsest);
         Ok(reconstruction)
+    }
+
+    /// The coarsest level from global features: the global stage's points
+    /// averaged over its grids ([`ModelConfig::global_rotations`]), then the
+    /// shape prior fitted to them if the bundle has one.
+    pub fn coarsest_points(&self, features: &Tensor, projections: &Tensor) -> Result<Tensor> {
+        let mut sum = self.global_points(&self.global, features, projections)?;
+        for rotation in &self.global_rotations {
+            let rotated = self.global.rotated(rotation)?;
+            sum = (sum + self.global_points(&rotated, features, projections)?)?;
+        }
+        let mean = (sum / (1 + self.global_rotations.len()) as f64)?;
+        match &self.shape_prior {
+            Some(prior) => prior.fit_tensor(&mean),
+            None => Ok(mean),
+        }
+    }
+
+    fn global_points(
+        &self,
+        global: &GlobalStage,
+        features: &Tensor,
+        projections: &Tensor,
+    ) -> Result<Tensor> {
+        global.points(&global.logits(&global.volume(features, projections)?)?)
     }
 
     /// Tracks one frame set from the previous frame's finest points
@@ -278,6 +314,17 @@ impl Tofu {
         Ok(Reconstruction { levels, refined })
     }
 }
+
+/// `count` rotations drawn from a fixed seed: the same grids on every run.
+fn fixed_rotations(count: usize, device: &Device) -> Result<Vec<Tensor>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(GLOBAL_ROTATION_SEED);
+    (0..count)
+        .map(|_| random_rotation(&mut rng, device))
+        .collect()
+}
+
+/// Seed of the global stage's averaged grid rotations.
+pub const GLOBAL_ROTATION_SEED: u64 = 99;
 
 /// One frame set reconstructed.
 #[derive(Debug, Clone)]

@@ -8,6 +8,7 @@
 
 pub mod adam;
 pub mod data;
+pub mod prior;
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -17,7 +18,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use nalgebra::{Point3, UnitQuaternion, Vector4};
+use nalgebra::Point3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -26,6 +27,7 @@ use serde::{Deserialize, Serialize};
 use crate::mesh::hierarchy::MeshHierarchy;
 use crate::mesh::simplify::build_hierarchy;
 use crate::model::bundle::{DenseColour, ModelBundle, ModelConfig};
+use crate::model::global::random_rotation;
 use crate::model::preprocess::network_views;
 use crate::model::tofu::Tofu;
 use crate::rig::Rig;
@@ -462,23 +464,6 @@ fn level_truth(
         .collect()
 }
 
-/// A uniformly random rotation (3, 3).
-fn random_rotation(rng: &mut impl Rng, device: &Device) -> Result<Tensor> {
-    let mut gaussian = || -> f64 { StandardNormal.sample(rng) };
-    let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::from_vector(Vector4::new(
-        gaussian(),
-        gaussian(),
-        gaussian(),
-        gaussian(),
-    )));
-    let m = q.to_rotation_matrix();
-    let values: Vec<f32> = (0..3)
-        .flat_map(|r| (0..3).map(move |c| (r, c)))
-        .map(|(r, c)| m[(r, c)] as f32)
-        .collect();
-    Ok(Tensor::from_vec(values, (3, 3), device)?)
-}
-
 /// Mean squared distances of one step.
 struct StepLosses {
     /// The global stage's, when it ran.
@@ -614,6 +599,7 @@ fn save(
         global,
         dense,
         hierarchy: hierarchy.clone(),
+        shape_prior: None,
     }
     .save(bundle_path)?;
     Ok(())

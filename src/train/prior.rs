@@ -1,0 +1,282 @@
+//! Building and choosing the coarsest level's shape prior for a trained
+//! model: principal components of training-range shapes (no rendering), and
+//! the number of components, noise variance and global grid rotations that
+//! give the lowest coarsest-level error on rendered validation frame sets
+//! whose subjects neither the networks nor the evaluation ever see.
+
+use anyhow::{Context, Result, bail};
+use candle_core::{Device, Tensor};
+use nalgebra::Point3;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::data::{SampleSource, TRAINING_SEED_BASE};
+use crate::model::bundle::ModelBundle;
+use crate::model::global::random_rotation;
+use crate::model::preprocess::network_views;
+use crate::model::shape_prior::ShapePrior;
+use crate::model::tofu::Tofu;
+use crate::rig::Rig;
+use crate::synth::sample::{sample_expression, sample_identity};
+use crate::synth::{FaceModel, FaceParams};
+
+/// First validation subject seed: above every training subject, far from
+/// the evaluation seeds (1…8).
+pub const VALIDATION_SEED_BASE: u64 = 2_000_000;
+
+/// What the search builds and tries.
+#[derive(Debug, Clone)]
+pub struct PriorSettings {
+    /// Training-range identities whose shapes build the prior.
+    pub subjects: usize,
+    /// Random expressions per identity.
+    pub expressions: usize,
+    /// Component counts to try.
+    pub components: Vec<usize>,
+    /// Noise variances to try, model units² per coordinate.
+    pub noise_variances: Vec<f32>,
+    /// Global grid counts to try (1 = unrotated only).
+    pub rotations: Vec<usize>,
+    /// Validation subjects.
+    pub validation_subjects: u64,
+    /// Rendered validation frame sets.
+    pub validation_frames: usize,
+    /// Views per validation frame set.
+    pub views: usize,
+    /// Seed of the validation poses and views.
+    pub seed: u64,
+}
+
+/// One tried setting and its coarsest-level v2v error on the validation set.
+#[derive(Debug, Clone)]
+pub struct PriorTrial {
+    /// Global grids averaged.
+    pub rotations: usize,
+    /// Components and noise variance; `None` = no prior.
+    pub prior: Option<(usize, f32)>,
+    /// Median, mm.
+    pub median_mm: f64,
+    /// Mean, mm.
+    pub mean_mm: f64,
+}
+
+/// The search's outcome: every trial and the bundle with the best one.
+pub struct PriorSelection {
+    /// Every setting tried, in order.
+    pub trials: Vec<PriorTrial>,
+    /// Index of the chosen trial (lowest median).
+    pub chosen: usize,
+    /// The input bundle with the chosen rotations and prior.
+    pub bundle: ModelBundle,
+}
+
+/// Coarsest-level shapes (head frame, model units) of `subjects` training
+/// identities with `expressions` random expressions each.
+pub fn training_shapes(
+    model: &FaceModel,
+    coarsest_ids: &[u32],
+    subjects: usize,
+    expressions: usize,
+    metres_per_unit: f64,
+) -> Vec<Vec<Point3<f32>>> {
+    let unit = (1.0 / metres_per_unit) as f32;
+    let mut shapes = Vec::with_capacity(subjects * expressions);
+    for s in 0..subjects as u64 {
+        // The subject's identity, as `Subject::sample` draws it.
+        let mut rng = ChaCha8Rng::seed_from_u64(TRAINING_SEED_BASE + s);
+        let identity = sample_identity(&mut rng);
+        for _ in 0..expressions {
+            let params = FaceParams {
+                identity: identity.clone(),
+                expression: sample_expression(model, &mut rng),
+                ..FaceParams::neutral()
+            };
+            let head = model.shape(&params);
+            shapes.push(
+                coarsest_ids
+                    .iter()
+                    .map(|&i| Point3::from(head[i as usize] * unit))
+                    .collect(),
+            );
+        }
+    }
+    shapes
+}
+
+/// Tries every combination of `settings` on `bundle` and returns the best.
+pub fn select_shape_prior(
+    model: &FaceModel,
+    rig: &Rig,
+    bundle: &ModelBundle,
+    settings: &PriorSettings,
+    mut progress: impl FnMut(&str),
+) -> Result<PriorSelection> {
+    let device = Device::Cpu;
+    let coarsest = bundle.hierarchy.levels.len() - 1;
+    let ids = bundle.hierarchy.levels[coarsest]
+        .template_ids
+        .as_ref()
+        .context("the bundle's coarsest level has no template indices")?;
+    let max_components = settings.components.iter().copied().max().unwrap_or(0);
+    if max_components == 0 || settings.rotations.iter().any(|&r| r == 0) {
+        bail!("at least one component and one grid per trial");
+    }
+    let config = &bundle.config;
+    progress("building the prior from training shapes");
+    let shapes = training_shapes(
+        model,
+        ids,
+        settings.subjects,
+        settings.expressions,
+        config.metres_per_unit,
+    );
+    let full = ShapePrior::from_shapes(&shapes, max_components, 1.0);
+    let mut plain = bundle.clone();
+    plain.shape_prior = None;
+    plain.config.global_rotations = 1;
+    let tofu = Tofu::for_rig(&plain, rig, &device)?;
+    let most_grids = settings.rotations.iter().copied().max().unwrap_or(1);
+    let mut rotation_rng = ChaCha8Rng::seed_from_u64(ROTATION_SEED);
+    let rotations: Vec<Tensor> = (1..most_grids)
+        .map(|_| random_rotation(&mut rotation_rng, &device))
+        .collect::<candle_core::Result<_>>()?;
+    let source = SampleSource::new(
+        model,
+        rig,
+        VALIDATION_SEED_BASE..VALIDATION_SEED_BASE + settings.validation_subjects,
+        config.metres_per_unit,
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
+    let candidates: Vec<(usize, Option<(usize, f32)>)> = settings
+        .rotations
+        .iter()
+        .flat_map(|&r| {
+            std::iter::once((r, None)).chain(settings.components.iter().flat_map(move |&k| {
+                settings
+                    .noise_variances
+                    .iter()
+                    .map(move |&n| (r, Some((k, n))))
+            }))
+        })
+        .collect();
+    let priors: Vec<Option<ShapePrior>> = candidates
+        .iter()
+        .map(|(_, p)| p.map(|(k, n)| full.truncated(k, n)))
+        .collect();
+    let mut errors = vec![Vec::new(); candidates.len()];
+    for frame in 0..settings.validation_frames {
+        progress(&format!(
+            "validation frame set {}/{}",
+            frame + 1,
+            settings.validation_frames
+        ));
+        let sample = source.sample(settings.views, &mut rng);
+        let images: Vec<_> = sample.images.iter().collect();
+        let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
+        let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
+        let (features, _) = tofu.features(&inputs)?;
+        let mut runs = vec![grid_points(tofu.global(), &features, &projections)?];
+        for rotation in &rotations {
+            runs.push(grid_points(
+                &tofu.global().rotated(rotation)?,
+                &features,
+                &projections,
+            )?);
+        }
+        let truth: Vec<Point3<f32>> = ids
+            .iter()
+            .map(|&i| sample.face_vertices[i as usize])
+            .collect();
+        for (c, ((grids, _), prior)) in candidates.iter().zip(&priors).enumerate() {
+            let mean = mean_points(&runs[..*grids]);
+            let fitted = match prior {
+                Some(prior) => prior.fit(&mean),
+                None => mean,
+            };
+            let mm = config.metres_per_unit * 1000.0;
+            errors[c].extend(
+                fitted
+                    .iter()
+                    .zip(&truth)
+                    .map(|(p, t)| (p - t).norm() as f64 * mm),
+            );
+        }
+    }
+    let trials: Vec<PriorTrial> = candidates
+        .iter()
+        .zip(errors)
+        .map(|(&(rotations, prior), mut e)| {
+            e.sort_by(f64::total_cmp);
+            PriorTrial {
+                rotations,
+                prior,
+                median_mm: e.get(e.len() / 2).copied().unwrap_or(f64::NAN),
+                mean_mm: e.iter().sum::<f64>() / e.len().max(1) as f64,
+            }
+        })
+        .collect();
+    let chosen = (0..trials.len())
+        .min_by(|&a, &b| trials[a].median_mm.total_cmp(&trials[b].median_mm))
+        .context("no trials")?;
+    let mut chosen_bundle = plain;
+    chosen_bundle.config.global_rotations = trials[chosen].rotations;
+    chosen_bundle.shape_prior = priors[chosen].clone();
+    Ok(PriorSelection {
+        trials,
+        chosen,
+        bundle: chosen_bundle,
+    })
+}
+
+/// The same rotations [`Tofu`] averages (its fixed seed).
+const ROTATION_SEED: u64 = crate::model::tofu::GLOBAL_ROTATION_SEED;
+
+fn grid_points(
+    global: &crate::model::global::GlobalStage,
+    features: &Tensor,
+    projections: &Tensor,
+) -> Result<Vec<Point3<f32>>> {
+    let points = global.points(&global.logits(&global.volume(features, projections)?)?)?;
+    Ok(points
+        .to_vec2::<f32>()?
+        .iter()
+        .map(|p| Point3::new(p[0], p[1], p[2]))
+        .collect())
+}
+
+fn mean_points(runs: &[Vec<Point3<f32>>]) -> Vec<Point3<f32>> {
+    let n = runs.len().max(1) as f32;
+    (0..runs[0].len())
+        .map(|i| {
+            Point3::from(
+                runs.iter()
+                    .map(|r| r[i].coords)
+                    .sum::<nalgebra::Vector3<f32>>()
+                    / n,
+            )
+        })
+        .collect()
+}
+
+/// The trials as a markdown table, the chosen one in bold.
+pub fn markdown(selection: &PriorSelection) -> String {
+    let mut out = String::from(
+        "| global grids | shape prior (components, noise variance cm²) | median v2v, coarsest level | mean |\n|---|---|---|---|\n",
+    );
+    for (i, t) in selection.trials.iter().enumerate() {
+        let prior = match t.prior {
+            Some((k, n)) => format!("{k}, {n}"),
+            None => "none".into(),
+        };
+        let (b, e) = if i == selection.chosen {
+            ("**", "**")
+        } else {
+            ("", "")
+        };
+        out.push_str(&format!(
+            "| {b}{}{e} | {b}{prior}{e} | {b}{:.2} mm{e} | {:.2} mm |\n",
+            t.rotations, t.median_mm, t.mean_mm
+        ));
+    }
+    out
+}
