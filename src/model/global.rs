@@ -87,6 +87,11 @@ impl GlobalStage {
         self.net.forward(volume)
     }
 
+    /// The coarsest points from per-view features (V, F, H, W): (C, 3), world units.
+    pub fn predict(&self, features: &Tensor, projections: &Tensor) -> Result<Tensor> {
+        self.points(&self.logits(&self.volume(features, projections)?)?)
+    }
+
     /// (dim³, 3) world positions of the grid points.
     pub fn grid(&self) -> &Tensor {
         &self.grid

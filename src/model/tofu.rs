@@ -213,25 +213,19 @@ impl Tofu {
     /// averaged over its grids ([`ModelConfig::global_rotations`]), then the
     /// shape prior fitted to them if the bundle has one.
     pub fn coarsest_points(&self, features: &Tensor, projections: &Tensor) -> Result<Tensor> {
-        let mut sum = self.global_points(&self.global, features, projections)?;
+        let mut sum = self.global.predict(features, projections)?;
         for rotation in &self.global_rotations {
-            let rotated = self.global.rotated(rotation)?;
-            sum = (sum + self.global_points(&rotated, features, projections)?)?;
+            sum = (sum
+                + self
+                    .global
+                    .rotated(rotation)?
+                    .predict(features, projections)?)?;
         }
         let mean = (sum / (1 + self.global_rotations.len()) as f64)?;
         match &self.shape_prior {
             Some(prior) => prior.fit_tensor(&mean),
             None => Ok(mean),
         }
-    }
-
-    fn global_points(
-        &self,
-        global: &GlobalStage,
-        features: &Tensor,
-        projections: &Tensor,
-    ) -> Result<Tensor> {
-        global.points(&global.logits(&global.volume(features, projections)?)?)
     }
 
     /// Tracks one frame set from the previous frame's finest points
@@ -315,8 +309,9 @@ impl Tofu {
     }
 }
 
-/// `count` rotations drawn from a fixed seed: the same grids on every run.
-fn fixed_rotations(count: usize, device: &Device) -> Result<Vec<Tensor>> {
+/// `count` rotations drawn from a fixed seed: the grids a model with
+/// `global_rotations` = `count` + 1 averages, the same on every run.
+pub fn fixed_rotations(count: usize, device: &Device) -> Result<Vec<Tensor>> {
     let mut rng = ChaCha8Rng::seed_from_u64(GLOBAL_ROTATION_SEED);
     (0..count)
         .map(|_| random_rotation(&mut rng, device))
@@ -324,7 +319,7 @@ fn fixed_rotations(count: usize, device: &Device) -> Result<Vec<Tensor>> {
 }
 
 /// Seed of the global stage's averaged grid rotations.
-pub const GLOBAL_ROTATION_SEED: u64 = 99;
+const GLOBAL_ROTATION_SEED: u64 = 99;
 
 /// One frame set reconstructed.
 #[derive(Debug, Clone)]

@@ -508,9 +508,11 @@ fn step_losses(
     let needs_global =
         settings.stages == TrainedStages::All || settings.local_start_noise_cm.is_none();
     let coarse = if needs_global {
-        let global = tofu.global().rotated(rotation)?;
-        let volume = global.volume(&features, projections)?;
-        Some(global.points(&global.logits(&volume)?)?)
+        Some(
+            tofu.global()
+                .rotated(rotation)?
+                .predict(&features, projections)?,
+        )
     } else {
         None
     };

@@ -12,10 +12,9 @@ use rand_chacha::ChaCha8Rng;
 
 use super::data::{SampleSource, TRAINING_SEED_BASE};
 use crate::model::bundle::ModelBundle;
-use crate::model::global::random_rotation;
 use crate::model::preprocess::network_views;
 use crate::model::shape_prior::ShapePrior;
-use crate::model::tofu::Tofu;
+use crate::model::tofu::{Tofu, fixed_rotations};
 use crate::rig::Rig;
 use crate::synth::sample::{sample_expression, sample_identity};
 use crate::synth::{FaceModel, FaceParams};
@@ -136,10 +135,7 @@ pub fn select_shape_prior(
     plain.config.global_rotations = 1;
     let tofu = Tofu::for_rig(&plain, rig, &device)?;
     let most_grids = settings.rotations.iter().copied().max().unwrap_or(1);
-    let mut rotation_rng = ChaCha8Rng::seed_from_u64(ROTATION_SEED);
-    let rotations: Vec<Tensor> = (1..most_grids)
-        .map(|_| random_rotation(&mut rotation_rng, &device))
-        .collect::<candle_core::Result<_>>()?;
+    let rotations = fixed_rotations(most_grids - 1, &device)?;
     let source = SampleSource::new(
         model,
         rig,
@@ -175,13 +171,10 @@ pub fn select_shape_prior(
         let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
         let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
         let (features, _) = tofu.features(&inputs)?;
-        let mut runs = vec![grid_points(tofu.global(), &features, &projections)?];
+        let mut runs = vec![points_of(&tofu.global().predict(&features, &projections)?)?];
         for rotation in &rotations {
-            runs.push(grid_points(
-                &tofu.global().rotated(rotation)?,
-                &features,
-                &projections,
-            )?);
+            let rotated = tofu.global().rotated(rotation)?;
+            runs.push(points_of(&rotated.predict(&features, &projections)?)?);
         }
         let truth: Vec<Point3<f32>> = ids
             .iter()
@@ -228,15 +221,7 @@ pub fn select_shape_prior(
     })
 }
 
-/// The same rotations [`Tofu`] averages (its fixed seed).
-const ROTATION_SEED: u64 = crate::model::tofu::GLOBAL_ROTATION_SEED;
-
-fn grid_points(
-    global: &crate::model::global::GlobalStage,
-    features: &Tensor,
-    projections: &Tensor,
-) -> Result<Vec<Point3<f32>>> {
-    let points = global.points(&global.logits(&global.volume(features, projections)?)?)?;
+fn points_of(points: &Tensor) -> Result<Vec<Point3<f32>>> {
     Ok(points
         .to_vec2::<f32>()?
         .iter()
