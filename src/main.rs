@@ -1,7 +1,7 @@
 //! `tofu`: the command-line front end. Parses arguments into typed settings and
 //! hands them to the library; every error is printed once, here.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, bail};
@@ -1041,12 +1041,8 @@ const HEAT_MAP_MAX_MM: f64 = 20.0;
 fn eval(args: EvalArgs) -> anyhow::Result<()> {
     use tofu_rig::eval::{EvalSettings, evaluate, markdown};
     let rig = Rig::load(&args.rig)?;
-    if let Some(&bad) = args.views.iter().find(|&&v| v < 2 || v > rig.cameras.len()) {
-        bail!(
-            "--views {bad}: the rig {} has {} cameras (at least 2 views needed)",
-            args.rig.display(),
-            rig.cameras.len()
-        );
+    for &views in &args.views {
+        check_view_count(views, &rig, &args.rig)?;
     }
     let model = load_face_model(args.face_model.as_deref())?;
     let bundle =
@@ -1126,9 +1122,27 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
         pictures,
         markdown(&rows)
     );
+    print_report(&text, args.report.as_deref())?;
+    Ok(())
+}
+
+/// A view count a command can render on `rig` (read from `rig_path`).
+fn check_view_count(views: usize, rig: &Rig, rig_path: &Path) -> anyhow::Result<()> {
+    if views < 2 || views > rig.cameras.len() {
+        bail!(
+            "--views {views}: the rig {} has {} cameras (at least 2 views needed)",
+            rig_path.display(),
+            rig.cameras.len()
+        );
+    }
+    Ok(())
+}
+
+/// Prints a markdown report and writes it to `path` when given.
+fn print_report(text: &str, path: Option<&Path>) -> anyhow::Result<()> {
     println!("{text}");
-    if let Some(path) = &args.report {
-        std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
+    if let Some(path) = path {
+        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }
@@ -1136,14 +1150,7 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
 fn shape_prior(args: ShapePriorArgs) -> anyhow::Result<()> {
     use tofu_rig::train::prior::{PriorSettings, markdown, select_shape_prior};
     let rig = Rig::load(&args.rig)?;
-    if args.views < 2 || args.views > rig.cameras.len() {
-        bail!(
-            "--views {}: the rig {} has {} cameras (at least 2 views needed)",
-            args.views,
-            args.rig.display(),
-            rig.cameras.len()
-        );
-    }
+    check_view_count(args.views, &rig, &args.rig)?;
     let model = load_face_model(args.face_model.as_deref())?;
     let bundle =
         tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
@@ -1187,10 +1194,7 @@ fn shape_prior(args: ShapePriorArgs) -> anyhow::Result<()> {
         started.elapsed().as_secs_f64(),
         markdown(&selection)
     );
-    println!("{text}");
-    if let Some(path) = &args.report {
-        std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
-    }
+    print_report(&text, args.report.as_deref())?;
     Ok(())
 }
 
@@ -1430,10 +1434,7 @@ fn eval_temporal(args: EvalTemporalArgs) -> anyhow::Result<()> {
         tofu_rig::eval::temporal::speed_markdown(&sequences),
         markdown(&rows)
     );
-    println!("{text}");
-    if let Some(path) = &args.report {
-        std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
-    }
+    print_report(&text, args.report.as_deref())?;
     Ok(())
 }
 
@@ -1441,14 +1442,7 @@ fn eval_texture(args: EvalTextureArgs) -> anyhow::Result<()> {
     use tofu_rig::eval::texture::{TextureEvalSettings, evaluate_texture, markdown};
     use tofu_rig::texture::TextureSettings;
     let rig = Rig::load(&args.rig)?;
-    if args.views < 2 || args.views > rig.cameras.len() {
-        bail!(
-            "--views {}: the rig {} has {} cameras (at least 2 views needed)",
-            args.views,
-            args.rig.display(),
-            rig.cameras.len()
-        );
-    }
+    check_view_count(args.views, &rig, &args.rig)?;
     let model = load_face_model(args.face_model.as_deref())?;
     let bundle =
         tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
@@ -1485,10 +1479,7 @@ fn eval_texture(args: EvalTextureArgs) -> anyhow::Result<()> {
         seconds,
         markdown(&result)
     );
-    println!("{text}");
-    if let Some(path) = &args.report {
-        std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
-    }
+    print_report(&text, args.report.as_deref())?;
     if let Some(path) = &args.sheet {
         result
             .contact_sheet

@@ -212,7 +212,7 @@ impl Tofu {
     /// The coarsest level from global features: the global stage's points
     /// averaged over its grids ([`ModelConfig::global_rotations`]), then the
     /// shape prior fitted to them if the bundle has one.
-    pub fn coarsest_points(&self, features: &Tensor, projections: &Tensor) -> Result<Tensor> {
+    fn coarsest_points(&self, features: &Tensor, projections: &Tensor) -> Result<Tensor> {
         let mut sum = self.global.predict(features, projections)?;
         for rotation in &self.global_rotations {
             sum = (sum
