@@ -88,8 +88,14 @@ impl ShapePrior {
 
     /// The prior's shape closest to `points` (N, world), posed: alternately
     /// the rigid pose of the current shape and the posterior-mean
-    /// coefficients of the points brought into the head frame.
+    /// coefficients of the points brought into the head frame. `points` are
+    /// the prior's N points (a caller's invariant: bundles are checked).
     pub fn fit(&self, points: &[Point3<f32>]) -> Vec<Point3<f32>> {
+        assert_eq!(
+            points.len(),
+            self.point_count(),
+            "shape prior fit: point count"
+        );
         let shrink = self.variances.map(|v| v / (v + self.noise_variance));
         let mut shape = self.mean.clone();
         let mut pose = rigid_pose(&shape, points);
@@ -115,6 +121,13 @@ impl ShapePrior {
 
     /// [`ShapePrior::fit`] of a (N, 3) tensor.
     pub fn fit_tensor(&self, points: &Tensor) -> candle_core::Result<Tensor> {
+        if points.dims() != [self.point_count(), 3] {
+            candle_core::bail!(
+                "the shape prior has {} points, the global stage gave {:?}",
+                self.point_count(),
+                points.dims()
+            );
+        }
         let fitted = self.fit(&points_of(&points.flatten_all()?.to_vec1::<f32>()?));
         let flat: Vec<f32> = fitted.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
         Tensor::from_vec(flat, (fitted.len(), 3), points.device())
