@@ -24,6 +24,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::model::bundle::ModelBundle;
 use crate::model::preprocess::network_views;
+use crate::model::tensor_points;
 use crate::model::tofu::Tofu;
 use crate::rig::Rig;
 use crate::synth::FaceModel;
@@ -144,11 +145,11 @@ pub fn evaluate(
             for refined in &reconstruction.refined {
                 let l = refined.level;
                 let up = tofu.upsampler().upsample(&levels[l + 1], l)?;
-                vertex_distances(&to_points(&up)?, template_ids[l], truth, mm_per_unit)
+                vertex_distances(&tensor_points(&up)?, template_ids[l], truth, mm_per_unit)
                     .for_each(|(_, narrow, d)| push_by_region(&mut unrefined[l], narrow, d));
             }
             for (l, points) in levels.iter().enumerate() {
-                let predicted = to_points(points)?;
+                let predicted = tensor_points(points)?;
                 for (i, narrow, d) in
                     vertex_distances(&predicted, template_ids[l], truth, mm_per_unit)
                 {
@@ -239,14 +240,6 @@ fn push_by_region(regions: &mut [Vec<f64>; 2], narrow: bool, distance: f64) {
         regions[0].push(distance);
     }
     regions[1].push(distance);
-}
-
-fn to_points(points: &candle_core::Tensor) -> Result<Vec<Point3<f32>>> {
-    Ok(points
-        .to_vec2::<f32>()?
-        .into_iter()
-        .map(|p| Point3::new(p[0], p[1], p[2]))
-        .collect())
 }
 
 /// Per vertex, the triangles of its two-ring.

@@ -12,9 +12,9 @@ use anyhow::{Context, Result};
 use candle_core::Device;
 use nalgebra::Point3;
 
-use super::to_points;
 use crate::model::bundle::ModelBundle;
 use crate::model::preprocess::network_views;
+use crate::model::tensor_points;
 use crate::model::tofu::Reconstruction;
 use crate::model::tofu::Tofu;
 use crate::rig::Rig;
@@ -178,7 +178,10 @@ pub fn reconstruct_sequences(
     let metres = config.metres_per_unit as f32;
     let mm_per_unit = config.metres_per_unit * 1e3;
     let to_metres = |points: &candle_core::Tensor| -> Result<Vec<Point3<f32>>> {
-        Ok(to_points(points)?.into_iter().map(|q| q * metres).collect())
+        Ok(tensor_points(points)?
+            .into_iter()
+            .map(|q| q * metres)
+            .collect())
     };
     let mut full_seconds = 0.0;
     let mut full_confidence = Confidence::default();

@@ -13,11 +13,12 @@ use nalgebra::{Point3, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::{EVAL_SUBJECTS, to_points};
+use super::EVAL_SUBJECTS;
 use crate::colour::srgb_u8;
 use crate::mesh::raster::{ScreenVertex, rasterize};
 use crate::model::bundle::ModelBundle;
 use crate::model::preprocess::network_views;
+use crate::model::tensor_points;
 use crate::model::tofu::Tofu;
 use crate::rig::{Camera, Rig};
 use crate::synth::{Appearance, FaceModel, Lighting};
@@ -104,7 +105,7 @@ pub fn evaluate_texture(
         let images: Vec<_> = sample.images.iter().collect();
         let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
         let levels = tofu.reconstruct(&inputs, &projections)?.levels;
-        let predicted: Vec<Point3<f32>> = to_points(&levels[0])?
+        let predicted: Vec<Point3<f32>> = tensor_points(&levels[0])?
             .into_iter()
             .map(|p| p * metres)
             .collect();

@@ -23,3 +23,14 @@ fn yes() -> bool {
     true
 }
 pub mod shape_prior;
+
+/// The rows of an (N, 3) tensor as points.
+pub fn tensor_points(
+    points: &candle_core::Tensor,
+) -> candle_core::Result<Vec<nalgebra::Point3<f32>>> {
+    Ok(points
+        .to_vec2::<f32>()?
+        .into_iter()
+        .map(|p| nalgebra::Point3::new(p[0], p[1], p[2]))
+        .collect())
+}

@@ -128,7 +128,7 @@ impl ShapePrior {
                 points.dims()
             );
         }
-        let fitted = self.fit(&points_of(&points.flatten_all()?.to_vec1::<f32>()?));
+        let fitted = self.fit(&super::tensor_points(points)?);
         let flat: Vec<f32> = fitted.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
         Tensor::from_vec(flat, (fitted.len(), 3), points.device())
     }

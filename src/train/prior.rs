@@ -5,7 +5,7 @@
 //! whose subjects neither the networks nor the evaluation ever see.
 
 use anyhow::{Context, Result, bail};
-use candle_core::{Device, Tensor};
+use candle_core::Device;
 use nalgebra::Point3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -14,6 +14,7 @@ use super::data::{SampleSource, TRAINING_SEED_BASE};
 use crate::model::bundle::ModelBundle;
 use crate::model::preprocess::network_views;
 use crate::model::shape_prior::ShapePrior;
+use crate::model::tensor_points;
 use crate::model::tofu::{Tofu, fixed_rotations};
 use crate::rig::Rig;
 use crate::synth::sample::{sample_expression, sample_identity};
@@ -171,10 +172,12 @@ pub fn select_shape_prior(
         let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
         let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
         let (features, _) = tofu.features(&inputs)?;
-        let mut runs = vec![points_of(&tofu.global().predict(&features, &projections)?)?];
+        let mut runs = vec![tensor_points(
+            &tofu.global().predict(&features, &projections)?,
+        )?];
         for rotation in &rotations {
             let rotated = tofu.global().rotated(rotation)?;
-            runs.push(points_of(&rotated.predict(&features, &projections)?)?);
+            runs.push(tensor_points(&rotated.predict(&features, &projections)?)?);
         }
         let truth: Vec<Point3<f32>> = ids
             .iter()
@@ -219,14 +222,6 @@ pub fn select_shape_prior(
         chosen,
         bundle: chosen_bundle,
     })
-}
-
-fn points_of(points: &Tensor) -> Result<Vec<Point3<f32>>> {
-    Ok(points
-        .to_vec2::<f32>()?
-        .iter()
-        .map(|p| Point3::new(p[0], p[1], p[2]))
-        .collect())
 }
 
 fn mean_points(runs: &[Vec<Point3<f32>>]) -> Vec<Point3<f32>> {
