@@ -46,6 +46,8 @@ enum Command {
     Eval(EvalArgs),
     /// Give a trained model the coarsest level's shape prior and global grid rotations that measure best on validation subjects.
     ShapePrior(ShapePriorArgs),
+    /// Give a trained model the finest level's surface sweep (photometric refinement along normals) that measures best on validation subjects.
+    SurfaceSweep(SurfaceSweepArgs),
     /// Temporal stability on a synthetic 30 fps sequence: frame by frame vs the One-Euro filter vs the smoother.
     EvalTemporal(EvalTemporalArgs),
     /// Bake textures on the held-out synthetic set and score them against the ground-truth albedo.
@@ -336,6 +338,55 @@ struct ShapePriorArgs {
     views: usize,
     /// Seed of the validation poses and views.
     #[arg(long, default_value_t = 5)]
+    seed: u64,
+    /// Markdown report to write (printed too).
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct SurfaceSweepArgs {
+    /// Trained model bundle (any sweep it has is replaced).
+    #[arg(long, default_value = "models/tofu-lite.safetensors")]
+    model: PathBuf,
+    /// Where to write the bundle with the chosen sweep (may be --model).
+    #[arg(long)]
+    out: PathBuf,
+    /// Rig whose cameras render the validation views.
+    #[arg(long, default_value = "rig-config/synthetic-8cam.toml")]
+    rig: PathBuf,
+    /// ICT-FaceKit folder [default: $TOFU_FACE_MODEL, else ../shared/facemodel/ict-facekit].
+    #[arg(long)]
+    face_model: Option<PathBuf>,
+    /// Half ranges to try, mm, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "4")]
+    half_ranges_mm: Vec<f32>,
+    /// Offsets per side of the surface.
+    #[arg(long, default_value_t = 6)]
+    steps_per_side: usize,
+    /// Round counts to try, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "2,4,6,8")]
+    rounds: Vec<usize>,
+    /// Cost pooling pass counts to try, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    pooling_passes: Vec<usize>,
+    /// Facing thresholds to try (cosine between normal and camera direction), comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0.6,0.7,0.8")]
+    min_facings: Vec<f32>,
+    /// Tangent-patch spacings to try, mm, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "3,4")]
+    patch_spacings_mm: Vec<f32>,
+    /// Validation subjects (seeds from 2 000 000).
+    #[arg(long, default_value_t = 8)]
+    validation_subjects: u64,
+    /// Rendered validation frame sets.
+    #[arg(long, default_value_t = 16)]
+    frames: usize,
+    /// Views per validation frame set.
+    #[arg(long, default_value_t = 8)]
+    views: usize,
+    /// Seed of the validation poses and views.
+    #[arg(long, default_value_t = 6)]
     seed: u64,
     /// Markdown report to write (printed too).
     #[arg(long)]
@@ -721,6 +772,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Live(args) => live(args),
         Command::Eval(args) => eval(args),
         Command::ShapePrior(args) => shape_prior(args),
+        Command::SurfaceSweep(args) => surface_sweep(args),
         Command::EvalTexture(args) => eval_texture(args),
         Command::EvalTemporal(args) => eval_temporal(args),
         Command::Parity { dir, bundle } => parity(&dir, bundle.as_deref()),
@@ -1144,6 +1196,60 @@ fn print_report(text: &str, path: Option<&Path>) -> anyhow::Result<()> {
     if let Some(path) = path {
         std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
     }
+    Ok(())
+}
+
+fn surface_sweep(args: SurfaceSweepArgs) -> anyhow::Result<()> {
+    use tofu_rig::train::sweep::{SweepSettings, markdown, select_surface_sweep};
+    let rig = Rig::load(&args.rig)?;
+    check_view_count(args.views, &rig, &args.rig)?;
+    let model = load_face_model(args.face_model.as_deref())?;
+    let bundle =
+        tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
+    let mm_per_unit = bundle.config.metres_per_unit * 1000.0;
+    let started = std::time::Instant::now();
+    let settings = SweepSettings {
+        half_ranges: args
+            .half_ranges_mm
+            .iter()
+            .map(|mm| (*mm as f64 / mm_per_unit) as f32)
+            .collect(),
+        steps_per_side: args.steps_per_side.max(1),
+        rounds: args.rounds.clone(),
+        pooling_passes: args.pooling_passes.clone(),
+        min_facings: args.min_facings.clone(),
+        patch_spacings: args
+            .patch_spacings_mm
+            .iter()
+            .map(|mm| (*mm as f64 / mm_per_unit) as f32)
+            .collect(),
+        validation_subjects: args.validation_subjects.max(1),
+        validation_frames: args.frames.max(1),
+        views: args.views,
+        seed: args.seed,
+    };
+    let selection = select_surface_sweep(&model, &rig, &bundle, &settings, |message| {
+        tracing::info!("{message}")
+    })?;
+    selection.bundle.save(&args.out)?;
+    let command: Vec<String> = std::env::args().collect();
+    let text = format!(
+        "# Surface sweep of {}\n\nCommand: `{}`\n\nValidation: {} frame sets of {} views rendered on rig {}, subjects {}–{} (never seen by the networks nor the evaluation), pose seed {}; errors over every finest-level vertex (s2m: ground-truth vertex to the predicted surface). {} offsets per side. Chosen: lowest median s2m among the settings that raise the median v2v by at most {:.0} %. Written to {}. {:.1} s on this machine (CPU).\n\n{}",
+        args.model.display(),
+        command.join(" "),
+        settings.validation_frames,
+        settings.views,
+        args.rig.display(),
+        tofu_rig::train::prior::VALIDATION_SEED_BASE,
+        tofu_rig::train::prior::VALIDATION_SEED_BASE + settings.validation_subjects - 1,
+        settings.seed,
+        settings.steps_per_side,
+        tofu_rig::train::sweep::V2V_TOLERANCE * 100.0,
+        args.out.display(),
+        started.elapsed().as_secs_f64(),
+        markdown(&selection, mm_per_unit)
+    );
+    print_report(&text, args.report.as_deref())?;
     Ok(())
 }
 

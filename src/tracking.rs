@@ -237,6 +237,7 @@ mod tests {
             tracker.confident(&Reconstruction {
                 levels: Vec::new(),
                 refined: vec![now],
+                finest_before_sweep: None,
             })
         };
         assert!(sure(confidence(0.27, 0.07, 0.21)));

@@ -120,8 +120,7 @@ pub fn evaluate(
                 .with_context(|| format!("the bundle's hierarchy level {l} has no template indices: it cannot be compared with template ground truth"))
         })
         .collect::<Result<_>>()?;
-    let faces0 = &hierarchy.levels[0].faces;
-    let rings = two_rings(hierarchy.levels[0].vertex_count, faces0);
+    let surface = SurfaceDistance::new(&hierarchy.levels[0]);
     let mut rows = Vec::new();
     let mut curves = Vec::new();
     let mut per_vertex = Vec::new();
@@ -133,6 +132,8 @@ pub fn evaluate(
         // The same for refined levels before their refinement (upsampled only).
         let mut unrefined = vec![[Vec::new(), Vec::new()]; hierarchy.levels.len()];
         let mut s2m = [Vec::new(), Vec::new()];
+        // Level 0 before the surface sweep: [v2v, s2m][region].
+        let mut unswept = [[Vec::new(), Vec::new()], [Vec::new(), Vec::new()]];
         let mut landmarks = Vec::new();
         for _ in 0..settings.frames {
             let sample = source.sample(views, &mut rng);
@@ -148,6 +149,17 @@ pub fn evaluate(
                 vertex_distances(&tensor_points(&up)?, template_ids[l], truth, mm_per_unit)
                     .for_each(|(_, narrow, d)| push_by_region(&mut unrefined[l], narrow, d));
             }
+            if let Some(before) = &reconstruction.finest_before_sweep {
+                let predicted = tensor_points(before)?;
+                for (i, narrow, d) in
+                    vertex_distances(&predicted, template_ids[0], truth, mm_per_unit)
+                {
+                    push_by_region(&mut unswept[0], narrow, d);
+                    let t = template_ids[0][i] as usize;
+                    let s = surface.distance(&truth[t], i, &predicted) as f64 * mm_per_unit;
+                    push_by_region(&mut unswept[1], narrow, s);
+                }
+            }
             for (l, points) in levels.iter().enumerate() {
                 let predicted = tensor_points(points)?;
                 for (i, narrow, d) in
@@ -157,10 +169,8 @@ pub fn evaluate(
                     if l == 0 {
                         let t = template_ids[0][i] as usize;
                         vertex_sums[i] += d;
-                        let surface = surface_distance(&truth[t], &predicted, faces0, &rings[i])
-                            as f64
-                            * mm_per_unit;
-                        push_by_region(&mut s2m, narrow, surface);
+                        let d = surface.distance(&truth[t], i, &predicted) as f64 * mm_per_unit;
+                        push_by_region(&mut s2m, narrow, d);
                     }
                 }
                 if l == 0 {
@@ -186,6 +196,16 @@ pub fn evaluate(
                 region,
                 stats: Stats::of(std::mem::take(&mut s2m[r])),
             });
+            for (m, metric) in ["level 0 v2v", "level 0 s2m"].iter().enumerate() {
+                if !unswept[m][r].is_empty() {
+                    rows.push(Row {
+                        views,
+                        metric: format!("{metric} before the surface sweep"),
+                        region,
+                        stats: Stats::of(std::mem::take(&mut unswept[m][r])),
+                    });
+                }
+            }
             for (l, per_region) in v2v.iter_mut().enumerate() {
                 rows.push(Row {
                     views,
@@ -242,44 +262,55 @@ fn push_by_region(regions: &mut [Vec<f64>; 2], narrow: bool, distance: f64) {
     regions[1].push(distance);
 }
 
-/// Per vertex, the triangles of its two-ring.
-fn two_rings(vertex_count: usize, faces: &[[u32; 3]]) -> Vec<Vec<u32>> {
-    let mut faces_of = vec![Vec::new(); vertex_count];
-    for (f, face) in faces.iter().enumerate() {
-        for &v in face {
-            faces_of[v as usize].push(f as u32);
-        }
-    }
-    (0..vertex_count)
-        .map(|v| {
-            let mut ring: Vec<u32> = faces_of[v]
-                .iter()
-                .flat_map(|&f| faces[f as usize])
-                .flat_map(|u| faces_of[u as usize].iter().copied())
-                .collect();
-            ring.sort_unstable();
-            ring.dedup();
-            ring
-        })
-        .collect()
+/// Distance from a ground-truth vertex to a predicted finest-level surface
+/// (s2m), searched over the triangles of the two-ring of the vertex it
+/// stands for.
+pub struct SurfaceDistance {
+    faces: Vec<[u32; 3]>,
+    /// Per vertex, the triangles of its two-ring.
+    rings: Vec<Vec<u32>>,
 }
 
-/// Distance from `p` to the nearest of triangles `candidates` of `points`.
-fn surface_distance(
-    p: &Point3<f32>,
-    points: &[Point3<f32>],
-    faces: &[[u32; 3]],
-    candidates: &[u32],
-) -> f32 {
-    candidates
-        .iter()
-        .map(|&f| {
-            let t = faces[f as usize].map(|v| points[v as usize]);
-            let w = crate::mesh::simplify::closest_barycentric(p, &t);
-            let q = t[0].coords * w[0] + t[1].coords * w[1] + t[2].coords * w[2];
-            (p.coords - q).norm()
-        })
-        .fold(f32::INFINITY, f32::min)
+impl SurfaceDistance {
+    /// For the topology of `level`.
+    pub fn new(level: &crate::mesh::hierarchy::HierarchyLevel) -> SurfaceDistance {
+        let mut faces_of = vec![Vec::new(); level.vertex_count];
+        for (f, face) in level.faces.iter().enumerate() {
+            for &v in face {
+                faces_of[v as usize].push(f as u32);
+            }
+        }
+        let rings = (0..level.vertex_count)
+            .map(|v| {
+                let mut ring: Vec<u32> = faces_of[v]
+                    .iter()
+                    .flat_map(|&f| level.faces[f as usize])
+                    .flat_map(|u| faces_of[u as usize].iter().copied())
+                    .collect();
+                ring.sort_unstable();
+                ring.dedup();
+                ring
+            })
+            .collect();
+        SurfaceDistance {
+            faces: level.faces.clone(),
+            rings,
+        }
+    }
+
+    /// Distance from `truth` to the surface of `predicted` near its vertex
+    /// `vertex`, in `predicted`'s units.
+    pub fn distance(&self, truth: &Point3<f32>, vertex: usize, predicted: &[Point3<f32>]) -> f32 {
+        self.rings[vertex]
+            .iter()
+            .map(|&f| {
+                let t = self.faces[f as usize].map(|v| predicted[v as usize]);
+                let w = crate::mesh::simplify::closest_barycentric(truth, &t);
+                let q = t[0].coords * w[0] + t[1].coords * w[1] + t[2].coords * w[2];
+                (truth.coords - q).norm()
+            })
+            .fold(f32::INFINITY, f32::min)
+    }
 }
 
 /// The report as markdown: one table, rows grouped by view count.

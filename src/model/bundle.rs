@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use super::feature_net::FeatureNetConfig;
 use super::shape_prior::ShapePrior;
+use super::surface_sweep::SurfaceSweep;
 use super::v2v::V2vConfig;
 use crate::mesh::hierarchy::MeshHierarchy;
 use crate::tracking::TrackingSettings;
@@ -72,6 +73,10 @@ pub struct ModelConfig {
     /// on the rotation.
     #[serde(default = "one_grid")]
     pub global_rotations: usize,
+    /// Photometric refinement of the finest level along its normals, which
+    /// is otherwise only upsampled; `None` in bundles that predate it.
+    #[serde(default)]
+    pub surface_sweep: Option<SurfaceSweep>,
 }
 
 fn one_grid() -> usize {
@@ -162,6 +167,7 @@ impl ModelConfig {
             tracking: TrackingSettings::default(),
             dense_colour: DenseColour::None,
             global_rotations: 1,
+            surface_sweep: None,
         }
     }
 
@@ -190,6 +196,7 @@ impl ModelConfig {
             tracking: TrackingSettings::default(),
             dense_colour: DenseColour::None,
             global_rotations: 1,
+            surface_sweep: None,
         }
     }
 

@@ -16,6 +16,7 @@ use super::local::LocalStage;
 use super::preprocess::unnormalized_rgb;
 use super::sampler::view_disagreement;
 use super::shape_prior::ShapePrior;
+use super::surface_sweep::SurfaceSweep;
 use super::upsample::Upsampler;
 use super::v2v::V2v;
 use crate::mesh::hierarchy::MeshHierarchy;
@@ -38,6 +39,10 @@ pub struct Tofu {
     global_rotations: Vec<Tensor>,
     /// Fitted to the global stage's points, when the bundle has one.
     shape_prior: Option<ShapePrior>,
+    /// Moves the finest level onto photo-consistency, when configured.
+    surface_sweep: Option<SurfaceSweep>,
+    /// Triangles of the finest level (for its normals).
+    finest_faces: Vec<[u32; 3]>,
 }
 
 impl Tofu {
@@ -115,6 +120,8 @@ impl Tofu {
             dense_colour: config.dense_colour,
             global_rotations: fixed_rotations(config.global_rotations.saturating_sub(1), device)?,
             shape_prior: None,
+            surface_sweep: config.surface_sweep,
+            finest_faces: hierarchy.levels[0].faces.clone(),
         })
     }
 
@@ -206,6 +213,7 @@ impl Tofu {
         let mut reconstruction =
             self.descend(&dense_features, projections, up, below, usize::MAX)?;
         reconstruction.levels.push(coarsest);
+        self.sweep_finest(inputs, projections, &mut reconstruction)?;
         Ok(reconstruction)
     }
 
@@ -258,7 +266,29 @@ impl Tofu {
         let refined = &reconstruction.levels[self.levels - 2];
         let coarsest = refined.index_select(&tracking.coarsest_from_refined, 0)?;
         reconstruction.levels.push(coarsest);
+        self.sweep_finest(inputs, projections, &mut reconstruction)?;
         Ok(reconstruction)
+    }
+
+    /// The configured surface sweep's refinement of the finest level, in
+    /// place.
+    fn sweep_finest(
+        &self,
+        inputs: &Tensor,
+        projections: &Tensor,
+        reconstruction: &mut Reconstruction,
+    ) -> Result<()> {
+        if let Some(sweep) = &self.surface_sweep {
+            let swept = sweep.refine(
+                inputs,
+                projections,
+                &reconstruction.levels[0],
+                &self.finest_faces,
+            )?;
+            reconstruction.finest_before_sweep =
+                Some(std::mem::replace(&mut reconstruction.levels[0], swept));
+        }
+        Ok(())
     }
 
     /// From `points` of level `level`: refines them (unless `level` is the
@@ -305,7 +335,11 @@ impl Tofu {
             current
         });
         levels.reverse();
-        Ok(Reconstruction { levels, refined })
+        Ok(Reconstruction {
+            levels,
+            refined,
+            finest_before_sweep: None,
+        })
     }
 }
 
@@ -328,6 +362,9 @@ pub struct Reconstruction {
     pub levels: Vec<Tensor>,
     /// Each refined level's confidence, coarsest first.
     pub refined: Vec<LevelConfidence>,
+    /// The finest level as upsampled, before the surface sweep moved it
+    /// (`None` without a sweep).
+    pub finest_before_sweep: Option<Tensor>,
 }
 
 /// How sure the local stage was on one level (means over its vertices,

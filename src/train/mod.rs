@@ -9,6 +9,7 @@
 pub mod adam;
 pub mod data;
 pub mod prior;
+pub mod sweep;
 
 use std::collections::HashMap;
 use std::io::Write;

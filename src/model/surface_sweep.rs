@@ -1,0 +1,359 @@
+//! Photometric refinement of the finest level along its normals, the step
+//! multi-view stereo calls a plane sweep: per vertex, the offset along its
+//! normal where the views that face it agree best on the skin's contrast
+//! over a small patch, its cost profile pooled with its neighbours', and
+//! applied; repeated for a few rounds. The local stage
+//! refines the coarser levels from 8×-strided features on a 0.9 cm grid;
+//! the finest level is otherwise only upsampled, so pixel-scale agreement
+//! between views is left on the table there.
+//!
+//! Contrast is each view's colour divided by its mean along the vertex's
+//! profile, minus one: a camera's gain cancels (see `docs/training.md`, "Why
+//! contrast"). Occlusion is not modelled; a view counts where the normal
+//! faces it.
+
+use candle_core::{Result, Tensor};
+use nalgebra::{Matrix3, Matrix3x4, Point3, Vector3, Vector4};
+use serde::{Deserialize, Serialize};
+
+use super::preprocess::unnormalized_rgb;
+use crate::mesh::vertex_normals;
+
+/// Settings of the sweep (model world units).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SurfaceSweep {
+    /// Largest offset tried on either side of the surface, model world
+    /// units.
+    pub half_range: f32,
+    /// Offsets tried per side (2·steps + 1 in all).
+    pub steps_per_side: usize,
+    /// Rounds of sweep and move: one round moves a vertex part of the way
+    /// (the profile's contrast is normalised around where it starts), so
+    /// rounds are repeated over the same range.
+    pub rounds: usize,
+    /// Passes of summing each vertex's cost profile with its neighbours'
+    /// before its minimum is taken.
+    pub pooling_passes: usize,
+    /// Spacing of the 3 × 3 patch on the tangent plane compared per offset,
+    /// model world units (one pixel of the network input is ≈ 0.25 cm on
+    /// the face; single samples are too noisy to place a vertex).
+    pub patch_spacing: f32,
+    /// A view counts for a vertex where the cosine between the normal and
+    /// the direction to the camera is at least this.
+    pub min_facing: f32,
+}
+
+/// One view as the sweep reads it.
+struct SweepView {
+    /// RGB planes in 0…1, row-major (3, H, W).
+    rgb: Vec<f32>,
+    width: usize,
+    height: usize,
+    /// `K·[R|t]`, model world units, at the network input's scale.
+    projection: Matrix3x4<f32>,
+    /// Camera centre, world.
+    centre: Point3<f32>,
+}
+
+impl SweepView {
+    /// The views of network inputs (V, 3, H, W) and projections (V, 3, 4).
+    fn all(inputs: &Tensor, projections: &Tensor) -> Result<Vec<SweepView>> {
+        let (views, _, height, width) = inputs.dims4()?;
+        let rgb = unnormalized_rgb(inputs)?;
+        let matrices = projections.to_vec3::<f32>()?;
+        (0..views)
+            .map(|v| {
+                let rows = &matrices[v];
+                let projection = Matrix3x4::from_fn(|r, c| rows[r][c]);
+                let m: Matrix3<f32> = projection.fixed_columns::<3>(0).into_owned();
+                let centre = m
+                    .try_inverse()
+                    .map(|inverse| Point3::from(-(inverse * projection.column(3))))
+                    .ok_or_else(|| {
+                        candle_core::Error::Msg(format!("view {v}: singular projection"))
+                    })?;
+                Ok(SweepView {
+                    rgb: rgb.get(v)?.flatten_all()?.to_vec1::<f32>()?,
+                    width,
+                    height,
+                    projection,
+                    centre,
+                })
+            })
+            .collect()
+    }
+
+    /// Bilinear RGB at world point `p`, `None` outside the image or behind
+    /// the camera. Pixel positions are read as the local stage reads them
+    /// (grid_sample, `align_corners` false, of corner-aligned coordinates).
+    fn colour(&self, p: &Point3<f32>) -> Option<[f32; 3]> {
+        let h = self.projection * Vector4::new(p.x, p.y, p.z, 1.0);
+        if h.z <= 0.0 {
+            return None;
+        }
+        let (w, hgt) = (self.width as f32, self.height as f32);
+        let x = h.x / h.z * w / (w - 1.0) - 0.5;
+        let y = h.y / h.z * hgt / (hgt - 1.0) - 0.5;
+        if !(0.0..=w - 1.0).contains(&x) || !(0.0..=hgt - 1.0).contains(&y) {
+            return None;
+        }
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
+        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+        let plane = self.width * self.height;
+        let at = |c: usize, xi: usize, yi: usize| self.rgb[c * plane + yi * self.width + xi];
+        Some(std::array::from_fn(|c| {
+            (at(c, x0, y0) * (1.0 - fx) + at(c, x1, y0) * fx) * (1.0 - fy)
+                + (at(c, x0, y1) * (1.0 - fx) + at(c, x1, y1) * fx) * fy
+        }))
+    }
+}
+
+impl SurfaceSweep {
+    /// The finest level `points` (N, 3) moved along their normals (mesh
+    /// `faces`) onto where the views of `inputs` (V, 3, H, W network inputs)
+    /// and `projections` (V, 3, 4) agree.
+    pub fn refine(
+        &self,
+        inputs: &Tensor,
+        projections: &Tensor,
+        points: &Tensor,
+        faces: &[[u32; 3]],
+    ) -> Result<Tensor> {
+        let Some(moved) = self.rounds(inputs, projections, points, faces)?.last() else {
+            return Ok(points.clone());
+        };
+        let flat: Vec<f32> = moved.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
+        Tensor::from_vec(flat, (moved.len(), 3), points.device())
+    }
+
+    /// [`SurfaceSweep::refine`] one round at a time: `rounds()` yields the
+    /// points after each round (for choosing the round count).
+    pub fn rounds<'a>(
+        &'a self,
+        inputs: &Tensor,
+        projections: &Tensor,
+        points: &Tensor,
+        faces: &'a [[u32; 3]],
+    ) -> Result<impl Iterator<Item = Vec<Point3<f32>>> + 'a> {
+        let views = SweepView::all(inputs, projections)?;
+        let mut current = super::tensor_points(points)?;
+        Ok((0..self.rounds).map(move |_| {
+            current = self.round(&views, &current, faces);
+            current.clone()
+        }))
+    }
+
+    /// One sweep over every vertex, the offsets smoothed and applied.
+    fn round(
+        &self,
+        views: &[SweepView],
+        points: &[Point3<f32>],
+        faces: &[[u32; 3]],
+    ) -> Vec<Point3<f32>> {
+        use rayon::prelude::*;
+        let normals = vertex_normals(points, faces);
+        let neighbours = neighbours(points.len(), faces);
+        let costs: Vec<Option<Vec<f32>>> = points
+            .par_iter()
+            .zip(normals.par_iter())
+            .map(|(p, n)| self.costs(views, p, n))
+            .collect();
+        let offsets: Vec<f32> = pooled(costs, &neighbours, self.pooling_passes)
+            .iter()
+            .map(|c| c.as_ref().map_or(0.0, |c| self.minimum(c)))
+            .collect();
+        points
+            .iter()
+            .zip(&normals)
+            .zip(&offsets)
+            .map(|((p, n), d)| p + n * *d)
+            .collect()
+    }
+
+    /// Offsets tried along a normal, model world units.
+    fn offsets(&self) -> Vec<f32> {
+        let steps = self.steps_per_side.max(1) as i32;
+        let step = self.half_range / steps as f32;
+        (-steps..=steps).map(|j| j as f32 * step).collect()
+    }
+
+    /// Per offset along `normal`, how much the facing views' contrast
+    /// disagrees over the patch there, divided by its mean over the
+    /// offsets; `None` where fewer than two views see the whole profile.
+    fn costs(
+        &self,
+        views: &[SweepView],
+        point: &Point3<f32>,
+        normal: &Vector3<f32>,
+    ) -> Option<Vec<f32>> {
+        let offsets = self.offsets();
+        let (t1, t2) = tangents(normal);
+        let patch: Vec<Vector3<f32>> = (-1..=1)
+            .flat_map(|a| (-1..=1).map(move |b| (a as f32, b as f32)))
+            .map(|(a, b)| (t1 * a + t2 * b) * self.patch_spacing)
+            .collect();
+        // Per facing view, its colour at every patch point of every offset
+        // (offset-major).
+        let probes: Vec<Point3<f32>> = offsets
+            .iter()
+            .flat_map(|t| patch.iter().map(move |d| point + normal * *t + d))
+            .collect();
+        let profiles: Vec<Vec<[f32; 3]>> = views
+            .iter()
+            .filter(|view| {
+                (view.centre - point)
+                    .try_normalize(1e-12)
+                    .is_some_and(|to_camera| normal.dot(&to_camera) >= self.min_facing)
+            })
+            .filter_map(|view| {
+                probes
+                    .iter()
+                    .map(|p| view.colour(p))
+                    .collect::<Option<Vec<_>>>()
+            })
+            .collect();
+        if profiles.len() < 2 {
+            return None;
+        }
+        let contrasts: Vec<Vec<[f32; 3]>> = profiles.iter().map(|p| contrast(p)).collect();
+        let costs: Vec<f32> = (0..offsets.len())
+            .map(|j| {
+                (j * patch.len()..(j + 1) * patch.len())
+                    .flat_map(|k| (0..3).map(move |c| (k, c)))
+                    .map(|(k, c)| variance(contrasts.iter().map(|p| p[k][c])))
+                    .sum()
+            })
+            .collect();
+        let mean = costs.iter().sum::<f32>() / costs.len() as f32;
+        (mean > 0.0).then(|| costs.iter().map(|c| c / mean).collect())
+    }
+
+    /// The offset of the lowest cost, between steps.
+    fn minimum(&self, costs: &[f32]) -> f32 {
+        let step = self.half_range / self.steps_per_side.max(1) as f32;
+        let best = (0..costs.len())
+            .min_by(|&a, &b| costs[a].total_cmp(&costs[b]))
+            .unwrap_or(costs.len() / 2);
+        self.offsets()[best] + step * parabola_vertex(costs, best)
+    }
+}
+
+/// Cost profiles summed `passes` times over each vertex and its neighbours
+/// (vertices without a profile add nothing): the offset a neighbourhood
+/// agrees on, as a larger patch would find it.
+fn pooled(costs: Vec<Option<Vec<f32>>>, neighbours: &[Vec<u32>], passes: usize) -> Vec<Option<Vec<f32>>> {
+    let mut current = costs;
+    for _ in 0..passes {
+        current = (0..current.len())
+            .map(|i| {
+                std::iter::once(i)
+                    .chain(neighbours[i].iter().map(|&u| u as usize))
+                    .filter_map(|j| current[j].as_ref())
+                    .fold(None, |sum: Option<Vec<f32>>, c| {
+                        Some(match sum {
+                            Some(s) => s.iter().zip(c).map(|(a, b)| a + b).collect(),
+                            None => c.clone(),
+                        })
+                    })
+            })
+            .collect();
+    }
+    current
+}
+
+/// Two unit vectors spanning the plane normal to `normal`.
+fn tangents(normal: &Vector3<f32>) -> (Vector3<f32>, Vector3<f32>) {
+    let helper = if normal.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let t1 = normal.cross(&helper).try_normalize(1e-12).unwrap_or_else(Vector3::z);
+    (t1, normal.cross(&t1))
+}
+
+/// Each channel divided by its mean along the profile, minus one.
+fn contrast(profile: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    let n = profile.len() as f32;
+    let mean: [f32; 3] = std::array::from_fn(|c| profile.iter().map(|s| s[c]).sum::<f32>() / n);
+    profile
+        .iter()
+        .map(|s| std::array::from_fn(|c| s[c] / (mean[c] + 1e-3) - 1.0))
+        .collect()
+}
+
+fn variance(values: impl Iterator<Item = f32> + Clone) -> f32 {
+    let n = values.clone().count().max(1) as f32;
+    let mean = values.clone().sum::<f32>() / n;
+    values.map(|v| (v - mean) * (v - mean)).sum::<f32>() / n
+}
+
+/// Sub-step position of a discrete minimum at `best` from its neighbours'
+/// costs (−0.5…0.5 steps; 0 at the ends or on a flat profile).
+fn parabola_vertex(costs: &[f32], best: usize) -> f32 {
+    if best == 0 || best + 1 >= costs.len() {
+        return 0.0;
+    }
+    let (a, b, c) = (costs[best - 1], costs[best], costs[best + 1]);
+    let curvature = a - 2.0 * b + c;
+    if curvature <= 0.0 {
+        return 0.0;
+    }
+    (0.5 * (a - c) / curvature).clamp(-0.5, 0.5)
+}
+
+/// Per vertex, the vertices it shares a triangle with.
+fn neighbours(vertex_count: usize, faces: &[[u32; 3]]) -> Vec<Vec<u32>> {
+    let mut neighbours = vec![Vec::new(); vertex_count];
+    for face in faces {
+        for (i, &v) in face.iter().enumerate() {
+            for (j, &u) in face.iter().enumerate() {
+                if i != j {
+                    neighbours[v as usize].push(u);
+                }
+            }
+        }
+    }
+    for list in &mut neighbours {
+        list.sort_unstable();
+        list.dedup();
+    }
+    neighbours
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_parabola_finds_a_minimum_between_steps() {
+        // Costs of (x − 0.25)² at −1, 0, 1.
+        let costs = [1.5625f32, 0.0625, 0.5625];
+        assert!((parabola_vertex(&costs, 1) - 0.25).abs() < 1e-5);
+        assert_eq!(parabola_vertex(&costs, 0), 0.0);
+    }
+
+    #[test]
+    fn pooling_lets_neighbours_outvote_a_stray_minimum() {
+        // Three vertices of one triangle; the first's profile points the
+        // other way, the third has none.
+        let ring = neighbours(3, &[[0u32, 1, 2]]);
+        let costs = vec![Some(vec![0.5, 1.0, 1.5]), Some(vec![1.5, 1.2, 0.3]), None];
+        let pooled = pooled(costs.clone(), &ring, 1);
+        assert_eq!(pooled[0], Some(vec![2.0, 2.2, 1.8]));
+        assert_eq!(pooled[2], Some(vec![2.0, 2.2, 1.8]), "filled from its neighbours");
+        assert_eq!(pooled(costs.clone(), &ring, 0), costs);
+    }
+
+    #[test]
+    fn contrast_cancels_gain() {
+        let dim = contrast(&[[0.2, 0.4, 0.6], [0.4, 0.4, 0.3]]);
+        let bright = contrast(&[[0.26, 0.52, 0.78], [0.52, 0.52, 0.39]]);
+        for (a, b) in dim.iter().zip(&bright) {
+            for c in 0..3 {
+                assert!((a[c] - b[c]).abs() < 0.01, "{dim:?} {bright:?}");
+            }
+        }
+    }
+}

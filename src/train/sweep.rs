@@ -1,0 +1,252 @@
+//! Choosing the surface sweep of a trained model: every candidate setting
+//! applied to the finest level of rendered validation frame sets (the
+//! shape prior's validation subjects, which neither the networks nor the
+//! evaluation ever see), scored by the surface distance s2m.
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use nalgebra::Point3;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::data::SampleSource;
+use super::prior::VALIDATION_SEED_BASE;
+use crate::eval::SurfaceDistance;
+use crate::model::bundle::ModelBundle;
+use crate::model::preprocess::network_views;
+use crate::model::surface_sweep::SurfaceSweep;
+use crate::model::tensor_points;
+use crate::model::tofu::Tofu;
+use crate::rig::Rig;
+use crate::synth::FaceModel;
+
+/// How much a chosen sweep may raise the median v2v of the finest level
+/// (the same 5 % the tracking settings are held to).
+pub const V2V_TOLERANCE: f64 = 0.05;
+
+/// What the search tries and on what.
+#[derive(Debug, Clone)]
+pub struct SweepSettings {
+    /// First-round half ranges to try, model world units.
+    pub half_ranges: Vec<f32>,
+    /// Offsets per side of every candidate.
+    pub steps_per_side: usize,
+    /// Round counts to try.
+    pub rounds: Vec<usize>,
+    /// Cost pooling pass counts to try.
+    pub pooling_passes: Vec<usize>,
+    /// Facing thresholds (cosines) to try.
+    pub min_facings: Vec<f32>,
+    /// Patch spacings to try, model world units.
+    pub patch_spacings: Vec<f32>,
+    /// Validation subjects.
+    pub validation_subjects: u64,
+    /// Rendered validation frame sets.
+    pub validation_frames: usize,
+    /// Views per validation frame set.
+    pub views: usize,
+    /// Seed of the validation poses and views.
+    pub seed: u64,
+}
+
+/// One tried setting and the finest level's errors on the validation set.
+#[derive(Debug, Clone)]
+pub struct SweepTrial {
+    /// `None` = no sweep.
+    pub sweep: Option<SurfaceSweep>,
+    /// s2m median and mean, mm.
+    pub s2m_mm: (f64, f64),
+    /// v2v median and mean, mm.
+    pub v2v_mm: (f64, f64),
+}
+
+/// The search's outcome.
+pub struct SweepSelection {
+    /// Every setting tried, no sweep first.
+    pub trials: Vec<SweepTrial>,
+    /// Index of the chosen trial (lowest median s2m within the v2v
+    /// tolerance; 0, no sweep, when none is).
+    pub chosen: usize,
+    /// The input bundle with the chosen sweep.
+    pub bundle: ModelBundle,
+}
+
+/// Tries every combination of `settings` on `bundle` and returns the best.
+pub fn select_surface_sweep(
+    model: &FaceModel,
+    rig: &Rig,
+    bundle: &ModelBundle,
+    settings: &SweepSettings,
+    mut progress: impl FnMut(&str),
+) -> Result<SweepSelection> {
+    let device = Device::Cpu;
+    let config = &bundle.config;
+    let finest = &bundle.hierarchy.levels[0];
+    let ids = finest
+        .template_ids
+        .as_ref()
+        .context("the bundle's finest level has no template indices")?;
+    let mut plain = bundle.clone();
+    plain.config.surface_sweep = None;
+    let tofu = Tofu::for_rig(&plain, rig, &device)?;
+    let candidates = candidates(settings);
+    let longest_sweeps = longest_sweeps(&candidates);
+    let surface = SurfaceDistance::new(finest);
+    let source = SampleSource::new(
+        model,
+        rig,
+        VALIDATION_SEED_BASE..VALIDATION_SEED_BASE + settings.validation_subjects,
+        config.metres_per_unit,
+    );
+    let mm = config.metres_per_unit * 1000.0;
+    let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
+    let mut s2m = vec![Vec::new(); candidates.len()];
+    let mut v2v = vec![Vec::new(); candidates.len()];
+    for frame in 0..settings.validation_frames {
+        progress(&format!(
+            "validation frame set {}/{}",
+            frame + 1,
+            settings.validation_frames
+        ));
+        let sample = source.sample(settings.views, &mut rng);
+        let images: Vec<_> = sample.images.iter().collect();
+        let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
+        let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
+        let unswept = tofu.reconstruct(&inputs, &projections)?.levels.swap_remove(0);
+        let truth: Vec<Point3<f32>> = ids
+            .iter()
+            .map(|&i| sample.face_vertices[i as usize])
+            .collect();
+        let mut score = |c: usize, predicted: &[Point3<f32>]| {
+            for (i, t) in truth.iter().enumerate() {
+                s2m[c].push(surface.distance(t, i, predicted) as f64 * mm);
+                v2v[c].push((predicted[i] - t).norm() as f64 * mm);
+            }
+        };
+        score(0, &tensor_points(&unswept)?);
+        // Candidates differing only in their round count share their sweep:
+        // each is read off the longest one after its round.
+        for (longest, rounds) in &longest_sweeps {
+            let mut by_round = longest.rounds(&inputs, &projections, &unswept, &finest.faces)?;
+            for (r, points) in (1..).zip(&mut by_round) {
+                if let Some(&c) = rounds.get(&r) {
+                    score(c, &points);
+                }
+            }
+        }
+    }
+    let trials: Vec<SweepTrial> = candidates
+        .into_iter()
+        .zip(s2m.into_iter().zip(v2v))
+        .map(|(sweep, (s, v))| SweepTrial {
+            sweep,
+            s2m_mm: median_and_mean(s),
+            v2v_mm: median_and_mean(v),
+        })
+        .collect();
+    // The sweep moves vertices along their normals onto the surface; where
+    // it finds the wrong one it costs correspondence, so a setting may not
+    // raise the median v2v by more than `V2V_TOLERANCE`.
+    let v2v_bound = trials[0].v2v_mm.0 * (1.0 + V2V_TOLERANCE);
+    let chosen = (0..trials.len())
+        .filter(|&t| trials[t].v2v_mm.0 <= v2v_bound)
+        .min_by(|&a, &b| trials[a].s2m_mm.0.total_cmp(&trials[b].s2m_mm.0))
+        .context("no trials")?;
+    let mut chosen_bundle = plain;
+    chosen_bundle.config.surface_sweep = trials[chosen].sweep;
+    Ok(SweepSelection {
+        trials,
+        chosen,
+        bundle: chosen_bundle,
+    })
+}
+
+/// No sweep, then every combination of the settings' lists.
+fn candidates(settings: &SweepSettings) -> Vec<Option<SurfaceSweep>> {
+    let mut out = vec![None];
+    for &half_range in &settings.half_ranges {
+        for &rounds in &settings.rounds {
+            for &pooling_passes in &settings.pooling_passes {
+                for &min_facing in &settings.min_facings {
+                    for &patch_spacing in &settings.patch_spacings {
+                        out.push(Some(SurfaceSweep {
+                            half_range,
+                            steps_per_side: settings.steps_per_side,
+                            rounds,
+                            pooling_passes,
+                            min_facing,
+                            patch_spacing,
+                        }));
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Per candidate setting but its round count, the one with the most rounds
+/// and the candidate index of every round count of it.
+fn longest_sweeps(
+    candidates: &[Option<SurfaceSweep>],
+) -> Vec<(SurfaceSweep, std::collections::HashMap<usize, usize>)> {
+    let mut out: Vec<(SurfaceSweep, std::collections::HashMap<usize, usize>)> = Vec::new();
+    for (c, sweep) in candidates.iter().enumerate() {
+        let Some(sweep) = sweep else { continue };
+        let key = SurfaceSweep { rounds: 0, ..*sweep };
+        match out
+            .iter_mut()
+            .find(|(s, _)| SurfaceSweep { rounds: 0, ..*s } == key)
+        {
+            Some((longest, rounds)) => {
+                longest.rounds = longest.rounds.max(sweep.rounds);
+                rounds.insert(sweep.rounds, c);
+            }
+            None => out.push((*sweep, std::collections::HashMap::from([(sweep.rounds, c)]))),
+        }
+    }
+    out
+}
+
+fn median_and_mean(mut values: Vec<f64>) -> (f64, f64) {
+    values.sort_by(f64::total_cmp);
+    let median = values.get(values.len() / 2).copied().unwrap_or(f64::NAN);
+    let mean = values.iter().sum::<f64>() / values.len().max(1) as f64;
+    (median, mean)
+}
+
+/// The trials as a markdown table, the chosen one in bold.
+pub fn markdown(selection: &SweepSelection, mm_per_unit: f64) -> String {
+    let mut out = String::from(
+        "| half range (mm) | rounds | pooling passes | min facing (cos) | patch spacing (mm) | s2m median | s2m mean | v2v median | v2v mean |\n|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for (i, t) in selection.trials.iter().enumerate() {
+        let mut cells: Vec<String> = match t.sweep {
+            Some(s) => vec![
+                format!("{:.1}", s.half_range as f64 * mm_per_unit),
+                s.rounds.to_string(),
+                s.pooling_passes.to_string(),
+                s.min_facing.to_string(),
+                format!("{:.1}", s.patch_spacing as f64 * mm_per_unit),
+            ],
+            None => {
+                let mut cells = vec![String::new(); 5];
+                cells[0] = "no sweep".into();
+                cells
+            }
+        };
+        cells.push(format!("{:.2} mm", t.s2m_mm.0));
+        if i == selection.chosen {
+            for cell in cells.iter_mut().filter(|c| !c.is_empty()) {
+                *cell = format!("**{cell}**");
+            }
+        }
+        cells.extend([
+            format!("{:.2} mm", t.s2m_mm.1),
+            format!("{:.2} mm", t.v2v_mm.0),
+            format!("{:.2} mm", t.v2v_mm.1),
+        ]);
+        out.push_str(&format!("| {} |\n", cells.join(" | ")));
+    }
+    out
+}

@@ -1,0 +1,94 @@
+//! The surface sweep on the synthetic rig, where the true surface is known:
+//! the true finest-level vertices pushed 3 mm off along their normals are
+//! brought most of the way back, and vertices on the surface stay near it.
+
+mod common;
+
+use candle_core::{Device, Tensor};
+use nalgebra::Point3;
+use rand::SeedableRng;
+use tofu_rig::eval::SurfaceDistance;
+use tofu_rig::mesh::vertex_normals;
+use tofu_rig::model::bundle::ModelBundle;
+use tofu_rig::model::preprocess::network_views;
+use tofu_rig::model::surface_sweep::SurfaceSweep;
+use tofu_rig::model::tensor_points;
+use tofu_rig::rig::Rig;
+use tofu_rig::train::data::SampleSource;
+
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
+#[test]
+fn the_sweep_brings_vertices_pushed_off_the_surface_back() {
+    let device = Device::Cpu;
+    let model = common::face_model();
+    let rig = Rig::load(&common::rig_config("synthetic-8cam.toml")).expect("rig");
+    let bundle = ModelBundle::load(
+        &common::repo_root().join("models/tofu-lite.safetensors"),
+        &device,
+    )
+    .expect("model");
+    let config = &bundle.config;
+    let level0 = &bundle.hierarchy.levels[0];
+    let ids = level0.template_ids.as_ref().expect("template ids");
+    let source = SampleSource::new(model, &rig, [4], config.metres_per_unit);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let sample = source.sample(8, &mut rng);
+    let images: Vec<_> = sample.images.iter().collect();
+    let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
+    let (inputs, projections) = network_views(&images, &cameras, config, &device).expect("views");
+    let truth: Vec<Point3<f32>> = ids
+        .iter()
+        .map(|&t| sample.face_vertices[t as usize])
+        .collect();
+    let mm = config.metres_per_unit as f32 * 1000.0;
+    let normals = vertex_normals(&truth, &level0.faces);
+    let pushed: Vec<f32> = truth
+        .iter()
+        .zip(&normals)
+        .flat_map(|(p, n)| {
+            let q = p + n * (3.0 / mm);
+            [q.x, q.y, q.z]
+        })
+        .collect();
+    let pushed = Tensor::from_vec(pushed, (truth.len(), 3), &device).expect("tensor");
+    let sweep = SurfaceSweep {
+        half_range: 6.0 / mm,
+        steps_per_side: 6,
+        rounds: 4,
+        pooling_passes: 0,
+        min_facing: 0.3,
+        patch_spacing: 3.0 / mm,
+    };
+    let surface = SurfaceDistance::new(level0);
+    let s2m_mm = |points: &Tensor| {
+        let predicted = tensor_points(points).expect("points");
+        median(
+            truth
+                .iter()
+                .enumerate()
+                .map(|(i, t)| (surface.distance(t, i, &predicted) * mm) as f64)
+                .collect(),
+        )
+    };
+    let before = s2m_mm(&pushed);
+    let after = s2m_mm(
+        &sweep
+            .refine(&inputs, &projections, &pushed, &level0.faces)
+            .expect("sweep"),
+    );
+    assert!((before - 3.0).abs() < 0.2, "start {before:.2} mm");
+    assert!(after < 1.5, "3 mm off → {after:.2} mm");
+
+    let on_surface: Vec<f32> = truth.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
+    let on_surface = Tensor::from_vec(on_surface, (truth.len(), 3), &device).expect("tensor");
+    let stayed = s2m_mm(
+        &sweep
+            .refine(&inputs, &projections, &on_surface, &level0.faces)
+            .expect("sweep"),
+    );
+    assert!(stayed < 1.0, "on the surface → {stayed:.2} mm");
+}
