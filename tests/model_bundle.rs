@@ -163,6 +163,7 @@ fn a_hierarchy_that_does_not_fit_the_global_net_is_refused() -> Result<()> {
 fn shape_prior_round_trips_and_must_match_the_coarsest_level() -> Result<()> {
     use nalgebra::Point3;
     use tofu_rig::model::shape_prior::ShapePrior;
+    use tofu_rig::model::surface_sweep::SurfaceSweep;
     let dir = tempfile::tempdir()?;
     let hierarchy = hierarchy()?;
     let coarsest = hierarchy.levels.last().map_or(0, |l| l.vertex_count);
@@ -183,11 +184,35 @@ fn shape_prior_round_trips_and_must_match_the_coarsest_level() -> Result<()> {
         shape_prior: Some(ShapePrior::from_shapes(&shapes(coarsest), 3, 0.5)),
     };
     bundle.config.global_rotations = 4;
+    bundle.config.surface_sweep = Some(SurfaceSweep {
+        half_range: 0.4,
+        steps_per_side: 6,
+        rounds: 6,
+        pooling_passes: 1,
+        min_facing: 0.7,
+        patch_spacing: 0.3,
+    });
     let path = dir.path().join("prior.safetensors");
     bundle.save(&path)?;
     let back = ModelBundle::load(&path, &Device::Cpu)?;
     assert_eq!(back.shape_prior, bundle.shape_prior);
     assert_eq!(back.config.global_rotations, 4);
+    assert_eq!(back.config.surface_sweep, bundle.config.surface_sweep);
+
+    let mut unusable = bundle.clone();
+    unusable.config.surface_sweep = Some(SurfaceSweep {
+        steps_per_side: 0,
+        ..bundle.config.surface_sweep.unwrap()
+    });
+    let zero_steps = dir.path().join("zero-steps.safetensors");
+    unusable.save(&zero_steps)?;
+    let error = ModelBundle::load(&zero_steps, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("zero-steps.safetensors") && error.contains("steps_per_side"),
+        "{error}"
+    );
 
     bundle.shape_prior = Some(ShapePrior::from_shapes(&shapes(coarsest + 1), 3, 0.5));
     let wrong = dir.path().join("wrong.safetensors");
@@ -203,10 +228,14 @@ fn shape_prior_round_trips_and_must_match_the_coarsest_level() -> Result<()> {
 }
 
 #[test]
-fn bundles_without_grid_rotations_use_one_grid() -> Result<()> {
+fn bundles_without_grid_rotations_or_a_sweep_use_one_grid_and_no_sweep() -> Result<()> {
     let mut json = serde_json::to_value(ModelConfig::lite(341))?;
-    json.as_object_mut().map(|o| o.remove("global_rotations"));
+    if let Some(fields) = json.as_object_mut() {
+        fields.remove("global_rotations");
+        fields.remove("surface_sweep");
+    }
     let config: ModelConfig = serde_json::from_value(json)?;
     assert_eq!(config.global_rotations, 1);
+    assert_eq!(config.surface_sweep, None);
     Ok(())
 }

@@ -347,6 +347,11 @@ impl ModelBundle {
             .ok_or_else(|| fail(format!("no `{CONFIG_KEY}` metadata")))?;
         let config: ModelConfig =
             serde_json::from_str(config_text).map_err(|e| fail(format!("`{CONFIG_KEY}`: {e}")))?;
+        if let Some(sweep) = &config.surface_sweep {
+            sweep
+                .check()
+                .map_err(|e| fail(format!("`{CONFIG_KEY}` surface_sweep: {e}")))?;
+        }
         let all = candle_core::safetensors::load_buffer(bytes, device)
             .map_err(|e| fail(e.to_string()))?;
         let mut global = HashMap::new();

@@ -110,6 +110,30 @@ impl SweepView {
 }
 
 impl SurfaceSweep {
+    /// Settings a sweep can run with: a positive finite range, a finite
+    /// patch spacing, a facing cosine in −1…1, at least one offset per side.
+    pub fn check(&self) -> std::result::Result<(), String> {
+        if !(self.half_range.is_finite() && self.half_range > 0.0) {
+            return Err(format!(
+                "half_range {} is not a positive length",
+                self.half_range
+            ));
+        }
+        if !(self.patch_spacing.is_finite() && self.patch_spacing >= 0.0) {
+            return Err(format!(
+                "patch_spacing {} is not a length",
+                self.patch_spacing
+            ));
+        }
+        if !(-1.0..=1.0).contains(&self.min_facing) {
+            return Err(format!("min_facing {} is not a cosine", self.min_facing));
+        }
+        if self.steps_per_side == 0 {
+            return Err("steps_per_side is 0".into());
+        }
+        Ok(())
+    }
+
     /// The finest level `points` (N, 3) moved along their normals (mesh
     /// `faces`) onto where the views of `inputs` (V, 3, H, W network inputs)
     /// and `projections` (V, 3, 4) agree.
@@ -173,7 +197,7 @@ impl SurfaceSweep {
 
     /// Offsets tried along a normal, model world units.
     fn offsets(&self) -> Vec<f32> {
-        let steps = self.steps_per_side.max(1) as i32;
+        let steps = self.steps_per_side as i32;
         let step = self.half_range / steps as f32;
         (-steps..=steps).map(|j| j as f32 * step).collect()
     }
@@ -231,7 +255,7 @@ impl SurfaceSweep {
 
     /// The offset of the lowest cost, between steps.
     fn minimum(&self, costs: &[f32]) -> f32 {
-        let step = self.half_range / self.steps_per_side.max(1) as f32;
+        let step = self.half_range / self.steps_per_side as f32;
         let best = (0..costs.len())
             .min_by(|&a, &b| costs[a].total_cmp(&costs[b]))
             .unwrap_or(costs.len() / 2);
@@ -242,7 +266,11 @@ impl SurfaceSweep {
 /// Cost profiles summed `passes` times over each vertex and its neighbours
 /// (vertices without a profile add nothing): the offset a neighbourhood
 /// agrees on, as a larger patch would find it.
-fn pooled(costs: Vec<Option<Vec<f32>>>, neighbours: &[Vec<u32>], passes: usize) -> Vec<Option<Vec<f32>>> {
+fn pooled(
+    costs: Vec<Option<Vec<f32>>>,
+    neighbours: &[Vec<u32>],
+    passes: usize,
+) -> Vec<Option<Vec<f32>>> {
     let mut current = costs;
     for _ in 0..passes {
         current = (0..current.len())
@@ -269,7 +297,10 @@ fn tangents(normal: &Vector3<f32>) -> (Vector3<f32>, Vector3<f32>) {
     } else {
         Vector3::y()
     };
-    let t1 = normal.cross(&helper).try_normalize(1e-12).unwrap_or_else(Vector3::z);
+    let t1 = normal
+        .cross(&helper)
+        .try_normalize(1e-12)
+        .unwrap_or_else(Vector3::z);
     (t1, normal.cross(&t1))
 }
 
@@ -340,9 +371,13 @@ mod tests {
         // other way, the third has none.
         let ring = neighbours(3, &[[0u32, 1, 2]]);
         let costs = vec![Some(vec![0.5, 1.0, 1.5]), Some(vec![1.5, 1.2, 0.3]), None];
-        let pooled = pooled(costs.clone(), &ring, 1);
-        assert_eq!(pooled[0], Some(vec![2.0, 2.2, 1.8]));
-        assert_eq!(pooled[2], Some(vec![2.0, 2.2, 1.8]), "filled from its neighbours");
+        let once = pooled(costs.clone(), &ring, 1);
+        assert_eq!(once[0], Some(vec![2.0, 2.2, 1.8]));
+        assert_eq!(
+            once[2],
+            Some(vec![2.0, 2.2, 1.8]),
+            "filled from its neighbours"
+        );
         assert_eq!(pooled(costs.clone(), &ring, 0), costs);
     }
 

@@ -90,6 +90,11 @@ pub fn select_surface_sweep(
     plain.config.surface_sweep = None;
     let tofu = Tofu::for_rig(&plain, rig, &device)?;
     let candidates = candidates(settings);
+    for sweep in candidates.iter().flatten() {
+        sweep
+            .check()
+            .map_err(|e| anyhow::anyhow!("surface sweep settings: {e}"))?;
+    }
     let longest_sweeps = longest_sweeps(&candidates);
     let surface = SurfaceDistance::new(finest);
     let source = SampleSource::new(
@@ -112,7 +117,10 @@ pub fn select_surface_sweep(
         let images: Vec<_> = sample.images.iter().collect();
         let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
         let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
-        let unswept = tofu.reconstruct(&inputs, &projections)?.levels.swap_remove(0);
+        let unswept = tofu
+            .reconstruct(&inputs, &projections)?
+            .levels
+            .swap_remove(0);
         let truth: Vec<Point3<f32>> = ids
             .iter()
             .map(|&i| sample.face_vertices[i as usize])
@@ -193,7 +201,10 @@ fn longest_sweeps(
     let mut out: Vec<(SurfaceSweep, std::collections::HashMap<usize, usize>)> = Vec::new();
     for (c, sweep) in candidates.iter().enumerate() {
         let Some(sweep) = sweep else { continue };
-        let key = SurfaceSweep { rounds: 0, ..*sweep };
+        let key = SurfaceSweep {
+            rounds: 0,
+            ..*sweep
+        };
         match out
             .iter_mut()
             .find(|(s, _)| SurfaceSweep { rounds: 0, ..*s } == key)
