@@ -102,6 +102,9 @@ struct ReplayArgs {
     /// Stop after this many frame sets.
     #[arg(long)]
     max_sets: Option<u64>,
+    /// Skip the bundle's surface sweep of the finest level: about 3 s less per 8-view frame set on 2 cores, the network's correspondence and smoothness kept, twice the surface distance (docs/training.md).
+    #[arg(long)]
+    no_surface_sweep: bool,
     /// Machine-readable summary (JSON).
     #[arg(long)]
     report: Option<PathBuf>,
@@ -137,6 +140,9 @@ struct LiveArgs {
     /// Reconstruct only complete frame sets.
     #[arg(long)]
     complete_only: bool,
+    /// Skip the bundle's surface sweep of the finest level: about 3 s less per 8-view frame set on 2 cores, the network's correspondence and smoothness kept, twice the surface distance (docs/training.md).
+    #[arg(long)]
+    no_surface_sweep: bool,
     /// Write rerun's chunk manifest (the .rrd footer, for random access) into --rrd: rerun keeps it in memory until the file closes, so memory grows with the session; without it memory stays flat and `rerun rrd optimize` adds it afterwards.
     #[arg(long, requires = "rrd")]
     rrd_manifest: bool,
@@ -788,12 +794,24 @@ fn load_face_model(
     Ok(tofu_rig::synth::FaceModel::load(&face_model_dir(explicit))?)
 }
 
+/// The bundle replay and live reconstruct with, its surface sweep dropped
+/// when asked.
+fn load_reconstruction_bundle(
+    path: &std::path::Path,
+    no_surface_sweep: bool,
+) -> anyhow::Result<tofu_rig::model::bundle::ModelBundle> {
+    let mut bundle = tofu_rig::model::bundle::ModelBundle::load(path, &candle_core::Device::Cpu)?;
+    if no_surface_sweep {
+        bundle.config.surface_sweep = None;
+    }
+    Ok(bundle)
+}
+
 fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     use tofu_rig::pipeline::replay::{ReplaySettings, replay};
 
     let recording = args.source.open()?;
-    let bundle =
-        tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
+    let bundle = load_reconstruction_bundle(&args.model, args.no_surface_sweep)?;
     let settings = ReplaySettings {
         range: args.source.range(&recording),
         max_sets: args.max_sets,
@@ -943,8 +961,7 @@ fn live(args: LiveArgs) -> anyhow::Result<()> {
     use tofu_rig::pipeline::record::StopWhen;
 
     let rig = Rig::load(&args.rig)?;
-    let bundle =
-        tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
+    let bundle = load_reconstruction_bundle(&args.model, args.no_surface_sweep)?;
     let sample_every = seconds(Some(args.sample_every_s), "--sample-every-s")?
         .unwrap_or(std::time::Duration::from_secs(10));
     let settings = LiveSettings {
