@@ -1218,6 +1218,7 @@ fn print_report(text: &str, path: Option<&Path>) -> anyhow::Result<()> {
 
 fn surface_sweep(args: SurfaceSweepArgs) -> anyhow::Result<()> {
     use tofu_rig::train::sweep::{SweepSettings, markdown, select_surface_sweep};
+    use tofu_rig::train::validation::{VALIDATION_SEED_BASE, ValidationSet};
     let rig = Rig::load(&args.rig)?;
     check_view_count(args.views, &rig, &args.rig)?;
     let model = load_face_model(args.face_model.as_deref())?;
@@ -1240,10 +1241,12 @@ fn surface_sweep(args: SurfaceSweepArgs) -> anyhow::Result<()> {
             .iter()
             .map(|mm| (*mm as f64 / mm_per_unit) as f32)
             .collect(),
-        validation_subjects: args.validation_subjects.max(1),
-        validation_frames: args.frames.max(1),
-        views: args.views,
-        seed: args.seed,
+        validation: ValidationSet {
+            subjects: args.validation_subjects.max(1),
+            frames: args.frames.max(1),
+            views: args.views,
+            seed: args.seed,
+        },
     };
     let selection = select_surface_sweep(&model, &rig, &bundle, &settings, |message| {
         tracing::info!("{message}")
@@ -1254,12 +1257,12 @@ fn surface_sweep(args: SurfaceSweepArgs) -> anyhow::Result<()> {
         "# Surface sweep of {}\n\nCommand: `{}`\n\nValidation: {} frame sets of {} views rendered on rig {}, subjects {}–{} (never seen by the networks nor the evaluation), pose seed {}; errors over every finest-level vertex (s2m: ground-truth vertex to the predicted surface). {} offsets per side. Chosen: lowest median s2m among the settings that raise the median v2v by at most {:.0} %. Written to {}. {:.1} s on this machine (CPU).\n\n{}",
         args.model.display(),
         command.join(" "),
-        settings.validation_frames,
-        settings.views,
+        settings.validation.frames,
+        settings.validation.views,
         args.rig.display(),
-        tofu_rig::train::prior::VALIDATION_SEED_BASE,
-        tofu_rig::train::prior::VALIDATION_SEED_BASE + settings.validation_subjects - 1,
-        settings.seed,
+        VALIDATION_SEED_BASE,
+        VALIDATION_SEED_BASE + settings.validation.subjects - 1,
+        settings.validation.seed,
         settings.steps_per_side,
         tofu_rig::train::sweep::V2V_TOLERANCE * 100.0,
         args.out.display(),
@@ -1272,6 +1275,7 @@ fn surface_sweep(args: SurfaceSweepArgs) -> anyhow::Result<()> {
 
 fn shape_prior(args: ShapePriorArgs) -> anyhow::Result<()> {
     use tofu_rig::train::prior::{PriorSettings, markdown, select_shape_prior};
+    use tofu_rig::train::validation::{VALIDATION_SEED_BASE, ValidationSet};
     let rig = Rig::load(&args.rig)?;
     check_view_count(args.views, &rig, &args.rig)?;
     let model = load_face_model(args.face_model.as_deref())?;
@@ -1284,10 +1288,12 @@ fn shape_prior(args: ShapePriorArgs) -> anyhow::Result<()> {
         components: args.components.clone(),
         noise_variances: args.noise_variances.clone(),
         rotations: args.rotations.clone(),
-        validation_subjects: args.validation_subjects.max(1),
-        validation_frames: args.frames.max(1),
-        views: args.views,
-        seed: args.seed,
+        validation: ValidationSet {
+            subjects: args.validation_subjects.max(1),
+            frames: args.frames.max(1),
+            views: args.views,
+            seed: args.seed,
+        },
     };
     let selection = select_shape_prior(&model, &rig, &bundle, &settings, |message| {
         tracing::info!("{message}")
@@ -1302,12 +1308,12 @@ fn shape_prior(args: ShapePriorArgs) -> anyhow::Result<()> {
         settings.subjects,
         tofu_rig::train::data::TRAINING_SEED_BASE,
         settings.expressions,
-        settings.validation_frames,
-        settings.views,
+        settings.validation.frames,
+        settings.validation.views,
         args.rig.display(),
-        tofu_rig::train::prior::VALIDATION_SEED_BASE,
-        tofu_rig::train::prior::VALIDATION_SEED_BASE + settings.validation_subjects - 1,
-        settings.seed,
+        VALIDATION_SEED_BASE,
+        VALIDATION_SEED_BASE + settings.validation.subjects - 1,
+        settings.validation.seed,
         chosen.rotations,
         match chosen.prior {
             Some((k, n)) => format!("a prior of {k} components with noise variance {n}"),

@@ -10,6 +10,7 @@ pub mod adam;
 pub mod data;
 pub mod prior;
 pub mod sweep;
+pub mod validation;
 
 use std::collections::HashMap;
 use std::io::Write;

@@ -10,19 +10,15 @@ use nalgebra::Point3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::data::{SampleSource, TRAINING_SEED_BASE};
+use super::data::TRAINING_SEED_BASE;
+use super::validation::ValidationSet;
 use crate::model::bundle::ModelBundle;
-use crate::model::preprocess::network_views;
 use crate::model::shape_prior::ShapePrior;
 use crate::model::tensor_points;
 use crate::model::tofu::{Tofu, fixed_rotations};
 use crate::rig::Rig;
 use crate::synth::sample::{sample_expression, sample_identity};
 use crate::synth::{FaceModel, FaceParams};
-
-/// First validation subject seed: above every training subject, far from
-/// the evaluation seeds (1…8).
-pub const VALIDATION_SEED_BASE: u64 = 2_000_000;
 
 /// What the search builds and tries.
 #[derive(Debug, Clone)]
@@ -37,14 +33,8 @@ pub struct PriorSettings {
     pub noise_variances: Vec<f32>,
     /// Global grid counts to try (1 = unrotated only).
     pub rotations: Vec<usize>,
-    /// Validation subjects.
-    pub validation_subjects: u64,
-    /// Rendered validation frame sets.
-    pub validation_frames: usize,
-    /// Views per validation frame set.
-    pub views: usize,
-    /// Seed of the validation poses and views.
-    pub seed: u64,
+    /// Where the trials are measured.
+    pub validation: ValidationSet,
 }
 
 /// One tried setting and its coarsest-level v2v error on the validation set.
@@ -137,13 +127,6 @@ pub fn select_shape_prior(
     let tofu = Tofu::for_rig(&plain, rig, &device)?;
     let most_grids = settings.rotations.iter().copied().max().unwrap_or(1);
     let rotations = fixed_rotations(most_grids - 1, &device)?;
-    let source = SampleSource::new(
-        model,
-        rig,
-        VALIDATION_SEED_BASE..VALIDATION_SEED_BASE + settings.validation_subjects,
-        config.metres_per_unit,
-    );
-    let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let candidates: Vec<(usize, Option<(usize, f32)>)> = settings
         .rotations
         .iter()
@@ -161,23 +144,22 @@ pub fn select_shape_prior(
         .map(|(_, p)| p.map(|(k, n)| full.truncated(k, n)))
         .collect();
     let mut errors = vec![Vec::new(); candidates.len()];
-    for frame in 0..settings.validation_frames {
+    let validation = &settings.validation;
+    for (frame, set) in validation.frames(model, rig, config, &device).enumerate() {
         progress(&format!(
             "validation frame set {}/{}",
             frame + 1,
-            settings.validation_frames
+            validation.frames
         ));
-        let sample = source.sample(settings.views, &mut rng);
-        let images: Vec<_> = sample.images.iter().collect();
-        let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
-        let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
-        let (features, _) = tofu.features(&inputs)?;
+        let set = set?;
+        let (sample, projections) = (&set.sample, &set.projections);
+        let (features, _) = tofu.features(&set.inputs)?;
         let mut runs = vec![tensor_points(
-            &tofu.global().predict(&features, &projections)?,
+            &tofu.global().predict(&features, projections)?,
         )?];
         for rotation in &rotations {
             let rotated = tofu.global().rotated(rotation)?;
-            runs.push(tensor_points(&rotated.predict(&features, &projections)?)?);
+            runs.push(tensor_points(&rotated.predict(&features, projections)?)?);
         }
         let truth: Vec<Point3<f32>> = ids
             .iter()

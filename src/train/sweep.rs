@@ -6,14 +6,10 @@
 use anyhow::{Context, Result};
 use candle_core::Device;
 use nalgebra::Point3;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 
-use super::data::SampleSource;
-use super::prior::VALIDATION_SEED_BASE;
+use super::validation::{ValidationFrame, ValidationSet};
 use crate::eval::SurfaceDistance;
 use crate::model::bundle::ModelBundle;
-use crate::model::preprocess::network_views;
 use crate::model::surface_sweep::SurfaceSweep;
 use crate::model::tensor_points;
 use crate::model::tofu::Tofu;
@@ -39,14 +35,8 @@ pub struct SweepSettings {
     pub min_facings: Vec<f32>,
     /// Patch spacings to try, model world units.
     pub patch_spacings: Vec<f32>,
-    /// Validation subjects.
-    pub validation_subjects: u64,
-    /// Rendered validation frame sets.
-    pub validation_frames: usize,
-    /// Views per validation frame set.
-    pub views: usize,
-    /// Seed of the validation poses and views.
-    pub seed: u64,
+    /// Where the trials are measured.
+    pub validation: ValidationSet,
 }
 
 /// One tried setting and the finest level's errors on the validation set.
@@ -97,26 +87,21 @@ pub fn select_surface_sweep(
     }
     let longest_sweeps = longest_sweeps(&candidates);
     let surface = SurfaceDistance::new(finest);
-    let source = SampleSource::new(
-        model,
-        rig,
-        VALIDATION_SEED_BASE..VALIDATION_SEED_BASE + settings.validation_subjects,
-        config.metres_per_unit,
-    );
     let mm = config.metres_per_unit * 1000.0;
-    let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let mut s2m = vec![Vec::new(); candidates.len()];
     let mut v2v = vec![Vec::new(); candidates.len()];
-    for frame in 0..settings.validation_frames {
+    let validation = &settings.validation;
+    for (frame, set) in validation.frames(model, rig, config, &device).enumerate() {
         progress(&format!(
             "validation frame set {}/{}",
             frame + 1,
-            settings.validation_frames
+            validation.frames
         ));
-        let sample = source.sample(settings.views, &mut rng);
-        let images: Vec<_> = sample.images.iter().collect();
-        let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
-        let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
+        let ValidationFrame {
+            sample,
+            inputs,
+            projections,
+        } = set?;
         let unswept = tofu
             .reconstruct(&inputs, &projections)?
             .levels
