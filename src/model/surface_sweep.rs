@@ -162,8 +162,9 @@ impl SurfaceSweep {
     ) -> Result<impl Iterator<Item = Vec<Point3<f32>>> + 'a> {
         let views = SweepView::all(inputs, projections)?;
         let mut current = super::tensor_points(points)?;
+        let neighbours = neighbours(current.len(), faces);
         Ok((0..self.rounds).map(move |_| {
-            current = self.round(&views, &current, faces);
+            current = self.round(&views, &current, faces, &neighbours);
             current.clone()
         }))
     }
@@ -174,16 +175,16 @@ impl SurfaceSweep {
         views: &[SweepView],
         points: &[Point3<f32>],
         faces: &[[u32; 3]],
+        neighbours: &[Vec<u32>],
     ) -> Vec<Point3<f32>> {
         use rayon::prelude::*;
         let normals = vertex_normals(points, faces);
-        let neighbours = neighbours(points.len(), faces);
         let costs: Vec<Option<Vec<f32>>> = points
             .par_iter()
             .zip(normals.par_iter())
             .map(|(p, n)| self.costs(views, p, n))
             .collect();
-        let offsets: Vec<f32> = pooled(costs, &neighbours, self.pooling_passes)
+        let offsets: Vec<f32> = pooled(costs, neighbours, self.pooling_passes)
             .iter()
             .map(|c| c.as_ref().map_or(0.0, |c| self.minimum(c)))
             .collect();
