@@ -48,6 +48,8 @@ enum Command {
     ShapePrior(ShapePriorArgs),
     /// Give a trained model the finest level's surface sweep (photometric refinement along normals) that measures best on validation subjects.
     SurfaceSweep(SurfaceSweepArgs),
+    /// Give a model with a surface sweep the surface fit (a shape prior of a finer level fitted to the swept surface, then swept again) that measures best on validation subjects.
+    SurfaceFit(SurfaceFitArgs),
     /// Temporal stability on a synthetic 30 fps sequence: frame by frame vs the One-Euro filter vs the smoother.
     EvalTemporal(EvalTemporalArgs),
     /// Bake textures on the held-out synthetic set and score them against the ground-truth albedo.
@@ -102,7 +104,7 @@ struct ReplayArgs {
     /// Stop after this many frame sets.
     #[arg(long)]
     max_sets: Option<u64>,
-    /// Skip the bundle's surface sweep of the finest level: about 3 s less per 8-view frame set on 2 cores, the network's correspondence and smoothness kept, twice the surface distance (docs/training.md).
+    /// Skip the bundle's surface sweep of the finest level and the surface fit that follows it: about 3 s less per 8-view frame set on 2 cores, the networks' mesh as it is, twice the surface distance and 1.6× the v2v (docs/training.md).
     #[arg(long)]
     no_surface_sweep: bool,
     /// Machine-readable summary (JSON).
@@ -140,7 +142,7 @@ struct LiveArgs {
     /// Reconstruct only complete frame sets.
     #[arg(long)]
     complete_only: bool,
-    /// Skip the bundle's surface sweep of the finest level: about 3 s less per 8-view frame set on 2 cores, the network's correspondence and smoothness kept, twice the surface distance (docs/training.md).
+    /// Skip the bundle's surface sweep of the finest level and the surface fit that follows it: about 3 s less per 8-view frame set on 2 cores, the networks' mesh as it is, twice the surface distance and 1.6× the v2v (docs/training.md).
     #[arg(long)]
     no_surface_sweep: bool,
     /// Write rerun's chunk manifest (the .rrd footer, for random access) into --rrd: rerun keeps it in memory until the file closes, so memory grows with the session; without it memory stays flat and `rerun rrd optimize` adds it afterwards.
@@ -393,6 +395,61 @@ struct SurfaceSweepArgs {
     views: usize,
     /// Seed of the validation poses and views.
     #[arg(long, default_value_t = 6)]
+    seed: u64,
+    /// Markdown report to write (printed too).
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct SurfaceFitArgs {
+    /// Model bundle with a surface sweep (any fit it has is replaced).
+    #[arg(long, default_value = "models/tofu-lite.safetensors")]
+    model: PathBuf,
+    /// Where to write the bundle with the chosen fit (may be --model).
+    #[arg(long)]
+    out: PathBuf,
+    /// Rig whose cameras render the validation views.
+    #[arg(long, default_value = "rig-config/synthetic-8cam.toml")]
+    rig: PathBuf,
+    /// ICT-FaceKit folder [default: $TOFU_FACE_MODEL, else ../shared/facemodel/ict-facekit].
+    #[arg(long)]
+    face_model: Option<PathBuf>,
+    /// Hierarchy level the prior spans (1 = the level above the finest).
+    #[arg(long, default_value_t = 1)]
+    level: usize,
+    /// Training-range identities whose shapes build the prior.
+    #[arg(long, default_value_t = 200)]
+    subjects: usize,
+    /// Random expressions per identity.
+    #[arg(long, default_value_t = 8)]
+    expressions: usize,
+    /// Component counts to try, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "40,60,80")]
+    components: Vec<usize>,
+    /// Standard deviations of the swept surface along its normals to try, mm, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0.5")]
+    normal_sigmas_mm: Vec<f32>,
+    /// Standard deviations across the normals to try, mm, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "15")]
+    tangent_sigmas_mm: Vec<f32>,
+    /// Huber thresholds to try, standard deviations along the normal, comma-separated (0 = none).
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    outlier_sigmas: Vec<f32>,
+    /// Resweep round counts up to this many are tried (0 included).
+    #[arg(long, default_value_t = 3)]
+    max_resweep_rounds: usize,
+    /// Validation subjects (seeds from 2 000 000).
+    #[arg(long, default_value_t = 8)]
+    validation_subjects: u64,
+    /// Rendered validation frame sets.
+    #[arg(long, default_value_t = 16)]
+    frames: usize,
+    /// Views per validation frame set.
+    #[arg(long, default_value_t = 8)]
+    views: usize,
+    /// Seed of the validation poses and views.
+    #[arg(long, default_value_t = 7)]
     seed: u64,
     /// Markdown report to write (printed too).
     #[arg(long)]
@@ -779,6 +836,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(args) => eval(args),
         Command::ShapePrior(args) => shape_prior(args),
         Command::SurfaceSweep(args) => surface_sweep(args),
+        Command::SurfaceFit(args) => surface_fit(args),
         Command::EvalTexture(args) => eval_texture(args),
         Command::EvalTemporal(args) => eval_temporal(args),
         Command::Parity { dir, bundle } => parity(&dir, bundle.as_deref()),
@@ -802,7 +860,10 @@ fn load_reconstruction_bundle(
 ) -> anyhow::Result<tofu_rig::model::bundle::ModelBundle> {
     let mut bundle = tofu_rig::model::bundle::ModelBundle::load(path, &candle_core::Device::Cpu)?;
     if no_surface_sweep {
+        // The surface fit fits the swept surface: it goes with the sweep.
         bundle.config.surface_sweep = None;
+        bundle.config.surface_fit = None;
+        bundle.surface_prior = None;
     }
     Ok(bundle)
 }
@@ -1264,6 +1325,68 @@ fn surface_sweep(args: SurfaceSweepArgs) -> anyhow::Result<()> {
         VALIDATION_SEED_BASE + settings.validation.subjects - 1,
         settings.validation.seed,
         settings.steps_per_side,
+        tofu_rig::train::sweep::V2V_TOLERANCE * 100.0,
+        args.out.display(),
+        started.elapsed().as_secs_f64(),
+        markdown(&selection, mm_per_unit)
+    );
+    print_report(&text, args.report.as_deref())?;
+    Ok(())
+}
+
+fn surface_fit(args: SurfaceFitArgs) -> anyhow::Result<()> {
+    use tofu_rig::train::fit::{FitSettings, markdown, select_surface_fit};
+    use tofu_rig::train::validation::{VALIDATION_SEED_BASE, ValidationSet};
+    let rig = Rig::load(&args.rig)?;
+    check_view_count(args.views, &rig, &args.rig)?;
+    let model = load_face_model(args.face_model.as_deref())?;
+    let bundle =
+        tofu_rig::model::bundle::ModelBundle::load(&args.model, &candle_core::Device::Cpu)?;
+    let mm_per_unit = bundle.config.metres_per_unit * 1000.0;
+    let units = |mm: &Vec<f32>| -> Vec<f32> {
+        mm.iter()
+            .map(|mm| (*mm as f64 / mm_per_unit) as f32)
+            .collect()
+    };
+    let started = std::time::Instant::now();
+    let settings = FitSettings {
+        level: args.level,
+        subjects: args.subjects.max(1),
+        expressions: args.expressions.max(1),
+        components: args.components.clone(),
+        normal_sigmas: units(&args.normal_sigmas_mm),
+        tangent_sigmas: units(&args.tangent_sigmas_mm),
+        outlier_sigmas: args
+            .outlier_sigmas
+            .iter()
+            .map(|&h| (h > 0.0).then_some(h))
+            .collect(),
+        max_resweep_rounds: args.max_resweep_rounds,
+        validation: ValidationSet {
+            subjects: args.validation_subjects.max(1),
+            frames: args.frames.max(1),
+            views: args.views,
+            seed: args.seed,
+        },
+    };
+    let selection = select_surface_fit(&model, &rig, &bundle, &settings, |message| {
+        tracing::info!("{message}")
+    })?;
+    selection.bundle.save(&args.out)?;
+    let command: Vec<String> = std::env::args().collect();
+    let text = format!(
+        "# Surface fit of {}\n\nCommand: `{}`\n\nPrior: level {} over {} training-range identities × {} random expressions (head frame, no rendering). Validation: {} frame sets of {} views rendered on rig {}, subjects {}–{} (never seen by the networks nor the evaluation), pose seed {}; errors over every finest-level vertex (s2m: ground-truth vertex to the predicted surface). Chosen: among the settings whose median s2m is no higher than the sweep's alone and whose median v2v is within {:.0} % of the lowest of them, the lowest median s2m. Written to {}. {:.1} s on this machine (CPU).\n\n{}",
+        args.model.display(),
+        command.join(" "),
+        settings.level,
+        settings.subjects,
+        settings.expressions,
+        settings.validation.frames,
+        settings.validation.views,
+        args.rig.display(),
+        VALIDATION_SEED_BASE,
+        VALIDATION_SEED_BASE + settings.validation.subjects - 1,
+        settings.validation.seed,
         tofu_rig::train::sweep::V2V_TOLERANCE * 100.0,
         args.out.display(),
         started.elapsed().as_secs_f64(),

@@ -238,6 +238,7 @@ mod tests {
                 levels: Vec::new(),
                 refined: vec![now],
                 finest_before_sweep: None,
+                finest_before_fit: None,
             })
         };
         assert!(sure(confidence(0.27, 0.07, 0.21)));

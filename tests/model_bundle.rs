@@ -28,6 +28,7 @@ fn config_and_hierarchy_round_trip() -> Result<()> {
         dense: HashMap::new(),
         hierarchy: hierarchy()?,
         shape_prior: None,
+        surface_prior: None,
     };
     bundle.save(&path)?;
     let back = ModelBundle::load(&path, &Device::Cpu)?;
@@ -71,6 +72,7 @@ fn missing_weights_name_the_tensor() -> Result<()> {
         dense: HashMap::new(),
         hierarchy: hierarchy()?,
         shape_prior: None,
+        surface_prior: None,
     };
     let message = Tofu::new(&bundle, &Device::Cpu)
         .err()
@@ -99,6 +101,7 @@ fn mis_shaped_weight_names_the_tensor_and_shapes() -> Result<()> {
         dense: HashMap::new(),
         hierarchy: hierarchy()?,
         shape_prior: None,
+        surface_prior: None,
     };
     let message = Tofu::new(&bundle, &Device::Cpu)
         .err()
@@ -147,6 +150,7 @@ fn a_hierarchy_that_does_not_fit_the_global_net_is_refused() -> Result<()> {
         dense: HashMap::new(),
         hierarchy: hierarchy()?,
         shape_prior: None,
+        surface_prior: None,
     };
     let message = Tofu::new(&bundle, &Device::Cpu)
         .err()
@@ -182,6 +186,7 @@ fn shape_prior_round_trips_and_must_match_the_coarsest_level() -> Result<()> {
         dense: HashMap::new(),
         hierarchy,
         shape_prior: Some(ShapePrior::from_shapes(&shapes(coarsest), 3, 0.5)),
+        surface_prior: None,
     };
     bundle.config.global_rotations = 4;
     bundle.config.surface_sweep = Some(SurfaceSweep {
@@ -233,9 +238,100 @@ fn bundles_without_grid_rotations_or_a_sweep_use_one_grid_and_no_sweep() -> Resu
     if let Some(fields) = json.as_object_mut() {
         fields.remove("global_rotations");
         fields.remove("surface_sweep");
+        fields.remove("surface_fit");
     }
     let config: ModelConfig = serde_json::from_value(json)?;
     assert_eq!(config.global_rotations, 1);
     assert_eq!(config.surface_sweep, None);
+    assert_eq!(config.surface_fit, None);
+    Ok(())
+}
+
+#[test]
+fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
+    use nalgebra::Point3;
+    use tofu_rig::model::shape_prior::ShapePrior;
+    use tofu_rig::model::surface_fit::SurfaceFit;
+    use tofu_rig::model::surface_sweep::SurfaceSweep;
+    let dir = tempfile::tempdir()?;
+    // The shipped hierarchy: its levels are nested (template indices).
+    let hierarchy = ModelBundle::load(
+        &common::repo_root().join("models/tofu-lite.safetensors"),
+        &Device::Cpu,
+    )?
+    .hierarchy;
+    let level_points = hierarchy.levels[1].vertex_count;
+    let prior = |n: usize| {
+        let shapes: Vec<Vec<Point3<f32>>> = (0..6)
+            .map(|s| {
+                (0..n)
+                    .map(|i| Point3::new(i as f32, (i * s) as f32 * 0.01, (s * s) as f32 * 0.1))
+                    .collect()
+            })
+            .collect();
+        ShapePrior::from_shapes(&shapes, 3, 0.0025)
+    };
+    let mut bundle = ModelBundle {
+        config: ModelConfig::reference(),
+        global: HashMap::new(),
+        dense: HashMap::new(),
+        hierarchy,
+        shape_prior: None,
+        surface_prior: Some(prior(level_points)),
+    };
+    bundle.config.surface_sweep = Some(SurfaceSweep {
+        half_range: 0.4,
+        steps_per_side: 6,
+        rounds: 6,
+        pooling_passes: 1,
+        min_facing: 0.7,
+        patch_spacing: 0.3,
+    });
+    bundle.config.surface_fit = Some(SurfaceFit {
+        level: 1,
+        tangent_variance: 2.25,
+        outlier_sigmas: Some(2.0),
+        resweep_rounds: 1,
+    });
+    let refused = |bundle: &ModelBundle, name: &str| -> Result<String> {
+        let path = dir.path().join(name);
+        bundle.save(&path)?;
+        let error = ModelBundle::load(&path, &Device::Cpu)
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains(name), "{error}");
+        Ok(error)
+    };
+    let path = dir.path().join("fit.safetensors");
+    bundle.save(&path)?;
+    let back = ModelBundle::load(&path, &Device::Cpu)?;
+    assert_eq!(back.config.surface_fit, bundle.config.surface_fit);
+    assert_eq!(back.surface_prior, bundle.surface_prior);
+
+    let mut no_sweep = bundle.clone();
+    no_sweep.config.surface_sweep = None;
+    let error = refused(&no_sweep, "no-sweep.safetensors")?;
+    assert!(error.contains("surface_sweep"), "{error}");
+
+    let mut no_prior = bundle.clone();
+    no_prior.surface_prior = None;
+    let error = refused(&no_prior, "no-prior.safetensors")?;
+    assert!(error.contains("surface_prior"), "{error}");
+
+    let mut wrong_level = bundle.clone();
+    wrong_level.surface_prior = Some(prior(level_points + 1));
+    let error = refused(&wrong_level, "wrong-level.safetensors")?;
+    assert!(error.contains("surface_prior.mean"), "{error}");
+
+    let mut finest = bundle.clone();
+    finest.config.surface_fit = Some(SurfaceFit {
+        level: 0,
+        ..bundle.config.surface_fit.unwrap()
+    });
+    let error = refused(&finest, "finest.safetensors")?;
+    assert!(
+        error.contains("surface_fit") && error.contains("level"),
+        "{error}"
+    );
     Ok(())
 }

@@ -132,8 +132,9 @@ pub fn evaluate(
         // The same for refined levels before their refinement (upsampled only).
         let mut unrefined = vec![[Vec::new(), Vec::new()]; hierarchy.levels.len()];
         let mut s2m = [Vec::new(), Vec::new()];
-        // Level 0 before the surface sweep: [v2v, s2m][region].
-        let mut unswept = [[Vec::new(), Vec::new()], [Vec::new(), Vec::new()]];
+        // Level 0 before the surface sweep and before the surface fit:
+        // [stage][v2v, s2m][region].
+        let mut before_stage = vec![[[Vec::new(), Vec::new()], [Vec::new(), Vec::new()]]; 2];
         let mut landmarks = Vec::new();
         for _ in 0..settings.frames {
             let sample = source.sample(views, &mut rng);
@@ -149,15 +150,21 @@ pub fn evaluate(
                 vertex_distances(&tensor_points(&up)?, template_ids[l], truth, mm_per_unit)
                     .for_each(|(_, narrow, d)| push_by_region(&mut unrefined[l], narrow, d));
             }
-            if let Some(before) = &reconstruction.finest_before_sweep {
+            let stages = [
+                &reconstruction.finest_before_sweep,
+                &reconstruction.finest_before_fit,
+            ];
+            for (stage, before) in stages.into_iter().enumerate() {
+                let Some(before) = before else { continue };
                 let predicted = tensor_points(before)?;
+                let [v2v_before, s2m_before] = &mut before_stage[stage];
                 for (i, narrow, d) in
                     vertex_distances(&predicted, template_ids[0], truth, mm_per_unit)
                 {
-                    push_by_region(&mut unswept[0], narrow, d);
+                    push_by_region(v2v_before, narrow, d);
                     let t = template_ids[0][i] as usize;
                     let s = surface.distance(&truth[t], i, &predicted) as f64 * mm_per_unit;
-                    push_by_region(&mut unswept[1], narrow, s);
+                    push_by_region(s2m_before, narrow, s);
                 }
             }
             for (l, points) in levels.iter().enumerate() {
@@ -196,14 +203,17 @@ pub fn evaluate(
                 region,
                 stats: Stats::of(std::mem::take(&mut s2m[r])),
             });
-            for (m, metric) in ["level 0 v2v", "level 0 s2m"].iter().enumerate() {
-                if !unswept[m][r].is_empty() {
-                    rows.push(Row {
-                        views,
-                        metric: format!("{metric} before the surface sweep"),
-                        region,
-                        stats: Stats::of(std::mem::take(&mut unswept[m][r])),
-                    });
+            for (stage, name) in ["surface sweep", "surface fit"].iter().enumerate() {
+                for (m, metric) in ["level 0 v2v", "level 0 s2m"].iter().enumerate() {
+                    let values = &mut before_stage[stage][m][r];
+                    if !values.is_empty() {
+                        rows.push(Row {
+                            views,
+                            metric: format!("{metric} before the {name}"),
+                            region,
+                            stats: Stats::of(std::mem::take(values)),
+                        });
+                    }
                 }
             }
             for (l, per_region) in v2v.iter_mut().enumerate() {

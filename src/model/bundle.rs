@@ -3,7 +3,8 @@
 //! model's under `dense.` (reference state-dict names after the prefix), and
 //! the mesh hierarchy (`hierarchy.faces_l{l}`, `hierarchy.uv_l{l}`,
 //! `hierarchy.U_l{l}_{rows,cols,vals,shape}`), and optionally the coarsest
-//! level's shape prior (`shape_prior.*`, [`ShapePrior`]). Metadata `tofu_rig.config`:
+//! level's shape prior (`shape_prior.*`, [`ShapePrior`]) and the surface
+//! fit's prior of a finer level (`surface_prior.*`). Metadata `tofu_rig.config`:
 //! the [`ModelConfig`] as JSON (architecture, grids, world unit).
 
 use std::collections::HashMap;
@@ -14,6 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use super::feature_net::FeatureNetConfig;
 use super::shape_prior::ShapePrior;
+use super::surface_fit::SurfaceFit;
 use super::surface_sweep::SurfaceSweep;
 use super::v2v::V2vConfig;
 use crate::mesh::hierarchy::MeshHierarchy;
@@ -77,6 +79,10 @@ pub struct ModelConfig {
     /// is otherwise only upsampled; `None` in bundles that predate it.
     #[serde(default)]
     pub surface_sweep: Option<SurfaceSweep>,
+    /// A shape prior fitted to the finest surface after the sweep (the
+    /// bundle's `surface_prior.*`); `None` in bundles that predate it.
+    #[serde(default)]
+    pub surface_fit: Option<SurfaceFit>,
 }
 
 fn one_grid() -> usize {
@@ -168,6 +174,7 @@ impl ModelConfig {
             dense_colour: DenseColour::None,
             global_rotations: 1,
             surface_sweep: None,
+            surface_fit: None,
         }
     }
 
@@ -197,6 +204,7 @@ impl ModelConfig {
             dense_colour: DenseColour::None,
             global_rotations: 1,
             surface_sweep: None,
+            surface_fit: None,
         }
     }
 
@@ -234,6 +242,8 @@ pub struct ModelBundle {
     pub hierarchy: MeshHierarchy,
     /// Fitted to the global stage's points, when present.
     pub shape_prior: Option<ShapePrior>,
+    /// Fitted to the swept finest surface ([`ModelConfig::surface_fit`]).
+    pub surface_prior: Option<ShapePrior>,
 }
 
 impl ModelBundle {
@@ -251,9 +261,14 @@ impl ModelBundle {
         }
         let device = Device::Cpu;
         let tensor_error = |e: candle_core::Error| fail(e.to_string());
-        if let Some(prior) = &self.shape_prior {
-            for (name, tensor) in prior.to_tensors(&device).map_err(tensor_error)? {
-                tensors.insert(format!("shape_prior.{name}"), tensor);
+        for (prefix, prior) in [
+            ("shape_prior", &self.shape_prior),
+            ("surface_prior", &self.surface_prior),
+        ] {
+            if let Some(prior) = prior {
+                for (name, tensor) in prior.to_tensors(&device).map_err(tensor_error)? {
+                    tensors.insert(format!("{prefix}.{name}"), tensor);
+                }
             }
         }
         let ints = |values: Vec<i64>, shape: Vec<usize>| {
@@ -352,12 +367,17 @@ impl ModelBundle {
                 .check()
                 .map_err(|e| fail(format!("`{CONFIG_KEY}` surface_sweep: {e}")))?;
         }
+        if let Some(fit) = &config.surface_fit {
+            fit.check()
+                .map_err(|e| fail(format!("`{CONFIG_KEY}` surface_fit: {e}")))?;
+        }
         let all = candle_core::safetensors::load_buffer(bytes, device)
             .map_err(|e| fail(e.to_string()))?;
         let mut global = HashMap::new();
         let mut dense = HashMap::new();
         let mut hierarchy_tensors = HashMap::new();
         let mut prior_tensors = HashMap::new();
+        let mut surface_prior_tensors = HashMap::new();
         for (name, tensor) in all {
             if let Some(key) = name.strip_prefix("global.") {
                 global.insert(key.to_string(), tensor);
@@ -367,13 +387,15 @@ impl ModelBundle {
                 hierarchy_tensors.insert(key.to_string(), tensor);
             } else if let Some(key) = name.strip_prefix("shape_prior.") {
                 prior_tensors.insert(key.to_string(), tensor);
+            } else if let Some(key) = name.strip_prefix("surface_prior.") {
+                surface_prior_tensors.insert(key.to_string(), tensor);
             }
         }
         let hierarchy = hierarchy_from_tensors(&hierarchy_tensors).map_err(fail)?;
         let shape_prior = if prior_tensors.is_empty() {
             None
         } else {
-            Some(ShapePrior::from_tensors(&prior_tensors).map_err(fail)?)
+            Some(ShapePrior::from_tensors(&prior_tensors, "shape_prior").map_err(fail)?)
         };
         let coarsest = hierarchy.levels.last().map_or(0, |l| l.vertex_count);
         if let Some(prior) = &shape_prior
@@ -384,13 +406,65 @@ impl ModelBundle {
                 prior.point_count()
             )));
         }
+        let surface_prior = if surface_prior_tensors.is_empty() {
+            None
+        } else {
+            Some(ShapePrior::from_tensors(&surface_prior_tensors, "surface_prior").map_err(fail)?)
+        };
+        check_surface_fit(&config, &hierarchy, surface_prior.as_ref()).map_err(fail)?;
         Ok(ModelBundle {
             config,
             global,
             dense,
             hierarchy,
             shape_prior,
+            surface_prior,
         })
+    }
+}
+
+/// A configured surface fit needs its prior, on a level nested in the
+/// finest; a prior needs the fit configured.
+fn check_surface_fit(
+    config: &ModelConfig,
+    hierarchy: &MeshHierarchy,
+    prior: Option<&ShapePrior>,
+) -> Result<(), String> {
+    match (&config.surface_fit, prior) {
+        (None, None) => Ok(()),
+        (None, Some(_)) => Err(format!(
+            "`surface_prior.*` tensors but no `surface_fit` in `{CONFIG_KEY}`"
+        )),
+        (Some(_), None) => Err(format!(
+            "`{CONFIG_KEY}` surface_fit needs the `surface_prior.*` tensors"
+        )),
+        (Some(_), Some(_)) if config.surface_sweep.is_none() => Err(format!(
+            "`{CONFIG_KEY}` surface_fit needs a surface_sweep: it fits the swept surface"
+        )),
+        (Some(fit), Some(prior)) => {
+            let level = hierarchy.levels.get(fit.level).ok_or_else(|| {
+                format!(
+                    "`{CONFIG_KEY}` surface_fit: level {} of {} levels",
+                    fit.level,
+                    hierarchy.levels.len()
+                )
+            })?;
+            if prior.point_count() != level.vertex_count {
+                return Err(format!(
+                    "`surface_prior.mean` has {} points, level {} has {}",
+                    prior.point_count(),
+                    fit.level,
+                    level.vertex_count
+                ));
+            }
+            if hierarchy.restriction(0, fit.level).is_none() {
+                return Err(format!(
+                    "`{CONFIG_KEY}` surface_fit: level {} is not nested in the finest level",
+                    fit.level
+                ));
+            }
+            Ok(())
+        }
     }
 }
 

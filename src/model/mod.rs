@@ -23,6 +23,7 @@ fn yes() -> bool {
     true
 }
 pub mod shape_prior;
+pub mod surface_fit;
 pub mod surface_sweep;
 
 /// The rows of an (N, 3) tensor as points.

@@ -198,6 +198,7 @@ impl ParityFixture {
             dense: weights("dense")?,
             hierarchy,
             shape_prior: None,
+            surface_prior: None,
         })
     }
 

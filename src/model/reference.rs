@@ -95,6 +95,7 @@ pub fn convert(files: &ReferenceFiles) -> Result<Conversion, ReferenceError> {
         dense: std::mem::take(&mut dense.tensors),
         hierarchy,
         shape_prior: None,
+        surface_prior: None,
     };
     super::tofu::Tofu::new(&bundle, &Device::Cpu).map_err(|e| {
         let which = if e.to_string().contains("densify_net") {

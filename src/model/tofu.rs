@@ -2,7 +2,8 @@
 //! global stage (coarsest level, optionally averaged over rotated grids and
 //! fitted by a shape prior), then per level upsampling and local
 //! refinement, and a final unrefined upsampling to the finest level, as the
-//! reference's two test scripts do one after the other.
+//! reference's two test scripts do one after the other; then, when the
+//! bundle configures them, the finest level's surface sweep and surface fit.
 
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -16,6 +17,7 @@ use super::local::LocalStage;
 use super::preprocess::unnormalized_rgb;
 use super::sampler::view_disagreement;
 use super::shape_prior::ShapePrior;
+use super::surface_fit::FinestFit;
 use super::surface_sweep::SurfaceSweep;
 use super::upsample::Upsampler;
 use super::v2v::V2v;
@@ -41,6 +43,8 @@ pub struct Tofu {
     shape_prior: Option<ShapePrior>,
     /// Moves the finest level onto photo-consistency, when configured.
     surface_sweep: Option<SurfaceSweep>,
+    /// Fits a prior to the swept finest surface, when configured.
+    surface_fit: Option<FinestFit>,
     /// Triangles of the finest level (for its normals).
     finest_faces: Vec<[u32; 3]>,
 }
@@ -58,6 +62,22 @@ impl Tofu {
             device,
         )?;
         tofu.shape_prior = bundle.shape_prior.clone();
+        tofu.surface_fit = match (&bundle.config.surface_fit, &bundle.surface_prior) {
+            (Some(settings), Some(prior)) => Some(FinestFit {
+                settings: *settings,
+                prior: prior.clone(),
+                rows: bundle
+                    .hierarchy
+                    .restriction(0, settings.level)
+                    .ok_or_else(|| {
+                        candle_core::Error::Msg(format!(
+                            "surface fit: level {} is not nested in the finest level",
+                            settings.level
+                        ))
+                    })?,
+            }),
+            _ => None,
+        };
         Ok(tofu)
     }
 
@@ -121,6 +141,7 @@ impl Tofu {
             global_rotations: fixed_rotations(config.global_rotations.saturating_sub(1), device)?,
             shape_prior: None,
             surface_sweep: config.surface_sweep,
+            surface_fit: None,
             finest_faces: hierarchy.levels[0].faces.clone(),
         })
     }
@@ -213,7 +234,7 @@ impl Tofu {
         let mut reconstruction =
             self.descend(&dense_features, projections, up, below, usize::MAX)?;
         reconstruction.levels.push(coarsest);
-        self.sweep_finest(inputs, projections, &mut reconstruction)?;
+        self.finish_finest(inputs, projections, &mut reconstruction)?;
         Ok(reconstruction)
     }
 
@@ -266,28 +287,43 @@ impl Tofu {
         let refined = &reconstruction.levels[self.levels - 2];
         let coarsest = refined.index_select(&tracking.coarsest_from_refined, 0)?;
         reconstruction.levels.push(coarsest);
-        self.sweep_finest(inputs, projections, &mut reconstruction)?;
+        self.finish_finest(inputs, projections, &mut reconstruction)?;
         Ok(reconstruction)
     }
 
-    /// The configured surface sweep's refinement of the finest level, in
-    /// place.
-    fn sweep_finest(
+    /// The configured surface sweep, then the surface fit and its resweep,
+    /// of the finest level, in place; the meshes before each are kept.
+    fn finish_finest(
         &self,
         inputs: &Tensor,
         projections: &Tensor,
         reconstruction: &mut Reconstruction,
     ) -> Result<()> {
-        if let Some(sweep) = &self.surface_sweep {
-            let swept = sweep.refine(
-                inputs,
-                projections,
-                &reconstruction.levels[0],
-                &self.finest_faces,
-            )?;
-            reconstruction.finest_before_sweep =
-                Some(std::mem::replace(&mut reconstruction.levels[0], swept));
-        }
+        let Some(sweep) = &self.surface_sweep else {
+            return Ok(());
+        };
+        let unswept = reconstruction.levels[0].clone();
+        let swept = sweep.refine(inputs, projections, &unswept, &self.finest_faces)?;
+        reconstruction.levels[0] = match &self.surface_fit {
+            Some(fit) => {
+                let fitted = fit.fit(
+                    &super::tensor_points(&unswept)?,
+                    &super::tensor_points(&swept)?,
+                    &self.finest_faces,
+                    &self.upsampler,
+                    swept.device(),
+                )?;
+                reconstruction.finest_before_fit = Some(swept);
+                match fit.resweep(sweep) {
+                    Some(resweep) => {
+                        resweep.refine(inputs, projections, &fitted, &self.finest_faces)?
+                    }
+                    None => fitted,
+                }
+            }
+            None => swept,
+        };
+        reconstruction.finest_before_sweep = Some(unswept);
         Ok(())
     }
 
@@ -339,6 +375,7 @@ impl Tofu {
             levels,
             refined,
             finest_before_sweep: None,
+            finest_before_fit: None,
         })
     }
 }
@@ -365,6 +402,9 @@ pub struct Reconstruction {
     /// The finest level as upsampled, before the surface sweep moved it
     /// (`None` without a sweep).
     pub finest_before_sweep: Option<Tensor>,
+    /// The finest level as swept, before the surface fit replaced it
+    /// (`None` without a fit).
+    pub finest_before_fit: Option<Tensor>,
 }
 
 /// How sure the local stage was on one level (means over its vertices,

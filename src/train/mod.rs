@@ -8,6 +8,7 @@
 
 pub mod adam;
 pub mod data;
+pub mod fit;
 pub mod prior;
 pub mod sweep;
 pub mod validation;
@@ -604,6 +605,7 @@ fn save(
         dense,
         hierarchy: hierarchy.clone(),
         shape_prior: None,
+        surface_prior: None,
     }
     .save(bundle_path)?;
     Ok(())

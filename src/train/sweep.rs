@@ -78,6 +78,10 @@ pub fn select_surface_sweep(
         .context("the bundle's finest level has no template indices")?;
     let mut plain = bundle.clone();
     plain.config.surface_sweep = None;
+    // A surface fit was chosen for the sweep it followed: run
+    // `tofu surface-fit` again after this.
+    plain.config.surface_fit = None;
+    plain.surface_prior = None;
     let tofu = Tofu::for_rig(&plain, rig, &device)?;
     let candidates = candidates(settings);
     for sweep in candidates.iter().flatten() {
@@ -204,7 +208,8 @@ fn longest_sweeps(
     out
 }
 
-fn median_and_mean(mut values: Vec<f64>) -> (f64, f64) {
+/// Median and mean of `values` (NaN median when empty).
+pub fn median_and_mean(mut values: Vec<f64>) -> (f64, f64) {
     values.sort_by(f64::total_cmp);
     let median = values.get(values.len() / 2).copied().unwrap_or(f64::NAN);
     let mean = values.iter().sum::<f64>() / values.len().max(1) as f64;

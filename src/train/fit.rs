@@ -1,0 +1,293 @@
+//! Choosing the surface fit of a trained model with a surface sweep: a
+//! prior of a nested level built from training-range faces (no rendering),
+//! every candidate fitted to the swept finest surface of rendered
+//! validation frame sets (the other searches' validation subjects) and
+//! swept again round by round, scored by v2v and s2m.
+
+use anyhow::{Context, Result, bail};
+use candle_core::Device;
+use nalgebra::Point3;
+
+use super::prior::training_shapes;
+use super::sweep::{V2V_TOLERANCE, median_and_mean};
+use super::validation::{ValidationFrame, ValidationSet};
+use crate::eval::SurfaceDistance;
+use crate::model::bundle::ModelBundle;
+use crate::model::shape_prior::ShapePrior;
+use crate::model::surface_fit::{FinestFit, SurfaceFit};
+use crate::model::surface_sweep::SurfaceSweep;
+use crate::model::tensor_points;
+use crate::model::tofu::Tofu;
+use crate::rig::Rig;
+use crate::synth::FaceModel;
+
+/// What the search builds and tries. Distances in model units.
+#[derive(Debug, Clone)]
+pub struct FitSettings {
+    /// The level the prior spans.
+    pub level: usize,
+    /// Training-range identities whose shapes build the prior.
+    pub subjects: usize,
+    /// Random expressions per identity.
+    pub expressions: usize,
+    /// Component counts to try.
+    pub components: Vec<usize>,
+    /// Standard deviations of the swept surface along its normals to try.
+    pub normal_sigmas: Vec<f32>,
+    /// Standard deviations across the normals to try.
+    pub tangent_sigmas: Vec<f32>,
+    /// Huber thresholds (standard deviations) to try; `None` = none.
+    pub outlier_sigmas: Vec<Option<f32>>,
+    /// Resweep round counts up to this many are scored (0 included).
+    pub max_resweep_rounds: usize,
+    /// Where the trials are measured.
+    pub validation: ValidationSet,
+}
+
+/// One tried setting and the finest level's errors on the validation set.
+#[derive(Debug, Clone)]
+pub struct FitTrial {
+    /// Settings and component count; `None` = no fit.
+    pub fit: Option<(SurfaceFit, usize)>,
+    /// Normal standard deviation of the fit, model units.
+    pub normal_sigma: f32,
+    /// s2m median and mean, mm.
+    pub s2m_mm: (f64, f64),
+    /// v2v median and mean, mm.
+    pub v2v_mm: (f64, f64),
+}
+
+/// The search's outcome.
+pub struct FitSelection {
+    /// Every setting tried, no fit first.
+    pub trials: Vec<FitTrial>,
+    /// Index of the chosen trial (`choose`; 0, no fit, when no fit keeps
+    /// the sweep's surface distance).
+    pub chosen: usize,
+    /// The input bundle with the chosen fit and its prior.
+    pub bundle: ModelBundle,
+}
+
+/// Tries every combination of `settings` on `bundle` and returns the best.
+pub fn select_surface_fit(
+    model: &FaceModel,
+    rig: &Rig,
+    bundle: &ModelBundle,
+    settings: &FitSettings,
+    mut progress: impl FnMut(&str),
+) -> Result<FitSelection> {
+    let device = Device::Cpu;
+    let config = &bundle.config;
+    let sweep = config
+        .surface_sweep
+        .context("the bundle has no surface sweep: the fit fits the swept surface (run `tofu surface-sweep` first)")?;
+    let hierarchy = &bundle.hierarchy;
+    let finest = &hierarchy.levels[0];
+    let finest_ids = finest
+        .template_ids
+        .as_ref()
+        .context("the bundle's finest level has no template indices")?;
+    let level_ids = hierarchy
+        .levels
+        .get(settings.level)
+        .and_then(|l| l.template_ids.as_ref())
+        .with_context(|| {
+            format!(
+                "the bundle has no level {} with template indices",
+                settings.level
+            )
+        })?;
+    let rows = hierarchy
+        .restriction(0, settings.level)
+        .with_context(|| format!("level {} is not nested in the finest level", settings.level))?;
+    let max_components = settings.components.iter().copied().max().unwrap_or(0);
+    if max_components == 0 {
+        bail!("at least one component per trial");
+    }
+    progress("building the prior from training shapes");
+    let shapes = training_shapes(
+        model,
+        level_ids,
+        settings.subjects,
+        settings.expressions,
+        config.metres_per_unit,
+    );
+    let full = ShapePrior::from_shapes(&shapes, max_components, 1.0);
+    let fits = candidates(settings, &full, &rows)?;
+    let mut plain = bundle.clone();
+    plain.config.surface_fit = None;
+    plain.surface_prior = None;
+    let tofu = Tofu::for_rig(&plain, rig, &device)?;
+    let resweep = SurfaceSweep {
+        rounds: settings.max_resweep_rounds,
+        ..sweep
+    };
+    let per_fit = settings.max_resweep_rounds + 1;
+    let trial_count = 1 + fits.len() * per_fit;
+    let surface = SurfaceDistance::new(finest);
+    let mm = config.metres_per_unit * 1000.0;
+    let mut s2m = vec![Vec::new(); trial_count];
+    let mut v2v = vec![Vec::new(); trial_count];
+    let validation = &settings.validation;
+    for (frame, set) in validation.frames(model, rig, config, &device).enumerate() {
+        progress(&format!(
+            "validation frame set {}/{}",
+            frame + 1,
+            validation.frames
+        ));
+        let ValidationFrame {
+            sample,
+            inputs,
+            projections,
+        } = set?;
+        let reconstruction = tofu.reconstruct(&inputs, &projections)?;
+        let unswept = tensor_points(
+            reconstruction
+                .finest_before_sweep
+                .as_ref()
+                .context("the sweep kept no mesh from before it")?,
+        )?;
+        let swept = tensor_points(&reconstruction.levels[0])?;
+        let truth: Vec<Point3<f32>> = finest_ids
+            .iter()
+            .map(|&i| sample.face_vertices[i as usize])
+            .collect();
+        let mut score = |t: usize, predicted: &[Point3<f32>]| {
+            for (i, p) in truth.iter().enumerate() {
+                s2m[t].push(surface.distance(p, i, predicted) as f64 * mm);
+                v2v[t].push((predicted[i] - p).norm() as f64 * mm);
+            }
+        };
+        score(0, &swept);
+        for (f, fit) in fits.iter().enumerate() {
+            let fitted = fit.fit(&unswept, &swept, &finest.faces, tofu.upsampler(), &device)?;
+            let first = 1 + f * per_fit;
+            score(first, &tensor_points(&fitted)?);
+            let rounds = resweep.rounds(&inputs, &projections, &fitted, &finest.faces)?;
+            for (r, points) in rounds.enumerate() {
+                score(first + 1 + r, &points);
+            }
+        }
+    }
+    let trials: Vec<FitTrial> = std::iter::once(None)
+        .chain(fits.iter().flat_map(|fit| {
+            (0..per_fit).map(move |rounds| {
+                Some((
+                    SurfaceFit {
+                        resweep_rounds: rounds,
+                        ..fit.settings
+                    },
+                    fit.prior.variances.len(),
+                    fit.prior.noise_variance.sqrt(),
+                ))
+            })
+        }))
+        .zip(s2m.into_iter().zip(v2v))
+        .map(|(fit, (s, v))| FitTrial {
+            fit: fit.map(|(f, k, _)| (f, k)),
+            normal_sigma: fit.map_or(0.0, |(_, _, sigma)| sigma),
+            s2m_mm: median_and_mean(s),
+            v2v_mm: median_and_mean(v),
+        })
+        .collect();
+    let chosen = choose(&trials).context("no trials")?;
+    let mut chosen_bundle = plain;
+    if let Some((fit, components)) = trials[chosen].fit {
+        let sigma = trials[chosen].normal_sigma;
+        chosen_bundle.config.surface_fit = Some(fit);
+        chosen_bundle.surface_prior = Some(full.truncated(components, sigma * sigma));
+    }
+    Ok(FitSelection {
+        trials,
+        chosen,
+        bundle: chosen_bundle,
+    })
+}
+
+/// The fit is for correspondence and may not give up the sweep's surface
+/// distance: among the trials whose median s2m is no higher than the
+/// sweep's alone, those within [`V2V_TOLERANCE`] of the lowest median v2v
+/// (the sweep's own rule), and of them the lowest median s2m.
+fn choose(trials: &[FitTrial]) -> Option<usize> {
+    let s2m_bound = trials.first()?.s2m_mm.0;
+    let allowed: Vec<usize> = (0..trials.len())
+        .filter(|&t| trials[t].s2m_mm.0 <= s2m_bound)
+        .collect();
+    let best_v2v = allowed
+        .iter()
+        .map(|&t| trials[t].v2v_mm.0)
+        .fold(f64::INFINITY, f64::min);
+    allowed
+        .into_iter()
+        .filter(|&t| trials[t].v2v_mm.0 <= best_v2v * (1.0 + V2V_TOLERANCE))
+        .min_by(|&a, &b| trials[a].s2m_mm.0.total_cmp(&trials[b].s2m_mm.0))
+}
+
+/// Every combination of the settings' lists but the resweep rounds, each
+/// with its truncated prior.
+fn candidates(settings: &FitSettings, full: &ShapePrior, rows: &[u32]) -> Result<Vec<FinestFit>> {
+    let mut out = Vec::new();
+    for &k in &settings.components {
+        for &normal_sigma in &settings.normal_sigmas {
+            for &tangent_sigma in &settings.tangent_sigmas {
+                for &outlier_sigmas in &settings.outlier_sigmas {
+                    let fit = SurfaceFit {
+                        level: settings.level,
+                        tangent_variance: tangent_sigma * tangent_sigma,
+                        outlier_sigmas,
+                        resweep_rounds: 0,
+                    };
+                    fit.check()
+                        .map_err(|e| anyhow::anyhow!("surface fit settings: {e}"))?;
+                    if !(normal_sigma.is_finite() && normal_sigma > 0.0) {
+                        bail!(
+                            "surface fit settings: normal sigma must be positive, not {normal_sigma}"
+                        );
+                    }
+                    out.push(FinestFit {
+                        settings: fit,
+                        prior: full.truncated(k, normal_sigma * normal_sigma),
+                        rows: rows.to_vec(),
+                    });
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The trials as a markdown table, the chosen one in bold.
+pub fn markdown(selection: &FitSelection, mm_per_unit: f64) -> String {
+    let mut out = String::from(
+        "| components | σ along normal (mm) | σ across (mm) | Huber (σ) | resweep rounds | v2v median | v2v mean | s2m median | s2m mean |\n|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for (i, t) in selection.trials.iter().enumerate() {
+        let mut cells: Vec<String> = match t.fit {
+            Some((fit, k)) => vec![
+                k.to_string(),
+                format!("{:.1}", t.normal_sigma as f64 * mm_per_unit),
+                format!("{:.0}", fit.tangent_variance.sqrt() as f64 * mm_per_unit),
+                fit.outlier_sigmas.map_or("none".into(), |h| h.to_string()),
+                fit.resweep_rounds.to_string(),
+            ],
+            None => {
+                let mut cells = vec![String::new(); 5];
+                cells[0] = "no fit (sweep only)".into();
+                cells
+            }
+        };
+        cells.push(format!("{:.2} mm", t.v2v_mm.0));
+        if i == selection.chosen {
+            for cell in cells.iter_mut().filter(|c| !c.is_empty()) {
+                *cell = format!("**{cell}**");
+            }
+        }
+        cells.extend([
+            format!("{:.2} mm", t.v2v_mm.1),
+            format!("{:.2} mm", t.s2m_mm.0),
+            format!("{:.2} mm", t.s2m_mm.1),
+        ]);
+        out.push_str(&format!("| {} |\n", cells.join(" | ")));
+    }
+    out
+}
