@@ -90,7 +90,7 @@ enum MeshFilter {
     None,
     /// The causal One-Euro filter (`tofu_rig::temporal`).
     OneEuro,
-    /// The non-causal Gaussian smoother, ±4 frames, σ 2 (replay only: each mesh comes out 4 sets later).
+    /// The non-causal Gaussian smoother, ±2 frames, σ 1 (replay only: each mesh comes out 2 sets later).
     Smoother,
 }
 

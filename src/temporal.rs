@@ -119,7 +119,7 @@ impl Default for MeshFilterSettings {
         MeshFilterSettings {
             shape: OneEuroSettings {
                 min_cutoff_hz: 1.0,
-                beta: 0.0,
+                beta: 20.0,
                 derivative_cutoff_hz: 1.0,
             },
             pose: OneEuroSettings {
@@ -227,10 +227,10 @@ pub enum TemporalFilter {
 }
 
 impl TemporalFilter {
-    /// The smoother `docs/eval-temporal.md` chose: ±4 frames, σ 2.
+    /// The smoother `docs/eval-temporal.md` chose: ±2 frames, σ 1.
     pub const DEFAULT_SMOOTHER: TemporalFilter = TemporalFilter::Smoother {
-        radius: 4,
-        sigma_frames: 2.0,
+        radius: 2,
+        sigma_frames: 1.0,
     };
 }
 
