@@ -11,6 +11,18 @@ use tofu_rig::mesh::hierarchy::MeshHierarchy;
 use tofu_rig::model::bundle::{DenseColour, ModelBundle, ModelConfig};
 use tofu_rig::model::tofu::Tofu;
 
+/// The shipped bundle's sweep settings.
+fn shipped_sweep() -> tofu_rig::model::surface_sweep::SurfaceSweep {
+    tofu_rig::model::surface_sweep::SurfaceSweep {
+        half_range: 0.4,
+        steps_per_side: 6,
+        rounds: 6,
+        pooling_passes: 1,
+        min_facing: 0.7,
+        patch_spacing: 0.3,
+    }
+}
+
 fn hierarchy() -> Result<MeshHierarchy> {
     Ok(MeshHierarchy::load(
         &common::parity_fixture_dir().join("hierarchy.safetensors"),
@@ -189,14 +201,7 @@ fn shape_prior_round_trips_and_must_match_the_coarsest_level() -> Result<()> {
         surface_prior: None,
     };
     bundle.config.global_rotations = 4;
-    bundle.config.surface_sweep = Some(SurfaceSweep {
-        half_range: 0.4,
-        steps_per_side: 6,
-        rounds: 6,
-        pooling_passes: 1,
-        min_facing: 0.7,
-        patch_spacing: 0.3,
-    });
+    bundle.config.surface_sweep = Some(shipped_sweep());
     let path = dir.path().join("prior.safetensors");
     bundle.save(&path)?;
     let back = ModelBundle::load(&path, &Device::Cpu)?;
@@ -252,7 +257,6 @@ fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
     use nalgebra::Point3;
     use tofu_rig::model::shape_prior::ShapePrior;
     use tofu_rig::model::surface_fit::SurfaceFit;
-    use tofu_rig::model::surface_sweep::SurfaceSweep;
     let dir = tempfile::tempdir()?;
     // The shipped hierarchy: its levels are nested (template indices).
     let hierarchy = ModelBundle::load(
@@ -279,14 +283,7 @@ fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
         shape_prior: None,
         surface_prior: Some(prior(level_points)),
     };
-    bundle.config.surface_sweep = Some(SurfaceSweep {
-        half_range: 0.4,
-        steps_per_side: 6,
-        rounds: 6,
-        pooling_passes: 1,
-        min_facing: 0.7,
-        patch_spacing: 0.3,
-    });
+    bundle.config.surface_sweep = Some(shipped_sweep());
     bundle.config.surface_fit = Some(SurfaceFit {
         level: 1,
         tangent_variance: 2.25,
