@@ -9,9 +9,10 @@ use candle_core::Device;
 use nalgebra::Point3;
 
 use super::prior::training_shapes;
-use super::sweep::{V2V_TOLERANCE, median_and_mean};
-use super::validation::{ValidationFrame, ValidationSet};
-use crate::eval::SurfaceDistance;
+use super::sweep::V2V_TOLERANCE;
+use super::validation::{
+    FinestScores, FinestSelection, FinestTrial, ValidationFrame, ValidationSet,
+};
 use crate::model::bundle::ModelBundle;
 use crate::model::shape_prior::ShapePrior;
 use crate::model::surface_fit::{FinestFit, SurfaceFit};
@@ -44,29 +45,24 @@ pub struct FitSettings {
     pub validation: ValidationSet,
 }
 
-/// One tried setting and the finest level's errors on the validation set.
-#[derive(Debug, Clone)]
-pub struct FitTrial {
-    /// Settings and component count; `None` = no fit.
-    pub fit: Option<(SurfaceFit, usize)>,
-    /// Normal standard deviation of the fit, model units.
+/// One tried fit: its settings, prior components and the swept surface's
+/// standard deviation along the normals (model units).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitSetting {
+    /// Settings.
+    pub fit: SurfaceFit,
+    /// Prior components.
+    pub components: usize,
+    /// Standard deviation along the normals, model units.
     pub normal_sigma: f32,
-    /// s2m median and mean, mm.
-    pub s2m_mm: (f64, f64),
-    /// v2v median and mean, mm.
-    pub v2v_mm: (f64, f64),
 }
 
-/// The search's outcome.
-pub struct FitSelection {
-    /// Every setting tried, no fit first.
-    pub trials: Vec<FitTrial>,
-    /// Index of the chosen trial (`choose`; 0, no fit, when no fit keeps
-    /// the sweep's surface distance).
-    pub chosen: usize,
-    /// The input bundle with the chosen fit and its prior.
-    pub bundle: ModelBundle,
-}
+/// One tried fit (`None` = the sweep alone) and its errors.
+pub type FitTrial = FinestTrial<FitSetting>;
+
+/// The search's outcome (`choose`; 0, no fit, when no fit keeps the
+/// sweep's surface distance).
+pub type FitSelection = FinestSelection<FitSetting>;
 
 /// Tries every combination of `settings` on `bundle` and returns the best.
 pub fn select_surface_fit(
@@ -124,10 +120,7 @@ pub fn select_surface_fit(
     };
     let per_fit = settings.max_resweep_rounds + 1;
     let trial_count = 1 + fits.len() * per_fit;
-    let surface = SurfaceDistance::new(finest);
-    let mm = config.metres_per_unit * 1000.0;
-    let mut s2m = vec![Vec::new(); trial_count];
-    let mut v2v = vec![Vec::new(); trial_count];
+    let mut scores = FinestScores::new(finest, trial_count, config.metres_per_unit * 1000.0);
     let validation = &settings.validation;
     for (frame, set) in validation.frames(model, rig, config, &device).enumerate() {
         progress(&format!(
@@ -152,50 +145,36 @@ pub fn select_surface_fit(
             .iter()
             .map(|&i| sample.face_vertices[i as usize])
             .collect();
-        let mut score = |t: usize, predicted: &[Point3<f32>]| {
-            for (i, p) in truth.iter().enumerate() {
-                s2m[t].push(surface.distance(p, i, predicted) as f64 * mm);
-                v2v[t].push((predicted[i] - p).norm() as f64 * mm);
-            }
-        };
-        score(0, &swept);
+        scores.score(0, &truth, &swept);
         for (f, fit) in fits.iter().enumerate() {
             let fitted = fit.fit(&unswept, &swept, &finest.faces, tofu.upsampler(), &device)?;
             let first = 1 + f * per_fit;
-            score(first, &tensor_points(&fitted)?);
+            scores.score(first, &truth, &tensor_points(&fitted)?);
             let rounds = resweep.rounds(&inputs, &projections, &fitted, &finest.faces)?;
             for (r, points) in rounds.enumerate() {
-                score(first + 1 + r, &points);
+                scores.score(first + 1 + r, &truth, &points);
             }
         }
     }
-    let trials: Vec<FitTrial> = std::iter::once(None)
-        .chain(fits.iter().flat_map(|fit| {
-            (0..per_fit).map(move |rounds| {
-                Some((
-                    SurfaceFit {
-                        resweep_rounds: rounds,
-                        ..fit.settings
-                    },
-                    fit.prior.variances.len(),
-                    fit.prior.noise_variance.sqrt(),
-                ))
+    let settings_tried = fits.iter().flat_map(|fit| {
+        (0..per_fit).map(move |rounds| {
+            Some(FitSetting {
+                fit: SurfaceFit {
+                    resweep_rounds: rounds,
+                    ..fit.settings
+                },
+                components: fit.prior.variances.len(),
+                normal_sigma: fit.prior.noise_variance.sqrt(),
             })
-        }))
-        .zip(s2m.into_iter().zip(v2v))
-        .map(|(fit, (s, v))| FitTrial {
-            fit: fit.map(|(f, k, _)| (f, k)),
-            normal_sigma: fit.map_or(0.0, |(_, _, sigma)| sigma),
-            s2m_mm: median_and_mean(s),
-            v2v_mm: median_and_mean(v),
         })
-        .collect();
+    });
+    let trials = scores.into_trials(std::iter::once(None).chain(settings_tried));
     let chosen = choose(&trials).context("no trials")?;
     let mut chosen_bundle = plain;
-    if let Some((fit, components)) = trials[chosen].fit {
-        let sigma = trials[chosen].normal_sigma;
-        chosen_bundle.config.surface_fit = Some(fit);
-        chosen_bundle.surface_prior = Some(full.truncated(components, sigma * sigma));
+    if let Some(chosen) = trials[chosen].setting {
+        let sigma = chosen.normal_sigma;
+        chosen_bundle.config.surface_fit = Some(chosen.fit);
+        chosen_bundle.surface_prior = Some(full.truncated(chosen.components, sigma * sigma));
     }
     Ok(FitSelection {
         trials,
@@ -262,10 +241,14 @@ pub fn markdown(selection: &FitSelection, mm_per_unit: f64) -> String {
         "| components | σ along normal (mm) | σ across (mm) | Huber (σ) | resweep rounds | v2v median | v2v mean | s2m median | s2m mean |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for (i, t) in selection.trials.iter().enumerate() {
-        let mut cells: Vec<String> = match t.fit {
-            Some((fit, k)) => vec![
-                k.to_string(),
-                format!("{:.1}", t.normal_sigma as f64 * mm_per_unit),
+        let mut cells: Vec<String> = match t.setting {
+            Some(FitSetting {
+                fit,
+                components,
+                normal_sigma,
+            }) => vec![
+                components.to_string(),
+                format!("{:.1}", normal_sigma as f64 * mm_per_unit),
                 format!("{:.0}", fit.tangent_variance.sqrt() as f64 * mm_per_unit),
                 fit.outlier_sigmas.map_or("none".into(), |h| h.to_string()),
                 fit.resweep_rounds.to_string(),

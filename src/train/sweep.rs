@@ -7,8 +7,9 @@ use anyhow::{Context, Result};
 use candle_core::Device;
 use nalgebra::Point3;
 
-use super::validation::{ValidationFrame, ValidationSet};
-use crate::eval::SurfaceDistance;
+use super::validation::{
+    FinestScores, FinestSelection, FinestTrial, ValidationFrame, ValidationSet,
+};
 use crate::model::bundle::ModelBundle;
 use crate::model::surface_sweep::SurfaceSweep;
 use crate::model::tensor_points;
@@ -39,27 +40,12 @@ pub struct SweepSettings {
     pub validation: ValidationSet,
 }
 
-/// One tried setting and the finest level's errors on the validation set.
-#[derive(Debug, Clone)]
-pub struct SweepTrial {
-    /// `None` = no sweep.
-    pub sweep: Option<SurfaceSweep>,
-    /// s2m median and mean, mm.
-    pub s2m_mm: (f64, f64),
-    /// v2v median and mean, mm.
-    pub v2v_mm: (f64, f64),
-}
+/// One tried sweep (`None` = no sweep) and its errors.
+pub type SweepTrial = FinestTrial<SurfaceSweep>;
 
-/// The search's outcome.
-pub struct SweepSelection {
-    /// Every setting tried, no sweep first.
-    pub trials: Vec<SweepTrial>,
-    /// Index of the chosen trial (lowest median s2m within the v2v
-    /// tolerance; 0, no sweep, when none is).
-    pub chosen: usize,
-    /// The input bundle with the chosen sweep.
-    pub bundle: ModelBundle,
-}
+/// The search's outcome; the chosen trial has the lowest median s2m within
+/// the v2v tolerance (0, no sweep, when none is).
+pub type SweepSelection = FinestSelection<SurfaceSweep>;
 
 /// Tries every combination of `settings` on `bundle` and returns the best.
 pub fn select_surface_sweep(
@@ -90,10 +76,7 @@ pub fn select_surface_sweep(
             .map_err(|e| anyhow::anyhow!("surface sweep settings: {e}"))?;
     }
     let longest_sweeps = longest_sweeps(&candidates);
-    let surface = SurfaceDistance::new(finest);
-    let mm = config.metres_per_unit * 1000.0;
-    let mut s2m = vec![Vec::new(); candidates.len()];
-    let mut v2v = vec![Vec::new(); candidates.len()];
+    let mut scores = FinestScores::new(finest, candidates.len(), config.metres_per_unit * 1000.0);
     let validation = &settings.validation;
     for (frame, set) in validation.frames(model, rig, config, &device).enumerate() {
         progress(&format!(
@@ -114,33 +97,19 @@ pub fn select_surface_sweep(
             .iter()
             .map(|&i| sample.face_vertices[i as usize])
             .collect();
-        let mut score = |c: usize, predicted: &[Point3<f32>]| {
-            for (i, t) in truth.iter().enumerate() {
-                s2m[c].push(surface.distance(t, i, predicted) as f64 * mm);
-                v2v[c].push((predicted[i] - t).norm() as f64 * mm);
-            }
-        };
-        score(0, &tensor_points(&unswept)?);
+        scores.score(0, &truth, &tensor_points(&unswept)?);
         // Candidates differing only in their round count share their sweep:
         // each is read off the longest one after its round.
         for (longest, rounds) in &longest_sweeps {
             let mut by_round = longest.rounds(&inputs, &projections, &unswept, &finest.faces)?;
             for (r, points) in (1..).zip(&mut by_round) {
                 if let Some(&c) = rounds.get(&r) {
-                    score(c, &points);
+                    scores.score(c, &truth, &points);
                 }
             }
         }
     }
-    let trials: Vec<SweepTrial> = candidates
-        .into_iter()
-        .zip(s2m.into_iter().zip(v2v))
-        .map(|(sweep, (s, v))| SweepTrial {
-            sweep,
-            s2m_mm: median_and_mean(s),
-            v2v_mm: median_and_mean(v),
-        })
-        .collect();
+    let trials = scores.into_trials(candidates);
     // The sweep moves vertices along their normals onto the surface; where
     // it finds the wrong one it costs correspondence, so a setting may not
     // raise the median v2v by more than `V2V_TOLERANCE`.
@@ -150,7 +119,7 @@ pub fn select_surface_sweep(
         .min_by(|&a, &b| trials[a].s2m_mm.0.total_cmp(&trials[b].s2m_mm.0))
         .context("no trials")?;
     let mut chosen_bundle = plain;
-    chosen_bundle.config.surface_sweep = trials[chosen].sweep;
+    chosen_bundle.config.surface_sweep = trials[chosen].setting;
     Ok(SweepSelection {
         trials,
         chosen,
@@ -208,21 +177,13 @@ fn longest_sweeps(
     out
 }
 
-/// Median and mean of `values` (NaN median when empty).
-pub fn median_and_mean(mut values: Vec<f64>) -> (f64, f64) {
-    values.sort_by(f64::total_cmp);
-    let median = values.get(values.len() / 2).copied().unwrap_or(f64::NAN);
-    let mean = values.iter().sum::<f64>() / values.len().max(1) as f64;
-    (median, mean)
-}
-
 /// The trials as a markdown table, the chosen one in bold.
 pub fn markdown(selection: &SweepSelection, mm_per_unit: f64) -> String {
     let mut out = String::from(
         "| half range (mm) | rounds | pooling passes | min facing (cos) | patch spacing (mm) | s2m median | s2m mean | v2v median | v2v mean |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for (i, t) in selection.trials.iter().enumerate() {
-        let mut cells: Vec<String> = match t.sweep {
+        let mut cells: Vec<String> = match t.setting {
             Some(s) => vec![
                 format!("{:.1}", s.half_range as f64 * mm_per_unit),
                 s.rounds.to_string(),
