@@ -425,19 +425,19 @@ struct SurfaceFitArgs {
     #[arg(long, default_value_t = 8)]
     expressions: usize,
     /// Component counts to try, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "40,60,80")]
+    #[arg(long, value_delimiter = ',', default_value = "60,100")]
     components: Vec<usize>,
     /// Standard deviations of the swept surface along its normals to try, mm, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "0.5")]
-    normal_sigmas_mm: Vec<f32>,
-    /// Standard deviations across the normals to try, mm, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "15")]
-    tangent_sigmas_mm: Vec<f32>,
-    /// Huber thresholds to try, standard deviations along the normal, comma-separated (0 = none).
     #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    normal_sigmas_mm: Vec<f32>,
+    /// Huber thresholds to try, standard deviations along the normal, comma-separated (0 = none); points beyond it are left out in the second half of the iterations.
+    #[arg(long, value_delimiter = ',', default_value = "1")]
     outlier_sigmas: Vec<f32>,
+    /// Gauss–Newton iteration counts to try, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "20,30")]
+    iterations: Vec<usize>,
     /// Resweep round counts up to this many are tried (0 included).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 2)]
     max_resweep_rounds: usize,
     /// Validation subjects (seeds from 2 000 000).
     #[arg(long, default_value_t = 8)]
@@ -1355,12 +1355,12 @@ fn surface_fit(args: SurfaceFitArgs) -> anyhow::Result<()> {
         expressions: args.expressions.max(1),
         components: args.components.clone(),
         normal_sigmas: units(&args.normal_sigmas_mm),
-        tangent_sigmas: units(&args.tangent_sigmas_mm),
         outlier_sigmas: args
             .outlier_sigmas
             .iter()
             .map(|&h| (h > 0.0).then_some(h))
             .collect(),
+        iterations: args.iterations.clone(),
         max_resweep_rounds: args.max_resweep_rounds,
         validation: ValidationSet {
             subjects: args.validation_subjects.max(1),

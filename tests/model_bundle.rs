@@ -286,8 +286,8 @@ fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
     bundle.config.surface_sweep = Some(shipped_sweep());
     bundle.config.surface_fit = Some(SurfaceFit {
         level: 1,
-        tangent_variance: 2.25,
         outlier_sigmas: Some(2.0),
+        iterations: 20,
         resweep_rounds: 1,
     });
     let refused = |bundle: &ModelBundle, name: &str| -> Result<String> {

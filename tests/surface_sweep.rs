@@ -7,7 +7,7 @@ mod common;
 use candle_core::{Device, Tensor};
 use nalgebra::Point3;
 use rand::SeedableRng;
-use tofu_rig::eval::SurfaceDistance;
+use tofu_rig::mesh::closest::NearSurface;
 use tofu_rig::mesh::vertex_normals;
 use tofu_rig::model::bundle::ModelBundle;
 use tofu_rig::model::preprocess::network_views;
@@ -63,7 +63,7 @@ fn the_sweep_brings_vertices_pushed_off_the_surface_back() {
         min_facing: 0.3,
         patch_spacing: 3.0 / mm,
     };
-    let surface = SurfaceDistance::new(level0);
+    let surface = NearSurface::new(level0.vertex_count, &level0.faces);
     let s2m_mm = |points: &Tensor| {
         let predicted = tensor_points(points).expect("points");
         median(

@@ -22,6 +22,7 @@ use nalgebra::Point3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::mesh::closest::NearSurface;
 use crate::model::bundle::ModelBundle;
 use crate::model::preprocess::network_views;
 use crate::model::tensor_points;
@@ -120,7 +121,7 @@ pub fn evaluate(
                 .with_context(|| format!("the bundle's hierarchy level {l} has no template indices: it cannot be compared with template ground truth"))
         })
         .collect::<Result<_>>()?;
-    let surface = SurfaceDistance::new(&hierarchy.levels[0]);
+    let surface = NearSurface::new(hierarchy.levels[0].vertex_count, &hierarchy.levels[0].faces);
     let mut rows = Vec::new();
     let mut curves = Vec::new();
     let mut per_vertex = Vec::new();
@@ -270,57 +271,6 @@ fn push_by_region(regions: &mut [Vec<f64>; 2], narrow: bool, distance: f64) {
         regions[0].push(distance);
     }
     regions[1].push(distance);
-}
-
-/// Distance from a ground-truth vertex to a predicted finest-level surface
-/// (s2m), searched over the triangles of the two-ring of the vertex it
-/// stands for.
-pub struct SurfaceDistance {
-    faces: Vec<[u32; 3]>,
-    /// Per vertex, the triangles of its two-ring.
-    rings: Vec<Vec<u32>>,
-}
-
-impl SurfaceDistance {
-    /// For the topology of `level`.
-    pub fn new(level: &crate::mesh::hierarchy::HierarchyLevel) -> SurfaceDistance {
-        let mut faces_of = vec![Vec::new(); level.vertex_count];
-        for (f, face) in level.faces.iter().enumerate() {
-            for &v in face {
-                faces_of[v as usize].push(f as u32);
-            }
-        }
-        let rings = (0..level.vertex_count)
-            .map(|v| {
-                let mut ring: Vec<u32> = faces_of[v]
-                    .iter()
-                    .flat_map(|&f| level.faces[f as usize])
-                    .flat_map(|u| faces_of[u as usize].iter().copied())
-                    .collect();
-                ring.sort_unstable();
-                ring.dedup();
-                ring
-            })
-            .collect();
-        SurfaceDistance {
-            faces: level.faces.clone(),
-            rings,
-        }
-    }
-
-    /// Distance from `truth` to the surface of `predicted` near its vertex
-    /// `vertex`, in `predicted`'s units.
-    pub fn distance(&self, truth: &Point3<f32>, vertex: usize, predicted: &[Point3<f32>]) -> f32 {
-        self.rings[vertex]
-            .iter()
-            .map(|&f| {
-                let t = self.faces[f as usize].map(|v| predicted[v as usize]);
-                let w = crate::mesh::simplify::closest_barycentric(truth, &t);
-                let q = t[0].coords * w[0] + t[1].coords * w[1] + t[2].coords * w[2];
-                (truth.coords - q).norm()
-            })
-            .fold(f32::INFINITY, f32::min)
-    }
 }
 
 /// The report as markdown: one table, rows grouped by view count.

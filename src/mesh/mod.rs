@@ -2,6 +2,7 @@
 //! reading. Positions live outside the topology so that one topology serves
 //! every frame of a sequence.
 
+pub mod closest;
 pub mod hierarchy;
 pub mod obj;
 pub mod raster;

@@ -11,7 +11,7 @@
 use std::collections::HashMap;
 
 use candle_core::{Device, Tensor};
-use nalgebra::{DMatrix, DVector, Point3, SymmetricEigen, Vector3};
+use nalgebra::{DMatrix, DVector, Point3, SymmetricEigen};
 
 use crate::temporal::rigid_pose;
 
@@ -111,95 +111,6 @@ impl ShapePrior {
                 .map(|(i, m)| m + offsets.fixed_rows::<3>(3 * i))
                 .collect();
             pose = rigid_pose(&shape, points);
-        }
-        shape.iter().map(|p| pose.apply(p)).collect()
-    }
-
-    /// The prior's shape closest to a surface observed at `points` (N,
-    /// world) whose unit `normals` say how it was observed: each point's
-    /// error has variance `noise_variance` along its normal and
-    /// `tangent_variance` across it, so an accurate surface whose points
-    /// may have slid along it fixes the shape and pose where the prior
-    /// explains it. Gauss–Newton on the rigid pose (rotation about the head
-    /// origin) and the coefficients, from the rigid pose of the mean; the
-    /// coefficients are held to their variances (posterior mean).
-    pub fn fit_to_surface(
-        &self,
-        points: &[Point3<f32>],
-        normals: &[Vector3<f32>],
-        tangent_variance: f32,
-        outlier_sigmas: Option<f32>,
-    ) -> Vec<Point3<f32>> {
-        assert_eq!(
-            (points.len(), normals.len()),
-            (self.point_count(), self.point_count()),
-            "shape prior surface fit: point count"
-        );
-        let (n, k) = (points.len(), self.variances.len());
-        let tangent_weight = 1.0 / tangent_variance.max(f32::MIN_POSITIVE) as f64;
-        let normal_weight = 1.0 / self.noise_variance.max(f32::MIN_POSITIVE) as f64;
-        let basis = self.basis.map(f64::from);
-        let precision = self.variances.map(|v| 1.0 / (v as f64).max(1e-12));
-        let mut pose = rigid_pose(&self.mean, points);
-        let mut coefficients = DVector::<f64>::zeros(k);
-        let mut shape = self.mean.clone();
-        for _ in 0..FIT_ITERATIONS {
-            let rotation = pose
-                .rotation
-                .cast::<f64>()
-                .to_rotation_matrix()
-                .into_inner();
-            let translation = pose.translation.cast::<f64>();
-            // Rows: d(world point)/d(rotation, translation, coefficients).
-            let mut jacobian = DMatrix::<f64>::zeros(3 * n, 6 + k);
-            let mut along_normal = DMatrix::<f64>::zeros(n, 6 + k);
-            let mut residual = DVector::<f64>::zeros(3 * n);
-            let mut normal_residual = DVector::<f64>::zeros(n);
-            for i in 0..n {
-                let rotated = rotation * shape[i].coords.cast::<f64>();
-                let error = points[i].coords.cast::<f64>() - (rotated + translation);
-                let normal = normals[i].cast::<f64>();
-                let mut rows = jacobian.rows_mut(3 * i, 3);
-                rows.fixed_view_mut::<3, 3>(0, 0)
-                    .copy_from(&(-rotated.cross_matrix()));
-                rows.fixed_view_mut::<3, 3>(0, 3)
-                    .copy_from(&nalgebra::Matrix3::identity());
-                rows.columns_mut(6, k)
-                    .copy_from(&(rotation * basis.rows(3 * i, 3)));
-                let off_surface = normal.dot(&error);
-                // Huber: beyond `outlier_sigmas` a point's pull stops growing.
-                let trust = outlier_sigmas.map_or(1.0, |h| {
-                    let sigmas = off_surface.abs() * normal_weight.sqrt();
-                    (h as f64 / sigmas.max(1e-12)).min(1.0)
-                });
-                let extra = (trust * normal_weight - tangent_weight).max(0.0).sqrt();
-                along_normal.set_row(i, &(normal.transpose() * &rows * extra));
-                residual.fixed_rows_mut::<3>(3 * i).copy_from(&error);
-                normal_residual[i] = off_surface * extra;
-            }
-            let mut system =
-                jacobian.tr_mul(&jacobian) * tangent_weight + along_normal.tr_mul(&along_normal);
-            let mut rhs =
-                jacobian.tr_mul(&residual) * tangent_weight + along_normal.tr_mul(&normal_residual);
-            for c in 0..k {
-                system[(6 + c, 6 + c)] += precision[c];
-                rhs[6 + c] -= precision[c] * coefficients[c];
-            }
-            let Some(step) = system.cholesky().map(|c| c.solve(&rhs)) else {
-                break;
-            };
-            let turn =
-                nalgebra::UnitQuaternion::from_scaled_axis(step.fixed_rows::<3>(0).into_owned());
-            pose.rotation = turn.cast::<f32>() * pose.rotation;
-            pose.translation += step.fixed_rows::<3>(3).into_owned().cast::<f32>();
-            coefficients += step.rows(6, k);
-            let offsets = &basis * &coefficients;
-            shape = self
-                .mean
-                .iter()
-                .enumerate()
-                .map(|(i, m)| m + offsets.fixed_rows::<3>(3 * i).into_owned().cast::<f32>())
-                .collect();
         }
         shape.iter().map(|p| pose.apply(p)).collect()
     }
@@ -361,59 +272,6 @@ mod tests {
         let doubting = ShapePrior::from_shapes(&shapes, 1, 10.0).fit(wide);
         assert!((width(&trusting) - width(wide)).abs() < 1e-3);
         assert!(width(&doubting) < width(&trusting) - 0.1);
-    }
-
-    /// A 7 × 7 patch of the paraboloid z = a·(x² + y²) at (x, y).
-    fn bowl_point(a: f32, x: f32, y: f32) -> Point3<f32> {
-        Point3::new(x, y, a * (x * x + y * y))
-    }
-
-    fn bowls() -> Vec<Vec<Point3<f32>>> {
-        (0..20)
-            .map(|i| {
-                let a = 0.05 + 0.01 * i as f32;
-                (0..49)
-                    .map(|j| bowl_point(a, (j % 7) as f32 - 3.0, (j / 7) as f32 - 3.0))
-                    .collect()
-            })
-            .collect()
-    }
-
-    #[test]
-    fn surface_fit_undoes_sliding_that_a_vertex_fit_keeps() {
-        let prior = ShapePrior::from_shapes(&bowls(), 1, 1e-4);
-        let pose = nalgebra::Isometry3::from_parts(
-            Translation3::new(0.3, -0.2, 5.0),
-            UnitQuaternion::from_euler_angles(0.2, -0.4, 0.1),
-        );
-        let a = 0.05 + 0.01 * 13.0;
-        let truth: Vec<_> = bowls()[13].iter().map(|p| pose * p).collect();
-        // Every point slid along the true surface by (0.3, −0.2): on the
-        // surface, at the wrong place; normals of the surface there.
-        let (observed, normals): (Vec<_>, Vec<_>) = bowls()[13]
-            .iter()
-            .map(|p| {
-                let (x, y) = (p.x + 0.3, p.y - 0.2);
-                let normal = Vector3::new(-2.0 * a * x, -2.0 * a * y, 1.0).normalize();
-                (pose * bowl_point(a, x, y), pose.rotation * normal)
-            })
-            .unzip();
-        let worst = |fitted: &[Point3<f32>]| {
-            fitted
-                .iter()
-                .zip(&truth)
-                .map(|(p, t)| (p - t).norm())
-                .fold(0.0f32, f32::max)
-        };
-        let by_vertex = worst(&prior.fit(&observed));
-        let by_surface = worst(&prior.fit_to_surface(&observed, &normals, 100.0, Some(2.0)));
-        // (The tangent planes at the slid points are off the true points by
-        // the curvature: about a·0.13 ≈ 0.02.)
-        assert!(
-            by_vertex > 0.25,
-            "the vertex fit keeps the slide: {by_vertex}"
-        );
-        assert!(by_surface < 0.08, "worst surface-fitted error {by_surface}");
     }
 
     #[test]

@@ -1,50 +1,59 @@
 //! A shape prior fitted to the swept finest surface: the sweep places the
 //! surface within about a millimetre but leaves every vertex wherever it
 //! had slid along the skin. A prior of a nested level (its mean and
-//! principal components over training faces), fitted with the swept points
-//! trusted along their normals and hardly across them, puts the vertices
-//! where a face with that surface has them; the fit is upsampled to the
-//! finest level and swept again for the detail the prior does not span.
+//! principal components over training faces) is fitted to the swept points
+//! as a surface: each point is matched to the closest point of the fitted
+//! mesh, not to the vertex it came from, and trusted along that surface's
+//! normal and hardly across it. The fit puts the vertices where a face with
+//! that surface has them; it is upsampled to the finest level and may be
+//! swept again for the detail the prior does not span.
 //!
 //! Bundle tensors: `surface_prior.*`, a [`ShapePrior`] of the level whose
 //! `noise_variance` is the swept surface's error variance along the normal.
 
 use candle_core::{Device, Result, Tensor};
-use nalgebra::Point3;
+use nalgebra::{DMatrix, DVector, Matrix3, Point3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
 use super::shape_prior::ShapePrior;
 use super::surface_sweep::SurfaceSweep;
 use super::upsample::Upsampler;
-use crate::mesh::vertex_normals;
+use crate::mesh::closest::{NearSurface, SurfacePoint};
+use crate::mesh::hierarchy::MeshHierarchy;
+use crate::temporal::rigid_pose;
 
 /// How the finest surface is fitted. Distances in model units.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SurfaceFit {
     /// The level the prior spans (its vertices a subset of the finest).
     pub level: usize,
-    /// Error variance of the swept points across their normals, model
-    /// units² (large: the sweep does not see sliding).
-    pub tangent_variance: f32,
     /// Points further off the fitted surface than this many standard
-    /// deviations along their normal pull no harder (Huber); `None` = plain
-    /// least squares.
+    /// deviations along its normal pull no harder (Huber) in the first half
+    /// of the iterations and are left out in the second (the sweep's wrong
+    /// surfaces are patches millimetres off, which a Huber weight still
+    /// follows); `None` = plain least squares throughout.
     pub outlier_sigmas: Option<f32>,
+    /// Gauss–Newton iterations, each after matching every point to the
+    /// fitted surface afresh.
+    #[serde(default = "default_iterations")]
+    pub iterations: usize,
     /// Rounds of the bundle's sweep after the fit (0 = none).
     pub resweep_rounds: usize,
+}
+
+/// Iterations of bundles written before the count was a setting.
+fn default_iterations() -> usize {
+    8
 }
 
 impl SurfaceFit {
     /// Why these settings cannot run, if they cannot.
     pub fn check(&self) -> std::result::Result<(), String> {
+        if self.iterations == 0 {
+            return Err("iterations must be at least 1".into());
+        }
         if self.level == 0 {
             return Err("level must be a coarser level than the finest (≥ 1)".into());
-        }
-        if !(self.tangent_variance.is_finite() && self.tangent_variance > 0.0) {
-            return Err(format!(
-                "tangent_variance must be positive, not {}",
-                self.tangent_variance
-            ));
         }
         if let Some(h) = self.outlier_sigmas
             && !(h.is_finite() && h > 0.0)
@@ -55,7 +64,7 @@ impl SurfaceFit {
     }
 }
 
-/// A configured fit with its prior and index maps, ready to run.
+/// A configured fit with its prior, index map and topology, ready to run.
 #[derive(Debug, Clone)]
 pub struct FinestFit {
     /// Settings.
@@ -64,36 +73,255 @@ pub struct FinestFit {
     pub prior: ShapePrior,
     /// Rows of the finest level that are the prior's vertices.
     pub rows: Vec<u32>,
+    /// The prior level's triangles, for matching points to the fitted mesh.
+    pub surface: NearSurface,
 }
 
 impl FinestFit {
-    /// The finest level after the fit, before any resweep: `swept` (N₀)
-    /// observed along the normals of `unswept` (the mesh the sweep moved
-    /// along), the prior fitted to the prior level's rows and upsampled
-    /// back to the finest level with `upsampler`.
+    /// The fit of `settings` with `prior` on `hierarchy`; an error says why
+    /// the level cannot be fitted.
+    pub fn new(
+        settings: SurfaceFit,
+        prior: ShapePrior,
+        hierarchy: &MeshHierarchy,
+    ) -> std::result::Result<FinestFit, String> {
+        let level = hierarchy
+            .levels
+            .get(settings.level)
+            .ok_or_else(|| format!("surface fit: no level {}", settings.level))?;
+        if prior.point_count() != level.vertex_count {
+            return Err(format!(
+                "surface fit: the prior has {} points, level {} has {}",
+                prior.point_count(),
+                settings.level,
+                level.vertex_count
+            ));
+        }
+        let rows = hierarchy.restriction(0, settings.level).ok_or_else(|| {
+            format!(
+                "surface fit: level {} is not nested in the finest level",
+                settings.level
+            )
+        })?;
+        Ok(FinestFit {
+            settings,
+            prior,
+            rows,
+            surface: NearSurface::new(level.vertex_count, &level.faces),
+        })
+    }
+
+    /// The finest level after the fit, before any resweep: the prior fitted
+    /// to the prior level's rows of `swept` (N₀) and upsampled back to the
+    /// finest level with `upsampler`.
     pub fn fit(
         &self,
-        unswept: &[Point3<f32>],
         swept: &[Point3<f32>],
-        finest_faces: &[[u32; 3]],
         upsampler: &Upsampler,
         device: &Device,
     ) -> Result<Tensor> {
-        let normals = vertex_normals(unswept, finest_faces);
         let points: Vec<_> = self.rows.iter().map(|&r| swept[r as usize]).collect();
-        let point_normals: Vec<_> = self.rows.iter().map(|&r| normals[r as usize]).collect();
-        let fitted = self.prior.fit_to_surface(
-            &points,
-            &point_normals,
-            self.settings.tangent_variance,
-            self.settings.outlier_sigmas,
-        );
+        let vertices: Vec<usize> = (0..points.len()).collect();
+        let fitted = self.fit_level(&points, &vertices);
         let flat: Vec<f32> = fitted.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
         let mut level = Tensor::from_vec(flat, (fitted.len(), 3), device)?;
         for l in (0..self.settings.level).rev() {
             level = upsampler.upsample(&level, l)?;
         }
         Ok(level)
+    }
+
+    /// The prior's mesh (its level, world) closest to a surface observed at
+    /// `points`, point `j` seen where the networks put prior vertex
+    /// `vertices[j]` (where its first closest-point search starts). Each
+    /// point is matched to the closest point of the current mesh, and its
+    /// error along that triangle's normal has the prior's `noise_variance`,
+    /// robustly ([`SurfaceFit::outlier_sigmas`]); across the normal it says
+    /// nothing, so the vertices slide to where the prior's face with that
+    /// surface has them. The coefficients are held to their variances
+    /// (posterior mean).
+    ///
+    /// Levenberg–Marquardt on the rigid pose (rotation about the head
+    /// origin) and the coefficients from the rigid pose of the mean: the
+    /// matches move with the mesh, so a plain Gauss–Newton step can
+    /// overshoot along the directions the surface hardly fixes; a step is
+    /// taken only where it lowers the cost.
+    pub fn fit_level(&self, points: &[Point3<f32>], vertices: &[usize]) -> Vec<Point3<f32>> {
+        let k = self.prior.variances.len();
+        let basis = self.prior.basis.map(f64::from);
+        let start_points: Vec<_> = vertices.iter().map(|&v| self.prior.mean[v]).collect();
+        let mut state = FitState {
+            pose: rigid_pose(&start_points, points),
+            coefficients: DVector::zeros(k),
+            shape: self.prior.mean.clone(),
+            world: Vec::new(),
+            near: vertices.to_vec(),
+            matches: Vec::new(),
+        };
+        state.place(&self.surface, points);
+        let mut damping = INITIAL_DAMPING;
+        let trim_from = self.settings.iterations / 2;
+        let mut iteration = 0;
+        while iteration < self.settings.iterations {
+            let trimming = iteration >= trim_from;
+            if iteration == trim_from {
+                // The cost changes; so does how far a step can be trusted.
+                damping = INITIAL_DAMPING;
+            }
+            let cost = self.cost(&state, points, trimming);
+            let (system, rhs) = self.normal_equations(&state, &basis, points, trimming);
+            let mut accepted = false;
+            while damping <= MAX_DAMPING {
+                let mut damped = system.clone();
+                for d in 0..damped.nrows() {
+                    damped[(d, d)] *= 1.0 + damping;
+                }
+                let Some(step) = damped.cholesky().map(|c| c.solve(&rhs)) else {
+                    damping *= 10.0;
+                    continue;
+                };
+                let candidate = self.stepped(&state, &basis, &step, points);
+                if self.cost(&candidate, points, trimming) < cost {
+                    state = candidate;
+                    damping = (damping / 10.0).max(MIN_DAMPING);
+                    accepted = true;
+                    break;
+                }
+                damping *= 10.0;
+            }
+            iteration += 1;
+            if !accepted {
+                // Converged: on to the trimmed half, or done.
+                if trimming {
+                    break;
+                }
+                iteration = iteration.max(trim_from);
+            }
+        }
+        state.world
+    }
+
+    /// The cost `fit_level` lowers at `state`.
+    fn cost(&self, state: &FitState, points: &[Point3<f32>], trimming: bool) -> f64 {
+        let normal_sigma = (self.prior.noise_variance.max(f32::MIN_POSITIVE) as f64).sqrt();
+        let surface: f64 = points
+            .iter()
+            .zip(&state.matches)
+            .filter_map(|(p, found)| found.as_ref().map(|f| (p, f)))
+            .map(|(p, found)| {
+                let normal = self.surface.face_normal(found.face, &state.world);
+                let sigmas = normal.dot(&(p - found.position)).abs() as f64 / normal_sigma;
+                robust_cost(sigmas, self.settings.outlier_sigmas, trimming)
+            })
+            .sum();
+        let shape: f64 = state
+            .coefficients
+            .iter()
+            .zip(self.prior.variances.iter())
+            .map(|(c, v)| c * c / (*v as f64).max(1e-12))
+            .sum();
+        surface + shape
+    }
+
+    /// Gauss–Newton normal equations (JᵀJ, −Jᵀr) at `state`, each point's
+    /// row weighted as reweighted least squares weights the robust cost.
+    fn normal_equations(
+        &self,
+        state: &FitState,
+        basis: &DMatrix<f64>,
+        points: &[Point3<f32>],
+        trimming: bool,
+    ) -> (DMatrix<f64>, DVector<f64>) {
+        let (n, k) = (points.len(), self.prior.variances.len());
+        let normal_sigma = (self.prior.noise_variance.max(f32::MIN_POSITIVE) as f64).sqrt();
+        let rotation = state
+            .pose
+            .rotation
+            .cast::<f64>()
+            .to_rotation_matrix()
+            .into_inner();
+        // Per vertex, d(posed vertex)/d(rotation, translation, coefficients).
+        let mut vertex_rows = DMatrix::<f64>::zeros(3 * state.shape.len(), 6 + k);
+        for (v, p) in state.shape.iter().enumerate() {
+            let mut rows = vertex_rows.rows_mut(3 * v, 3);
+            let rotated = rotation * p.coords.cast::<f64>();
+            rows.fixed_view_mut::<3, 3>(0, 0)
+                .copy_from(&(-rotated.cross_matrix()));
+            rows.fixed_view_mut::<3, 3>(0, 3)
+                .copy_from(&Matrix3::identity());
+            rows.columns_mut(6, k)
+                .copy_from(&(rotation * basis.rows(3 * v, 3)));
+        }
+        // One weighted row per point along its normal (zero when left out).
+        let mut jacobian = DMatrix::<f64>::zeros(n, 6 + k);
+        let mut residual = DVector::<f64>::zeros(n);
+        let faces = self.surface.faces();
+        for (j, (p, found)) in points.iter().zip(&state.matches).enumerate() {
+            let Some(found) = found else { continue };
+            let normal = self
+                .surface
+                .face_normal(found.face, &state.world)
+                .cast::<f64>();
+            let off_surface = normal.dot(&(p - found.position).cast::<f64>());
+            let trust = robust_weight(
+                off_surface.abs() / normal_sigma,
+                self.settings.outlier_sigmas,
+                trimming,
+            );
+            if trust == 0.0 {
+                continue;
+            }
+            let weight = trust.sqrt() / normal_sigma;
+            let mut row = jacobian.row_mut(j);
+            for (corner, w) in faces[found.face].iter().zip(found.weights) {
+                let corner_rows = vertex_rows.rows(3 * *corner as usize, 3);
+                row += normal.transpose() * corner_rows * (w as f64 * weight);
+            }
+            residual[j] = off_surface * weight;
+        }
+        let mut system = jacobian.tr_mul(&jacobian);
+        let mut rhs = jacobian.tr_mul(&residual);
+        for c in 0..k {
+            let precision = 1.0 / (self.prior.variances[c] as f64).max(1e-12);
+            system[(6 + c, 6 + c)] += precision;
+            rhs[6 + c] -= precision * state.coefficients[c];
+        }
+        (system, rhs)
+    }
+
+    /// `state` moved by `step` (rotation, translation, coefficients), its
+    /// points matched again.
+    fn stepped(
+        &self,
+        state: &FitState,
+        basis: &DMatrix<f64>,
+        step: &DVector<f64>,
+        points: &[Point3<f32>],
+    ) -> FitState {
+        let k = self.prior.variances.len();
+        let turn = UnitQuaternion::from_scaled_axis(step.fixed_rows::<3>(0).into_owned());
+        let mut pose = state.pose;
+        pose.rotation = turn.cast::<f32>() * pose.rotation;
+        pose.translation += step.fixed_rows::<3>(3).into_owned().cast::<f32>();
+        let coefficients = &state.coefficients + step.rows(6, k);
+        let offsets = basis * &coefficients;
+        let shape = self
+            .prior
+            .mean
+            .iter()
+            .enumerate()
+            .map(|(i, m)| m + offsets.fixed_rows::<3>(3 * i).into_owned().cast::<f32>())
+            .collect();
+        let mut next = FitState {
+            pose,
+            coefficients,
+            shape,
+            world: Vec::new(),
+            near: state.near.clone(),
+            matches: Vec::new(),
+        };
+        next.place(&self.surface, points);
+        next
     }
 
     /// The sweep run after the fit: the bundle's `sweep` with the fit's
@@ -103,5 +331,192 @@ impl FinestFit {
             rounds: self.settings.resweep_rounds,
             ..*sweep
         })
+    }
+}
+
+/// Damping of the first Levenberg–Marquardt step (× the diagonal), and
+/// its bounds: a step that cannot lower the cost even at the largest ends
+/// the fit.
+const INITIAL_DAMPING: f64 = 1e-3;
+const MIN_DAMPING: f64 = 1e-9;
+const MAX_DAMPING: f64 = 1e6;
+
+/// One iterate of [`FinestFit::fit_level`].
+#[derive(Clone)]
+struct FitState {
+    pose: crate::temporal::Pose,
+    coefficients: DVector<f64>,
+    /// The prior's shape at `coefficients`, head frame.
+    shape: Vec<Point3<f32>>,
+    /// `shape` posed.
+    world: Vec<Point3<f32>>,
+    /// Per point, the vertex its next closest-point search starts from.
+    near: Vec<usize>,
+    /// Per point, its closest point on `world`.
+    matches: Vec<Option<SurfacePoint>>,
+}
+
+impl FitState {
+    /// Poses the shape and matches every point to it.
+    fn place(&mut self, surface: &NearSurface, points: &[Point3<f32>]) {
+        self.world = self.shape.iter().map(|p| self.pose.apply(p)).collect();
+        self.matches = points
+            .iter()
+            .zip(self.near.iter_mut())
+            .map(|(p, near)| {
+                surface
+                    .closest_walking(p, *near, &self.world)
+                    .map(|(found, start)| {
+                        *near = start;
+                        found
+                    })
+            })
+            .collect();
+    }
+}
+
+/// A point's cost `sigmas` standard deviations off the surface: quadratic,
+/// then linear beyond `outlier_sigmas` (Huber), or, when `trimming`,
+/// constant beyond it (the point left out).
+fn robust_cost(sigmas: f64, outlier_sigmas: Option<f32>, trimming: bool) -> f64 {
+    match outlier_sigmas.map(f64::from) {
+        Some(h) if sigmas > h && trimming => h * h,
+        Some(h) if sigmas > h => 2.0 * h * sigmas - h * h,
+        _ => sigmas * sigmas,
+    }
+}
+
+/// The reweighted least-squares weight of [`robust_cost`].
+fn robust_weight(sigmas: f64, outlier_sigmas: Option<f32>, trimming: bool) -> f64 {
+    match outlier_sigmas.map(f64::from) {
+        Some(h) if sigmas > h && trimming => 0.0,
+        Some(h) if sigmas > h => h / sigmas,
+        _ => 1.0,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Isometry3, Translation3, Vector3};
+
+    const SIDE: usize = 7;
+
+    /// A 7 × 7 patch of the paraboloid z = a·(x² + y²) at (x, y).
+    fn bowl_point(a: f32, x: f32, y: f32) -> Point3<f32> {
+        Point3::new(x, y, a * (x * x + y * y))
+    }
+
+    fn bowls() -> Vec<Vec<Point3<f32>>> {
+        (0..20)
+            .map(|i| {
+                let a = 0.05 + 0.01 * i as f32;
+                (0..SIDE * SIDE)
+                    .map(|j| bowl_point(a, (j % SIDE) as f32 - 3.0, (j / SIDE) as f32 - 3.0))
+                    .collect()
+            })
+            .collect()
+    }
+
+    fn patch_faces() -> Vec<[u32; 3]> {
+        let mut faces = Vec::new();
+        for y in 0..SIDE - 1 {
+            for x in 0..SIDE - 1 {
+                let (v, n) = ((y * SIDE + x) as u32, SIDE as u32);
+                faces.push([v, v + 1, v + n + 1]);
+                faces.push([v, v + n + 1, v + n]);
+            }
+        }
+        faces
+    }
+
+    fn bowl_fit(outlier_sigmas: Option<f32>) -> FinestFit {
+        FinestFit {
+            settings: SurfaceFit {
+                level: 1,
+                outlier_sigmas,
+                iterations: 30,
+                resweep_rounds: 0,
+            },
+            prior: ShapePrior::from_shapes(&bowls(), 1, 0.01),
+            rows: Vec::new(),
+            surface: NearSurface::new(SIDE * SIDE, &patch_faces()),
+        }
+    }
+
+    fn pose() -> Isometry3<f32> {
+        Isometry3::from_parts(
+            Translation3::new(0.3, -0.2, 5.0),
+            UnitQuaternion::from_euler_angles(0.2, -0.4, 0.1),
+        )
+    }
+
+    /// Bowl 13's mesh posed, and the points of that mesh (on its
+    /// triangles) at every vertex slid by (0.3, −0.2), where that stays on
+    /// the patch: on the true surface, at the wrong place; with the vertex
+    /// each slid point started from.
+    fn slid_bowl() -> (Vec<Point3<f32>>, Vec<Point3<f32>>, Vec<usize>) {
+        let truth: Vec<_> = bowls()[13].iter().map(|p| pose() * p).collect();
+        let at = |x: usize, y: usize| truth[y * SIDE + x].coords;
+        let mut observed = Vec::new();
+        let mut starts = Vec::new();
+        for v in 0..SIDE * SIDE {
+            let (x, y) = ((v % SIDE) as f32 + 0.3, (v / SIDE) as f32 - 0.2);
+            if x > (SIDE - 1) as f32 || y < 0.0 {
+                continue;
+            }
+            let (cx, cy) = (x.floor() as usize, y.floor() as usize);
+            let (fx, fy) = (x - cx as f32, y - cy as f32);
+            // The patch's triangles split each cell along its diagonal.
+            let p = if fx >= fy {
+                at(cx, cy) * (1.0 - fx) + at(cx + 1, cy) * (fx - fy) + at(cx + 1, cy + 1) * fy
+            } else {
+                at(cx, cy) * (1.0 - fy) + at(cx + 1, cy + 1) * fx + at(cx, cy + 1) * (fy - fx)
+            };
+            observed.push(Point3::from(p));
+            starts.push(v);
+        }
+        (truth, observed, starts)
+    }
+
+    fn worst(fitted: &[Point3<f32>], truth: &[Point3<f32>]) -> f32 {
+        fitted
+            .iter()
+            .zip(truth)
+            .map(|(p, t)| (p - t).norm())
+            .fold(0.0f32, f32::max)
+    }
+
+    #[test]
+    fn surface_fit_undoes_sliding_that_a_vertex_fit_keeps() {
+        let (truth, observed, starts) = slid_bowl();
+        let fit = bowl_fit(Some(2.0));
+        let all_slid: Vec<_> = (0..SIDE * SIDE)
+            .map(|v| match starts.iter().position(|&s| s == v) {
+                Some(j) => observed[j],
+                None => truth[v],
+            })
+            .collect();
+        let by_vertex = worst(&fit.prior.fit(&all_slid), &truth);
+        let by_surface = worst(&fit.fit_level(&observed, &starts), &truth);
+        assert!(
+            by_vertex > 0.2,
+            "the vertex fit keeps the slide: {by_vertex}"
+        );
+        assert!(by_surface < 0.01, "worst surface-fitted error {by_surface}");
+    }
+
+    #[test]
+    fn points_far_off_the_fitted_surface_are_left_out() {
+        let (truth, mut observed, starts) = slid_bowl();
+        // A patch of wrong surface: three points 0.8 off along the bowl's axis.
+        let up = pose().rotation * Vector3::z() * 0.8;
+        for j in 14..17 {
+            observed[j] += up;
+        }
+        let plain = worst(&bowl_fit(None).fit_level(&observed, &starts), &truth);
+        let trimmed = worst(&bowl_fit(Some(2.0)).fit_level(&observed, &starts), &truth);
+        assert!(plain > 0.1, "least squares follows the patch: {plain}");
+        assert!(trimmed < 0.02, "the trimmed fit ignores it: {trimmed}");
     }
 }

@@ -63,19 +63,10 @@ impl Tofu {
         )?;
         tofu.shape_prior = bundle.shape_prior.clone();
         tofu.surface_fit = match (&bundle.config.surface_fit, &bundle.surface_prior) {
-            (Some(settings), Some(prior)) => Some(FinestFit {
-                settings: *settings,
-                prior: prior.clone(),
-                rows: bundle
-                    .hierarchy
-                    .restriction(0, settings.level)
-                    .ok_or_else(|| {
-                        candle_core::Error::Msg(format!(
-                            "surface fit: level {} is not nested in the finest level",
-                            settings.level
-                        ))
-                    })?,
-            }),
+            (Some(settings), Some(prior)) => Some(
+                FinestFit::new(*settings, prior.clone(), &bundle.hierarchy)
+                    .map_err(candle_core::Error::Msg)?,
+            ),
             _ => None,
         };
         Ok(tofu)
@@ -307,9 +298,7 @@ impl Tofu {
         reconstruction.levels[0] = match &self.surface_fit {
             Some(fit) => {
                 let fitted = fit.fit(
-                    &super::tensor_points(&unswept)?,
                     &super::tensor_points(&swept)?,
-                    &self.finest_faces,
                     &self.upsampler,
                     swept.device(),
                 )?;

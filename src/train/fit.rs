@@ -13,6 +13,7 @@ use super::sweep::V2V_TOLERANCE;
 use super::validation::{
     FinestScores, FinestSelection, FinestTrial, ValidationFrame, ValidationSet,
 };
+use crate::mesh::hierarchy::MeshHierarchy;
 use crate::model::bundle::ModelBundle;
 use crate::model::shape_prior::ShapePrior;
 use crate::model::surface_fit::{FinestFit, SurfaceFit};
@@ -35,10 +36,11 @@ pub struct FitSettings {
     pub components: Vec<usize>,
     /// Standard deviations of the swept surface along its normals to try.
     pub normal_sigmas: Vec<f32>,
-    /// Standard deviations across the normals to try.
-    pub tangent_sigmas: Vec<f32>,
-    /// Huber thresholds (standard deviations) to try; `None` = none.
+    /// Huber and trimming thresholds (standard deviations) to try; `None`
+    /// = none.
     pub outlier_sigmas: Vec<Option<f32>>,
+    /// Gauss–Newton iteration counts to try.
+    pub iterations: Vec<usize>,
     /// Resweep round counts up to this many are scored (0 included).
     pub max_resweep_rounds: usize,
     /// Where the trials are measured.
@@ -93,9 +95,6 @@ pub fn select_surface_fit(
                 settings.level
             )
         })?;
-    let rows = hierarchy
-        .restriction(0, settings.level)
-        .with_context(|| format!("level {} is not nested in the finest level", settings.level))?;
     let max_components = settings.components.iter().copied().max().unwrap_or(0);
     if max_components == 0 {
         bail!("at least one component per trial");
@@ -109,7 +108,7 @@ pub fn select_surface_fit(
         config.metres_per_unit,
     );
     let full = ShapePrior::from_shapes(&shapes, max_components, 1.0);
-    let fits = candidates(settings, &full, &rows)?;
+    let fits = candidates(settings, &full, hierarchy)?;
     let mut plain = bundle.clone();
     plain.config.surface_fit = None;
     plain.surface_prior = None;
@@ -134,12 +133,6 @@ pub fn select_surface_fit(
             projections,
         } = set?;
         let reconstruction = tofu.reconstruct(&inputs, &projections)?;
-        let unswept = tensor_points(
-            reconstruction
-                .finest_before_sweep
-                .as_ref()
-                .context("the sweep kept no mesh from before it")?,
-        )?;
         let swept = tensor_points(&reconstruction.levels[0])?;
         let truth: Vec<Point3<f32>> = finest_ids
             .iter()
@@ -147,7 +140,7 @@ pub fn select_surface_fit(
             .collect();
         scores.score(0, &truth, &swept);
         for (f, fit) in fits.iter().enumerate() {
-            let fitted = fit.fit(&unswept, &swept, &finest.faces, tofu.upsampler(), &device)?;
+            let fitted = fit.fit(&swept, tofu.upsampler(), &device)?;
             let first = 1 + f * per_fit;
             scores.score(first, &truth, &tensor_points(&fitted)?);
             let rounds = resweep.rounds(&inputs, &projections, &fitted, &finest.faces)?;
@@ -204,30 +197,32 @@ fn choose(trials: &[FitTrial]) -> Option<usize> {
 
 /// Every combination of the settings' lists but the resweep rounds, each
 /// with its truncated prior.
-fn candidates(settings: &FitSettings, full: &ShapePrior, rows: &[u32]) -> Result<Vec<FinestFit>> {
+fn candidates(
+    settings: &FitSettings,
+    full: &ShapePrior,
+    hierarchy: &MeshHierarchy,
+) -> Result<Vec<FinestFit>> {
     let mut out = Vec::new();
     for &k in &settings.components {
         for &normal_sigma in &settings.normal_sigmas {
-            for &tangent_sigma in &settings.tangent_sigmas {
-                for &outlier_sigmas in &settings.outlier_sigmas {
+            if !(normal_sigma.is_finite() && normal_sigma > 0.0) {
+                bail!("surface fit settings: normal sigma must be positive, not {normal_sigma}");
+            }
+            let prior = full.truncated(k, normal_sigma * normal_sigma);
+            for &outlier_sigmas in &settings.outlier_sigmas {
+                for &iterations in &settings.iterations {
                     let fit = SurfaceFit {
                         level: settings.level,
-                        tangent_variance: tangent_sigma * tangent_sigma,
                         outlier_sigmas,
+                        iterations,
                         resweep_rounds: 0,
                     };
                     fit.check()
                         .map_err(|e| anyhow::anyhow!("surface fit settings: {e}"))?;
-                    if !(normal_sigma.is_finite() && normal_sigma > 0.0) {
-                        bail!(
-                            "surface fit settings: normal sigma must be positive, not {normal_sigma}"
-                        );
-                    }
-                    out.push(FinestFit {
-                        settings: fit,
-                        prior: full.truncated(k, normal_sigma * normal_sigma),
-                        rows: rows.to_vec(),
-                    });
+                    out.push(
+                        FinestFit::new(fit, prior.clone(), hierarchy)
+                            .map_err(anyhow::Error::msg)?,
+                    );
                 }
             }
         }
@@ -238,7 +233,7 @@ fn candidates(settings: &FitSettings, full: &ShapePrior, rows: &[u32]) -> Result
 /// The trials as a markdown table, the chosen one in bold.
 pub fn markdown(selection: &FitSelection, mm_per_unit: f64) -> String {
     let mut out = String::from(
-        "| components | σ along normal (mm) | σ across (mm) | Huber (σ) | resweep rounds | v2v median | v2v mean | s2m median | s2m mean |\n|---|---|---|---|---|---|---|---|---|\n",
+        "| components | σ along normal (mm) | Huber, then trim (σ) | iterations | resweep rounds | v2v median | v2v mean | s2m median | s2m mean |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for (i, t) in selection.trials.iter().enumerate() {
         let mut cells: Vec<String> = match t.setting {
@@ -249,8 +244,8 @@ pub fn markdown(selection: &FitSelection, mm_per_unit: f64) -> String {
             }) => vec![
                 components.to_string(),
                 format!("{:.1}", normal_sigma as f64 * mm_per_unit),
-                format!("{:.0}", fit.tangent_variance.sqrt() as f64 * mm_per_unit),
                 fit.outlier_sigmas.map_or("none".into(), |h| h.to_string()),
+                fit.iterations.to_string(),
                 fit.resweep_rounds.to_string(),
             ],
             None => {

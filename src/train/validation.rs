@@ -11,7 +11,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::data::{Sample, SampleSource};
-use crate::eval::SurfaceDistance;
+use crate::mesh::closest::NearSurface;
 use crate::mesh::hierarchy::HierarchyLevel;
 use crate::model::bundle::{ModelBundle, ModelConfig};
 use crate::model::preprocess::network_views;
@@ -102,7 +102,7 @@ pub struct FinestSelection<S> {
 
 /// The finest level's distances per trial over the validation frame sets.
 pub struct FinestScores {
-    surface: SurfaceDistance,
+    surface: NearSurface,
     mm_per_unit: f64,
     s2m: Vec<Vec<f64>>,
     v2v: Vec<Vec<f64>>,
@@ -112,7 +112,7 @@ impl FinestScores {
     /// For `trials` trials on the topology of `finest`.
     pub fn new(finest: &HierarchyLevel, trials: usize, mm_per_unit: f64) -> FinestScores {
         FinestScores {
-            surface: SurfaceDistance::new(finest),
+            surface: NearSurface::new(finest.vertex_count, &finest.faces),
             mm_per_unit,
             s2m: vec![Vec::new(); trials],
             v2v: vec![Vec::new(); trials],
