@@ -6,7 +6,9 @@
 //!   work): feature net 14.22 GMAC per view, global V2V 15.98 GMAC, local V2V
 //!   249.33 MMAC per vertex (spec §5–6);
 //! - the shipped lite model (`models/tofu-lite.safetensors`) on 8 views of the
-//!   synthetic rig (MAC counts in docs/training.md).
+//!   synthetic rig (MAC counts in docs/training.md), then its surface sweep
+//!   and surface fit on one rendered held-out frame set (their work depends
+//!   on the images: a blank view has nothing to sweep).
 //!
 //! `cargo bench --bench model` (`-- lite`: the lite model only,
 //! `-- reference`: the reference architecture only)
@@ -166,5 +168,66 @@ fn lite(device: &Device) -> anyhow::Result<()> {
         local_per_vertex: 0.0017,
     };
     stages("lite", &model, &inputs, &projections, &work)?;
+    finest_steps(&bundle, &rig, device)
+}
+
+/// The lite model's surface sweep, surface fit and resweep on one rendered
+/// held-out frame set of 8 views.
+fn finest_steps(
+    bundle: &tofu_rig::model::bundle::ModelBundle,
+    rig: &tofu_rig::rig::Rig,
+    device: &Device,
+) -> anyhow::Result<()> {
+    use rand::SeedableRng;
+    use tofu_rig::model::preprocess::network_views;
+    use tofu_rig::model::surface_fit::FinestFit;
+    let Some(sweep) = bundle.config.surface_sweep else {
+        println!("lite: no surface sweep in the bundle");
+        return Ok(());
+    };
+    let face_model = tofu_rig::synth::FaceModel::load(
+        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/facemodel/ict-facekit"),
+    )?;
+    let source =
+        tofu_rig::train::data::SampleSource::new(&face_model, rig, 1..=1, bundle.config.metres_per_unit);
+    let sample = source.sample(8, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
+    let images: Vec<_> = sample.images.iter().collect();
+    let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
+    let (inputs, projections) = network_views(&images, &cameras, &bundle.config, device)?;
+    let mut plain = bundle.clone();
+    plain.config.surface_sweep = None;
+    plain.config.surface_fit = None;
+    plain.surface_prior = None;
+    let model = Tofu::new(&plain, device)?;
+    let finest = model.reconstruct(&inputs, &projections)?.levels[0].clone();
+    let faces = &bundle.hierarchy.levels[0].faces;
+    let swept = timed(
+        &format!("lite: surface sweep, {} rounds (rendered views)", sweep.rounds),
+        0.0,
+        || sweep.refine(&inputs, &projections, &finest, faces),
+    )?;
+    let (Some(settings), Some(prior)) = (bundle.config.surface_fit, &bundle.surface_prior) else {
+        println!("lite: no surface fit in the bundle");
+        return Ok(());
+    };
+    let fit = FinestFit::new(settings, prior.clone(), &bundle.hierarchy).map_err(anyhow::Error::msg)?;
+    let swept_points = tofu_rig::model::tensor_points(&swept)?;
+    let fitted = timed(
+        &format!(
+            "lite: surface fit, level {}, {} components, up to {} iterations",
+            settings.level,
+            prior.variances.len(),
+            settings.iterations
+        ),
+        0.0,
+        || fit.fit(&swept_points, model.upsampler(), device),
+    )?;
+    if let Some(resweep) = fit.resweep(&sweep) {
+        timed(
+            &format!("lite: resweep, {} rounds", resweep.rounds),
+            0.0,
+            || resweep.refine(&inputs, &projections, &fitted, faces),
+        )?;
+    }
     Ok(())
 }

@@ -425,7 +425,7 @@ struct SurfaceFitArgs {
     #[arg(long, default_value_t = 8)]
     expressions: usize,
     /// Component counts to try, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "60,100")]
+    #[arg(long, value_delimiter = ',', default_value = "60")]
     components: Vec<usize>,
     /// Standard deviations of the swept surface along its normals to try, mm, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,2")]
