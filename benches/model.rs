@@ -188,8 +188,12 @@ fn finest_steps(
     let face_model = tofu_rig::synth::FaceModel::load(
         &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/facemodel/ict-facekit"),
     )?;
-    let source =
-        tofu_rig::train::data::SampleSource::new(&face_model, rig, 1..=1, bundle.config.metres_per_unit);
+    let source = tofu_rig::train::data::SampleSource::new(
+        &face_model,
+        rig,
+        1..=1,
+        bundle.config.metres_per_unit,
+    );
     let sample = source.sample(8, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
     let images: Vec<_> = sample.images.iter().collect();
     let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
@@ -202,7 +206,10 @@ fn finest_steps(
     let finest = model.reconstruct(&inputs, &projections)?.levels[0].clone();
     let faces = &bundle.hierarchy.levels[0].faces;
     let swept = timed(
-        &format!("lite: surface sweep, {} rounds (rendered views)", sweep.rounds),
+        &format!(
+            "lite: surface sweep, {} rounds (rendered views)",
+            sweep.rounds
+        ),
         0.0,
         || sweep.refine(&inputs, &projections, &finest, faces),
     )?;
@@ -210,7 +217,8 @@ fn finest_steps(
         println!("lite: no surface fit in the bundle");
         return Ok(());
     };
-    let fit = FinestFit::new(settings, prior.clone(), &bundle.hierarchy).map_err(anyhow::Error::msg)?;
+    let fit =
+        FinestFit::new(settings, prior.clone(), &bundle.hierarchy).map_err(anyhow::Error::msg)?;
     let swept_points = tofu_rig::model::tensor_points(&swept)?;
     let fitted = timed(
         &format!(

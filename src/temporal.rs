@@ -118,8 +118,8 @@ impl Default for MeshFilterSettings {
     fn default() -> Self {
         MeshFilterSettings {
             shape: OneEuroSettings {
-                min_cutoff_hz: 1.0,
-                beta: 20.0,
+                min_cutoff_hz: 4.0,
+                beta: 5.0,
                 derivative_cutoff_hz: 1.0,
             },
             pose: OneEuroSettings {

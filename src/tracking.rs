@@ -43,9 +43,10 @@ pub struct TrackingSettings {
 }
 
 impl Default for TrackingSettings {
-    /// The setting `docs/eval-temporal.md` chose: one refined level and a
-    /// keyframe every 3 sets, the fastest within 5 % of frame-by-frame v2v
-    /// (aligned and in the world) with the shipped model.
+    /// One refined level and a keyframe every 3 sets: the fastest setting
+    /// within 5 % of frame-by-frame v2v in `docs/eval-temporal.md` with the
+    /// model before the closest-point surface fit; with the shipped model no
+    /// setting is (every 3: +7.6 %), see `docs/temporal.md`.
     fn default() -> Self {
         TrackingSettings {
             refined_levels: 1,

@@ -90,7 +90,8 @@ impl NearSurface {
             .map(|&f| {
                 let t = self.faces[f as usize].map(|v| positions[v as usize]);
                 let weights = closest_barycentric(p, &t);
-                let q = t[0].coords * weights[0] + t[1].coords * weights[1] + t[2].coords * weights[2];
+                let q =
+                    t[0].coords * weights[0] + t[1].coords * weights[1] + t[2].coords * weights[2];
                 SurfacePoint {
                     face: f as usize,
                     weights,
@@ -138,7 +139,10 @@ impl NearSurface {
     /// degenerate).
     pub fn face_normal(&self, face: usize, positions: &[Point3<f32>]) -> Vector3<f32> {
         let [a, b, c] = self.faces[face].map(|v| positions[v as usize]);
-        (b - a).cross(&(c - a)).try_normalize(1e-12).unwrap_or_else(Vector3::zeros)
+        (b - a)
+            .cross(&(c - a))
+            .try_normalize(1e-12)
+            .unwrap_or_else(Vector3::zeros)
     }
 }
 
