@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use super::feature_net::FeatureNetConfig;
 use super::shape_prior::ShapePrior;
-use super::surface_fit::SurfaceFit;
+use super::surface_fit::{FinestFit, SurfaceFit};
 use super::surface_sweep::SurfaceSweep;
 use super::v2v::V2vConfig;
 use crate::mesh::hierarchy::MeshHierarchy;
@@ -441,30 +441,9 @@ fn check_surface_fit(
         (Some(_), Some(_)) if config.surface_sweep.is_none() => Err(format!(
             "`{CONFIG_KEY}` surface_fit needs a surface_sweep: it fits the swept surface"
         )),
-        (Some(fit), Some(prior)) => {
-            let level = hierarchy.levels.get(fit.level).ok_or_else(|| {
-                format!(
-                    "`{CONFIG_KEY}` surface_fit: level {} of {} levels",
-                    fit.level,
-                    hierarchy.levels.len()
-                )
-            })?;
-            if prior.point_count() != level.vertex_count {
-                return Err(format!(
-                    "`surface_prior.mean` has {} points, level {} has {}",
-                    prior.point_count(),
-                    fit.level,
-                    level.vertex_count
-                ));
-            }
-            if hierarchy.restriction(0, fit.level).is_none() {
-                return Err(format!(
-                    "`{CONFIG_KEY}` surface_fit: level {} is not nested in the finest level",
-                    fit.level
-                ));
-            }
-            Ok(())
-        }
+        (Some(fit), Some(prior)) => FinestFit::new(*fit, prior.clone(), hierarchy)
+            .map(|_| ())
+            .map_err(|e| format!("`{CONFIG_KEY}` {e}")),
     }
 }
 

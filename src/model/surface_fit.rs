@@ -85,13 +85,16 @@ impl FinestFit {
         prior: ShapePrior,
         hierarchy: &MeshHierarchy,
     ) -> std::result::Result<FinestFit, String> {
-        let level = hierarchy
-            .levels
-            .get(settings.level)
-            .ok_or_else(|| format!("surface fit: no level {}", settings.level))?;
+        let level = hierarchy.levels.get(settings.level).ok_or_else(|| {
+            format!(
+                "surface_fit: level {} of {} levels",
+                settings.level,
+                hierarchy.levels.len()
+            )
+        })?;
         if prior.point_count() != level.vertex_count {
             return Err(format!(
-                "surface fit: the prior has {} points, level {} has {}",
+                "surface_fit: `surface_prior.mean` has {} points, level {} has {}",
                 prior.point_count(),
                 settings.level,
                 level.vertex_count
@@ -99,7 +102,7 @@ impl FinestFit {
         }
         let rows = hierarchy.restriction(0, settings.level).ok_or_else(|| {
             format!(
-                "surface fit: level {} is not nested in the finest level",
+                "surface_fit: level {} is not nested in the finest level",
                 settings.level
             )
         })?;
