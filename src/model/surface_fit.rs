@@ -4,7 +4,7 @@
 //! principal components over training faces) is fitted to the swept points
 //! as a surface: each point is matched to the closest point of the fitted
 //! mesh, not to the vertex it came from, and trusted along that surface's
-//! normal and hardly across it. The fit puts the vertices where a face with
+//! normal only. The fit puts the vertices where a face with
 //! that surface has them; it is upsampled to the finest level and may be
 //! swept again for the detail the prior does not span.
 //!
@@ -33,8 +33,8 @@ pub struct SurfaceFit {
     /// surfaces are patches millimetres off, which a Huber weight still
     /// follows); `None` = plain least squares throughout.
     pub outlier_sigmas: Option<f32>,
-    /// Gauss–Newton iterations, each after matching every point to the
-    /// fitted surface afresh.
+    /// Levenberg–Marquardt iterations, each after matching every point to
+    /// the fitted surface afresh.
     #[serde(default = "default_iterations")]
     pub iterations: usize,
     /// Rounds of the bundle's sweep after the fit (0 = none).
