@@ -220,6 +220,12 @@ fn finest_steps(
     let fit =
         FinestFit::new(settings, prior.clone(), &bundle.hierarchy).map_err(anyhow::Error::msg)?;
     let swept_points = tofu_rig::model::tensor_points(&swept)?;
+    let depths = match fit.weighs_depths() {
+        true => timed("lite: sweep minimum depths (rendered views)", 0.0, || {
+            sweep.minimum_depths(&inputs, &projections, &swept_points, faces)
+        })?,
+        false => Vec::new(),
+    };
     let fitted = timed(
         &format!(
             "lite: surface fit, level {}, {} components, up to {} iterations",
@@ -228,7 +234,7 @@ fn finest_steps(
             settings.iterations
         ),
         0.0,
-        || fit.fit(&swept_points, model.upsampler(), device),
+        || fit.fit(&swept_points, &depths, model.upsampler(), device),
     )?;
     if let Some(resweep) = fit.resweep(&sweep) {
         timed(

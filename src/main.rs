@@ -436,6 +436,9 @@ struct SurfaceFitArgs {
     /// Gauss–Newton iteration counts to try, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "20,30")]
     iterations: Vec<usize>,
+    /// Weightings of the swept points by the depth of their sweep cost minimum to try, comma-separated: `none`, or `ZERO:FULL` (weight 0 at depth ZERO and below, 1 from FULL; depths 0…1).
+    #[arg(long, value_delimiter = ',', default_value = "none,0.5:0.8", value_parser = parse_depth_weighting)]
+    depth_weightings: Vec<Option<tofu_rig::model::surface_fit::DepthWeighting>>,
     /// Resweep round counts up to this many are tried (0 included).
     #[arg(long, default_value_t = 2)]
     max_resweep_rounds: usize,
@@ -1361,6 +1364,7 @@ fn surface_fit(args: SurfaceFitArgs) -> anyhow::Result<()> {
             .map(|&h| (h > 0.0).then_some(h))
             .collect(),
         iterations: args.iterations.clone(),
+        depth_weightings: args.depth_weightings.clone(),
         max_resweep_rounds: args.max_resweep_rounds,
         validation: ValidationSet {
             subjects: args.validation_subjects.max(1),
@@ -1394,6 +1398,29 @@ fn surface_fit(args: SurfaceFitArgs) -> anyhow::Result<()> {
     );
     print_report(&text, args.report.as_deref())?;
     Ok(())
+}
+
+/// `none`, or `ZERO:FULL` depths of a [`DepthWeighting`].
+///
+/// [`DepthWeighting`]: tofu_rig::model::surface_fit::DepthWeighting
+fn parse_depth_weighting(
+    text: &str,
+) -> Result<Option<tofu_rig::model::surface_fit::DepthWeighting>, String> {
+    if text == "none" {
+        return Ok(None);
+    }
+    let (zero, full) = text
+        .split_once(':')
+        .ok_or_else(|| format!("`{text}` is neither `none` nor ZERO:FULL"))?;
+    let depth = |d: &str| {
+        d.trim()
+            .parse::<f32>()
+            .map_err(|e| format!("`{d}` in `{text}`: {e}"))
+    };
+    Ok(Some(tofu_rig::model::surface_fit::DepthWeighting {
+        zero_at: depth(zero)?,
+        full_at: depth(full)?,
+    }))
 }
 
 fn shape_prior(args: ShapePriorArgs) -> anyhow::Result<()> {

@@ -256,7 +256,7 @@ fn bundles_without_grid_rotations_or_a_sweep_use_one_grid_and_no_sweep() -> Resu
 fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
     use nalgebra::Point3;
     use tofu_rig::model::shape_prior::ShapePrior;
-    use tofu_rig::model::surface_fit::SurfaceFit;
+    use tofu_rig::model::surface_fit::{DepthWeighting, SurfaceFit};
     let dir = tempfile::tempdir()?;
     // The shipped hierarchy: its levels are nested (template indices).
     let hierarchy = ModelBundle::load(
@@ -288,6 +288,10 @@ fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
         level: 1,
         outlier_sigmas: Some(2.0),
         iterations: 20,
+        depth_weighting: Some(DepthWeighting {
+            zero_at: 0.5,
+            full_at: 0.8,
+        }),
         resweep_rounds: 1,
     });
     let refused = |bundle: &ModelBundle, name: &str| -> Result<String> {
@@ -330,5 +334,16 @@ fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
         error.contains("surface_fit") && error.contains("level"),
         "{error}"
     );
+
+    let mut backwards = bundle.clone();
+    backwards.config.surface_fit = Some(SurfaceFit {
+        depth_weighting: Some(DepthWeighting {
+            zero_at: 0.8,
+            full_at: 0.5,
+        }),
+        ..bundle.config.surface_fit.unwrap()
+    });
+    let error = refused(&backwards, "backwards.safetensors")?;
+    assert!(error.contains("depth_weighting"), "{error}");
     Ok(())
 }

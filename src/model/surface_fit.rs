@@ -37,8 +37,47 @@ pub struct SurfaceFit {
     /// the fitted surface afresh.
     #[serde(default = "default_iterations")]
     pub iterations: usize,
+    /// How much each swept point counts by how sure the sweep was of it;
+    /// `None` = all alike (bundles written before it).
+    #[serde(default)]
+    pub depth_weighting: Option<DepthWeighting>,
     /// Rounds of the bundle's sweep after the fit (0 = none).
     pub resweep_rounds: usize,
+}
+
+/// A swept point's weight in the fit by the [`minimum_depth`] of its cost
+/// profile: 0 up to `zero_at`, rising linearly to 1 at `full_at`; a point
+/// no two views saw counts for nothing. The sweep's wrong patches are
+/// mostly shallow minima (`docs/training.md`, "Surface fit").
+///
+/// [`minimum_depth`]: super::surface_sweep::minimum_depth
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DepthWeighting {
+    /// Depth at and below which a point counts for nothing.
+    pub zero_at: f32,
+    /// Depth from which a point counts fully.
+    pub full_at: f32,
+}
+
+impl DepthWeighting {
+    /// The weight of a point whose minimum has `depth`.
+    pub fn weight(&self, depth: Option<f32>) -> f32 {
+        depth.map_or(0.0, |d| {
+            ((d - self.zero_at) / (self.full_at - self.zero_at)).clamp(0.0, 1.0)
+        })
+    }
+
+    fn check(&self) -> std::result::Result<(), String> {
+        if !(0.0..1.0).contains(&self.zero_at)
+            || !(self.zero_at < self.full_at && self.full_at <= 1.0)
+        {
+            return Err(format!(
+                "depth_weighting needs 0 ≤ zero_at < full_at ≤ 1, not {} and {}",
+                self.zero_at, self.full_at
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// Iterations of bundles written before the count was a setting.
@@ -60,7 +99,9 @@ impl SurfaceFit {
         {
             return Err(format!("outlier_sigmas must be positive, not {h}"));
         }
-        Ok(())
+        self.depth_weighting
+            .as_ref()
+            .map_or(Ok(()), DepthWeighting::check)
     }
 }
 
@@ -114,18 +155,34 @@ impl FinestFit {
         })
     }
 
+    /// Whether [`FinestFit::fit`] reads the sweep's minimum depths.
+    pub fn weighs_depths(&self) -> bool {
+        self.settings.depth_weighting.is_some()
+    }
+
     /// The finest level after the fit, before any resweep: the prior fitted
-    /// to the prior level's rows of `swept` (N₀) and upsampled back to the
-    /// finest level with `upsampler`.
+    /// to the prior level's rows of `swept` (N₀), each weighted by its
+    /// sweep minimum's depth in `depths` (N₀; read only where
+    /// [`FinestFit::weighs_depths`]), and upsampled back to the finest
+    /// level with `upsampler`.
     pub fn fit(
         &self,
         swept: &[Point3<f32>],
+        depths: &[Option<f32>],
         upsampler: &Upsampler,
         device: &Device,
     ) -> Result<Tensor> {
         let points: Vec<_> = self.rows.iter().map(|&r| swept[r as usize]).collect();
         let vertices: Vec<usize> = (0..points.len()).collect();
-        let fitted = self.fit_level(&points, &vertices);
+        let weights: Vec<f32> = match &self.settings.depth_weighting {
+            Some(weighting) => self
+                .rows
+                .iter()
+                .map(|&r| weighting.weight(depths.get(r as usize).copied().flatten()))
+                .collect(),
+            None => vec![1.0; points.len()],
+        };
+        let fitted = self.fit_level(&points, &vertices, &weights);
         let flat: Vec<f32> = fitted.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
         let mut level = Tensor::from_vec(flat, (fitted.len(), 3), device)?;
         for l in (0..self.settings.level).rev() {
@@ -136,7 +193,8 @@ impl FinestFit {
 
     /// The prior's mesh (its level, world) closest to a surface observed at
     /// `points`, point `j` seen where the networks put prior vertex
-    /// `vertices[j]` (where its first closest-point search starts). Each
+    /// `vertices[j]` (where its first closest-point search starts) and
+    /// counting `weights[j]` (1 = as the prior's noise says). Each
     /// point is matched to the closest point of the current mesh, and its
     /// error along that triangle's normal has the prior's `noise_variance`,
     /// robustly ([`SurfaceFit::outlier_sigmas`]); across the normal it says
@@ -149,7 +207,12 @@ impl FinestFit {
     /// matches move with the mesh, so a plain Gauss–Newton step can
     /// overshoot along the directions the surface hardly fixes; a step is
     /// taken only where it lowers the cost.
-    pub fn fit_level(&self, points: &[Point3<f32>], vertices: &[usize]) -> Vec<Point3<f32>> {
+    pub fn fit_level(
+        &self,
+        points: &[Point3<f32>],
+        vertices: &[usize],
+        weights: &[f32],
+    ) -> Vec<Point3<f32>> {
         let k = self.prior.variances.len();
         let basis = self.prior.basis.map(f64::from);
         let start_points: Vec<_> = vertices.iter().map(|&v| self.prior.mean[v]).collect();
@@ -171,8 +234,8 @@ impl FinestFit {
                 // The cost changes; so does how far a step can be trusted.
                 damping = INITIAL_DAMPING;
             }
-            let cost = self.cost(&state, points, trimming);
-            let (system, rhs) = self.normal_equations(&state, &basis, points, trimming);
+            let cost = self.cost(&state, points, weights, trimming);
+            let (system, rhs) = self.normal_equations(&state, &basis, points, weights, trimming);
             let mut accepted = false;
             while damping <= MAX_DAMPING {
                 let mut damped = system.clone();
@@ -184,7 +247,7 @@ impl FinestFit {
                     continue;
                 };
                 let candidate = self.stepped(&state, &basis, &step, points);
-                if self.cost(&candidate, points, trimming) < cost {
+                if self.cost(&candidate, points, weights, trimming) < cost {
                     state = candidate;
                     damping = (damping / 10.0).max(MIN_DAMPING);
                     accepted = true;
@@ -205,16 +268,23 @@ impl FinestFit {
     }
 
     /// The cost `fit_level` lowers at `state`.
-    fn cost(&self, state: &FitState, points: &[Point3<f32>], trimming: bool) -> f64 {
+    fn cost(
+        &self,
+        state: &FitState,
+        points: &[Point3<f32>],
+        weights: &[f32],
+        trimming: bool,
+    ) -> f64 {
         let normal_sigma = (self.prior.noise_variance.max(f32::MIN_POSITIVE) as f64).sqrt();
         let surface: f64 = points
             .iter()
             .zip(&state.matches)
-            .filter_map(|(p, found)| found.as_ref().map(|f| (p, f)))
-            .map(|(p, found)| {
+            .zip(weights)
+            .filter_map(|((p, found), w)| found.as_ref().map(|f| (p, f, *w as f64)))
+            .map(|(p, found, weight)| {
                 let normal = self.surface.face_normal(found.face, &state.world);
                 let sigmas = normal.dot(&(p - found.position)).abs() as f64 / normal_sigma;
-                robust_cost(sigmas, self.settings.outlier_sigmas, trimming)
+                weight * robust_cost(sigmas, self.settings.outlier_sigmas, trimming)
             })
             .sum();
         let shape: f64 = state
@@ -233,6 +303,7 @@ impl FinestFit {
         state: &FitState,
         basis: &DMatrix<f64>,
         points: &[Point3<f32>],
+        weights: &[f32],
         trimming: bool,
     ) -> (DMatrix<f64>, DVector<f64>) {
         let (n, k) = (points.len(), self.prior.variances.len());
@@ -266,11 +337,12 @@ impl FinestFit {
                 .face_normal(found.face, &state.world)
                 .cast::<f64>();
             let off_surface = normal.dot(&(p - found.position).cast::<f64>());
-            let trust = robust_weight(
-                off_surface.abs() / normal_sigma,
-                self.settings.outlier_sigmas,
-                trimming,
-            );
+            let trust = weights[j] as f64
+                * robust_weight(
+                    off_surface.abs() / normal_sigma,
+                    self.settings.outlier_sigmas,
+                    trimming,
+                );
             if trust == 0.0 {
                 continue;
             }
@@ -439,6 +511,7 @@ mod tests {
                 level: 1,
                 outlier_sigmas,
                 iterations: 30,
+                depth_weighting: None,
                 resweep_rounds: 0,
             },
             prior: ShapePrior::from_shapes(&bowls(), 1, 0.01),
@@ -501,12 +574,38 @@ mod tests {
             })
             .collect();
         let by_vertex = worst(&fit.prior.fit(&all_slid), &truth);
-        let by_surface = worst(&fit.fit_level(&observed, &starts), &truth);
+        let by_surface = worst(
+            &fit.fit_level(&observed, &starts, &vec![1.0; starts.len()]),
+            &truth,
+        );
         assert!(
             by_vertex > 0.2,
             "the vertex fit keeps the slide: {by_vertex}"
         );
         assert!(by_surface < 0.01, "worst surface-fitted error {by_surface}");
+    }
+
+    #[test]
+    fn depth_weights_ramp_from_zero_to_one() {
+        let ramp = DepthWeighting {
+            zero_at: 0.5,
+            full_at: 0.8,
+        };
+        assert_eq!(ramp.weight(Some(0.3)), 0.0);
+        assert!((ramp.weight(Some(0.65)) - 0.5).abs() < 1e-6);
+        assert_eq!(ramp.weight(Some(0.9)), 1.0);
+        assert_eq!(ramp.weight(None), 0.0, "no two views saw it");
+        let backwards = SurfaceFit {
+            level: 1,
+            outlier_sigmas: None,
+            iterations: 1,
+            depth_weighting: Some(DepthWeighting {
+                zero_at: 0.8,
+                full_at: 0.5,
+            }),
+            resweep_rounds: 0,
+        };
+        assert!(backwards.check().unwrap_err().contains("zero_at"));
     }
 
     #[test]
@@ -517,9 +616,26 @@ mod tests {
         for j in 14..17 {
             observed[j] += up;
         }
-        let plain = worst(&bowl_fit(None).fit_level(&observed, &starts), &truth);
-        let trimmed = worst(&bowl_fit(Some(2.0)).fit_level(&observed, &starts), &truth);
+        let alike = vec![1.0; starts.len()];
+        let plain = worst(
+            &bowl_fit(None).fit_level(&observed, &starts, &alike),
+            &truth,
+        );
+        let trimmed = worst(
+            &bowl_fit(Some(2.0)).fit_level(&observed, &starts, &alike),
+            &truth,
+        );
+        let mut unsure = alike.clone();
+        unsure[14..17].fill(0.0);
+        let weighed = worst(
+            &bowl_fit(None).fit_level(&observed, &starts, &unsure),
+            &truth,
+        );
         assert!(plain > 0.1, "least squares follows the patch: {plain}");
         assert!(trimmed < 0.02, "the trimmed fit ignores it: {trimmed}");
+        assert!(
+            weighed < 0.02,
+            "points of no weight count for nothing: {weighed}"
+        );
     }
 }

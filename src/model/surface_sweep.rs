@@ -177,14 +177,9 @@ impl SurfaceSweep {
         faces: &[[u32; 3]],
         neighbours: &[Vec<u32>],
     ) -> Vec<Point3<f32>> {
-        use rayon::prelude::*;
         let normals = vertex_normals(points, faces);
-        let costs: Vec<Option<Vec<f32>>> = points
-            .par_iter()
-            .zip(normals.par_iter())
-            .map(|(p, n)| self.costs(views, p, n))
-            .collect();
-        let offsets: Vec<f32> = pooled(costs, neighbours, self.pooling_passes)
+        let offsets: Vec<f32> = self
+            .pooled_costs(views, points, &normals, neighbours)
             .iter()
             .map(|c| c.as_ref().map_or(0.0, |c| self.minimum(c)))
             .collect();
@@ -194,6 +189,44 @@ impl SurfaceSweep {
             .zip(&offsets)
             .map(|((p, n), d)| p + n * *d)
             .collect()
+    }
+
+    /// Per vertex of `points` (finest level, mesh `faces`), how sure the
+    /// sweep is of it: the [`minimum_depth`] of its pooled cost profile
+    /// along its normal (`None` where fewer than two views see it). Wrong
+    /// surfaces the sweep settles on are mostly shallow minima.
+    pub fn minimum_depths(
+        &self,
+        inputs: &Tensor,
+        projections: &Tensor,
+        points: &[Point3<f32>],
+        faces: &[[u32; 3]],
+    ) -> Result<Vec<Option<f32>>> {
+        let views = SweepView::all(inputs, projections)?;
+        let normals = vertex_normals(points, faces);
+        let neighbours = neighbours(points.len(), faces);
+        Ok(self
+            .pooled_costs(&views, points, &normals, &neighbours)
+            .iter()
+            .map(|c| c.as_deref().map(minimum_depth))
+            .collect())
+    }
+
+    /// Every vertex's cost profile along its normal, pooled.
+    fn pooled_costs(
+        &self,
+        views: &[SweepView],
+        points: &[Point3<f32>],
+        normals: &[Vector3<f32>],
+        neighbours: &[Vec<u32>],
+    ) -> Vec<Option<Vec<f32>>> {
+        use rayon::prelude::*;
+        let costs: Vec<Option<Vec<f32>>> = points
+            .par_iter()
+            .zip(normals.par_iter())
+            .map(|(p, n)| self.costs(views, p, n))
+            .collect();
+        pooled(costs, neighbours, self.pooling_passes)
     }
 
     /// Offsets tried along a normal, model world units.
@@ -291,6 +324,18 @@ fn pooled(
     current
 }
 
+/// How far a cost profile's lowest value lies below its mean, relative
+/// to the mean: 0 for a flat profile, 1 for a minimum of zero cost.
+pub fn minimum_depth(costs: &[f32]) -> f32 {
+    let mean = costs.iter().sum::<f32>() / costs.len().max(1) as f32;
+    let lowest = costs.iter().copied().fold(f32::INFINITY, f32::min);
+    if mean > 0.0 {
+        (1.0 - lowest / mean).clamp(0.0, 1.0)
+    } else {
+        0.0
+    }
+}
+
 /// Two unit vectors spanning the plane normal to `normal`.
 fn tangents(normal: &Vector3<f32>) -> (Vector3<f32>, Vector3<f32>) {
     let helper = if normal.x.abs() < 0.9 {
@@ -380,6 +425,14 @@ mod tests {
             "filled from its neighbours"
         );
         assert_eq!(pooled(costs.clone(), &ring, 0), costs);
+    }
+
+    #[test]
+    fn a_minimum_is_as_deep_as_it_is_below_the_mean() {
+        assert_eq!(minimum_depth(&[1.0, 1.0, 1.0]), 0.0);
+        assert!((minimum_depth(&[1.5, 0.0, 1.5]) - 1.0).abs() < 1e-6);
+        assert!((minimum_depth(&[1.2, 0.6, 1.2]) - 0.4).abs() < 1e-6);
+        assert_eq!(minimum_depth(&[0.0, 0.0]), 0.0, "no contrast at all");
     }
 
     #[test]

@@ -297,11 +297,17 @@ impl Tofu {
         let swept = sweep.refine(inputs, projections, &unswept, &self.finest_faces)?;
         reconstruction.levels[0] = match &self.surface_fit {
             Some(fit) => {
-                let fitted = fit.fit(
-                    &super::tensor_points(&swept)?,
-                    &self.upsampler,
-                    swept.device(),
-                )?;
+                let swept_points = super::tensor_points(&swept)?;
+                let depths = match fit.weighs_depths() {
+                    true => sweep.minimum_depths(
+                        inputs,
+                        projections,
+                        &swept_points,
+                        &self.finest_faces,
+                    )?,
+                    false => Vec::new(),
+                };
+                let fitted = fit.fit(&swept_points, &depths, &self.upsampler, swept.device())?;
                 reconstruction.finest_before_fit = Some(swept);
                 match fit.resweep(sweep) {
                     Some(resweep) => {

@@ -16,7 +16,7 @@ use super::validation::{
 use crate::mesh::hierarchy::MeshHierarchy;
 use crate::model::bundle::ModelBundle;
 use crate::model::shape_prior::ShapePrior;
-use crate::model::surface_fit::{FinestFit, SurfaceFit};
+use crate::model::surface_fit::{DepthWeighting, FinestFit, SurfaceFit};
 use crate::model::surface_sweep::SurfaceSweep;
 use crate::model::tensor_points;
 use crate::model::tofu::Tofu;
@@ -41,6 +41,9 @@ pub struct FitSettings {
     pub outlier_sigmas: Vec<Option<f32>>,
     /// Gauss–Newton iteration counts to try.
     pub iterations: Vec<usize>,
+    /// Weightings of the swept points by their sweep minimum's depth to
+    /// try; `None` = all alike.
+    pub depth_weightings: Vec<Option<DepthWeighting>>,
     /// Resweep round counts up to this many are scored (0 included).
     pub max_resweep_rounds: usize,
     /// Where the trials are measured.
@@ -139,8 +142,9 @@ pub fn select_surface_fit(
             .map(|&i| sample.face_vertices[i as usize])
             .collect();
         scores.score(0, &truth, &swept);
+        let depths = sweep.minimum_depths(&inputs, &projections, &swept, &finest.faces)?;
         for (f, fit) in fits.iter().enumerate() {
-            let fitted = fit.fit(&swept, tofu.upsampler(), &device)?;
+            let fitted = fit.fit(&swept, &depths, tofu.upsampler(), &device)?;
             let first = 1 + f * per_fit;
             scores.score(first, &truth, &tensor_points(&fitted)?);
             let rounds = resweep.rounds(&inputs, &projections, &fitted, &finest.faces)?;
@@ -211,18 +215,21 @@ fn candidates(
             let prior = full.truncated(k, normal_sigma * normal_sigma);
             for &outlier_sigmas in &settings.outlier_sigmas {
                 for &iterations in &settings.iterations {
-                    let fit = SurfaceFit {
-                        level: settings.level,
-                        outlier_sigmas,
-                        iterations,
-                        resweep_rounds: 0,
-                    };
-                    fit.check()
-                        .map_err(|e| anyhow::anyhow!("surface fit settings: {e}"))?;
-                    out.push(
-                        FinestFit::new(fit, prior.clone(), hierarchy)
-                            .map_err(anyhow::Error::msg)?,
-                    );
+                    for &depth_weighting in &settings.depth_weightings {
+                        let fit = SurfaceFit {
+                            level: settings.level,
+                            outlier_sigmas,
+                            iterations,
+                            depth_weighting,
+                            resweep_rounds: 0,
+                        };
+                        fit.check()
+                            .map_err(|e| anyhow::anyhow!("surface fit settings: {e}"))?;
+                        out.push(
+                            FinestFit::new(fit, prior.clone(), hierarchy)
+                                .map_err(anyhow::Error::msg)?,
+                        );
+                    }
                 }
             }
         }
@@ -233,7 +240,7 @@ fn candidates(
 /// The trials as a markdown table, the chosen one in bold.
 pub fn markdown(selection: &FitSelection, mm_per_unit: f64) -> String {
     let mut out = String::from(
-        "| components | σ along normal (mm) | Huber, then trim (σ) | iterations | resweep rounds | v2v median | v2v mean | s2m median | s2m mean |\n|---|---|---|---|---|---|---|---|---|\n",
+        "| components | σ along normal (mm) | Huber, then trim (σ) | iterations | weight by minimum depth (0 → 1) | resweep rounds | v2v median | v2v mean | s2m median | s2m mean |\n|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for (i, t) in selection.trials.iter().enumerate() {
         let mut cells: Vec<String> = match t.setting {
@@ -246,10 +253,12 @@ pub fn markdown(selection: &FitSelection, mm_per_unit: f64) -> String {
                 format!("{:.1}", normal_sigma as f64 * mm_per_unit),
                 fit.outlier_sigmas.map_or("none".into(), |h| h.to_string()),
                 fit.iterations.to_string(),
+                fit.depth_weighting
+                    .map_or("none".into(), |w| format!("{} → {}", w.zero_at, w.full_at)),
                 fit.resweep_rounds.to_string(),
             ],
             None => {
-                let mut cells = vec![String::new(); 5];
+                let mut cells = vec![String::new(); 6];
                 cells[0] = "no fit (sweep only)".into();
                 cells
             }
