@@ -425,16 +425,16 @@ struct SurfaceFitArgs {
     #[arg(long, default_value_t = 8)]
     expressions: usize,
     /// Component counts to try, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "60")]
+    #[arg(long, value_delimiter = ',', default_value = "60,100")]
     components: Vec<usize>,
     /// Standard deviations of the swept surface along its normals to try, mm, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    #[arg(long, value_delimiter = ',', default_value = "1.25,1.5,2")]
     normal_sigmas_mm: Vec<f32>,
     /// Huber thresholds to try, standard deviations along the normal, comma-separated (0 = none); points beyond it are left out in the second half of the iterations.
     #[arg(long, value_delimiter = ',', default_value = "1")]
     outlier_sigmas: Vec<f32>,
     /// Gauss–Newton iteration counts to try, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "20,30")]
+    #[arg(long, value_delimiter = ',', default_value = "30")]
     iterations: Vec<usize>,
     /// Weightings of the swept points by the depth of their sweep cost minimum to try, comma-separated: `none`, or `ZERO:FULL` (weight 0 at depth ZERO and below, 1 from FULL; depths 0…1).
     #[arg(long, value_delimiter = ',', default_value = "none,0.5:0.8", value_parser = parse_depth_weighting)]

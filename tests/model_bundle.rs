@@ -308,6 +308,13 @@ fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
     let back = ModelBundle::load(&path, &Device::Cpu)?;
     assert_eq!(back.config.surface_fit, bundle.config.surface_fit);
     assert_eq!(back.surface_prior, bundle.surface_prior);
+    let bytes = std::fs::read(&path)?;
+    let stored = safetensors::SafeTensors::deserialize(&bytes)?;
+    assert_eq!(
+        stored.tensor("surface_prior.basis")?.dtype(),
+        safetensors::Dtype::F16,
+        "the prior's basis is kept at half the size"
+    );
 
     let mut no_sweep = bundle.clone();
     no_sweep.config.surface_sweep = None;

@@ -475,9 +475,11 @@ struct TensorView<'a>(&'a Tensor);
 
 impl safetensors::View for TensorView<'_> {
     fn dtype(&self) -> safetensors::Dtype {
-        // Bundles hold i64 indices and f32 values; anything else is stored as f32.
+        // Bundles hold i64 indices, f16 prior bases and f32 values; anything
+        // else is stored as f32.
         match self.0.dtype() {
             DType::I64 => safetensors::Dtype::I64,
+            DType::F16 => safetensors::Dtype::F16,
             _ => safetensors::Dtype::F32,
         }
     }
@@ -487,16 +489,16 @@ impl safetensors::View for TensorView<'_> {
     }
 
     fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        let flat = self.0.flatten_all();
         let bytes = match self.0.dtype() {
-            DType::I64 => self
-                .0
-                .flatten_all()
+            DType::I64 => flat
                 .and_then(|t| t.to_vec1::<i64>())
                 .map(|v| v.iter().flat_map(|x| x.to_le_bytes()).collect()),
-            _ => self
-                .0
-                .to_dtype(DType::F32)
-                .and_then(|t| t.flatten_all())
+            DType::F16 => flat
+                .and_then(|t| t.to_vec1::<half::f16>())
+                .map(|v| v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+            _ => flat
+                .and_then(|t| t.to_dtype(DType::F32))
                 .and_then(|t| t.to_vec1::<f32>())
                 .map(|v| v.iter().flat_map(|x| x.to_le_bytes()).collect()),
         };
@@ -504,6 +506,11 @@ impl safetensors::View for TensorView<'_> {
     }
 
     fn data_len(&self) -> usize {
-        self.0.elem_count() * if self.0.dtype() == DType::I64 { 8 } else { 4 }
+        let bytes = match self.0.dtype() {
+            DType::I64 => 8,
+            DType::F16 => 2,
+            _ => 4,
+        };
+        self.0.elem_count() * bytes
     }
 }

@@ -5,12 +5,14 @@
 //! the prior expects against the global stage's error (the Gaussian
 //! posterior mean), so no vertex wanders off the face on its own.
 //!
-//! Bundle tensors: `shape_prior.mean` (N, 3), `shape_prior.basis` (3N, K),
-//! `shape_prior.variances` (K), `shape_prior.noise_variance` (1).
+//! Bundle tensors: `shape_prior.mean` (N, 3), `shape_prior.basis` (3N, K,
+//! stored as f16: its orthonormal columns need no more, and it is most of
+//! a prior's size), `shape_prior.variances` (K), `shape_prior.noise_variance`
+//! (1).
 
 use std::collections::HashMap;
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use nalgebra::{DMatrix, DVector, Point3, SymmetricEigen};
 
 use crate::temporal::rigid_pose;
@@ -59,7 +61,9 @@ impl ShapePrior {
         let (basis, variances) = principal_components(&centred, components);
         ShapePrior {
             mean: points_of(mean.as_slice()),
-            basis: basis.map(|v| v as f32),
+            // At the bundle's precision, so a prior fits alike before and
+            // after it is saved.
+            basis: basis.map(|v| half::f16::from_f64(v).to_f32()),
             variances: variances.map(|v| v.max(0.0) as f32),
             noise_variance,
         }
@@ -138,7 +142,10 @@ impl ShapePrior {
         let basis: Vec<f32> = self.basis.transpose().as_slice().to_vec();
         Ok(HashMap::from([
             ("mean".into(), Tensor::from_vec(mean, (n, 3), device)?),
-            ("basis".into(), Tensor::from_vec(basis, (rows, k), device)?),
+            (
+                "basis".into(),
+                Tensor::from_vec(basis, (rows, k), device)?.to_dtype(DType::F16)?,
+            ),
             (
                 "variances".into(),
                 Tensor::from_vec(self.variances.as_slice().to_vec(), k, device)?,
@@ -162,6 +169,7 @@ impl ShapePrior {
                 .ok_or_else(|| format!("missing tensor `{prefix}.{name}`"))?;
             let values = tensor
                 .flatten_all()
+                .and_then(|t| t.to_dtype(DType::F32))
                 .and_then(|t| t.to_vec1::<f32>())
                 .map_err(|e| format!("`{prefix}.{name}`: {e}"))?;
             Ok((values, tensor.dims().to_vec()))
@@ -270,7 +278,9 @@ mod tests {
         let width = |s: &[Point3<f32>]| s[4].x - s[0].x;
         let trusting = ShapePrior::from_shapes(&shapes, 1, 1e-6).fit(wide);
         let doubting = ShapePrior::from_shapes(&shapes, 1, 10.0).fit(wide);
-        assert!((width(&trusting) - width(wide)).abs() < 1e-3);
+        // Within the f16 basis's rounding (0.0016 of a width of 5 here).
+        let off = (width(&trusting) - width(wide)).abs();
+        assert!(off < 5e-3, "{off}");
         assert!(width(&doubting) < width(&trusting) - 0.1);
     }
 
@@ -279,8 +289,14 @@ mod tests {
         let prior = ShapePrior::from_shapes(&squares(), 2, 0.5);
         let tensors = prior.to_tensors(&Device::Cpu).unwrap();
         assert_eq!(
+            tensors["basis"].dtype(),
+            DType::F16,
+            "the basis is most of the prior"
+        );
+        assert_eq!(
             ShapePrior::from_tensors(&tensors, "shape_prior").unwrap(),
-            prior
+            prior,
+            "the basis is built at f16 precision"
         );
         let mut broken = tensors;
         broken.remove("basis");
