@@ -220,11 +220,12 @@ fn finest_steps(
     let fit =
         FinestFit::new(settings, prior.clone(), &bundle.hierarchy).map_err(anyhow::Error::msg)?;
     let swept_points = tofu_rig::model::tensor_points(&swept)?;
-    let depths = match fit.weighs_depths() {
-        true => timed("lite: sweep minimum depths (rendered views)", 0.0, || {
+    let depths = if fit.weighs_depths() {
+        timed("lite: sweep minimum depths (rendered views)", 0.0, || {
             sweep.minimum_depths(&inputs, &projections, &swept_points, faces)
-        })?,
-        false => Vec::new(),
+        })?
+    } else {
+        Vec::new()
     };
     let fitted = timed(
         &format!(

@@ -119,7 +119,7 @@ impl Default for MeshFilterSettings {
         MeshFilterSettings {
             shape: OneEuroSettings {
                 min_cutoff_hz: 4.0,
-                beta: 5.0,
+                beta: 20.0,
                 derivative_cutoff_hz: 1.0,
             },
             pose: OneEuroSettings {

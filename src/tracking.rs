@@ -43,14 +43,13 @@ pub struct TrackingSettings {
 }
 
 impl Default for TrackingSettings {
-    /// One refined level and a keyframe every 3 sets: the fastest setting
-    /// within 5 % of frame-by-frame v2v in `docs/eval-temporal.md` with the
-    /// model before the closest-point surface fit; with the shipped model no
-    /// setting is (every 3: +7.6 %), see `docs/temporal.md`.
+    /// One refined level and a keyframe every 10 sets: the fastest setting
+    /// within 5 % of frame-by-frame v2v (aligned and in the world) in
+    /// `docs/eval-temporal.md`.
     fn default() -> Self {
         TrackingSettings {
             refined_levels: 1,
-            keyframe_every: 3,
+            keyframe_every: 10,
             max_spread_ratio: 1.2,
             max_shift_ratio: 1.0,
             max_disagreement_change: 0.1,

@@ -354,8 +354,11 @@ impl FinestFit {
             }
             residual[j] = off_surface * weight;
         }
-        let mut system = jacobian.tr_mul(&jacobian);
-        let mut rhs = jacobian.tr_mul(&residual);
+        // A transposed copy so the products run as blocked matrix products
+        // (`tr_mul` is column dot products, several times slower here).
+        let transposed = jacobian.transpose();
+        let mut system = &transposed * &jacobian;
+        let mut rhs = &transposed * &residual;
         for c in 0..k {
             let precision = 1.0 / (self.prior.variances[c] as f64).max(1e-12);
             system[(6 + c, 6 + c)] += precision;
@@ -434,13 +437,15 @@ struct FitState {
 impl FitState {
     /// Poses the shape and matches every point to it.
     fn place(&mut self, surface: &NearSurface, points: &[Point3<f32>]) {
+        use rayon::prelude::*;
         self.world = self.shape.iter().map(|p| self.pose.apply(p)).collect();
+        let world = &self.world;
         self.matches = points
-            .iter()
-            .zip(self.near.iter_mut())
+            .par_iter()
+            .zip(self.near.par_iter_mut())
             .map(|(p, near)| {
                 surface
-                    .closest_walking(p, *near, &self.world)
+                    .closest_walking(p, *near, world)
                     .map(|(found, start)| {
                         *near = start;
                         found

@@ -298,14 +298,10 @@ impl Tofu {
         reconstruction.levels[0] = match &self.surface_fit {
             Some(fit) => {
                 let swept_points = super::tensor_points(&swept)?;
-                let depths = match fit.weighs_depths() {
-                    true => sweep.minimum_depths(
-                        inputs,
-                        projections,
-                        &swept_points,
-                        &self.finest_faces,
-                    )?,
-                    false => Vec::new(),
+                let depths = if fit.weighs_depths() {
+                    sweep.minimum_depths(inputs, projections, &swept_points, &self.finest_faces)?
+                } else {
+                    Vec::new()
                 };
                 let fitted = fit.fit(&swept_points, &depths, &self.upsampler, swept.device())?;
                 reconstruction.finest_before_fit = Some(swept);
