@@ -3,8 +3,9 @@
 //! had slid along the skin. A prior of a nested level (its mean and
 //! principal components over training faces) is fitted to the swept points
 //! as a surface: each point is matched to the closest point of the fitted
-//! mesh, not to the vertex it came from, and trusted along that surface's
-//! normal only. The fit puts the vertices where a face with
+//! mesh, not to the vertex it came from, trusted along that surface's
+//! normal only, and weighted by how sure the sweep was of it (the depth of
+//! its cost minimum). The fit puts the vertices where a face with
 //! that surface has them; it is upsampled to the finest level and may be
 //! swept again for the detail the prior does not span.
 //!
@@ -48,7 +49,8 @@ pub struct SurfaceFit {
 /// A swept point's weight in the fit by the [`minimum_depth`] of its cost
 /// profile: 0 up to `zero_at`, rising linearly to 1 at `full_at`; a point
 /// no two views saw counts for nothing. The sweep's wrong patches are
-/// mostly shallow minima (`docs/training.md`, "Surface fit").
+/// mostly shallow minima (`docs/training.md`, "The finest level: a surface
+/// fit").
 ///
 /// [`minimum_depth`]: super::surface_sweep::minimum_depth
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
