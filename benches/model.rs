@@ -17,8 +17,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use tofu_rig::model::parity::ParityFixture;
 use tofu_rig::model::tofu::Tofu;
+use tofu_rig::reference::parity::ParityFixture;
 
 fn timed<T>(
     what: &str,
@@ -180,7 +180,7 @@ fn finest_steps(
 ) -> anyhow::Result<()> {
     use rand::SeedableRng;
     use tofu_rig::model::preprocess::network_views;
-    use tofu_rig::model::surface_fit::FinestFit;
+    use tofu_rig::model::refine::surface_fit::FinestFit;
     let Some(sweep) = bundle.config.surface_sweep else {
         println!("lite: no surface sweep in the bundle");
         return Ok(());

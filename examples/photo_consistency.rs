@@ -18,7 +18,7 @@ use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tofu_rig::mesh::vertex_normals;
-use tofu_rig::model::bundle::ModelConfig;
+use tofu_rig::model::config::ModelConfig;
 use tofu_rig::model::local::grid_contrast;
 use tofu_rig::model::preprocess::{network_views, unnormalized_rgb};
 use tofu_rig::model::sampler::sample_and_fuse_with;

@@ -23,21 +23,7 @@ const MAX_DECODED_PIXELS: u64 = 1 << 22;
 /// attachment or from the calibration), every message, each frame's image
 /// header and (small) pixels, and the synchronizer.
 pub fn mcap_ingest(data: &[u8]) {
-    // The reader works on files; the temporary folder is tmpfs on CI and here.
-    let path = std::env::temp_dir().join(format!(
-        "tofu-fuzz-{}-{:?}.mcap",
-        std::process::id(),
-        std::thread::current().id()
-    ));
-    if std::fs::write(&path, data).is_err() {
-        return;
-    }
-    ingest(&path);
-    let _ = std::fs::remove_file(&path);
-}
-
-fn ingest(path: &std::path::Path) {
-    let Ok(recording) = Recording::open(path, None) else {
+    let Ok(recording) = Recording::from_bytes(data, "fuzz.mcap", None) else {
         return;
     };
     let mut sync = Synchronizer::new(SyncConfig::for_rig(recording.rig()));

@@ -2,20 +2,24 @@
 //! multi-camera video of a face into a mesh in one fixed artist topology
 //! (ToFu, Li et al., ICCV 2021).
 //!
-//! Modules, each depending only on those above it:
-//! - [`rig`]: cameras, intrinsics, distortion, poses, capture volume; rig TOML
-//!   and calibration import.
-//! - [`frame`]: frames (camera, trigger, exposure time, pixels).
+//! Modules, each importing only those above it (the table in
+//! ARCHITECTURE.md, checked by `tests/architecture.rs`):
+//! - [`colour`], [`frame`], [`rig`], [`mesh`], [`report`]: colour
+//!   conversion, frames, cameras and rigs, meshes and rigid poses, the
+//!   provenance of a report.
 //! - [`sync`]: the sans-io frame-set synchronizer.
-//! - [`transport`]: live frames over iceoryx2 shared memory.
-//! - [`pipeline`]: the programs: live recording, replay, live reconstruction.
-//! - [`mesh`]: topology, normals, OBJ reading.
-//! - [`model`]: the ToFu network in candle.
 //! - [`recording`]: MCAP recordings with Foxglove protobuf schemas.
+//! - [`transport`]: live frames over iceoryx2 shared memory.
 //! - [`synth`]: the synthetic capture rig (face model, rendering, sequences,
 //!   recordings with ground truth).
+//! - [`model`]: the ToFu network in candle and the refinement around it.
+//! - [`reference`]: the reference implementation's files and parity.
 //! - [`temporal`], [`tracking`]: temporal filters of mesh sequences and the
 //!   tracking mode (local stages only, from the previous frame).
+//! - [`texture`], [`export`], [`viz`]: textures, OBJ/USD exports, rerun.
+//! - [`train`], [`eval`]: training and searches, evaluation.
+//! - [`pipeline`]: the programs: one stage graph fed by a recording or a
+//!   live rig; live recording.
 #![deny(missing_docs)]
 
 pub mod colour;
@@ -26,6 +30,8 @@ pub mod mesh;
 pub mod model;
 pub mod pipeline;
 pub mod recording;
+pub mod reference;
+pub mod report;
 pub mod rig;
 pub mod sync;
 pub mod synth;

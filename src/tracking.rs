@@ -16,47 +16,10 @@
 //! the measurements behind the defaults.
 
 use candle_core::{Result, Tensor};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
+use crate::model::config::TrackingSettings;
 use crate::model::tofu::{LevelConfidence, Reconstruction, Tofu};
-
-/// When to track and when to reconstruct in full.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct TrackingSettings {
-    /// Local levels refined when tracking, from the coarsest refined one
-    /// down; the finer ones are upsampled only.
-    pub refined_levels: usize,
-    /// Full inference after this many tracked frames (0: only when needed).
-    pub keyframe_every: u32,
-    /// Fall back when the tracked spread exceeds the last full frame's by
-    /// this factor.
-    pub max_spread_ratio: f32,
-    /// Fall back when the tracked refinement moved the vertices farther
-    /// than the last full frame's by this factor.
-    pub max_shift_ratio: f32,
-    /// Fall back when the views' disagreement at the tracked points differs
-    /// from the last full frame's by more than this share, either way.
-    pub max_disagreement_change: f32,
-    /// A gap in capture time longer than this is a cut, s.
-    pub max_gap_s: f64,
-}
-
-impl Default for TrackingSettings {
-    /// One refined level and a keyframe every 10 sets: the fastest setting
-    /// within 5 % of frame-by-frame v2v (aligned and in the world) in
-    /// `docs/eval-temporal.md`.
-    fn default() -> Self {
-        TrackingSettings {
-            refined_levels: 1,
-            keyframe_every: 10,
-            max_spread_ratio: 1.2,
-            max_shift_ratio: 1.0,
-            max_disagreement_change: 0.1,
-            max_gap_s: 0.1,
-        }
-    }
-}
 
 /// Why a frame set was reconstructed in full.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]

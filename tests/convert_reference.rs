@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use tofu_rig::model::reference::{SparseCoo, read_resampling, read_state_dict};
+use tofu_rig::reference::convert::{ReferenceError, SparseCoo, read_resampling, read_state_dict};
 
 fn sample(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -66,8 +66,12 @@ fn unreadable_files_name_the_file_and_the_problem() {
     let not_zip = dir.path().join("legacy.pth.tar");
     std::fs::write(&not_zip, b"\x80\x02\x8a\x0al\xfc\x9cF\xf9 j\xa8P\x19.").unwrap();
     let error = read_state_dict(&not_zip).unwrap_err();
-    assert!(error.path.ends_with("legacy.pth.tar"));
-    assert!(error.problem.contains("torch < 1.6"), "{error}");
+    assert!(error.path().ends_with("legacy.pth.tar"));
+    assert!(
+        matches!(error, ReferenceError::NotAnArchive { .. }),
+        "{error}"
+    );
+    assert!(error.to_string().contains("torch < 1.6"), "{error}");
 
     let truncated = dir.path().join("truncated.pkl");
     let bytes = std::fs::read(sample("sample_resampling_p4.pkl")).unwrap();

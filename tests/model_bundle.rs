@@ -8,12 +8,13 @@ use std::collections::HashMap;
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use tofu_rig::mesh::hierarchy::MeshHierarchy;
-use tofu_rig::model::bundle::{DenseColour, ModelBundle, ModelConfig};
+use tofu_rig::model::bundle::ModelBundle;
+use tofu_rig::model::config::{DenseColour, ModelConfig};
 use tofu_rig::model::tofu::Tofu;
 
 /// The shipped bundle's sweep settings.
-fn shipped_sweep() -> tofu_rig::model::surface_sweep::SurfaceSweep {
-    tofu_rig::model::surface_sweep::SurfaceSweep {
+fn shipped_sweep() -> tofu_rig::model::config::SurfaceSweep {
+    tofu_rig::model::config::SurfaceSweep {
         half_range: 0.4,
         steps_per_side: 6,
         rounds: 6,
@@ -178,8 +179,8 @@ fn a_hierarchy_that_does_not_fit_the_global_net_is_refused() -> Result<()> {
 #[test]
 fn shape_prior_round_trips_and_must_match_the_coarsest_level() -> Result<()> {
     use nalgebra::Point3;
-    use tofu_rig::model::shape_prior::ShapePrior;
-    use tofu_rig::model::surface_sweep::SurfaceSweep;
+    use tofu_rig::model::config::SurfaceSweep;
+    use tofu_rig::model::refine::shape_prior::ShapePrior;
     let dir = tempfile::tempdir()?;
     let hierarchy = hierarchy()?;
     let coarsest = hierarchy.levels.last().map_or(0, |l| l.vertex_count);
@@ -255,8 +256,8 @@ fn bundles_without_grid_rotations_or_a_sweep_use_one_grid_and_no_sweep() -> Resu
 #[test]
 fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
     use nalgebra::Point3;
-    use tofu_rig::model::shape_prior::ShapePrior;
-    use tofu_rig::model::surface_fit::{DepthWeighting, SurfaceFit};
+    use tofu_rig::model::config::{DepthWeighting, SurfaceFit};
+    use tofu_rig::model::refine::shape_prior::ShapePrior;
     let dir = tempfile::tempdir()?;
     // The shipped hierarchy: its levels are nested (template indices).
     let hierarchy = ModelBundle::load(

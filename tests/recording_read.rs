@@ -293,3 +293,29 @@ fn a_recording_without_rig_gets_one_from_its_calibration() -> Result<()> {
     assert!((rebuilt.fps - 30.0).abs() < 0.5, "fps {}", rebuilt.fps);
     Ok(())
 }
+
+#[test]
+fn a_recording_in_memory_reads_as_its_file_does() -> Result<()> {
+    let path = common::repo_root().join("recordings/sample-8cam.mcap");
+    let from_file = Recording::open(&path, None)?;
+    let bytes = std::fs::read(&path)?;
+    let from_bytes = Recording::from_bytes(bytes.clone(), "sample-8cam.mcap", None)?;
+    assert_eq!(from_bytes.rig(), from_file.rig());
+    assert_eq!(from_bytes.image_counts(), from_file.image_counts());
+    assert_eq!(from_bytes.path(), "sample-8cam.mcap");
+    let stamps = |recording: &Recording| -> Result<Vec<(usize, u64)>> {
+        let mut stamps = Vec::new();
+        for message in recording.messages(TimeRange::default())? {
+            if let RecordedMessage::Frame(frame) = message? {
+                stamps.push((frame.stamp.camera, frame.stamp.exposure_ns));
+            }
+        }
+        Ok(stamps)
+    };
+    assert_eq!(stamps(&from_bytes)?, stamps(&from_file)?);
+    // Bytes cut short are salvaged the same way as a cut file.
+    let cut = &bytes[..bytes.len() / 2];
+    let truncated = Recording::from_bytes(cut, "half.mcap", None)?;
+    assert!(truncated.truncation().is_some());
+    Ok(())
+}

@@ -6,7 +6,7 @@ mod common;
 
 use anyhow::Result;
 use candle_core::Device;
-use tofu_rig::model::parity::{ParityCheck, ParityFixture};
+use tofu_rig::reference::parity::{ParityCheck, ParityFixture};
 
 /// Every check within its fixture tolerance (the message names output and scope).
 fn assert_all_within_tolerance(checks: &[ParityCheck]) {
@@ -34,8 +34,8 @@ fn preprocessing_and_feature_nets_match_the_reference() -> Result<()> {
 #[test]
 fn recipe_weights_cover_both_checkpoints() -> Result<()> {
     let manifest = common::parity_fixture_dir().join("weights_manifest.json");
-    let sparse = tofu_rig::model::fixture::fixture_weights(&manifest, "sparse", &Device::Cpu)?;
-    let dense = tofu_rig::model::fixture::fixture_weights(&manifest, "dense", &Device::Cpu)?;
+    let sparse = tofu_rig::reference::fixture::fixture_weights(&manifest, "sparse", &Device::Cpu)?;
+    let dense = tofu_rig::reference::fixture::fixture_weights(&manifest, "dense", &Device::Cpu)?;
     // Every float32 entry of the reference checkpoints' key lists, except the
     // dense model's mesh-resampler buffers (they come from the hierarchy).
     let float_keys = |file: &str| -> Result<usize> {
@@ -74,7 +74,7 @@ fn global_stage_matches_the_reference() -> Result<()> {
 /// tighter tolerances: every refined level and the final mesh.
 #[test]
 fn dense_stage_matches_the_reference() -> Result<()> {
-    use tofu_rig::model::parity::DENSE_SCOPE;
+    use tofu_rig::reference::parity::DENSE_SCOPE;
     let fixture = ParityFixture::open(&common::parity_fixture_dir(), &Device::Cpu)?;
     let checks = fixture.check_dense_stage(&fixture.output("pts_global")?.clone(), DENSE_SCOPE)?;
     for level in ["up_l2", "pts_l2", "up_l1", "pts_l1", "pts_l0"] {

@@ -7,7 +7,7 @@ mod common;
 
 use tofu_rig::model::bundle::ModelBundle;
 use tofu_rig::pipeline::replay::{ReplaySettings, replay};
-use tofu_rig::pipeline::stages::{SinkSettings, TextureOutput};
+use tofu_rig::pipeline::sinks::{SinkSettings, TextureOutput};
 use tofu_rig::recording::Recording;
 use tofu_rig::texture::TextureSettings;
 use tofu_rig::viz::RerunTarget;

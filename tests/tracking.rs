@@ -7,12 +7,13 @@ use anyhow::Result;
 use candle_core::{Device, Tensor};
 use nalgebra::{Point3, Translation3};
 use tofu_rig::model::bundle::ModelBundle;
+use tofu_rig::model::config::TrackingSettings;
 use tofu_rig::model::preprocess::network_views;
 use tofu_rig::model::tofu::Tofu;
 use tofu_rig::rig::Rig;
 use tofu_rig::synth::sequence::{PerformanceSpec, performance};
 use tofu_rig::synth::{Exposure, FaceParams, Lighting, Subject, render_frame};
-use tofu_rig::tracking::{FrameMode, FullReason, Tracker, TrackingCounts, TrackingSettings};
+use tofu_rig::tracking::{FrameMode, FullReason, Tracker, TrackingCounts};
 
 struct Scene {
     rig: Rig,

@@ -15,6 +15,7 @@ pub mod temporal;
 pub mod texture;
 
 use std::fmt::Write as _;
+use std::path::Path;
 
 use anyhow::{Context, Result};
 use candle_core::Device;
@@ -27,6 +28,7 @@ use crate::model::bundle::ModelBundle;
 use crate::model::preprocess::network_views;
 use crate::model::tensor_points;
 use crate::model::tofu::Tofu;
+use crate::report::RunInfo;
 use crate::rig::Rig;
 use crate::synth::FaceModel;
 use crate::synth::face_model::NARROW_FACE_VERTICES;
@@ -291,4 +293,87 @@ pub fn markdown(rows: &[Row]) -> String {
         );
     }
     out
+}
+
+/// Right end of the cumulative error curves, mm.
+pub const CDF_MAX_MM: f64 = 30.0;
+/// Error shown red in the heat map, mm.
+pub const HEAT_MAP_MAX_MM: f64 = 20.0;
+
+/// Writes the pictures asked for (cumulative error curves to `cdf`, the
+/// per-vertex heat map of the last view count to `heat_map`) and returns
+/// the report's paragraphs about them.
+pub fn write_pictures(
+    evaluation: &Evaluation,
+    model: &FaceModel,
+    bundle: &ModelBundle,
+    cdf: Option<&Path>,
+    heat_map: Option<&Path>,
+) -> Result<String> {
+    let mut pictures = String::new();
+    if let Some(path) = cdf {
+        let curves: Vec<&[f64]> = evaluation
+            .curves
+            .iter()
+            .map(|(_, d)| d.as_slice())
+            .collect();
+        plot::cumulative_curves(&curves, CDF_MAX_MM)
+            .save(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+        let colours = ["red", "blue", "green", "orange"];
+        let legend: Vec<String> = evaluation
+            .curves
+            .iter()
+            .zip(colours.iter().cycle())
+            .map(|((views, _), colour)| format!("{colour} {views} views"))
+            .collect();
+        pictures += &format!(
+            "Cumulative level-0 v2v error, full face: `{}` (x 0–{CDF_MAX_MM} mm, grid every 5 mm; y 0–100 %, grid every 25 %; {}).\n\n",
+            path.display(),
+            legend.join(", ")
+        );
+    }
+    if let (Some(path), Some((views, errors))) = (heat_map, evaluation.per_vertex.last()) {
+        let neutral = model.evaluate(&crate::synth::FaceParams::neutral());
+        let level0 = &bundle.hierarchy.levels[0];
+        let ids = level0
+            .template_ids
+            .as_ref()
+            .context("the bundle's finest level has no template indices")?;
+        let vertices: Vec<Point3<f32>> = ids.iter().map(|&t| neutral[t as usize]).collect();
+        plot::error_heat_map(&vertices, &level0.faces, errors, HEAT_MAP_MAX_MM, 600)
+            .save(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+        pictures += &format!(
+            "Mean per-vertex v2v error at {views} views on the neutral face, from the front: `{}` (blue 0 mm, cyan, green, yellow, red ≥ {HEAT_MAP_MAX_MM} mm).\n\n",
+            path.display()
+        );
+    }
+    Ok(pictures)
+}
+
+/// The evaluation's markdown report: how it ran (`run`), the set,
+/// `pictures` ([`write_pictures`]) and the table.
+pub fn report(
+    evaluation: &Evaluation,
+    settings: &EvalSettings,
+    run: &RunInfo,
+    pictures: &str,
+) -> String {
+    let frame_sets = settings.frames * settings.view_counts.len();
+    format!(
+        "# Evaluation of {}\n\nCommand: `{}`\n\nHeld-out synthetic set: {} frame sets per view count, rig {}, subjects 1–{} (training uses seeds ≥ {}), pose seed {}. {} frame sets reconstructed in {:.1} s ({:.2} s each, CPU).\n\n{}{}",
+        run.model,
+        run.command,
+        settings.frames,
+        run.rig,
+        EVAL_SUBJECTS,
+        crate::train::data::TRAINING_SEED_BASE,
+        settings.seed,
+        frame_sets,
+        run.seconds,
+        run.seconds / frame_sets.max(1) as f64,
+        pictures,
+        markdown(&evaluation.rows)
+    )
 }

@@ -12,16 +12,19 @@ use anyhow::{Context, Result};
 use candle_core::Device;
 use nalgebra::Point3;
 
+use crate::mesh::rigid::rigid_pose;
 use crate::model::bundle::ModelBundle;
+use crate::model::config::TrackingSettings;
 use crate::model::preprocess::network_views;
 use crate::model::tensor_points;
 use crate::model::tofu::Reconstruction;
 use crate::model::tofu::Tofu;
+use crate::report::RunInfo;
 use crate::rig::Rig;
 use crate::synth::sequence::{PerformanceSpec, performance};
 use crate::synth::{Exposure, FaceModel, FaceParams, Lighting, Subject, render_frame};
-use crate::temporal::{MeshFilterSettings, OneEuroMeshFilter, rigid_pose, smooth_sequence};
-use crate::tracking::{FrameMode, Tracker, TrackingCounts, TrackingSettings};
+use crate::temporal::{MeshFilterSettings, OneEuroMeshFilter, OneEuroSettings, smooth_sequence};
+use crate::tracking::{FrameMode, Tracker, TrackingCounts};
 
 /// What to evaluate.
 #[derive(Debug, Clone)]
@@ -635,4 +638,210 @@ pub fn plot_trajectories(
         }
     }
     image
+}
+
+impl TemporalEvalSettings {
+    /// The comparison `tofu eval-temporal` makes on `rig`: One-Euro settings
+    /// over a grid of cut-offs and β, three smoother widths, and the
+    /// model's own tracking settings beside variants of them.
+    pub fn standard(
+        rig: &Rig,
+        frames: usize,
+        hold_frames: usize,
+        subject_seed: u64,
+        seed: u64,
+        own_tracking: TrackingSettings,
+    ) -> TemporalEvalSettings {
+        let one = |min_cutoff_hz, beta| OneEuroSettings {
+            min_cutoff_hz,
+            beta,
+            derivative_cutoff_hz: 1.0,
+        };
+        let mut one_euro = Vec::new();
+        for pose in [one(4.0, 80.0), one(8.0, 80.0)] {
+            for min_cutoff_hz in [0.5, 1.0, 2.0, 4.0] {
+                for beta in [0.0, 5.0, 20.0] {
+                    one_euro.push(MeshFilterSettings {
+                        shape: one(min_cutoff_hz, beta),
+                        pose,
+                    });
+                }
+            }
+        }
+        TemporalEvalSettings {
+            frames: frames.max(4),
+            hold_frames: hold_frames.max(2),
+            fps: rig.fps,
+            subject_seed,
+            seed,
+            one_euro,
+            smoothers: vec![(2, 1.0), (4, 2.0), (6, 3.0)],
+            tracking: tracking_variants(own_tracking),
+        }
+    }
+}
+
+/// The tracking settings compared: the model's own and variants of it
+/// (refined levels, keyframe interval), in one order whatever the model's
+/// own are.
+pub fn tracking_variants(own: TrackingSettings) -> Vec<TrackingSettings> {
+    let mut variants = vec![own];
+    for (refined_levels, keyframe_every) in [(1, 0), (1, 2), (1, 3), (1, 5), (1, 10), (2, 10)] {
+        let variant = TrackingSettings {
+            refined_levels,
+            keyframe_every,
+            ..own
+        };
+        if !variants.contains(&variant) {
+            variants.push(variant);
+        }
+    }
+    variants.sort_by_key(|v| (v.refined_levels, v.keyframe_every));
+    variants
+}
+
+/// A filter may move the true motion by at most this much (mean, mm) to be
+/// chosen: smoothing must not cost fast motion.
+const MAX_TRUE_MOTION_ERROR_MM: f64 = 1.0;
+
+/// A chosen method may be this much worse than frame by frame in v2v.
+const V2V_TOLERANCE: f64 = 0.05;
+
+/// Means over regions of one method's figures.
+#[derive(Debug, Clone)]
+struct MethodMeans {
+    name: String,
+    v2v: f64,
+    world_v2v: f64,
+    acceleration: f64,
+    on_truth: f64,
+    lag_ms: f64,
+}
+
+/// What the evaluation chose and its markdown report.
+#[derive(Debug, Clone)]
+pub struct TemporalReport {
+    /// The best One-Euro and smoother settings, by name (those that exist).
+    pub chosen_filters: Vec<String>,
+    /// The markdown report.
+    pub text: String,
+}
+
+/// Per method, the means over regions: `rows` come as one chunk of
+/// [`REGIONS`] per method, frame by frame first.
+fn method_means(rows: &[TemporalRow]) -> Vec<MethodMeans> {
+    rows.chunks(REGIONS.len())
+        .map(|chunk| {
+            let n = chunk.len() as f64;
+            let mean = |f: fn(&TemporalRow) -> f64| chunk.iter().map(f).sum::<f64>() / n;
+            MethodMeans {
+                name: chunk[0].method.clone(),
+                v2v: mean(|r| r.v2v_mm),
+                world_v2v: mean(|r| r.world_v2v_mm),
+                acceleration: mean(|r| r.acceleration_error),
+                on_truth: mean(|r| r.true_motion_error_mm.unwrap_or(0.0)),
+                lag_ms: chunk[0].lag_ms,
+            }
+        })
+        .collect()
+}
+
+/// Chooses per filter family the lowest acceleration error among the
+/// settings within 5 % of frame-by-frame v2v and 1 mm of the true motion,
+/// and the fastest tracking setting within 5 % of frame-by-frame v2v
+/// (aligned and in the world); writes the report.
+pub fn report(
+    sequences: &Sequences,
+    settings: &TemporalEvalSettings,
+    rows: &[TemporalRow],
+    rig: &Rig,
+    run: &RunInfo,
+) -> TemporalReport {
+    let methods = method_means(rows);
+    let Some(raw) = methods.first().cloned() else {
+        return TemporalReport {
+            chosen_filters: Vec::new(),
+            text: "No methods were measured.\n".into(),
+        };
+    };
+    let within = |m: &MethodMeans| m.v2v <= (1.0 + V2V_TOLERANCE) * raw.v2v;
+    let best = |prefix: &str| {
+        methods
+            .iter()
+            .filter(|m| {
+                m.name.starts_with(prefix) && within(m) && m.on_truth <= MAX_TRUE_MOTION_ERROR_MM
+            })
+            .min_by(|a, b| a.acceleration.total_cmp(&b.acceleration))
+    };
+    let describe = |prefix: &str| match best(prefix) {
+        Some(m) => format!(
+            "{}: acceleration error {:.0} % of frame by frame, v2v {:+.1} %, {:.2} mm from the true motion when applied to it",
+            m.name,
+            100.0 * m.acceleration / raw.acceleration,
+            100.0 * (m.v2v / raw.v2v - 1.0),
+            m.on_truth
+        ),
+        None => format!(
+            "no {prefix} setting within 5 % of frame-by-frame v2v and {MAX_TRUE_MOTION_ERROR_MM} mm of the true motion"
+        ),
+    };
+    let chosen_filters = ["One-Euro", "smoother"]
+        .iter()
+        .filter_map(|p| best(p).map(|m| m.name.clone()))
+        .collect();
+    let tracking_runs: Vec<(String, &MethodMeans, f64)> = sequences
+        .tracked
+        .iter()
+        .filter_map(|run| {
+            let name = tracking_name(&run.settings);
+            let m = methods.iter().find(|m| m.name == name)?;
+            let speed_up = sequences.full_seconds_per_frame / run.seconds_per_frame.max(1e-9);
+            Some((name, m, speed_up))
+        })
+        .collect();
+    let mut tracking_summary: String = tracking_runs
+        .iter()
+        .map(|(name, m, speed_up)| {
+            format!(
+                "- {name}: v2v {:+.1} % and world v2v {:+.1} % against frame by frame, acceleration error {:.0} % of it, {:.0} ms behind it, {speed_up:.2}× faster\n",
+                100.0 * (m.v2v / raw.v2v - 1.0),
+                100.0 * (m.world_v2v / raw.world_v2v - 1.0),
+                100.0 * m.acceleration / raw.acceleration,
+                m.lag_ms
+            )
+        })
+        .collect();
+    let chosen = tracking_runs
+        .iter()
+        .filter(|(_, m, _)| within(m) && m.world_v2v <= (1.0 + V2V_TOLERANCE) * raw.world_v2v)
+        .max_by(|a, b| a.2.total_cmp(&b.2));
+    tracking_summary.push_str(&match chosen {
+        Some((name, _, speed_up)) => format!(
+            "\nChosen tracking setting (the fastest within 5 % of frame-by-frame v2v, aligned and in the world): {name}, {speed_up:.2}× faster.\n"
+        ),
+        None => "\nNo tracking setting stays within 5 % of frame-by-frame v2v (aligned and in the world).\n".to_string(),
+    });
+    let text = format!(
+        "# Temporal evaluation of {}\n\nCommand: `{}`\n\nSynthetic sequence on rig {} ({} cameras, {} fps): held-out subject {}, a {}-frame performance (speech, blinks, gaze, head motion; seed {}) and a {}-frame still pose under fresh sensor noise per frame. Every frame reconstructed independently, then each method applied; every output frame rigidly aligned to its true frame before measuring. Regions: lips / eyes = output vertices within 1.5 cm of a mouth / eye landmark on the neutral face, rest = the others. On true motion: each method applied to the true sequence itself, its mean distance from the truth and the delay that best aligns it with the truth (what the filter alone costs on this motion). Means over regions, frame by frame: v2v {:.2} mm, acceleration error {:.2} mm/frame². Choice per family: the lowest acceleration error (mean over regions) among the settings within 5 % of frame-by-frame v2v and at most 1 mm (mean) from the true motion when applied to it.\n\nBest One-Euro: {}.\n\nBest smoother: {}.\n\nTracking (the same rendered frames; each run starts with the whole network; lag: against frame by frame; capture time and model time measured on this machine, rendering excluded):\n\n{}\n{}\n{}",
+        run.model,
+        run.command,
+        run.rig,
+        rig.cameras.len(),
+        rig.fps,
+        settings.subject_seed,
+        settings.frames,
+        settings.seed,
+        settings.hold_frames,
+        raw.v2v,
+        raw.acceleration,
+        describe("One-Euro"),
+        describe("smoother"),
+        tracking_summary,
+        speed_markdown(sequences),
+        markdown(rows)
+    );
+    TemporalReport {
+        chosen_filters,
+        text,
+    }
 }

@@ -20,6 +20,7 @@ use crate::model::bundle::ModelBundle;
 use crate::model::preprocess::network_views;
 use crate::model::tensor_points;
 use crate::model::tofu::Tofu;
+use crate::report::RunInfo;
 use crate::rig::{Camera, Rig};
 use crate::synth::{Appearance, FaceModel, Lighting};
 use crate::texture::{BakedTexture, Irradiance, TextureScore, TextureSettings, View, bake, score};
@@ -357,4 +358,24 @@ pub fn markdown(result: &TextureEval) -> String {
         );
     }
     out
+}
+
+/// The evaluation's markdown report: how it ran (`run`), the set, the bake
+/// settings and the table.
+pub fn report(result: &TextureEval, settings: &TextureEvalSettings, run: &RunInfo) -> String {
+    format!(
+        "# Texture evaluation of {}\n\nCommand: `{}`\n\nHeld-out synthetic set: {} frame sets of {} views, rig {}, subjects 1–{}, pose seed {}; textures of {}² texels (face UV square). Bake settings: {:?}. On-surface texels seen by some view (ground-truth mesh): {:.1} %. Scores over those texels, 8-bit sRGB, against the subject's ground-truth albedo resampled at the texel centres; averages over the frame sets. Bake time: one bake from all the frame set's views. Whole run {:.1} s.\n\n{}",
+        run.model,
+        run.command,
+        settings.frames,
+        settings.views,
+        run.rig,
+        super::EVAL_SUBJECTS,
+        settings.seed,
+        settings.bake.size,
+        settings.bake,
+        100.0 * result.seen_fraction,
+        run.seconds,
+        markdown(result)
+    )
 }

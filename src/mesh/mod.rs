@@ -6,6 +6,7 @@ pub mod closest;
 pub mod hierarchy;
 pub mod obj;
 pub mod raster;
+pub mod rigid;
 pub mod simplify;
 
 use std::ops::Range;

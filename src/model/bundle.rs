@@ -11,213 +11,14 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
-use serde::{Deserialize, Serialize};
 
-use super::feature_net::FeatureNetConfig;
-use super::shape_prior::ShapePrior;
-use super::surface_fit::{FinestFit, SurfaceFit};
-use super::surface_sweep::SurfaceSweep;
-use super::v2v::V2vConfig;
+use super::config::{ModelConfig, TrackingOverrides, TrackingSettings, TrackingSettingsError};
+use super::refine::shape_prior::ShapePrior;
+use super::refine::surface_fit::FinestFit;
 use crate::mesh::hierarchy::MeshHierarchy;
-use crate::tracking::TrackingSettings;
 
 /// Metadata key of the configuration.
 pub const CONFIG_KEY: &str = "tofu_rig.config";
-
-/// A cubic sampling grid: `dim`³ points `spacing` apart (model world units).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct GridConfig {
-    /// Points per axis.
-    pub dim: usize,
-    /// Distance between points, model world units.
-    pub spacing: f32,
-}
-
-/// Architecture and placement of a model.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ModelConfig {
-    /// Feature net of both stages.
-    pub feature_net: FeatureNetConfig,
-    /// Global V2V.
-    pub global_v2v: V2vConfig,
-    /// Local V2V.
-    pub local_v2v: V2vConfig,
-    /// Global grid.
-    pub global_grid: GridConfig,
-    /// Global grid centre, model world units.
-    pub global_centre: [f32; 3],
-    /// Local grid around every vertex.
-    pub local_grid: GridConfig,
-    /// Metres per model world unit (the reference works in centimetres: 0.01).
-    pub metres_per_unit: f64,
-    /// One feature net serves both stages (its weights under `global.`).
-    #[serde(default)]
-    pub shared_feature_net: bool,
-    /// Images are resized by this factor before the feature net.
-    #[serde(default = "full_size")]
-    pub input_scale: f64,
-    /// The global grid is centred on the rig's capture volume instead of
-    /// `global_centre`.
-    #[serde(default)]
-    pub global_on_capture_volume: bool,
-    /// How this model tracks when asked to (its confidence thresholds are
-    /// its own).
-    #[serde(default)]
-    pub tracking: TrackingSettings,
-    /// Colour the local stage samples beside the dense features (3 channels
-    /// after them): a pixel-scale cue, the dense features being bilinear
-    /// upsamplings of an 8×-strided map.
-    #[serde(default)]
-    pub dense_colour: DenseColour,
-    /// The global stage runs on this many grids (the first unrotated, the
-    /// others turned by fixed random rotations) and averages the points:
-    /// the net was trained on rotated grids, and its error partly depends
-    /// on the rotation.
-    #[serde(default = "one_grid")]
-    pub global_rotations: usize,
-    /// Photometric refinement of the finest level along its normals, which
-    /// is otherwise only upsampled; `None` in bundles that predate it.
-    #[serde(default)]
-    pub surface_sweep: Option<SurfaceSweep>,
-    /// A shape prior fitted to the finest surface after the sweep (the
-    /// bundle's `surface_prior.*`); `None` in bundles that predate it.
-    #[serde(default)]
-    pub surface_fit: Option<SurfaceFit>,
-}
-
-fn one_grid() -> usize {
-    1
-}
-
-/// Colour the local stage samples beside the dense features.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase", from = "DenseColourField")]
-pub enum DenseColour {
-    /// None: the dense features alone.
-    #[default]
-    None,
-    /// The network input's colour (ImageNet-normalised RGB).
-    Raw,
-    /// Local contrast: per view, the RGB (0…1) over a vertex's local grid
-    /// divided by its mean over that grid, minus one, ×10. A camera's gain
-    /// cancels, so the variance over views measures photo-consistency
-    /// rather than how differently the cameras expose.
-    Contrast,
-}
-
-impl DenseColour {
-    /// Channels it appends to the dense features.
-    pub fn channels(self) -> usize {
-        match self {
-            DenseColour::None => 0,
-            DenseColour::Raw | DenseColour::Contrast => 3,
-        }
-    }
-}
-
-/// How bundles store [`DenseColour`]: a name, or the flag of the first
-/// colour models (`true` = raw).
-#[derive(Deserialize)]
-#[serde(untagged)]
-enum DenseColourField {
-    Flag(bool),
-    Name(DenseColourName),
-}
-
-#[derive(Deserialize)]
-#[serde(rename_all = "lowercase")]
-enum DenseColourName {
-    None,
-    Raw,
-    Contrast,
-}
-
-impl From<DenseColourField> for DenseColour {
-    fn from(field: DenseColourField) -> DenseColour {
-        match field {
-            DenseColourField::Flag(false) | DenseColourField::Name(DenseColourName::None) => {
-                DenseColour::None
-            }
-            DenseColourField::Flag(true) | DenseColourField::Name(DenseColourName::Raw) => {
-                DenseColour::Raw
-            }
-            DenseColourField::Name(DenseColourName::Contrast) => DenseColour::Contrast,
-        }
-    }
-}
-
-fn full_size() -> f64 {
-    1.0
-}
-
-impl ModelConfig {
-    /// The reference ToFu networks and grids.
-    pub fn reference() -> ModelConfig {
-        ModelConfig {
-            feature_net: FeatureNetConfig::reference(),
-            global_v2v: V2vConfig::reference_global(),
-            local_v2v: V2vConfig::reference_local(),
-            global_grid: GridConfig {
-                dim: 32,
-                spacing: 1.0,
-            },
-            global_centre: [0.0, 0.0, 0.5],
-            local_grid: GridConfig {
-                dim: 8,
-                spacing: 0.25,
-            },
-            metres_per_unit: 0.01,
-            shared_feature_net: false,
-            input_scale: 1.0,
-            global_on_capture_volume: false,
-            tracking: TrackingSettings::default(),
-            dense_colour: DenseColour::None,
-            global_rotations: 1,
-            surface_sweep: None,
-            surface_fit: None,
-        }
-    }
-
-    /// The lite architecture for CPUs, coarsest level of `coarse_vertices`:
-    /// half-resolution input, one shared narrow feature net, a 3-level
-    /// global V2V on a 32³ grid of 1 cm over the capture volume, and a 4³
-    /// local grid of 0.3 cm with a 2-level local V2V; no batch norm.
-    pub fn lite(coarse_vertices: usize) -> ModelConfig {
-        ModelConfig {
-            feature_net: FeatureNetConfig::lite(),
-            global_v2v: V2vConfig::lite_global(coarse_vertices),
-            local_v2v: V2vConfig::lite_local(),
-            global_grid: GridConfig {
-                dim: 32,
-                spacing: 1.0,
-            },
-            global_centre: [0.0, 0.0, 0.0],
-            local_grid: GridConfig {
-                dim: 4,
-                spacing: 0.3,
-            },
-            metres_per_unit: 0.01,
-            shared_feature_net: true,
-            input_scale: 0.5,
-            global_on_capture_volume: true,
-            tracking: TrackingSettings::default(),
-            dense_colour: DenseColour::None,
-            global_rotations: 1,
-            surface_sweep: None,
-            surface_fit: None,
-        }
-    }
-
-    /// The lite architecture with `colour` sampled by the local stage: the
-    /// local V2V reads [mean, variance] of 8 features + 3 colours, and UV.
-    pub fn lite_with_dense_colour(coarse_vertices: usize, colour: DenseColour) -> ModelConfig {
-        let mut config = ModelConfig::lite(coarse_vertices);
-        config.dense_colour = colour;
-        config.local_v2v.in_channels =
-            2 * (config.feature_net.out_channels + colour.channels()) + 2;
-        config
-    }
-}
 
 /// Why a bundle cannot be read or written.
 #[derive(Debug, thiserror::Error)]
@@ -247,6 +48,32 @@ pub struct ModelBundle {
 }
 
 impl ModelBundle {
+    /// This bundle without the finest level's surface sweep and the surface
+    /// fit that follows it (the fit fits the swept surface): the networks'
+    /// mesh as it is.
+    pub fn without_surface_refinement(mut self) -> ModelBundle {
+        self.config.surface_sweep = None;
+        self.config.surface_fit = None;
+        self.surface_prior = None;
+        self
+    }
+
+    /// Levels the local stage refines: all but the coarsest (the global
+    /// stage's) and the finest (only upsampled).
+    pub fn refinable_levels(&self) -> usize {
+        self.hierarchy.levels.len().saturating_sub(2)
+    }
+
+    /// The model's own tracking settings with `overrides` applied.
+    pub fn tracking_settings(
+        &self,
+        overrides: &TrackingOverrides,
+    ) -> Result<TrackingSettings, TrackingSettingsError> {
+        self.config
+            .tracking
+            .with_overrides(overrides, self.refinable_levels())
+    }
+
     /// Writes the bundle.
     pub fn save(&self, path: &Path) -> Result<(), BundleError> {
         let fail = |problem: String| BundleError {

@@ -9,7 +9,7 @@
 
 use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
 
-use super::bundle::{DenseColour, GridConfig};
+use super::config::{DenseColour, GridConfig};
 use super::sampler::{grid_offsets, sample_and_fuse_with, soft_argmax, soft_argmax_with_spread};
 use super::v2v::V2v;
 use crate::mesh::hierarchy::MeshHierarchy;

@@ -1,17 +1,18 @@
 //! The ToFu network in candle: per-view 2-D features, volumetric sampling,
-//! the global V2V stage and the local refinement stages. One code path serves
-//! inference and training; nothing here assumes the CPU device.
+//! the global V2V stage and the local refinement stages, and the whole
+//! reconstruction of a frame set (`tofu`); the classical refinement around
+//! the networks (`refine`); every part's settings in `config`, stored in
+//! the bundle. One code path serves inference and training; nothing here
+//! assumes the CPU device.
 
 pub mod bundle;
+pub mod config;
 pub mod feature_net;
-pub mod fixture;
 pub mod global;
 pub mod layers;
 pub mod local;
-pub mod parity;
-pub mod pickle;
 pub mod preprocess;
-pub mod reference;
+pub mod refine;
 pub mod sampler;
 pub mod tofu;
 pub mod upsample;
@@ -22,9 +23,6 @@ pub mod volume;
 fn yes() -> bool {
     true
 }
-pub mod shape_prior;
-pub mod surface_fit;
-pub mod surface_sweep;
 
 /// The rows of an (N, 3) tensor as points.
 pub fn tensor_points(

@@ -4,7 +4,7 @@
 
 use candle_core::{Device, Result, Tensor};
 
-use super::bundle::ModelConfig;
+use super::config::ModelConfig;
 use crate::rig::Camera;
 
 /// ImageNet channel means (R, G, B), as the reference's f32 constants.

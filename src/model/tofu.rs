@@ -10,15 +10,16 @@ use candle_nn::VarBuilder;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::bundle::{DenseColour, ModelBundle, ModelConfig};
+use super::bundle::ModelBundle;
+use super::config::SurfaceSweep;
+use super::config::{DenseColour, ModelConfig};
 use super::feature_net::FeatureNet;
 use super::global::{GlobalStage, random_rotation};
 use super::local::LocalStage;
 use super::preprocess::unnormalized_rgb;
+use super::refine::shape_prior::ShapePrior;
+use super::refine::surface_fit::FinestFit;
 use super::sampler::view_disagreement;
-use super::shape_prior::ShapePrior;
-use super::surface_fit::FinestFit;
-use super::surface_sweep::SurfaceSweep;
 use super::upsample::Upsampler;
 use super::v2v::V2v;
 use crate::mesh::hierarchy::MeshHierarchy;
@@ -65,7 +66,7 @@ impl Tofu {
         tofu.surface_fit = match (&bundle.config.surface_fit, &bundle.surface_prior) {
             (Some(settings), Some(prior)) => Some(
                 FinestFit::new(*settings, prior.clone(), &bundle.hierarchy)
-                    .map_err(candle_core::Error::Msg)?,
+                    .map_err(|e| candle_core::Error::Msg(e.to_string()))?,
             ),
             _ => None,
         };

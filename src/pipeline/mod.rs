@@ -1,8 +1,16 @@
-//! Wiring of sources, stages and sinks into the programs users run.
+//! Wiring of sources, stages and sinks into the programs users run: one
+//! stage graph (`driver`) of prepare, reconstruct and sinks, fed by a frame
+//! source (a recording in `replay`, a live rig in `live`); live recording
+//! (`record`) and recording synchronization (`inspect`).
 
+pub mod accounting;
+pub mod driver;
 pub mod inspect;
 pub mod latest;
 pub mod live;
+pub mod prepare;
+pub mod reconstruct;
 pub mod record;
 pub mod replay;
-pub mod stages;
+pub mod sinks;
+pub mod truth;

@@ -67,6 +67,8 @@ pub struct LiveCameraCounts {
     pub trigger_gaps: u64,
     /// Frames whose header did not match their payload (dropped).
     pub malformed: u64,
+    /// Receives that failed (logged).
+    pub receive_errors: u64,
 }
 
 /// What a live recording did.
@@ -117,6 +119,7 @@ pub fn record_live(
         for (camera, count) in counts.iter_mut().enumerate() {
             count.written = written[camera];
             count.malformed = subscriber.counts()[camera].malformed;
+            count.receive_errors = subscriber.counts()[camera].receive_errors;
         }
         Ok(LiveRecordReport {
             cameras: counts,
@@ -128,10 +131,12 @@ pub fn record_live(
 }
 
 /// What a receive loop saw.
-pub(crate) struct Received {
+pub struct Received {
+    /// Why receiving stopped.
     pub stopped_by: StopReason,
     /// From the first frame to the last, seconds.
     pub seconds: f64,
+    /// Bytes of raw pixels received.
     pub pixel_bytes: u64,
     /// Per camera: trigger gaps (`written` and `malformed` left to the caller).
     pub counts: Vec<LiveCameraCounts>,

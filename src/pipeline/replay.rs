@@ -1,28 +1,23 @@
 //! `tofu replay`: a recording through the synchronizer, the model and the
-//! sinks. Three stages run concurrently over bounded channels: a reader
-//! (messages → synchronizer → decoded, resized network inputs), inference
-//! (the model, multi-threaded inside), and sinks (rerun, OBJ, USD). Decode
-//! of set t+1 overlaps inference of t; a slow sink back-pressures inference.
-//! Every frame set is accounted for: reconstructed, skipped by the
-//! synchronizer, or failed, each with its reason.
+//! sinks ([`drive`], every set handed on in order: decode of set t+1
+//! overlaps inference of t; a slow sink back-pressures inference). Every
+//! frame set is accounted for: reconstructed, skipped by the synchronizer,
+//! or failed, each with its reason.
 
-use std::collections::{HashMap, VecDeque};
-use std::time::Instant;
+use std::time::Duration;
 
 use anyhow::Result;
-use crossbeam_channel::bounded;
 use nalgebra::Point3;
 use serde::Serialize;
 
-use super::stages::{
-    FailedSet, Keep, LeftOutViews, Preparation, Prepared, Reconstructed, SinkSettings, Sinks,
-    StageLatencies,
-};
-use crate::frame::ImageData;
+use super::accounting::{FailedSet, LeftOutViews, StageLatencies};
+use super::driver::{DriveSettings, FrameSource, Handover, SourceEvent, drive};
+use super::sinks::SinkSettings;
 use crate::model::bundle::ModelBundle;
-use crate::recording::{RecordedMessage, Recording, RecordingReadError, TimeRange, Truncation};
-use crate::sync::{FrameSet, SkippedSet, SyncConfig, SyncEvent, SyncReport, Synchronizer};
-use crate::tracking::{TrackingCounts, TrackingSettings};
+use crate::model::config::TrackingSettings;
+use crate::recording::{RecordedMessage, Recording, TimeRange, Truncation};
+use crate::sync::{SkippedSet, SyncConfig, SyncReport};
+use crate::tracking::TrackingCounts;
 
 /// What to replay and where the results go.
 #[derive(Debug, Clone, Default)]
@@ -107,18 +102,48 @@ pub struct ReplaySummary {
     pub sets_with_ground_truth: u64,
 }
 
-enum Stage<T> {
-    Item(T),
-    Failed(FailedSet),
+/// A recording as a frame source: its frames and ground truth within a
+/// time range, in log-time order.
+pub struct RecordingSource<'a> {
+    recording: &'a Recording,
+    range: TimeRange,
 }
 
-/// What the reader stage ends with.
-struct ReadOutcome {
-    report: SyncReport,
-    skipped: Vec<SkippedSet>,
-    read_errors: Vec<RecordingReadError>,
-    emitted: u64,
-    stopped: bool,
+impl<'a> RecordingSource<'a> {
+    /// The messages of `recording` within `range`.
+    pub fn new(recording: &'a Recording, range: TimeRange) -> RecordingSource<'a> {
+        RecordingSource { recording, range }
+    }
+}
+
+impl FrameSource for RecordingSource<'_> {
+    type End = ();
+
+    fn has_ground_truth(&self) -> bool {
+        true
+    }
+
+    fn run(&mut self, each: &mut dyn FnMut(SourceEvent) -> bool) -> Result<()> {
+        for message in self.recording.messages(self.range)? {
+            let event = match message {
+                Ok(RecordedMessage::Frame(frame)) => SourceEvent::Frame(frame),
+                Ok(RecordedMessage::GroundTruth {
+                    trigger,
+                    exposure_ns,
+                    truth,
+                }) => SourceEvent::GroundTruth {
+                    trigger: u64::from(trigger),
+                    exposure_ns,
+                    vertices: decode_vertices(&truth.vertices_f32le),
+                },
+                Err(e) => SourceEvent::Unreadable(e.to_string()),
+            };
+            if !each(event) {
+                break;
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Replays `recording` through `bundle`; `progress` is called per finished set.
@@ -128,66 +153,39 @@ pub fn replay(
     settings: &ReplaySettings,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<ReplaySummary> {
-    let rig = recording.rig();
-    let preparation = Preparation::new(rig, bundle, Keep::for_sinks(&settings.sinks));
-    let mut reconstructor = preparation.reconstructor(settings.tracking)?;
-    let mut sinks = Sinks::open(&settings.sinks, &preparation.rig, bundle)?;
-    let mut sync_config = SyncConfig::for_rig(rig);
-    sync_config.emit_incomplete = !settings.complete_only;
-    let queue = settings.queue.max(1);
-    let (to_model, from_reader) = bounded::<Stage<Prepared>>(queue);
-    let (to_sinks, from_model) = bounded::<Stage<Reconstructed>>(queue);
-    let started = Instant::now();
-
-    let (outcome, sink_result) = std::thread::scope(|scope| {
-        let reader = scope
-            .spawn(|| read_and_prepare(recording, &preparation, sync_config, settings, to_model));
-        let sinking = scope.spawn(move || -> Result<_> {
-            for stage in from_model {
-                match stage {
-                    Stage::Failed(failed) => sinks.fail(failed),
-                    Stage::Item(done) => {
-                        sinks.push(done, &[])?;
-                        progress(sinks.totals.reconstructed);
-                    }
-                }
-            }
-            sinks.finish()
-        });
-        // Inference on this thread.
-        for stage in from_reader {
-            let out = match stage {
-                Stage::Failed(failed) => Stage::Failed(failed),
-                Stage::Item(prepared) => match reconstructor.reconstruct(prepared) {
-                    Ok(done) => Stage::Item(done),
-                    Err(failed) => Stage::Failed(failed),
-                },
-            };
-            if to_sinks.send(out).is_err() {
-                break; // the sinks failed; their error is reported below
-            }
-        }
-        drop(to_sinks);
-        (
-            reader.join().expect("reader thread"),
-            sinking.join().expect("sink thread"),
-        )
-    });
-    let outcome = outcome?;
-    let totals = sink_result?;
-    let seconds = started.elapsed().as_secs_f64();
+    let mut sync = SyncConfig::for_rig(recording.rig());
+    sync.emit_incomplete = !settings.complete_only;
+    let drive_settings = DriveSettings {
+        sync,
+        handover: Handover::InOrder,
+        queue: settings.queue,
+        max_sets: settings.max_sets,
+        sinks: settings.sinks.clone(),
+        tracking: settings.tracking,
+        record: None,
+        sample_every: Duration::from_secs(10),
+    };
+    let mut source = RecordingSource::new(recording, settings.range);
+    let driven = drive(
+        &mut source,
+        recording.rig(),
+        bundle,
+        &drive_settings,
+        progress,
+    )?;
+    let totals = driven.totals;
     Ok(ReplaySummary {
         recording: recording.path().to_string(),
-        frames_per_camera: outcome.report.cameras.iter().map(|c| c.received).collect(),
-        sync: outcome.report,
-        sets_emitted: outcome.emitted,
+        frames_per_camera: driven.sync.cameras.iter().map(|c| c.received).collect(),
+        sync: driven.sync,
+        sets_emitted: driven.emitted,
         sets_reconstructed: totals.reconstructed,
-        skipped: outcome.skipped.iter().map(SkippedEntry::from).collect(),
-        unreadable_messages: outcome.read_errors.iter().map(|e| e.to_string()).collect(),
-        stopped_at_max_sets: outcome.stopped,
+        skipped: driven.skipped.iter().map(SkippedEntry::from).collect(),
+        unreadable_messages: driven.unreadable,
+        stopped_at_max_sets: driven.stopped_at_max_sets,
         truncated: recording.truncation().cloned(),
-        seconds,
-        fps: totals.reconstructed as f64 / seconds.max(1e-9),
+        seconds: driven.seconds,
+        fps: totals.reconstructed as f64 / driven.seconds.max(1e-9),
         latency: totals.latencies(),
         tracking: totals.tracking,
         median_v2v_mm: totals.median_v2v_mm(),
@@ -195,118 +193,6 @@ pub fn replay(
         views_left_out: totals.left_out,
         failed: totals.failed,
     })
-}
-
-/// The reader stage: messages → synchronizer → prepared sets. An emitted set
-/// waits until a frame of a later set (or its ground truth) has been read,
-/// because a recording logs a trigger's ground truth after its images.
-fn read_and_prepare(
-    recording: &Recording,
-    preparation: &Preparation,
-    sync_config: SyncConfig,
-    settings: &ReplaySettings,
-    out: crossbeam_channel::Sender<Stage<Prepared>>,
-) -> Result<ReadOutcome> {
-    let rig = recording.rig();
-    let mut reader = Reader {
-        preparation,
-        out,
-        tolerance_ns: (rig.sync_tolerance_ms * 1e6) as u64,
-        limit: settings.max_sets.unwrap_or(u64::MAX),
-        pending: VecDeque::new(),
-        truths: HashMap::new(),
-        outcome: ReadOutcome {
-            report: SyncReport::default(),
-            skipped: Vec::new(),
-            read_errors: Vec::new(),
-            emitted: 0,
-            stopped: false,
-        },
-    };
-    let mut sync = Synchronizer::<ImageData>::new(sync_config);
-    let tolerance_ns = reader.tolerance_ns;
-    let mut going = true;
-    for message in recording.messages(settings.range)? {
-        match message {
-            Ok(RecordedMessage::Frame(frame)) => {
-                let exposure_ns = frame.stamp.exposure_ns;
-                reader.take(sync.push(frame.stamp, frame.image));
-                going = reader
-                    .release(|set| set.reference_ns.saturating_add(tolerance_ns) < exposure_ns);
-            }
-            Ok(RecordedMessage::GroundTruth {
-                trigger,
-                exposure_ns,
-                truth,
-            }) => {
-                reader.truths.insert(
-                    trigger as u64,
-                    (exposure_ns, decode_vertices(&truth.vertices_f32le)),
-                );
-                going = reader.release(|set| set.trigger == Some(trigger as u64));
-            }
-            Err(e) => reader.outcome.read_errors.push(e),
-        }
-        if !going {
-            break;
-        }
-    }
-    if going && !reader.outcome.stopped {
-        reader.take(sync.finish());
-    }
-    reader.release(|_| true);
-    reader.outcome.report = sync.report().clone();
-    Ok(reader.outcome)
-}
-
-/// State of the reader stage.
-struct Reader<'a> {
-    preparation: &'a Preparation<'a>,
-    out: crossbeam_channel::Sender<Stage<Prepared>>,
-    tolerance_ns: u64,
-    limit: u64,
-    pending: VecDeque<FrameSet<ImageData>>,
-    truths: HashMap<u64, (u64, Vec<Point3<f32>>)>,
-    outcome: ReadOutcome,
-}
-
-impl Reader<'_> {
-    /// Queues emitted sets (up to the limit) and records skipped ones.
-    fn take(&mut self, events: Vec<SyncEvent<ImageData>>) {
-        for event in events {
-            match event {
-                SyncEvent::Skipped(s) => self.outcome.skipped.push(s),
-                SyncEvent::Set(_) if self.outcome.emitted >= self.limit => {
-                    self.outcome.stopped = true;
-                }
-                SyncEvent::Set(set) => {
-                    self.outcome.emitted += 1;
-                    self.pending.push_back(set);
-                }
-            }
-        }
-    }
-
-    /// Prepares and sends the pending sets (in order) up to the last one
-    /// `ready` accepts; false once the limit is reached or the model stage
-    /// has gone.
-    fn release(&mut self, ready: impl Fn(&FrameSet<ImageData>) -> bool) -> bool {
-        let done = |reader: &Self| !(reader.outcome.stopped && reader.pending.is_empty());
-        let Some(last) = self.pending.iter().rposition(ready) else {
-            return done(self);
-        };
-        for set in self.pending.drain(..=last).collect::<Vec<_>>() {
-            let truth = take_truth(&mut self.truths, &set, self.tolerance_ns);
-            let stage = match self.preparation.prepare(set, Instant::now(), truth) {
-                Ok(prepared) => Stage::Item(prepared),
-                Err(failed) => Stage::Failed(failed),
-            };
-            if self.out.send(stage).is_err() {
-                return false;
-            }
-        }
-        done(self)
-    }
 }
 
 fn decode_vertices(bytes: &[u8]) -> Vec<Point3<f32>> {
@@ -317,25 +203,4 @@ fn decode_vertices(bytes: &[u8]) -> Vec<Point3<f32>> {
             Point3::new(f(0), f(4), f(8))
         })
         .collect()
-}
-
-/// The ground truth of a set: by trigger, else the nearest exposure within
-/// the rig's tolerance.
-fn take_truth(
-    truths: &mut HashMap<u64, (u64, Vec<Point3<f32>>)>,
-    set: &FrameSet<ImageData>,
-    tolerance_ns: u64,
-) -> Option<Vec<Point3<f32>>> {
-    if let Some(trigger) = set.trigger
-        && let Some((_, v)) = truths.remove(&trigger)
-    {
-        return Some(v);
-    }
-    let key = truths
-        .iter()
-        .map(|(k, (t, _))| (*k, t.abs_diff(set.reference_ns)))
-        .filter(|&(_, d)| d <= tolerance_ns)
-        .min_by_key(|&(_, d)| d)
-        .map(|(k, _)| k)?;
-    truths.remove(&key).map(|(_, v)| v)
 }

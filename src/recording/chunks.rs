@@ -5,7 +5,6 @@
 //! was killed, a copy cut short), up to the last whole record.
 
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
-use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::sync::Arc;
 
@@ -14,7 +13,43 @@ use mcap::records::{AttachmentIndex, ChunkIndex, MetadataIndex, Record, Statisti
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use serde::Serialize;
 
-use super::reader::TimeRange;
+/// Time range of a read, ns since the Unix epoch (start inclusive, end exclusive).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct TimeRange {
+    /// First log time read.
+    pub start_ns: Option<u64>,
+    /// Log times from here on are not read.
+    pub end_ns: Option<u64>,
+}
+
+/// What a recording is read through: a file, or bytes in memory.
+pub(crate) trait ReadSeek: Read + Seek + Send {}
+
+impl<T: Read + Seek + Send> ReadSeek for T {}
+
+/// Where a recording's bytes are; every pass over them reads anew.
+#[derive(Debug, Clone)]
+pub(crate) enum Source {
+    /// A file on disk.
+    File(std::path::PathBuf),
+    /// Bytes in memory (tests, fuzzing, a file read earlier).
+    Bytes(Arc<[u8]>),
+}
+
+impl Source {
+    /// A fresh reader at the start.
+    pub fn open(&self) -> std::io::Result<Box<dyn ReadSeek>> {
+        Ok(match self {
+            Source::File(path) => Box::new(std::fs::File::open(path)?),
+            Source::Bytes(bytes) => Box::new(std::io::Cursor::new(bytes.clone())),
+        })
+    }
+}
+
+/// Length of the whole input, bytes.
+fn input_len(input: &mut dyn ReadSeek) -> std::io::Result<u64> {
+    input.seek(SeekFrom::End(0))
+}
 
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 /// Opcode and length in front of every record.
@@ -59,8 +94,10 @@ impl std::fmt::Display for Truncation {
 /// Rebuilds the summary of a file by reading its records from the start: the
 /// schemas and channels, an index entry per intact chunk, attachments and
 /// metadata. Errors only when the file is not MCAP at all.
-pub(crate) fn salvage_summary(file: &mut File) -> Result<(mcap::Summary, Truncation), String> {
-    let file_bytes = file.metadata().map_err(|e| e.to_string())?.len();
+pub(crate) fn salvage_summary(
+    file: &mut dyn ReadSeek,
+) -> Result<(mcap::Summary, Truncation), String> {
+    let file_bytes = input_len(file).map_err(|e| e.to_string())?;
     let mut magic = [0u8; 8];
     read_at(file, 0, &mut magic).map_err(|_| "shorter than the MCAP magic".to_string())?;
     if &magic != MAGIC {
@@ -285,21 +322,21 @@ impl std::fmt::Display for ChunkFailure {
 
 /// Messages of the chosen channels within a time range, chunk after chunk in
 /// order of their first log time, each chunk's messages in log-time order.
-pub(crate) struct ChunkMessages {
-    file: File,
+pub(crate) struct ChunkMessages<R> {
+    file: R,
     chunks: VecDeque<ChunkIndex>,
     channels: HashSet<u16>,
     range: TimeRange,
     pending: VecDeque<ChunkMessage>,
 }
 
-impl ChunkMessages {
+impl<R: ReadSeek> ChunkMessages<R> {
     pub fn new(
-        file: File,
+        file: R,
         summary: &mcap::Summary,
         channels: HashSet<u16>,
         range: TimeRange,
-    ) -> ChunkMessages {
+    ) -> ChunkMessages<R> {
         let start = range.start_ns.unwrap_or(0);
         let end = range.end_ns.unwrap_or(u64::MAX);
         let mut chunks: Vec<ChunkIndex> = summary
@@ -365,7 +402,7 @@ impl ChunkMessages {
     }
 }
 
-impl Iterator for ChunkMessages {
+impl<R: ReadSeek> Iterator for ChunkMessages<R> {
     type Item = Result<ChunkMessage, ChunkFailure>;
 
     fn next(&mut self) -> Option<Self::Item> {
@@ -428,8 +465,12 @@ fn chunk_records(
 
 /// `length` bytes from `offset`, refused when the span (from an index the
 /// file itself gives) reaches past the end of the file.
-pub(crate) fn read_span(file: &mut File, offset: u64, length: u64) -> std::io::Result<Vec<u8>> {
-    let file_bytes = file.metadata()?.len();
+pub(crate) fn read_span(
+    file: &mut dyn ReadSeek,
+    offset: u64,
+    length: u64,
+) -> std::io::Result<Vec<u8>> {
+    let file_bytes = input_len(file)?;
     if offset
         .checked_add(length)
         .is_none_or(|end| end > file_bytes)
@@ -446,7 +487,11 @@ pub(crate) fn read_span(file: &mut File, offset: u64, length: u64) -> std::io::R
     Ok(bytes)
 }
 
-pub(crate) fn read_at(file: &mut File, offset: u64, into: &mut [u8]) -> std::io::Result<()> {
+pub(crate) fn read_at(
+    file: &mut dyn ReadSeek,
+    offset: u64,
+    into: &mut [u8],
+) -> std::io::Result<()> {
     file.seek(SeekFrom::Start(offset))?;
     file.read_exact(into)
 }

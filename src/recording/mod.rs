@@ -6,9 +6,9 @@ mod reader;
 pub mod schemas;
 mod writer;
 
-pub use chunks::Truncation;
+pub use chunks::{TimeRange, Truncation};
 pub use reader::{
-    RecordedMessage, RecordedMessages, Recording, RecordingOpenError, RecordingReadError, TimeRange,
+    RecordedMessage, RecordedMessages, Recording, RecordingOpenError, RecordingReadError,
 };
 pub use writer::{
     ChunkCompression, EncodedImage, GROUND_TRUTH_TOPIC, ImageFormat, RIG_ATTACHMENT,

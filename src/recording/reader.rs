@@ -5,8 +5,6 @@
 //! recording's calibration.
 
 use std::collections::HashMap;
-use std::fs::File;
-use std::io::{Read, Seek};
 use std::path::Path;
 
 use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader};
@@ -14,7 +12,9 @@ use prost::Message;
 
 use nalgebra::Isometry3;
 
-use super::chunks::{ChunkMessages, Truncation, read_span, salvage_summary};
+use super::chunks::{
+    ChunkMessages, ReadSeek, Source, TimeRange, Truncation, read_span, salvage_summary,
+};
 use super::schemas::{
     CameraCalibration, CompressedImage, FaceGroundTruth, FrameTransforms, RawImage,
 };
@@ -100,15 +100,6 @@ pub enum RecordedMessage {
     },
 }
 
-/// Time range of a read, ns since the Unix epoch (start inclusive, end exclusive).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct TimeRange {
-    /// First log time read.
-    pub start_ns: Option<u64>,
-    /// Log times from here on are not read.
-    pub end_ns: Option<u64>,
-}
-
 enum ChannelRole {
     Image { camera: usize, raw: bool },
     GroundTruth,
@@ -117,6 +108,7 @@ enum ChannelRole {
 /// An open recording.
 pub struct Recording {
     path: String,
+    source: Source,
     summary: mcap::Summary,
     rig: Rig,
     roles: HashMap<u16, ChannelRole>,
@@ -128,32 +120,54 @@ impl Recording {
     /// Opens a recording. With `rig`, the recording's calibration must match
     /// it; without, the recording's `rig.toml` attachment is used.
     pub fn open(path: &Path, rig: Option<&Rig>) -> Result<Recording, RecordingOpenError> {
-        let origin = path.display().to_string();
-        let mut file = File::open(path).map_err(|source| RecordingOpenError::Read {
+        Recording::from_source(
+            Source::File(path.to_path_buf()),
+            path.display().to_string(),
+            rig,
+        )
+    }
+
+    /// A recording from its bytes in memory; `origin` names it in errors and
+    /// its stem names a rig built from the calibration.
+    pub fn from_bytes(
+        bytes: impl Into<std::sync::Arc<[u8]>>,
+        origin: &str,
+        rig: Option<&Rig>,
+    ) -> Result<Recording, RecordingOpenError> {
+        Recording::from_source(Source::Bytes(bytes.into()), origin.to_string(), rig)
+    }
+
+    fn from_source(
+        source: Source,
+        origin: String,
+        rig: Option<&Rig>,
+    ) -> Result<Recording, RecordingOpenError> {
+        let mut input = source.open().map_err(|source| RecordingOpenError::Read {
             path: origin.clone(),
             source,
         })?;
+        let file = input.as_mut();
         let format = |problem: String| RecordingOpenError::Format {
             path: origin.clone(),
             problem,
         };
         // Without a usable summary (a recorder killed, a copy cut short) the
         // index is rebuilt from the records that are whole.
-        let (summary, truncation) = match read_summary(&mut file) {
+        let (summary, truncation) = match read_summary(file) {
             Ok(Some(summary)) => (summary, None),
             Ok(None) | Err(_) => {
-                let (summary, truncation) = salvage_summary(&mut file)
+                let (summary, truncation) = salvage_summary(file)
                     .map_err(|e| format(format!("not a readable MCAP file: {e}")))?;
                 (summary, Some(truncation))
             }
         };
-        let attached = read_rig_attachment(&mut file, &summary, &origin)?;
+        let attached = read_rig_attachment(file, &summary, &origin)?;
         let rig = match (rig, attached) {
             (Some(given), _) => given.clone(),
             (None, Some(attached)) => attached,
-            (None, None) => rig_from_calibration(&mut file, &summary, path)?,
+            (None, None) => rig_from_calibration(file, &summary, &origin)?,
         };
-        let sequence_is_trigger = read_metadata_flag(&mut file, &summary, "sequence", "trigger");
+        let sequence_is_trigger = read_metadata_flag(file, &summary, "sequence", "trigger");
 
         let mut roles = HashMap::new();
         for (&id, channel) in &summary.channels {
@@ -190,13 +204,14 @@ impl Recording {
         }
         let recording = Recording {
             path: origin,
+            source,
             summary,
             rig,
             roles,
             sequence_is_trigger,
             truncation,
         };
-        recording.check_rig(&mut file)?;
+        recording.check_rig(file)?;
         Ok(recording)
     }
 
@@ -238,10 +253,13 @@ impl Recording {
 
     /// Frames and ground truth in log-time order, within `range`.
     pub fn messages(&self, range: TimeRange) -> Result<RecordedMessages<'_>, RecordingOpenError> {
-        let file = File::open(&self.path).map_err(|source| RecordingOpenError::Read {
-            path: self.path.clone(),
-            source,
-        })?;
+        let file = self
+            .source
+            .open()
+            .map_err(|source| RecordingOpenError::Read {
+                path: self.path.clone(),
+                source,
+            })?;
         let channels = self.roles.keys().copied().collect();
         Ok(RecordedMessages {
             recording: self,
@@ -251,7 +269,7 @@ impl Recording {
 
     /// Every rig camera has an image channel, and each calibration and pose in
     /// the recording matches the rig's camera.
-    fn check_rig(&self, file: &mut File) -> Result<(), RecordingOpenError> {
+    fn check_rig(&self, file: &mut dyn ReadSeek) -> Result<(), RecordingOpenError> {
         let mismatch = |camera: &str, problem: String| RecordingOpenError::RigMismatch {
             path: self.path.clone(),
             rig: self.rig.name.clone(),
@@ -396,7 +414,7 @@ fn raw_image(raw: RawImage) -> Result<ImageData, String> {
 /// A damaged chunk is one error item; the chunks after it are still read.
 pub struct RecordedMessages<'r> {
     recording: &'r Recording,
-    chunks: ChunkMessages,
+    chunks: ChunkMessages<Box<dyn ReadSeek>>,
 }
 
 impl Iterator for RecordedMessages<'_> {
@@ -424,7 +442,7 @@ impl Iterator for RecordedMessages<'_> {
     }
 }
 
-fn read_summary(file: &mut File) -> mcap::McapResult<Option<mcap::Summary>> {
+fn read_summary(file: &mut dyn ReadSeek) -> mcap::McapResult<Option<mcap::Summary>> {
     let mut reader = SummaryReader::new();
     while let Some(event) = reader.next_event() {
         match event? {
@@ -448,7 +466,7 @@ struct RecordedCamera {
 /// The first calibration of each named camera and its pose from the first
 /// `/tf` message.
 fn recorded_cameras(
-    file: &mut File,
+    file: &mut dyn ReadSeek,
     summary: &mcap::Summary,
     origin: &str,
     names: &[String],
@@ -499,7 +517,7 @@ fn recorded_cameras(
 
 /// The body of the first message on each of `topics` present in the file.
 fn first_messages(
-    file: &mut File,
+    file: &mut dyn ReadSeek,
     summary: &mcap::Summary,
     topics: &[String],
 ) -> Result<HashMap<String, Vec<u8>>, String> {
@@ -519,7 +537,6 @@ fn first_messages(
         .filter(|(_, c)| wanted.contains(&c.topic))
         .map(|(&id, _)| id)
         .collect();
-    let file = file.try_clone().map_err(|e| e.to_string())?;
     // A damaged chunk here is reported when the messages are read.
     for message in ChunkMessages::new(file, summary, channels, TimeRange::default()).flatten() {
         let Some(channel) = summary.channels.get(&message.channel_id) else {
@@ -613,13 +630,12 @@ fn differences(rig: &Camera, recorded: &Camera, what: &str) -> Result<(), String
 /// calibration and `/tf` channels; frame rate from the image rate; the
 /// remaining settings as for imported calibrations.
 fn rig_from_calibration(
-    file: &mut File,
+    file: &mut dyn ReadSeek,
     summary: &mcap::Summary,
-    path: &Path,
+    origin: &str,
 ) -> Result<Rig, RecordingOpenError> {
-    let origin = path.display().to_string();
     let no_rig = |detail: String| RecordingOpenError::NoRig {
-        path: origin.clone(),
+        path: origin.to_string(),
         detail,
     };
     let mut names: Vec<String> = summary
@@ -636,7 +652,7 @@ fn rig_from_calibration(
     if names.is_empty() {
         return Err(no_rig("no `/<camera>/image` channels".into()));
     }
-    let recorded = recorded_cameras(file, summary, &origin, &names)?;
+    let recorded = recorded_cameras(file, summary, origin, &names)?;
     let mut cameras = Vec::with_capacity(names.len());
     for name in &names {
         let seen = recorded.get(name);
@@ -673,7 +689,7 @@ fn rig_from_calibration(
         })
         .unwrap_or(30.0);
     let settings = RigSettings {
-        name: path
+        name: Path::new(origin)
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_else(|| "recording".into()),
@@ -684,7 +700,7 @@ fn rig_from_calibration(
 }
 
 fn read_rig_attachment(
-    file: &mut File,
+    file: &mut dyn ReadSeek,
     summary: &mcap::Summary,
     origin: &str,
 ) -> Result<Option<Rig>, RecordingOpenError> {
@@ -715,7 +731,12 @@ fn read_rig_attachment(
 }
 
 /// Whether the recording's tofu-rig metadata sets `key` to `value`.
-fn read_metadata_flag(file: &mut File, summary: &mcap::Summary, key: &str, value: &str) -> bool {
+fn read_metadata_flag(
+    file: &mut dyn ReadSeek,
+    summary: &mcap::Summary,
+    key: &str,
+    value: &str,
+) -> bool {
     let Some(index) = summary
         .metadata_indexes
         .iter()

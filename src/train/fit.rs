@@ -4,6 +4,8 @@
 //! validation frame sets (the other searches' validation subjects) and
 //! swept again round by round, scored by v2v and s2m.
 
+use std::path::Path;
+
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use nalgebra::Point3;
@@ -15,11 +17,12 @@ use super::validation::{
 };
 use crate::mesh::hierarchy::MeshHierarchy;
 use crate::model::bundle::ModelBundle;
-use crate::model::shape_prior::ShapePrior;
-use crate::model::surface_fit::{DepthWeighting, FinestFit, SurfaceFit};
-use crate::model::surface_sweep::SurfaceSweep;
+use crate::model::config::{DepthWeighting, SurfaceFit, SurfaceSweep};
+use crate::model::refine::shape_prior::ShapePrior;
+use crate::model::refine::surface_fit::FinestFit;
 use crate::model::tensor_points;
 use crate::model::tofu::Tofu;
+use crate::report::RunInfo;
 use crate::rig::Rig;
 use crate::synth::FaceModel;
 
@@ -225,10 +228,7 @@ fn candidates(
                         };
                         fit.check()
                             .map_err(|e| anyhow::anyhow!("surface fit settings: {e}"))?;
-                        out.push(
-                            FinestFit::new(fit, prior.clone(), hierarchy)
-                                .map_err(anyhow::Error::msg)?,
-                        );
+                        out.push(FinestFit::new(fit, prior.clone(), hierarchy)?);
                     }
                 }
             }
@@ -277,4 +277,28 @@ pub fn markdown(selection: &FitSelection, mm_per_unit: f64) -> String {
         out.push_str(&format!("| {} |\n", cells.join(" | ")));
     }
     out
+}
+
+/// The search's markdown report: how it ran (`run`), the rule of the
+/// choice, where the bundle went (`out`) and every trial.
+pub fn report(
+    selection: &FitSelection,
+    settings: &FitSettings,
+    run: &RunInfo,
+    out: &Path,
+    mm_per_unit: f64,
+) -> String {
+    format!(
+        "# Surface fit of {}\n\nCommand: `{}`\n\nPrior: level {} over {} training-range identities × {} random expressions (head frame, no rendering). Validation: {}; errors over every finest-level vertex (s2m: ground-truth vertex to the predicted surface). Chosen: among the settings whose median s2m is no higher than the sweep's alone and whose median v2v is within {:.0} % of the lowest of them, the lowest median s2m. Written to {}. {:.1} s on this machine (CPU).\n\n{}",
+        run.model,
+        run.command,
+        settings.level,
+        settings.subjects,
+        settings.expressions,
+        settings.validation.describe(&run.rig),
+        V2V_TOLERANCE * 100.0,
+        out.display(),
+        run.seconds,
+        markdown(selection, mm_per_unit)
+    )
 }

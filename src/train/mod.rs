@@ -29,7 +29,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::mesh::hierarchy::MeshHierarchy;
 use crate::mesh::simplify::build_hierarchy;
-use crate::model::bundle::{DenseColour, ModelBundle, ModelConfig};
+use crate::model::bundle::ModelBundle;
+use crate::model::config::{DenseColour, ModelConfig};
 use crate::model::global::random_rotation;
 use crate::model::preprocess::network_views;
 use crate::model::tofu::Tofu;
@@ -107,7 +108,7 @@ pub struct TrainSettings {
 }
 
 /// The networks a run trains.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum TrainedStages {
     /// Feature net, global and local V2V.
@@ -115,6 +116,18 @@ pub enum TrainedStages {
     All,
     /// The local V2V only (feature net and global stage frozen).
     Local,
+}
+
+impl std::str::FromStr for TrainedStages {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<TrainedStages, String> {
+        match text {
+            "all" => Ok(TrainedStages::All),
+            "local" => Ok(TrainedStages::Local),
+            _ => Err(format!("`{text}` is neither all nor local")),
+        }
+    }
 }
 
 /// Variable-name prefix of the local V2V.

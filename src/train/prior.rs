@@ -10,12 +10,15 @@ use nalgebra::Point3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use std::path::Path;
+
 use super::data::TRAINING_SEED_BASE;
 use super::validation::ValidationSet;
 use crate::model::bundle::ModelBundle;
-use crate::model::shape_prior::ShapePrior;
+use crate::model::refine::shape_prior::ShapePrior;
 use crate::model::tensor_points;
 use crate::model::tofu::{Tofu, fixed_rotations};
+use crate::report::RunInfo;
 use crate::rig::Rig;
 use crate::synth::sample::{sample_expression, sample_identity};
 use crate::synth::{FaceModel, FaceParams};
@@ -241,4 +244,32 @@ pub fn markdown(selection: &PriorSelection) -> String {
         ));
     }
     out
+}
+
+/// The search's markdown report: how it ran (`run`), what it chose, where
+/// the bundle went (`out`) and every trial.
+pub fn report(
+    selection: &PriorSelection,
+    settings: &PriorSettings,
+    run: &RunInfo,
+    out: &Path,
+) -> String {
+    let chosen = &selection.trials[selection.chosen];
+    format!(
+        "# Shape prior and global grids of {}\n\nCommand: `{}`\n\nPrior: principal components of the coarsest level over {} training-range identities (seeds from {}) × {} random expressions, head frame, no rendering. Validation: {}; error = coarsest-level v2v over all its vertices. Chosen (lowest median): {} grid(s), {}. Written to {}. {:.1} s on this machine (CPU).\n\n{}",
+        run.model,
+        run.command,
+        settings.subjects,
+        TRAINING_SEED_BASE,
+        settings.expressions,
+        settings.validation.describe(&run.rig),
+        chosen.rotations,
+        match chosen.prior {
+            Some((k, n)) => format!("a prior of {k} components with noise variance {n}"),
+            None => "no prior".into(),
+        },
+        out.display(),
+        run.seconds,
+        markdown(selection)
+    )
 }

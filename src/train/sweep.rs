@@ -3,6 +3,8 @@
 //! shape prior's validation subjects, which neither the networks nor the
 //! evaluation ever see), scored by the surface distance s2m.
 
+use std::path::Path;
+
 use anyhow::{Context, Result};
 use candle_core::Device;
 use nalgebra::Point3;
@@ -11,9 +13,10 @@ use super::validation::{
     FinestScores, FinestSelection, FinestTrial, ValidationFrame, ValidationSet,
 };
 use crate::model::bundle::ModelBundle;
-use crate::model::surface_sweep::SurfaceSweep;
+use crate::model::config::SurfaceSweep;
 use crate::model::tensor_points;
 use crate::model::tofu::Tofu;
+use crate::report::RunInfo;
 use crate::rig::Rig;
 use crate::synth::FaceModel;
 
@@ -211,4 +214,26 @@ pub fn markdown(selection: &SweepSelection, mm_per_unit: f64) -> String {
         out.push_str(&format!("| {} |\n", cells.join(" | ")));
     }
     out
+}
+
+/// The search's markdown report: how it ran (`run`), the rule of the
+/// choice, where the bundle went (`out`) and every trial.
+pub fn report(
+    selection: &SweepSelection,
+    settings: &SweepSettings,
+    run: &RunInfo,
+    out: &Path,
+    mm_per_unit: f64,
+) -> String {
+    format!(
+        "# Surface sweep of {}\n\nCommand: `{}`\n\nValidation: {}; errors over every finest-level vertex (s2m: ground-truth vertex to the predicted surface). {} offsets per side. Chosen: lowest median s2m among the settings that raise the median v2v by at most {:.0} %. Written to {}. {:.1} s on this machine (CPU).\n\n{}",
+        run.model,
+        run.command,
+        settings.validation.describe(&run.rig),
+        settings.steps_per_side,
+        V2V_TOLERANCE * 100.0,
+        out.display(),
+        run.seconds,
+        markdown(selection, mm_per_unit)
+    )
 }

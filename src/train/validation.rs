@@ -13,7 +13,8 @@ use rand_chacha::ChaCha8Rng;
 use super::data::{Sample, SampleSource};
 use crate::mesh::closest::NearSurface;
 use crate::mesh::hierarchy::HierarchyLevel;
-use crate::model::bundle::{ModelBundle, ModelConfig};
+use crate::model::bundle::ModelBundle;
+use crate::model::config::ModelConfig;
 use crate::model::preprocess::network_views;
 use crate::rig::Rig;
 use crate::synth::FaceModel;
@@ -46,6 +47,18 @@ pub struct ValidationFrame {
 }
 
 impl ValidationSet {
+    /// The set in a report's words, rendered on the rig at `rig_path`.
+    pub fn describe(&self, rig_path: &str) -> String {
+        format!(
+            "{} frame sets of {} views rendered on rig {rig_path}, subjects {}–{} (never seen by the networks nor the evaluation), pose seed {}",
+            self.frames,
+            self.views,
+            VALIDATION_SEED_BASE,
+            VALIDATION_SEED_BASE + self.subjects.max(1) - 1,
+            self.seed
+        )
+    }
+
     /// The frame sets, rendered one at a time on `rig` for a model of
     /// `config`.
     pub fn frames<'a>(

@@ -257,13 +257,16 @@ impl CameraPublisher {
     }
 }
 
-/// Frames of a rig's cameras that arrived malformed.
+/// What one camera's service delivered.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct ReceiveCounts {
     /// Frames received and handed on.
     pub frames: u64,
     /// Frames whose header disagrees with their service or payload (dropped).
     pub malformed: u64,
+    /// Receives that failed (a publisher gone mid-read…); the first of each
+    /// camera is logged as a warning naming the camera and the error.
+    pub receive_errors: u64,
 }
 
 type FrameSubscriber = Subscriber<ipc::Service, [u8], FrameHeader>;
@@ -271,6 +274,8 @@ type FrameSubscriber = Subscriber<ipc::Service, [u8], FrameHeader>;
 /// The receiving side: one subscriber per camera of a rig.
 pub struct RigSubscriber {
     subscribers: Vec<(FrameSubscriber, FramePortFactory)>,
+    /// Service names, rig order.
+    services: Vec<String>,
     counts: Vec<ReceiveCounts>,
 }
 
@@ -292,6 +297,11 @@ impl RigSubscriber {
         }
         Ok(RigSubscriber {
             counts: vec![ReceiveCounts::default(); subscribers.len()],
+            services: rig
+                .cameras
+                .iter()
+                .map(|c| service_name(&rig.name, &c.name))
+                .collect(),
             subscribers,
         })
     }
@@ -306,15 +316,28 @@ impl RigSubscriber {
     pub fn receive_into(&mut self, out: &mut Vec<Frame>) -> usize {
         let before = out.len();
         for (camera, (subscriber, _)) in self.subscribers.iter().enumerate() {
-            // A receive error (publisher gone mid-read) ends this camera's
-            // drain for now; the next call tries again.
-            while let Ok(Some(sample)) = subscriber.receive() {
-                match frame_of(camera, sample.user_header(), sample.payload()) {
-                    Some(frame) => {
-                        self.counts[camera].frames += 1;
-                        out.push(frame);
+            let counts = &mut self.counts[camera];
+            loop {
+                match subscriber.receive() {
+                    Ok(Some(sample)) => {
+                        match frame_of(camera, sample.user_header(), sample.payload()) {
+                            Some(frame) => {
+                                counts.frames += 1;
+                                out.push(frame);
+                            }
+                            None => counts.malformed += 1,
+                        }
                     }
-                    None => self.counts[camera].malformed += 1,
+                    Ok(None) => break,
+                    // A receive error (publisher gone mid-read) ends this
+                    // camera's drain for now; the next call tries again.
+                    Err(e) => {
+                        if counts.receive_errors == 0 {
+                            tracing::warn!("{}: receive failed: {e:?}", self.services[camera]);
+                        }
+                        counts.receive_errors += 1;
+                        break;
+                    }
                 }
             }
         }

@@ -14,34 +14,11 @@
 
 use candle_core::{Result, Tensor};
 use nalgebra::{Matrix3, Matrix3x4, Point3, Vector3, Vector4};
-use serde::{Deserialize, Serialize};
 
-use super::preprocess::unnormalized_rgb;
+use super::RefineSettingsError;
 use crate::mesh::vertex_normals;
-
-/// Settings of the sweep (model world units).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct SurfaceSweep {
-    /// Largest offset tried on either side of the surface, model world
-    /// units.
-    pub half_range: f32,
-    /// Offsets tried per side (2·steps + 1 in all).
-    pub steps_per_side: usize,
-    /// Rounds of sweep and move: one round moves a vertex part of the way
-    /// (the profile's contrast is normalised around where it starts), so
-    /// rounds are repeated over the same range.
-    pub rounds: usize,
-    /// Passes of summing each vertex's cost profile with its neighbours'
-    /// before its minimum is taken.
-    pub pooling_passes: usize,
-    /// Spacing of the 3 × 3 patch on the tangent plane compared per offset,
-    /// model world units (one pixel of the network input is ≈ 0.25 cm on
-    /// the face; single samples are too noisy to place a vertex).
-    pub patch_spacing: f32,
-    /// A view counts for a vertex where the cosine between the normal and
-    /// the direction to the camera is at least this.
-    pub min_facing: f32,
-}
+use crate::model::config::SurfaceSweep;
+use crate::model::preprocess::unnormalized_rgb;
 
 /// One view as the sweep reads it.
 struct SweepView {
@@ -112,24 +89,31 @@ impl SweepView {
 impl SurfaceSweep {
     /// Settings a sweep can run with: a positive finite range, a finite
     /// patch spacing, a facing cosine in −1…1, at least one offset per side.
-    pub fn check(&self) -> std::result::Result<(), String> {
+    pub fn check(&self) -> std::result::Result<(), RefineSettingsError> {
+        let out_of_range = |setting, value: f32, expected| RefineSettingsError::OutOfRange {
+            setting,
+            value: f64::from(value),
+            expected,
+        };
         if !(self.half_range.is_finite() && self.half_range > 0.0) {
-            return Err(format!(
-                "half_range {} is not a positive length",
-                self.half_range
+            return Err(out_of_range(
+                "half_range",
+                self.half_range,
+                "a positive length",
             ));
         }
         if !(self.patch_spacing.is_finite() && self.patch_spacing >= 0.0) {
-            return Err(format!(
-                "patch_spacing {} is not a length",
-                self.patch_spacing
+            return Err(out_of_range(
+                "patch_spacing",
+                self.patch_spacing,
+                "a length",
             ));
         }
         if !(-1.0..=1.0).contains(&self.min_facing) {
-            return Err(format!("min_facing {} is not a cosine", self.min_facing));
+            return Err(out_of_range("min_facing", self.min_facing, "a cosine"));
         }
         if self.steps_per_side == 0 {
-            return Err("steps_per_side is 0".into());
+            return Err(out_of_range("steps_per_side", 0.0, "at least 1"));
         }
         Ok(())
     }
@@ -161,7 +145,7 @@ impl SurfaceSweep {
         faces: &'a [[u32; 3]],
     ) -> Result<impl Iterator<Item = Vec<Point3<f32>>> + 'a> {
         let views = SweepView::all(inputs, projections)?;
-        let mut current = super::tensor_points(points)?;
+        let mut current = crate::model::tensor_points(points)?;
         let neighbours = neighbours(current.len(), faces);
         Ok((0..self.rounds).map(move |_| {
             current = self.round(&views, &current, faces, &neighbours);

@@ -14,54 +14,35 @@
 
 use candle_core::{Device, Result, Tensor};
 use nalgebra::{DMatrix, DVector, Matrix3, Point3, UnitQuaternion};
-use serde::{Deserialize, Serialize};
 
+use super::RefineSettingsError;
 use super::shape_prior::ShapePrior;
-use super::surface_sweep::SurfaceSweep;
-use super::upsample::Upsampler;
 use crate::mesh::closest::{NearSurface, SurfacePoint};
 use crate::mesh::hierarchy::MeshHierarchy;
-use crate::temporal::rigid_pose;
-
-/// How the finest surface is fitted. Distances in model units.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct SurfaceFit {
-    /// The level the prior spans (its vertices a subset of the finest).
-    pub level: usize,
-    /// Points further off the fitted surface than this many standard
-    /// deviations along its normal pull no harder (Huber) in the first half
-    /// of the iterations and are left out in the second (the sweep's wrong
-    /// surfaces are patches millimetres off, which a Huber weight still
-    /// follows); `None` = plain least squares throughout.
-    pub outlier_sigmas: Option<f32>,
-    /// Levenberg–Marquardt iterations, each after matching every point to
-    /// the fitted surface afresh.
-    #[serde(default = "default_iterations")]
-    pub iterations: usize,
-    /// How much each swept point counts by how sure the sweep was of it;
-    /// `None` = all alike (bundles written before it).
-    #[serde(default)]
-    pub depth_weighting: Option<DepthWeighting>,
-    /// Rounds of the bundle's sweep after the fit (0 = none).
-    pub resweep_rounds: usize,
-}
-
-/// A swept point's weight in the fit by the [`minimum_depth`] of its cost
-/// profile: 0 up to `zero_at`, rising linearly to 1 at `full_at`; a point
-/// no two views saw counts for nothing. The sweep's wrong patches are
-/// mostly shallow minima (`docs/training.md`, "The finest level: a surface
-/// fit").
-///
-/// [`minimum_depth`]: super::surface_sweep::minimum_depth
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct DepthWeighting {
-    /// Depth at and below which a point counts for nothing.
-    pub zero_at: f32,
-    /// Depth from which a point counts fully.
-    pub full_at: f32,
-}
+use crate::mesh::rigid::rigid_pose;
+use crate::model::config::{DepthWeighting, SurfaceFit, SurfaceSweep};
+use crate::model::upsample::Upsampler;
 
 impl DepthWeighting {
+    /// `none`, or `ZERO:FULL` depths (as `tofu surface-fit` takes them).
+    pub fn parse_option(text: &str) -> std::result::Result<Option<DepthWeighting>, String> {
+        if text == "none" {
+            return Ok(None);
+        }
+        let (zero, full) = text
+            .split_once(':')
+            .ok_or_else(|| format!("`{text}` is neither `none` nor ZERO:FULL"))?;
+        let depth = |d: &str| {
+            d.trim()
+                .parse::<f32>()
+                .map_err(|e| format!("`{d}` in `{text}`: {e}"))
+        };
+        Ok(Some(DepthWeighting {
+            zero_at: depth(zero)?,
+            full_at: depth(full)?,
+        }))
+    }
+
     /// The weight of a point whose minimum has `depth`.
     pub fn weight(&self, depth: Option<f32>) -> f32 {
         depth.map_or(0.0, |d| {
@@ -69,37 +50,41 @@ impl DepthWeighting {
         })
     }
 
-    fn check(&self) -> std::result::Result<(), String> {
+    fn check(&self) -> std::result::Result<(), RefineSettingsError> {
         if !(0.0..1.0).contains(&self.zero_at)
             || !(self.zero_at < self.full_at && self.full_at <= 1.0)
         {
-            return Err(format!(
-                "depth_weighting needs 0 ≤ zero_at < full_at ≤ 1, not {} and {}",
-                self.zero_at, self.full_at
-            ));
+            return Err(RefineSettingsError::DepthRamp {
+                zero_at: self.zero_at,
+                full_at: self.full_at,
+            });
         }
         Ok(())
     }
 }
 
-/// Iterations of bundles written before the count was a setting.
-fn default_iterations() -> usize {
-    8
-}
-
 impl SurfaceFit {
     /// Why these settings cannot run, if they cannot.
-    pub fn check(&self) -> std::result::Result<(), String> {
+    pub fn check(&self) -> std::result::Result<(), RefineSettingsError> {
+        let out_of_range = |setting, value: f64, expected| RefineSettingsError::OutOfRange {
+            setting,
+            value,
+            expected,
+        };
         if self.iterations == 0 {
-            return Err("iterations must be at least 1".into());
+            return Err(out_of_range("iterations", 0.0, "at least 1"));
         }
         if self.level == 0 {
-            return Err("level must be a coarser level than the finest (≥ 1)".into());
+            return Err(out_of_range(
+                "level",
+                0.0,
+                "a coarser level than the finest (≥ 1)",
+            ));
         }
         if let Some(h) = self.outlier_sigmas
             && !(h.is_finite() && h > 0.0)
         {
-            return Err(format!("outlier_sigmas must be positive, not {h}"));
+            return Err(out_of_range("outlier_sigmas", f64::from(h), "positive"));
         }
         self.depth_weighting
             .as_ref()
@@ -127,28 +112,28 @@ impl FinestFit {
         settings: SurfaceFit,
         prior: ShapePrior,
         hierarchy: &MeshHierarchy,
-    ) -> std::result::Result<FinestFit, String> {
-        let level = hierarchy.levels.get(settings.level).ok_or_else(|| {
-            format!(
-                "surface_fit: level {} of {} levels",
-                settings.level,
-                hierarchy.levels.len()
-            )
-        })?;
+    ) -> std::result::Result<FinestFit, RefineSettingsError> {
+        let level =
+            hierarchy
+                .levels
+                .get(settings.level)
+                .ok_or(RefineSettingsError::NoSuchLevel {
+                    level: settings.level,
+                    levels: hierarchy.levels.len(),
+                })?;
         if prior.point_count() != level.vertex_count {
-            return Err(format!(
-                "surface_fit: `surface_prior.mean` has {} points, level {} has {}",
-                prior.point_count(),
-                settings.level,
-                level.vertex_count
-            ));
+            return Err(RefineSettingsError::PriorSize {
+                prior: prior.point_count(),
+                level: settings.level,
+                vertices: level.vertex_count,
+            });
         }
-        let rows = hierarchy.restriction(0, settings.level).ok_or_else(|| {
-            format!(
-                "surface_fit: level {} is not nested in the finest level",
-                settings.level
-            )
-        })?;
+        let rows =
+            hierarchy
+                .restriction(0, settings.level)
+                .ok_or(RefineSettingsError::NotNested {
+                    level: settings.level,
+                })?;
         Ok(FinestFit {
             settings,
             prior,
@@ -424,7 +409,7 @@ const MAX_DAMPING: f64 = 1e6;
 /// One iterate of [`FinestFit::fit_level`].
 #[derive(Clone)]
 struct FitState {
-    pose: crate::temporal::Pose,
+    pose: crate::mesh::rigid::Pose,
     coefficients: DVector<f64>,
     /// The prior's shape at `coefficients`, head frame.
     shape: Vec<Point3<f32>>,
@@ -612,7 +597,12 @@ mod tests {
             }),
             resweep_rounds: 0,
         };
-        assert!(backwards.check().unwrap_err().contains("zero_at"));
+        let error = backwards.check().unwrap_err();
+        assert!(
+            matches!(error, RefineSettingsError::DepthRamp { .. }),
+            "{error}"
+        );
+        assert!(error.to_string().contains("zero_at"));
     }
 
     #[test]

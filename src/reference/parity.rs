@@ -9,15 +9,16 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, IndexOp, Module, Tensor};
 use candle_nn::VarBuilder;
 
-use super::bundle::{DenseColour, ModelBundle, ModelConfig};
-use super::feature_net::{FeatureNet, FeatureNetConfig};
 use super::fixture::fixture_weights;
-use super::global::GlobalStage;
-use super::local::LocalStage;
-use super::preprocess::normalized_input;
-use super::upsample::Upsampler;
-use super::v2v::{V2v, V2vConfig};
 use crate::mesh::hierarchy::MeshHierarchy;
+use crate::model::bundle::ModelBundle;
+use crate::model::config::{DenseColour, ModelConfig};
+use crate::model::feature_net::{FeatureNet, FeatureNetConfig};
+use crate::model::global::GlobalStage;
+use crate::model::local::LocalStage;
+use crate::model::preprocess::normalized_input;
+use crate::model::upsample::Upsampler;
+use crate::model::v2v::{V2v, V2vConfig};
 
 /// Why a fixture cannot be used.
 #[derive(Debug, thiserror::Error)]
@@ -469,6 +470,19 @@ impl ParityFixture {
         }
         let finest = upsampler.upsample(&points, 0).map_err(compute("pts_l0"))?;
         checks.push(self.check("pts_l0", scope, &finest)?);
+        Ok(checks)
+    }
+}
+
+impl ParityFixture {
+    /// The whole ladder: inputs and features, the global stage, and the
+    /// dense stage from the stored global points and from this port's.
+    pub fn check_all(&self) -> Result<Vec<ParityCheck>, ParityError> {
+        let mut checks = self.check_inputs_and_features()?;
+        let (global, pts_global) = self.check_global_stage()?;
+        checks.extend(global);
+        checks.extend(self.check_dense_stage(self.output("pts_global")?, DENSE_SCOPE)?);
+        checks.extend(self.check_dense_stage(&pts_global, "end_to_end")?);
         Ok(checks)
     }
 }

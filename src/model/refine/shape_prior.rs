@@ -15,7 +15,7 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor};
 use nalgebra::{DMatrix, DVector, Point3, SymmetricEigen};
 
-use crate::temporal::rigid_pose;
+use crate::mesh::rigid::rigid_pose;
 
 /// Rigid-pose and shape iterations of one fit.
 const FIT_ITERATIONS: usize = 8;
@@ -128,7 +128,7 @@ impl ShapePrior {
                 points.dims()
             );
         }
-        let fitted = self.fit(&super::tensor_points(points)?);
+        let fitted = self.fit(&crate::model::tensor_points(points)?);
         let flat: Vec<f32> = fitted.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
         Tensor::from_vec(flat, (fitted.len(), 3), points.device())
     }

@@ -11,18 +11,71 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 
-use super::bundle::{ModelBundle, ModelConfig};
 use super::pickle::{self, Value};
 use crate::mesh::hierarchy::MeshHierarchy;
+use crate::model::bundle::ModelBundle;
+use crate::model::config::ModelConfig;
 
-/// Why a reference file cannot be converted.
+/// Why a reference file cannot be converted; each names the file.
 #[derive(Debug, thiserror::Error)]
-#[error("{path}: {problem}")]
-pub struct ReferenceError {
-    /// The file.
-    pub path: String,
-    /// What is wrong, naming the entry.
-    pub problem: String,
+pub enum ReferenceError {
+    /// The file cannot be read.
+    #[error("{path}: cannot read: {source}")]
+    Read {
+        /// The file.
+        path: String,
+        /// I/O failure.
+        source: std::io::Error,
+    },
+    /// A checkpoint that is not a zip archive (older torch pickles).
+    #[error(
+        "{path}: not a torch zip archive ({problem}); files saved by torch < 1.6 must be re-saved with a current torch"
+    )]
+    NotAnArchive {
+        /// The file.
+        path: String,
+        /// What the zip reader said.
+        problem: String,
+    },
+    /// A pickle that cannot be read.
+    #[error("{path}: {entry}: {source}")]
+    Pickle {
+        /// The file.
+        path: String,
+        /// The pickle within it (the file itself for a bare pickle).
+        entry: String,
+        /// What is wrong.
+        source: pickle::PickleError,
+    },
+    /// The contents are not what the reference writes.
+    #[error("{path}: {problem}")]
+    Content {
+        /// The file.
+        path: String,
+        /// What is wrong, naming the entry.
+        problem: String,
+    },
+    /// The weights do not build the reference networks.
+    #[error("{path}: not the reference architecture: {source}")]
+    Architecture {
+        /// The checkpoint.
+        path: String,
+        /// candle's error building the network.
+        source: candle_core::Error,
+    },
+}
+
+impl ReferenceError {
+    /// The file the error is about.
+    pub fn path(&self) -> &str {
+        match self {
+            ReferenceError::Read { path, .. }
+            | ReferenceError::NotAnArchive { path, .. }
+            | ReferenceError::Pickle { path, .. }
+            | ReferenceError::Content { path, .. }
+            | ReferenceError::Architecture { path, .. } => path,
+        }
+    }
 }
 
 /// A COO sparse tensor of a checkpoint.
@@ -82,13 +135,12 @@ pub fn convert(files: &ReferenceFiles) -> Result<Conversion, ReferenceError> {
     let mut dense = read_state_dict(&files.dense_model)?;
     let mut arrays = read_resampling(&files.resampling)?;
     let from_checkpoint = replace_upsampling(&mut arrays, &dense.sparse);
-    let fail = |path: &Path, problem: String| ReferenceError {
-        path: path.display().to_string(),
-        problem,
-    };
     let hierarchy = arrays
         .hierarchy()
-        .map_err(|problem| fail(&files.resampling, problem))?;
+        .map_err(|problem| ReferenceError::Content {
+            path: files.resampling.display().to_string(),
+            problem,
+        })?;
     let bundle = ModelBundle {
         config: ModelConfig::reference(),
         global: std::mem::take(&mut global.tensors),
@@ -97,13 +149,16 @@ pub fn convert(files: &ReferenceFiles) -> Result<Conversion, ReferenceError> {
         shape_prior: None,
         surface_prior: None,
     };
-    super::tofu::Tofu::new(&bundle, &Device::Cpu).map_err(|e| {
+    crate::model::tofu::Tofu::new(&bundle, &Device::Cpu).map_err(|e| {
         let which = if e.to_string().contains("densify_net") {
             &files.dense_model
         } else {
             &files.sparse_model
         };
-        fail(which, format!("not the reference architecture: {e}"))
+        ReferenceError::Architecture {
+            path: which.display().to_string(),
+            source: e,
+        }
     })?;
     global.tensors = bundle.global.clone();
     dense.tensors = bundle.dense.clone();
@@ -133,15 +188,18 @@ fn replace_upsampling(arrays: &mut HierarchyArrays, sparse: &HashMap<String, Spa
 /// Reads a `torch.save` zip archive's state dict: the dict itself, or its
 /// `model` (or `state_dict`) entry.
 pub fn read_state_dict(path: &Path) -> Result<StateDict, ReferenceError> {
-    let fail = |problem: String| ReferenceError {
-        path: path.display().to_string(),
+    let origin = path.display().to_string();
+    let fail = |problem: String| ReferenceError::Content {
+        path: origin.clone(),
         problem,
     };
-    let file = std::fs::File::open(path).map_err(|e| fail(e.to_string()))?;
-    let mut archive = zip::ZipArchive::new(file).map_err(|e| {
-        fail(format!(
-            "not a torch zip archive ({e}); files saved by torch < 1.6 must be re-saved with a current torch"
-        ))
+    let file = std::fs::File::open(path).map_err(|source| ReferenceError::Read {
+        path: origin.clone(),
+        source,
+    })?;
+    let mut archive = zip::ZipArchive::new(file).map_err(|e| ReferenceError::NotAnArchive {
+        path: origin.clone(),
+        problem: e.to_string(),
     })?;
     let pickle_name = archive
         .file_names()
@@ -159,8 +217,13 @@ pub fn read_state_dict(path: &Path) -> Result<StateDict, ReferenceError> {
             .map_err(|e| format!("entry `{name}`: {e}"))?;
         Ok(bytes)
     };
-    let root = pickle::read(&read_entry(&pickle_name).map_err(&fail)?)
-        .map_err(|e| fail(format!("{pickle_name}: {e}")))?;
+    let root = pickle::read(&read_entry(&pickle_name).map_err(&fail)?).map_err(|source| {
+        ReferenceError::Pickle {
+            path: origin.clone(),
+            entry: pickle_name.clone(),
+            source,
+        }
+    })?;
     let state = ["model", "state_dict"]
         .iter()
         .find_map(|key| root.get(key))
@@ -550,12 +613,22 @@ fn canonical(u: &SparseCoo) -> (Vec<i64>, Vec<i64>, Vec<f32>) {
 /// Reads the resampling pickle: `M` (meshes: faces), `num_nodes`, `VT`
 /// (UVs), `U` (upsampling matrices).
 pub fn read_resampling(path: &Path) -> Result<HierarchyArrays, ReferenceError> {
-    let fail = |problem: String| ReferenceError {
-        path: path.display().to_string(),
+    let origin = path.display().to_string();
+    let fail = |problem: String| ReferenceError::Content {
+        path: origin.clone(),
         problem,
     };
-    let bytes = std::fs::read(path).map_err(|e| fail(e.to_string()))?;
-    let root = pickle::read(&bytes).map_err(|e| fail(e.to_string()))?;
+    let bytes = std::fs::read(path).map_err(|source| ReferenceError::Read {
+        path: origin.clone(),
+        source,
+    })?;
+    let root = pickle::read(&bytes).map_err(|source| ReferenceError::Pickle {
+        path: origin.clone(),
+        entry: path
+            .file_name()
+            .map_or_else(|| origin.clone(), |n| n.to_string_lossy().into_owned()),
+        source,
+    })?;
     let list = |key: &str| -> Result<&[Value], ReferenceError> {
         root.get(key)
             .and_then(Value::items)

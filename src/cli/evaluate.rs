@@ -1,0 +1,171 @@
+//! Commands that measure a model on the synthetic capture rig: `eval`,
+//! `eval-temporal` and `eval-texture`.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use super::args::{ModelArgs, ReportArgs, SyntheticRigArgs, check_view_count, run_info};
+use anyhow::{Context, bail};
+use clap::Args;
+
+#[derive(Args)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    #[command(flatten)]
+    synthetic: SyntheticRigArgs,
+    /// View counts, comma-separated (each at most the rig's cameras).
+    #[arg(long, value_delimiter = ',', default_value = "4,8")]
+    views: Vec<usize>,
+    /// Frame sets per view count.
+    #[arg(long, default_value_t = 16)]
+    frames: usize,
+    /// Seed of the held-out poses.
+    #[arg(long, default_value_t = 2024)]
+    seed: u64,
+    #[command(flatten)]
+    report: ReportArgs,
+    /// PNG of the cumulative level-0 v2v error curves (full face), one per view count.
+    #[arg(long)]
+    plot_cdf: Option<PathBuf>,
+    /// PNG of the mean per-vertex v2v error on the face, seen from the front, at the last view count of --views.
+    #[arg(long)]
+    heat_map: Option<PathBuf>,
+}
+
+pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    use tofu_rig::eval::{EvalSettings, evaluate, report, write_pictures};
+    let (rig, model) = args.synthetic.load()?;
+    for &views in &args.views {
+        check_view_count(views, &rig, &args.synthetic.rig)?;
+    }
+    let bundle = args.model.load()?;
+    let settings = EvalSettings {
+        frames: args.frames.max(1),
+        view_counts: args.views.clone(),
+        seed: args.seed,
+    };
+    let started = Instant::now();
+    let evaluation = evaluate(&model, &rig, &bundle, &settings)?;
+    let run = run_info(&args.model, &args.synthetic, started);
+    let pictures = write_pictures(
+        &evaluation,
+        &model,
+        &bundle,
+        args.plot_cdf.as_deref(),
+        args.heat_map.as_deref(),
+    )?;
+    args.report
+        .publish(&report(&evaluation, &settings, &run, &pictures))
+}
+
+#[derive(Args)]
+pub struct EvalTemporalArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    #[command(flatten)]
+    synthetic: SyntheticRigArgs,
+    /// Frames of the performance.
+    #[arg(long, default_value_t = 60)]
+    frames: usize,
+    /// Frames of the held still pose (jitter).
+    #[arg(long, default_value_t = 20)]
+    hold_frames: usize,
+    /// Held-out subject seed (1…8).
+    #[arg(long, default_value_t = 1)]
+    subject: u64,
+    /// Seed of the performance and the sensor noise.
+    #[arg(long, default_value_t = 2024)]
+    seed: u64,
+    #[command(flatten)]
+    report: ReportArgs,
+    /// PNG of a few vertex trajectories (truth black, frame by frame red, best One-Euro blue, best smoother green).
+    #[arg(long)]
+    plot: Option<PathBuf>,
+}
+
+pub fn eval_temporal(args: EvalTemporalArgs) -> anyhow::Result<()> {
+    use tofu_rig::eval::temporal::{
+        TemporalEvalSettings, evaluate_temporal, plot_trajectories, reconstruct_sequences, report,
+    };
+    if !(1..=tofu_rig::eval::EVAL_SUBJECTS).contains(&args.subject) {
+        bail!(
+            "--subject {}: held-out subjects are 1…{}",
+            args.subject,
+            tofu_rig::eval::EVAL_SUBJECTS
+        );
+    }
+    let (rig, model) = args.synthetic.load()?;
+    let bundle = args.model.load()?;
+    let settings = TemporalEvalSettings::standard(
+        &rig,
+        args.frames,
+        args.hold_frames,
+        args.subject,
+        args.seed,
+        bundle.config.tracking,
+    );
+    let started = Instant::now();
+    let sequences = reconstruct_sequences(&model, &rig, &bundle, &settings)?;
+    let rows = evaluate_temporal(&sequences, &settings);
+    let run = run_info(&args.model, &args.synthetic, started);
+    let temporal = report(&sequences, &settings, &rows, &rig, &run);
+    if let Some(path) = &args.plot {
+        plot_trajectories(&sequences, &settings, &temporal.chosen_filters)
+            .save(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    args.report.publish(&temporal.text)
+}
+
+#[derive(Args)]
+pub struct EvalTextureArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    #[command(flatten)]
+    synthetic: SyntheticRigArgs,
+    /// Views per frame set.
+    #[arg(long, default_value_t = 8)]
+    views: usize,
+    /// Frame sets.
+    #[arg(long, default_value_t = 4)]
+    frames: usize,
+    /// Texture side, texels.
+    #[arg(long, default_value_t = 2048)]
+    size: u32,
+    /// Seed of the held-out poses.
+    #[arg(long, default_value_t = 2024)]
+    seed: u64,
+    #[command(flatten)]
+    report: ReportArgs,
+    /// PNG contact sheet of the first frame.
+    #[arg(long)]
+    sheet: Option<PathBuf>,
+}
+
+pub fn eval_texture(args: EvalTextureArgs) -> anyhow::Result<()> {
+    use tofu_rig::eval::texture::{TextureEvalSettings, evaluate_texture, report};
+    use tofu_rig::texture::TextureSettings;
+    let (rig, model) = args.synthetic.load_for_views(args.views)?;
+    let bundle = args.model.load()?;
+    let settings = TextureEvalSettings {
+        frames: args.frames.max(1),
+        views: args.views,
+        bake: TextureSettings {
+            size: args.size,
+            ..TextureSettings::default()
+        },
+        seed: args.seed,
+    };
+    let started = Instant::now();
+    let result = evaluate_texture(&model, &rig, &bundle, &settings)?;
+    let run = run_info(&args.model, &args.synthetic, started);
+    args.report.publish(&report(&result, &settings, &run))?;
+    if let Some(path) = &args.sheet {
+        result
+            .contact_sheet
+            .save(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}

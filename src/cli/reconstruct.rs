@@ -1,0 +1,435 @@
+//! Commands that read a rig's frames: `replay`, `live`, `record` and
+//! `inspect`, and the summaries they print.
+
+use std::path::PathBuf;
+
+use clap::Args;
+use tofu_rig::pipeline::accounting::{FailedSet, LeftOutViews, StageLatencies};
+use tofu_rig::recording::{ChunkCompression, ImageFormat};
+use tofu_rig::rig::Rig;
+use tofu_rig::tracking::TrackingCounts;
+
+use super::args::{ReconstructionArgs, RecordingArgs, SinkArgs, StopArgs, SummaryArgs, seconds};
+
+#[derive(Args)]
+pub struct ReplayArgs {
+    #[command(flatten)]
+    source: RecordingArgs,
+    #[command(flatten)]
+    reconstruction: ReconstructionArgs,
+    /// Stop after this many frame sets.
+    #[arg(long)]
+    max_sets: Option<u64>,
+    #[command(flatten)]
+    summary: SummaryArgs,
+    /// Frame sets buffered between stages.
+    #[arg(long, default_value_t = 2)]
+    queue: usize,
+    #[command(flatten)]
+    sinks: SinkArgs,
+}
+
+#[derive(Args)]
+pub struct LiveArgs {
+    /// Rig description (names the services to subscribe to).
+    #[arg(long)]
+    rig: PathBuf,
+    #[command(flatten)]
+    reconstruction: ReconstructionArgs,
+    /// Also record every received frame (raw, LZ4) into this MCAP file.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    #[command(flatten)]
+    stop: StopArgs,
+    /// Reconstruct only complete frame sets.
+    #[arg(long)]
+    complete_only: bool,
+    /// Write rerun's chunk manifest (the .rrd footer, for random access) into --rrd: rerun keeps it in memory until the file closes, so memory grows with the session; without it memory stays flat and `rerun rrd optimize` adds it afterwards.
+    #[arg(long, requires = "rrd")]
+    rrd_manifest: bool,
+    /// Seconds between samples of counters and memory (in the report).
+    #[arg(long, default_value_t = 10.0)]
+    sample_every_s: f64,
+    #[command(flatten)]
+    summary: SummaryArgs,
+    #[command(flatten)]
+    sinks: SinkArgs,
+}
+
+#[derive(Args)]
+pub struct InspectArgs {
+    #[command(flatten)]
+    source: RecordingArgs,
+}
+
+#[derive(Args)]
+pub struct LiveRecordArgs {
+    /// Rig description (names the services to subscribe to).
+    #[arg(long)]
+    rig: PathBuf,
+    /// Output MCAP file.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Image storage: raw (lossless, as received), png (lossless) or jpeg.
+    #[arg(long, default_value = "raw", value_parser = ["raw", "png", "jpeg"])]
+    format: String,
+    /// JPEG quality (1–100).
+    #[arg(long, default_value_t = 90)]
+    quality: u8,
+    #[command(flatten)]
+    stop: StopArgs,
+    /// Frames buffered between receiving and writing.
+    #[arg(long, default_value_t = 64)]
+    queue: usize,
+    /// Chunk compression: lz4 (keeps up with raw frames), zstd (smaller) or none.
+    #[arg(long, default_value = "lz4", value_parser = ["lz4", "zstd", "none"])]
+    compression: String,
+}
+
+/// An image storage named on the command line.
+pub fn image_format(name: &str, quality: u8) -> ImageFormat {
+    match name {
+        "png" => ImageFormat::Png,
+        "raw" => ImageFormat::Raw,
+        _ => ImageFormat::Jpeg { quality },
+    }
+}
+
+pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
+    use tofu_rig::pipeline::replay::{ReplaySettings, replay};
+
+    let recording = args.source.open()?;
+    let (bundle, tracking) = args.reconstruction.load()?;
+    let settings = ReplaySettings {
+        range: args.source.range(&recording),
+        max_sets: args.max_sets,
+        complete_only: args.source.complete_only,
+        queue: args.queue,
+        sinks: args.sinks.settings(true)?,
+        tracking,
+    };
+    let expected = recording.image_counts().into_iter().max().unwrap_or(0);
+    let expected = args.max_sets.map_or(expected, |m| m.min(expected));
+    let bar = indicatif::ProgressBar::new(expected);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} frame sets, {per_sec} [{elapsed_precise} < {eta_precise}]",
+        )
+        .expect("valid template"),
+    );
+    let summary = replay(&recording, &bundle, &settings, &|done| {
+        bar.set_position(done)
+    })?;
+    bar.finish_and_clear();
+    print_replay_summary(&summary, recording.rig());
+    if let Some(path) = &args.sinks.rrd {
+        println!("rerun log: {}", path.display());
+    }
+    args.summary.write(&summary)?;
+    if summary.sets_reconstructed == 0 {
+        anyhow::bail!(
+            "{}: no frame set reconstructed ({} emitted, {} failed, {} skipped by the synchronizer, {} frames read)",
+            summary.recording,
+            summary.sets_emitted,
+            summary.failed.len(),
+            summary.skipped.len(),
+            summary.frames_per_camera.iter().sum::<u64>()
+        );
+    }
+    Ok(())
+}
+
+fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig) {
+    println!("{}: rig `{}`", s.recording, rig.name);
+    if let Some(truncation) = &s.truncated {
+        println!("truncated: {truncation}");
+    }
+    let frames: Vec<String> = rig
+        .cameras
+        .iter()
+        .zip(&s.frames_per_camera)
+        .map(|(c, n)| format!("{} {n}", c.name))
+        .collect();
+    println!("frames in: {}", frames.join(", "));
+    println!(
+        "frame sets: {} emitted, {} reconstructed, {} failed, {} skipped by the synchronizer{}",
+        s.sets_emitted,
+        s.sets_reconstructed,
+        s.failed.len(),
+        s.skipped.len(),
+        if s.stopped_at_max_sets {
+            " (stopped at --max-sets)"
+        } else {
+            ""
+        }
+    );
+    print_failed(&s.failed);
+    print_left_out(&s.views_left_out);
+    for k in &s.skipped {
+        println!(
+            "  skipped set at {} ns (trigger {:?}, cameras {:?}): {}",
+            k.reference_ns, k.trigger, k.cameras, k.reason
+        );
+    }
+    for e in &s.unreadable_messages {
+        println!("  unreadable: {e}");
+    }
+    println!("{:.2} frame sets/s over {:.1} s", s.fps, s.seconds);
+    print_tracking(s.tracking);
+    print_latencies(&s.latency);
+    if let Some(m) = s.median_v2v_mm {
+        println!(
+            "error against ground truth ({} sets): median v2v {m:.2} mm",
+            s.sets_with_ground_truth
+        );
+    }
+}
+
+pub fn live(args: LiveArgs) -> anyhow::Result<()> {
+    use tofu_rig::pipeline::live::{LiveSettings, run_live};
+
+    let rig = Rig::load(&args.rig)?;
+    let (bundle, tracking) = args.reconstruction.load()?;
+    let sample_every = seconds(Some(args.sample_every_s), "--sample-every-s")?
+        .unwrap_or(std::time::Duration::from_secs(10));
+    let settings = LiveSettings {
+        stop: args.stop.stop_when()?,
+        complete_only: args.complete_only,
+        sinks: args.sinks.settings(args.rrd_manifest)?,
+        tracking,
+        record: args.record.clone(),
+        sample_every,
+        ..LiveSettings::default()
+    };
+    eprintln!(
+        "live: rig `{}` ({} cameras){}; Ctrl-C stops",
+        rig.name,
+        rig.cameras.len(),
+        args.record
+            .as_ref()
+            .map(|p| format!(", recording into {}", p.display()))
+            .unwrap_or_default()
+    );
+    let summary = run_live(&rig, &bundle, &settings)?;
+    print_live_summary(&summary);
+    args.summary.write(&summary)
+}
+
+fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary) {
+    println!(
+        "live rig `{}`: {:.1} s, stopped by {:?}",
+        s.rig, s.seconds, s.stopped_by
+    );
+    println!(
+        "frame sets: {} emitted ({} complete, {} incomplete), {} skipped by the synchronizer; {} reconstructed, {} replaced by newer sets, {} failed",
+        s.sets_emitted,
+        s.sync.complete_sets,
+        s.sync.incomplete_sets,
+        s.sync.skipped_sets,
+        s.sets_reconstructed,
+        s.sets_replaced,
+        s.failed.len()
+    );
+    println!(
+        "{:<10} {:>9} {:>8} {:>8} {:>10} {:>6} {:>9} {:>10} {:>10} {:>8} {:>9}",
+        "camera",
+        "received",
+        "in sets",
+        "missing",
+        "duplicate",
+        "late",
+        "unmatched",
+        "trig gaps",
+        "malformed",
+        "rx errs",
+        "recorded"
+    );
+    for (camera, counts) in s.cameras.iter().zip(&s.sync.cameras) {
+        println!(
+            "{:<10} {:>9} {:>8} {:>8} {:>10} {:>6} {:>9} {:>10} {:>10} {:>8} {:>9}",
+            camera.name,
+            counts.received,
+            counts.in_sets,
+            counts.missing,
+            counts.duplicate,
+            counts.late,
+            counts.unmatched,
+            camera.trigger_gaps,
+            camera.malformed,
+            camera.receive_errors,
+            camera.recorded
+        );
+    }
+    print_failed(&s.failed);
+    print_left_out(&s.views_left_out);
+    let views: Vec<String> = s
+        .views_used
+        .iter()
+        .map(|(views, sets)| format!("{sets} with {views} views"))
+        .collect();
+    println!("reconstructed: {}", views.join(", "));
+    println!("{:.2} frame sets/s", s.fps);
+    print_tracking(s.tracking);
+    print_latencies(&s.latency);
+    if let Some(last) = s.samples.last().and_then(|l| l.rss_mib) {
+        let first = s.samples.iter().find_map(|l| l.rss_mib).unwrap_or(last);
+        println!("resident memory: {first:.0} MiB at start, {last:.0} MiB at the end");
+    }
+    if let Some(path) = &s.recording {
+        println!("frames recorded into {path}");
+    }
+}
+
+fn print_failed(failed: &[FailedSet]) {
+    for f in failed {
+        println!(
+            "  failed set {} at {} ns: {}",
+            f.index, f.reference_ns, f.reason
+        );
+    }
+}
+
+fn print_left_out(left_out: &[LeftOutViews]) {
+    for l in left_out {
+        println!(
+            "  view left out of {} reconstructed sets (first: set {}): {}",
+            l.sets, l.first_set, l.reason
+        );
+    }
+}
+
+fn print_tracking(counts: Option<TrackingCounts>) {
+    if let Some(c) = counts {
+        println!(
+            "tracking: {} sets tracked; whole network for {} (first {}, after a cut {}, keyframes {}, unsure when tracked {})",
+            c.tracked,
+            c.first + c.cut + c.keyframe + c.low_confidence,
+            c.first,
+            c.cut,
+            c.keyframe,
+            c.low_confidence
+        );
+    }
+}
+
+fn print_latencies(latency: &StageLatencies) {
+    for (name, latency) in [
+        ("prepare", latency.prepare),
+        ("reconstruct", latency.reconstruct),
+        ("  tracked", latency.reconstruct_tracked),
+        ("  full", latency.reconstruct_full),
+        ("sinks", latency.sinks),
+        ("end to end", latency.end_to_end),
+    ] {
+        if let Some(l) = latency {
+            println!(
+                "  {name:<12} p50 {:>9.1} ms  p95 {:>9.1} ms",
+                l.p50_ms, l.p95_ms
+            );
+        }
+    }
+}
+
+pub fn inspect(args: InspectArgs) -> anyhow::Result<()> {
+    use tofu_rig::pipeline::inspect::synchronize_recording;
+    use tofu_rig::sync::SyncConfig;
+
+    let recording = args.source.open()?;
+    let rig = recording.rig();
+    let (first_ns, last_ns) = recording.time_span_ns().unwrap_or((0, 0));
+    let range = args.source.range(&recording);
+    let mut config = SyncConfig::for_rig(rig);
+    config.emit_incomplete = !args.source.complete_only;
+    let result = synchronize_recording(&recording, config, range)?;
+    let report = &result.report;
+    println!(
+        "{}: rig `{}`, {} cameras, {:.3} s, {} ground-truth frames",
+        recording.path(),
+        rig.name,
+        rig.cameras.len(),
+        last_ns.saturating_sub(first_ns) as f64 / 1e9,
+        result.ground_truth
+    );
+    if let Some(truncation) = recording.truncation() {
+        println!("truncated: {truncation}");
+    }
+    println!(
+        "frame sets: {} complete, {} incomplete, {} skipped (tolerance {} ms, min views {})",
+        report.complete_sets,
+        report.incomplete_sets,
+        report.skipped_sets,
+        rig.sync_tolerance_ms,
+        rig.min_views
+    );
+    println!(
+        "{:<10} {:>8} {:>8} {:>10} {:>6} {:>10} {:>8}",
+        "camera", "received", "in sets", "duplicate", "late", "unmatched", "missing"
+    );
+    for (camera, c) in rig.cameras.iter().zip(&report.cameras) {
+        println!(
+            "{:<10} {:>8} {:>8} {:>10} {:>6} {:>10} {:>8}",
+            camera.name, c.received, c.in_sets, c.duplicate, c.late, c.unmatched, c.missing
+        );
+    }
+    if report.unknown_camera > 0 {
+        println!("frames of unknown cameras: {}", report.unknown_camera);
+    }
+    for skipped in &result.skipped {
+        println!(
+            "skipped set at {} ns (trigger {:?}): {:?}, cameras {:?}",
+            skipped.reference_ns, skipped.trigger, skipped.reason, skipped.cameras
+        );
+    }
+    for error in &result.read_errors {
+        println!("unreadable: {error}");
+    }
+    Ok(())
+}
+
+pub fn record_live(args: LiveRecordArgs) -> anyhow::Result<()> {
+    use tofu_rig::pipeline::record::{LiveRecordOptions, record_live};
+
+    let rig = Rig::load(&args.rig)?;
+    let options = LiveRecordOptions {
+        image_format: image_format(&args.format, args.quality),
+        stop: args.stop.stop_when()?,
+        queue_frames: args.queue,
+        chunk_compression: match args.compression.as_str() {
+            "zstd" => ChunkCompression::Zstd,
+            "none" => ChunkCompression::None,
+            _ => ChunkCompression::Lz4,
+        },
+    };
+    eprintln!(
+        "recording rig `{}` ({} cameras) into {}; Ctrl-C stops",
+        rig.name,
+        rig.cameras.len(),
+        args.output.display()
+    );
+    let report = record_live(&rig, &args.output, &options)?;
+    let written: u64 = report.cameras.iter().map(|c| c.written).sum();
+    let seconds = report.seconds.max(1e-9);
+    println!(
+        "wrote {}: {written} frames in {:.2} s ({:.1} frames/s, {:.1} MB/s of pixels), stopped by {:?}",
+        args.output.display(),
+        report.seconds,
+        written as f64 / seconds,
+        report.pixel_bytes as f64 / 1e6 / seconds,
+        report.stopped_by
+    );
+    println!(
+        "{:<10} {:>8} {:>13} {:>10} {:>14}",
+        "camera", "written", "trigger gaps", "malformed", "receive errors"
+    );
+    for (camera, counts) in rig.cameras.iter().zip(&report.cameras) {
+        println!(
+            "{:<10} {:>8} {:>13} {:>10} {:>14}",
+            camera.name,
+            counts.written,
+            counts.trigger_gaps,
+            counts.malformed,
+            counts.receive_errors
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,335 @@
+//! Commands that make a model: `train`, and the inference-time searches
+//! `shape-prior`, `surface-sweep` and `surface-fit` (each tries settings on
+//! the validation set and writes the bundle with the best).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::bail;
+use clap::Args;
+use tofu_rig::model::bundle::ModelBundle;
+use tofu_rig::model::config::DenseColour;
+use tofu_rig::model::config::DepthWeighting;
+use tofu_rig::report::RunInfo;
+use tofu_rig::rig::Rig;
+use tofu_rig::synth::FaceModel;
+use tofu_rig::train::validation::ValidationSet;
+
+use super::args::{ModelArgs, ReportArgs, SyntheticRigArgs, ValidationArgs, run_info};
+
+/// What every search reads and writes.
+#[derive(Args)]
+pub struct SearchArgs {
+    /// Model bundle to start from (what the search sets is replaced).
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Where to write the bundle with the chosen settings (may be --model).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    synthetic: SyntheticRigArgs,
+    #[command(flatten)]
+    validation: ValidationArgs,
+    #[command(flatten)]
+    report: ReportArgs,
+}
+
+/// What a search has to work with.
+struct SearchInputs {
+    face_model: FaceModel,
+    rig: Rig,
+    bundle: ModelBundle,
+    validation: ValidationSet,
+}
+
+impl SearchInputs {
+    /// Millimetres per model world unit.
+    fn mm_per_unit(&self) -> f64 {
+        self.bundle.config.metres_per_unit * 1000.0
+    }
+}
+
+/// A search's outcome: the bundle to write and its report.
+struct Searched {
+    bundle: ModelBundle,
+    report: Box<dyn FnOnce(&RunInfo) -> String>,
+}
+
+impl SearchArgs {
+    /// Loads the inputs, runs `search`, writes the chosen bundle and the
+    /// report; `default_seed` is the command's own validation seed.
+    fn run(
+        &self,
+        default_seed: u64,
+        search: impl FnOnce(&SearchInputs) -> anyhow::Result<Searched>,
+    ) -> anyhow::Result<()> {
+        let validation = self.validation.set(default_seed);
+        let (rig, face_model) = self.synthetic.load_for_views(validation.views)?;
+        let inputs = SearchInputs {
+            face_model,
+            rig,
+            bundle: self.model.load()?,
+            validation,
+        };
+        let started = Instant::now();
+        let searched = search(&inputs)?;
+        searched.bundle.save(&self.out)?;
+        let run = run_info(&self.model, &self.synthetic, started);
+        self.report.publish(&(searched.report)(&run))
+    }
+}
+
+/// Search progress on the log (`-v`).
+fn progress(message: &str) {
+    tracing::info!("{message}");
+}
+
+/// Lengths given in mm as model units.
+fn model_units(mm: &[f32], inputs: &SearchInputs) -> Vec<f32> {
+    let mm_per_unit = inputs.mm_per_unit();
+    mm.iter()
+        .map(|&mm| (mm as f64 / mm_per_unit) as f32)
+        .collect()
+}
+
+#[derive(Args)]
+pub struct ShapePriorArgs {
+    #[command(flatten)]
+    search: SearchArgs,
+    /// Training-range identities whose shapes build the prior.
+    #[arg(long, default_value_t = 400)]
+    subjects: usize,
+    /// Random expressions per identity.
+    #[arg(long, default_value_t = 10)]
+    expressions: usize,
+    /// Component counts to try, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "10,20,40")]
+    components: Vec<usize>,
+    /// Noise variances to try (model units², per coordinate), comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0.3,1,3,10")]
+    noise_variances: Vec<f32>,
+    /// Global grid counts to try, comma-separated (1 = unrotated only).
+    #[arg(long, value_delimiter = ',', default_value = "1,4")]
+    rotations: Vec<usize>,
+}
+
+pub fn shape_prior(args: ShapePriorArgs) -> anyhow::Result<()> {
+    use tofu_rig::train::prior::{PriorSettings, report, select_shape_prior};
+    let out = args.search.out.clone();
+    args.search.run(5, |inputs| {
+        let settings = PriorSettings {
+            subjects: args.subjects.max(1),
+            expressions: args.expressions.max(1),
+            components: args.components.clone(),
+            noise_variances: args.noise_variances.clone(),
+            rotations: args.rotations.clone(),
+            validation: inputs.validation.clone(),
+        };
+        let selection = select_shape_prior(
+            &inputs.face_model,
+            &inputs.rig,
+            &inputs.bundle,
+            &settings,
+            progress,
+        )?;
+        Ok(Searched {
+            bundle: selection.bundle.clone(),
+            report: Box::new(move |run| report(&selection, &settings, run, &out)),
+        })
+    })
+}
+
+#[derive(Args)]
+pub struct SurfaceSweepArgs {
+    #[command(flatten)]
+    search: SearchArgs,
+    /// Half ranges to try, mm, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "4")]
+    half_ranges_mm: Vec<f32>,
+    /// Offsets per side of the surface.
+    #[arg(long, default_value_t = 6)]
+    steps_per_side: usize,
+    /// Round counts to try, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "2,4,6,8")]
+    rounds: Vec<usize>,
+    /// Cost pooling pass counts to try, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    pooling_passes: Vec<usize>,
+    /// Facing thresholds to try (cosine between normal and camera direction), comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0.6,0.7,0.8")]
+    min_facings: Vec<f32>,
+    /// Tangent-patch spacings to try, mm, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "3,4")]
+    patch_spacings_mm: Vec<f32>,
+}
+
+pub fn surface_sweep(args: SurfaceSweepArgs) -> anyhow::Result<()> {
+    use tofu_rig::train::sweep::{SweepSettings, report, select_surface_sweep};
+    let out = args.search.out.clone();
+    args.search.run(6, |inputs| {
+        let bundle = &inputs.bundle;
+        let settings = SweepSettings {
+            half_ranges: model_units(&args.half_ranges_mm, inputs),
+            steps_per_side: args.steps_per_side.max(1),
+            rounds: args.rounds.clone(),
+            pooling_passes: args.pooling_passes.clone(),
+            min_facings: args.min_facings.clone(),
+            patch_spacings: model_units(&args.patch_spacings_mm, inputs),
+            validation: inputs.validation.clone(),
+        };
+        let selection =
+            select_surface_sweep(&inputs.face_model, &inputs.rig, bundle, &settings, progress)?;
+        let mm_per_unit = inputs.mm_per_unit();
+        Ok(Searched {
+            bundle: selection.bundle.clone(),
+            report: Box::new(move |run| report(&selection, &settings, run, &out, mm_per_unit)),
+        })
+    })
+}
+
+#[derive(Args)]
+pub struct SurfaceFitArgs {
+    #[command(flatten)]
+    search: SearchArgs,
+    /// Hierarchy level the prior spans (1 = the level above the finest).
+    #[arg(long, default_value_t = 1)]
+    level: usize,
+    /// Training-range identities whose shapes build the prior.
+    #[arg(long, default_value_t = 200)]
+    subjects: usize,
+    /// Random expressions per identity.
+    #[arg(long, default_value_t = 8)]
+    expressions: usize,
+    /// Component counts to try, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "60,100")]
+    components: Vec<usize>,
+    /// Standard deviations of the swept surface along its normals to try, mm, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1.25,1.5,2")]
+    normal_sigmas_mm: Vec<f32>,
+    /// Huber thresholds to try, standard deviations along the normal, comma-separated (0 = none); points beyond it are left out in the second half of the iterations.
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    outlier_sigmas: Vec<f32>,
+    /// Gauss–Newton iteration counts to try, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "30")]
+    iterations: Vec<usize>,
+    /// Weightings of the swept points by the depth of their sweep cost minimum to try, comma-separated: `none`, or `ZERO:FULL` (weight 0 at depth ZERO and below, 1 from FULL; depths 0…1).
+    #[arg(long, value_delimiter = ',', default_value = "none,0.5:0.8", value_parser = DepthWeighting::parse_option)]
+    depth_weightings: Vec<Option<DepthWeighting>>,
+    /// Resweep round counts up to this many are tried (0 included).
+    #[arg(long, default_value_t = 2)]
+    max_resweep_rounds: usize,
+}
+
+pub fn surface_fit(args: SurfaceFitArgs) -> anyhow::Result<()> {
+    use tofu_rig::train::fit::{FitSettings, report, select_surface_fit};
+    let out = args.search.out.clone();
+    args.search.run(7, |inputs| {
+        let bundle = &inputs.bundle;
+        let settings = FitSettings {
+            level: args.level,
+            subjects: args.subjects.max(1),
+            expressions: args.expressions.max(1),
+            components: args.components.clone(),
+            normal_sigmas: model_units(&args.normal_sigmas_mm, inputs),
+            outlier_sigmas: args
+                .outlier_sigmas
+                .iter()
+                .map(|&h| (h > 0.0).then_some(h))
+                .collect(),
+            iterations: args.iterations.clone(),
+            depth_weightings: args.depth_weightings.clone(),
+            max_resweep_rounds: args.max_resweep_rounds,
+            validation: inputs.validation.clone(),
+        };
+        let selection =
+            select_surface_fit(&inputs.face_model, &inputs.rig, bundle, &settings, progress)?;
+        let mm_per_unit = inputs.mm_per_unit();
+        Ok(Searched {
+            bundle: selection.bundle.clone(),
+            report: Box::new(move |run| report(&selection, &settings, run, &out, mm_per_unit)),
+        })
+    })
+}
+
+#[derive(Args)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    synthetic: SyntheticRigArgs,
+    /// Run folder: checkpoint, state and training log (resumed when present).
+    #[arg(long, default_value = "runs/lite")]
+    run: PathBuf,
+    /// Model bundle written at every checkpoint.
+    #[arg(long, default_value = super::args::DEFAULT_MODEL)]
+    bundle: PathBuf,
+    /// Total steps.
+    #[arg(long, default_value_t = 2000)]
+    steps: u64,
+    /// Adam learning rate from the first step.
+    #[arg(long, default_value_t = 1e-3)]
+    learning_rate: f64,
+    /// A later learning rate from a step on, STEP=RATE (e.g. 2100=3e-4); repeatable.
+    #[arg(long, value_name = "STEP=RATE")]
+    learning_rate_from: Vec<tofu_rig::train::RateChange>,
+    /// Training subjects.
+    #[arg(long, default_value_t = 32)]
+    subjects: usize,
+    /// Fewest views per sample.
+    #[arg(long, default_value_t = 4)]
+    min_views: usize,
+    /// Vertices per refined level in each step's loss.
+    #[arg(long, default_value_t = 256)]
+    local_vertices: usize,
+    /// Sampling seed.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Steps between checkpoints.
+    #[arg(long, default_value_t = 25)]
+    checkpoint_every: u64,
+    /// Networks that learn: all, or local (the local V2V alone, the rest frozen).
+    #[arg(long, default_value = "all")]
+    stages: tofu_rig::train::TrainedStages,
+    /// Start the local stage's chain at the true coarsest vertices plus
+    /// Gaussian noise of this σ per axis (cm) instead of the global output.
+    #[arg(long)]
+    local_start_noise_cm: Option<f64>,
+    /// Weights a new run starts from (a run's checkpoint.safetensors).
+    #[arg(long)]
+    init_from: Option<PathBuf>,
+    /// Colour the local stage samples beside the features: none, raw (the
+    /// network input) or contrast (normalised over each vertex's grid per view).
+    #[arg(long, default_value = "none")]
+    dense_colour: DenseColour,
+}
+
+pub fn train(args: TrainArgs) -> anyhow::Result<()> {
+    let (rig, model) = args.synthetic.load()?;
+    if args.min_views < 2 || args.min_views > rig.cameras.len() {
+        bail!(
+            "--min-views must be between 2 and the rig's {} cameras",
+            rig.cameras.len()
+        );
+    }
+    if let Some(sigma) = args.local_start_noise_cm
+        && !(sigma.is_finite() && sigma >= 0.0)
+    {
+        bail!("--local-start-noise-cm must be a non-negative number of cm, got {sigma}");
+    }
+    let settings = tofu_rig::train::TrainSettings {
+        steps: args.steps,
+        learning_rate: args.learning_rate,
+        learning_rate_changes: args.learning_rate_from,
+        subjects: args.subjects.max(1),
+        min_views: args.min_views,
+        local_vertices: args.local_vertices.max(1),
+        seed: args.seed,
+        checkpoint_every: args.checkpoint_every.max(1),
+        stages: args.stages,
+        local_start_noise_cm: args.local_start_noise_cm,
+        init_from: args.init_from,
+        dense_colour: args.dense_colour,
+    };
+    if let Some(parent) = args.bundle.parent() {
+        std::fs::create_dir_all(parent)?;
+    }
+    tofu_rig::train::train(&model, &rig, &settings, &args.run, &args.bundle)
+}

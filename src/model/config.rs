@@ -1,0 +1,462 @@
+//! Configuration of a model, stored in its bundle (`tofu_rig.config`): the
+//! architecture, grids and placement, the refinement settings and how the
+//! model tracks. Every part of the model reads its settings from here.
+
+use serde::{Deserialize, Serialize};
+
+use super::feature_net::FeatureNetConfig;
+use super::v2v::V2vConfig;
+
+/// A cubic sampling grid: `dim`³ points `spacing` apart (model world units).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GridConfig {
+    /// Points per axis.
+    pub dim: usize,
+    /// Distance between points, model world units.
+    pub spacing: f32,
+}
+
+/// Architecture and placement of a model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// Feature net of both stages.
+    pub feature_net: FeatureNetConfig,
+    /// Global V2V.
+    pub global_v2v: V2vConfig,
+    /// Local V2V.
+    pub local_v2v: V2vConfig,
+    /// Global grid.
+    pub global_grid: GridConfig,
+    /// Global grid centre, model world units.
+    pub global_centre: [f32; 3],
+    /// Local grid around every vertex.
+    pub local_grid: GridConfig,
+    /// Metres per model world unit (the reference works in centimetres: 0.01).
+    pub metres_per_unit: f64,
+    /// One feature net serves both stages (its weights under `global.`).
+    #[serde(default)]
+    pub shared_feature_net: bool,
+    /// Images are resized by this factor before the feature net.
+    #[serde(default = "full_size")]
+    pub input_scale: f64,
+    /// The global grid is centred on the rig's capture volume instead of
+    /// `global_centre`.
+    #[serde(default)]
+    pub global_on_capture_volume: bool,
+    /// How this model tracks when asked to (its confidence thresholds are
+    /// its own).
+    #[serde(default)]
+    pub tracking: TrackingSettings,
+    /// Colour the local stage samples beside the dense features (3 channels
+    /// after them): a pixel-scale cue, the dense features being bilinear
+    /// upsamplings of an 8×-strided map.
+    #[serde(default)]
+    pub dense_colour: DenseColour,
+    /// The global stage runs on this many grids (the first unrotated, the
+    /// others turned by fixed random rotations) and averages the points:
+    /// the net was trained on rotated grids, and its error partly depends
+    /// on the rotation.
+    #[serde(default = "one_grid")]
+    pub global_rotations: usize,
+    /// Photometric refinement of the finest level along its normals, which
+    /// is otherwise only upsampled; `None` in bundles that predate it.
+    #[serde(default)]
+    pub surface_sweep: Option<SurfaceSweep>,
+    /// A shape prior fitted to the finest surface after the sweep (the
+    /// bundle's `surface_prior.*`); `None` in bundles that predate it.
+    #[serde(default)]
+    pub surface_fit: Option<SurfaceFit>,
+}
+
+fn one_grid() -> usize {
+    1
+}
+
+/// Colour the local stage samples beside the dense features.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase", from = "DenseColourField")]
+pub enum DenseColour {
+    /// None: the dense features alone.
+    #[default]
+    None,
+    /// The network input's colour (ImageNet-normalised RGB).
+    Raw,
+    /// Local contrast: per view, the RGB (0…1) over a vertex's local grid
+    /// divided by its mean over that grid, minus one, ×10. A camera's gain
+    /// cancels, so the variance over views measures photo-consistency
+    /// rather than how differently the cameras expose.
+    Contrast,
+}
+
+impl std::str::FromStr for DenseColour {
+    type Err = String;
+
+    /// The lowercase names bundles store.
+    fn from_str(text: &str) -> Result<DenseColour, String> {
+        match text {
+            "none" => Ok(DenseColour::None),
+            "raw" => Ok(DenseColour::Raw),
+            "contrast" => Ok(DenseColour::Contrast),
+            _ => Err(format!("`{text}` is none of none, raw, contrast")),
+        }
+    }
+}
+
+impl DenseColour {
+    /// Channels it appends to the dense features.
+    pub fn channels(self) -> usize {
+        match self {
+            DenseColour::None => 0,
+            DenseColour::Raw | DenseColour::Contrast => 3,
+        }
+    }
+}
+
+/// How bundles store [`DenseColour`]: a name, or the flag of the first
+/// colour models (`true` = raw).
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum DenseColourField {
+    Flag(bool),
+    Name(DenseColourName),
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum DenseColourName {
+    None,
+    Raw,
+    Contrast,
+}
+
+impl From<DenseColourField> for DenseColour {
+    fn from(field: DenseColourField) -> DenseColour {
+        match field {
+            DenseColourField::Flag(false) | DenseColourField::Name(DenseColourName::None) => {
+                DenseColour::None
+            }
+            DenseColourField::Flag(true) | DenseColourField::Name(DenseColourName::Raw) => {
+                DenseColour::Raw
+            }
+            DenseColourField::Name(DenseColourName::Contrast) => DenseColour::Contrast,
+        }
+    }
+}
+
+fn full_size() -> f64 {
+    1.0
+}
+
+impl ModelConfig {
+    /// The reference ToFu networks and grids.
+    pub fn reference() -> ModelConfig {
+        ModelConfig {
+            feature_net: FeatureNetConfig::reference(),
+            global_v2v: V2vConfig::reference_global(),
+            local_v2v: V2vConfig::reference_local(),
+            global_grid: GridConfig {
+                dim: 32,
+                spacing: 1.0,
+            },
+            global_centre: [0.0, 0.0, 0.5],
+            local_grid: GridConfig {
+                dim: 8,
+                spacing: 0.25,
+            },
+            metres_per_unit: 0.01,
+            shared_feature_net: false,
+            input_scale: 1.0,
+            global_on_capture_volume: false,
+            tracking: TrackingSettings::default(),
+            dense_colour: DenseColour::None,
+            global_rotations: 1,
+            surface_sweep: None,
+            surface_fit: None,
+        }
+    }
+
+    /// The lite architecture for CPUs, coarsest level of `coarse_vertices`:
+    /// half-resolution input, one shared narrow feature net, a 3-level
+    /// global V2V on a 32³ grid of 1 cm over the capture volume, and a 4³
+    /// local grid of 0.3 cm with a 2-level local V2V; no batch norm.
+    pub fn lite(coarse_vertices: usize) -> ModelConfig {
+        ModelConfig {
+            feature_net: FeatureNetConfig::lite(),
+            global_v2v: V2vConfig::lite_global(coarse_vertices),
+            local_v2v: V2vConfig::lite_local(),
+            global_grid: GridConfig {
+                dim: 32,
+                spacing: 1.0,
+            },
+            global_centre: [0.0, 0.0, 0.0],
+            local_grid: GridConfig {
+                dim: 4,
+                spacing: 0.3,
+            },
+            metres_per_unit: 0.01,
+            shared_feature_net: true,
+            input_scale: 0.5,
+            global_on_capture_volume: true,
+            tracking: TrackingSettings::default(),
+            dense_colour: DenseColour::None,
+            global_rotations: 1,
+            surface_sweep: None,
+            surface_fit: None,
+        }
+    }
+
+    /// The lite architecture with `colour` sampled by the local stage: the
+    /// local V2V reads [mean, variance] of 8 features + 3 colours, and UV.
+    pub fn lite_with_dense_colour(coarse_vertices: usize, colour: DenseColour) -> ModelConfig {
+        let mut config = ModelConfig::lite(coarse_vertices);
+        config.dense_colour = colour;
+        config.local_v2v.in_channels =
+            2 * (config.feature_net.out_channels + colour.channels()) + 2;
+        config
+    }
+}
+
+/// Settings of the sweep (model world units).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SurfaceSweep {
+    /// Largest offset tried on either side of the surface, model world
+    /// units.
+    pub half_range: f32,
+    /// Offsets tried per side (2·steps + 1 in all).
+    pub steps_per_side: usize,
+    /// Rounds of sweep and move: one round moves a vertex part of the way
+    /// (the profile's contrast is normalised around where it starts), so
+    /// rounds are repeated over the same range.
+    pub rounds: usize,
+    /// Passes of summing each vertex's cost profile with its neighbours'
+    /// before its minimum is taken.
+    pub pooling_passes: usize,
+    /// Spacing of the 3 × 3 patch on the tangent plane compared per offset,
+    /// model world units (one pixel of the network input is ≈ 0.25 cm on
+    /// the face; single samples are too noisy to place a vertex).
+    pub patch_spacing: f32,
+    /// A view counts for a vertex where the cosine between the normal and
+    /// the direction to the camera is at least this.
+    pub min_facing: f32,
+}
+
+/// How the finest surface is fitted. Distances in model units.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SurfaceFit {
+    /// The level the prior spans (its vertices a subset of the finest).
+    pub level: usize,
+    /// Points further off the fitted surface than this many standard
+    /// deviations along its normal pull no harder (Huber) in the first half
+    /// of the iterations and are left out in the second (the sweep's wrong
+    /// surfaces are patches millimetres off, which a Huber weight still
+    /// follows); `None` = plain least squares throughout.
+    pub outlier_sigmas: Option<f32>,
+    /// Levenberg–Marquardt iterations, each after matching every point to
+    /// the fitted surface afresh.
+    #[serde(default = "default_iterations")]
+    pub iterations: usize,
+    /// How much each swept point counts by how sure the sweep was of it;
+    /// `None` = all alike (bundles written before it).
+    #[serde(default)]
+    pub depth_weighting: Option<DepthWeighting>,
+    /// Rounds of the bundle's sweep after the fit (0 = none).
+    pub resweep_rounds: usize,
+}
+
+/// A swept point's weight in the fit by the [`minimum_depth`] of its cost
+/// profile: 0 up to `zero_at`, rising linearly to 1 at `full_at`; a point
+/// no two views saw counts for nothing. The sweep's wrong patches are
+/// mostly shallow minima (`docs/training.md`, "The finest level: a surface
+/// fit").
+///
+/// [`minimum_depth`]: super::refine::surface_sweep::minimum_depth
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DepthWeighting {
+    /// Depth at and below which a point counts for nothing.
+    pub zero_at: f32,
+    /// Depth from which a point counts fully.
+    pub full_at: f32,
+}
+
+fn default_iterations() -> usize {
+    8
+}
+
+/// When to track and when to reconstruct in full.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackingSettings {
+    /// Local levels refined when tracking, from the coarsest refined one
+    /// down; the finer ones are upsampled only.
+    pub refined_levels: usize,
+    /// Full inference after this many tracked frames (0: only when needed).
+    pub keyframe_every: u32,
+    /// Fall back when the tracked spread exceeds the last full frame's by
+    /// this factor.
+    pub max_spread_ratio: f32,
+    /// Fall back when the tracked refinement moved the vertices farther
+    /// than the last full frame's by this factor.
+    pub max_shift_ratio: f32,
+    /// Fall back when the views' disagreement at the tracked points differs
+    /// from the last full frame's by more than this share, either way.
+    pub max_disagreement_change: f32,
+    /// A gap in capture time longer than this is a cut, s.
+    pub max_gap_s: f64,
+}
+
+impl Default for TrackingSettings {
+    /// One refined level and a keyframe every 10 sets: the fastest setting
+    /// within 5 % of frame-by-frame v2v (aligned and in the world) in
+    /// `docs/eval-temporal.md`.
+    fn default() -> Self {
+        TrackingSettings {
+            refined_levels: 1,
+            keyframe_every: 10,
+            max_spread_ratio: 1.2,
+            max_shift_ratio: 1.0,
+            max_disagreement_change: 0.1,
+            max_gap_s: 0.1,
+        }
+    }
+}
+
+/// Changes to a model's own [`TrackingSettings`] (unset: the model's value).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct TrackingOverrides {
+    /// [`TrackingSettings::refined_levels`].
+    pub refined_levels: Option<usize>,
+    /// [`TrackingSettings::keyframe_every`].
+    pub keyframe_every: Option<u32>,
+    /// [`TrackingSettings::max_spread_ratio`].
+    pub max_spread_ratio: Option<f32>,
+    /// [`TrackingSettings::max_shift_ratio`].
+    pub max_shift_ratio: Option<f32>,
+    /// [`TrackingSettings::max_disagreement_change`].
+    pub max_disagreement_change: Option<f32>,
+    /// [`TrackingSettings::max_gap_s`].
+    pub max_gap_s: Option<f64>,
+}
+
+/// Why tracking settings cannot be used with a model.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TrackingSettingsError {
+    /// More levels to refine than the model has, or none.
+    #[error("tracking refined levels {given}: the model refines 1 to {refinable} levels")]
+    RefinedLevels {
+        /// Asked for.
+        given: usize,
+        /// Levels the model refines.
+        refinable: usize,
+    },
+    /// A threshold that must be a positive number.
+    #[error("tracking `{setting}` must be a positive number, got {value}")]
+    NotPositive {
+        /// Field name.
+        setting: &'static str,
+        /// Given value.
+        value: f64,
+    },
+}
+
+impl TrackingSettings {
+    /// These settings with `overrides` applied, checked for a model that
+    /// refines `refinable` levels.
+    pub fn with_overrides(
+        self,
+        overrides: &TrackingOverrides,
+        refinable: usize,
+    ) -> Result<TrackingSettings, TrackingSettingsError> {
+        let positive = |setting: &'static str, value: Option<f64>, own: f64| match value {
+            Some(v) if !(v.is_finite() && v > 0.0) => {
+                Err(TrackingSettingsError::NotPositive { setting, value: v })
+            }
+            Some(v) => Ok(v),
+            None => Ok(own),
+        };
+        let ratio = |setting, value: Option<f32>, own: f32| {
+            positive(setting, value.map(f64::from), f64::from(own)).map(|v| v as f32)
+        };
+        let refined_levels = overrides.refined_levels.unwrap_or(self.refined_levels);
+        if overrides.refined_levels.is_some() && !(1..=refinable).contains(&refined_levels) {
+            return Err(TrackingSettingsError::RefinedLevels {
+                given: refined_levels,
+                refinable,
+            });
+        }
+        Ok(TrackingSettings {
+            refined_levels,
+            keyframe_every: overrides.keyframe_every.unwrap_or(self.keyframe_every),
+            max_spread_ratio: ratio(
+                "max_spread_ratio",
+                overrides.max_spread_ratio,
+                self.max_spread_ratio,
+            )?,
+            max_shift_ratio: ratio(
+                "max_shift_ratio",
+                overrides.max_shift_ratio,
+                self.max_shift_ratio,
+            )?,
+            max_disagreement_change: ratio(
+                "max_disagreement_change",
+                overrides.max_disagreement_change,
+                self.max_disagreement_change,
+            )?,
+            max_gap_s: positive("max_gap_s", overrides.max_gap_s, self.max_gap_s)?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tracking_overrides_replace_only_what_is_given_and_are_checked() {
+        let own = TrackingSettings::default();
+        let changed = own
+            .with_overrides(
+                &TrackingOverrides {
+                    keyframe_every: Some(3),
+                    max_gap_s: Some(0.5),
+                    ..TrackingOverrides::default()
+                },
+                2,
+            )
+            .unwrap();
+        assert_eq!(changed.keyframe_every, 3);
+        assert_eq!(changed.max_gap_s, 0.5);
+        assert_eq!(changed.max_spread_ratio, own.max_spread_ratio);
+        let levels = |n| TrackingOverrides {
+            refined_levels: Some(n),
+            ..TrackingOverrides::default()
+        };
+        assert_eq!(
+            own.with_overrides(&levels(3), 2),
+            Err(TrackingSettingsError::RefinedLevels {
+                given: 3,
+                refinable: 2
+            })
+        );
+        assert!(own.with_overrides(&levels(0), 2).is_err());
+        let nan = TrackingOverrides {
+            max_shift_ratio: Some(f32::NAN),
+            ..TrackingOverrides::default()
+        };
+        assert!(matches!(
+            own.with_overrides(&nan, 2),
+            Err(TrackingSettingsError::NotPositive {
+                setting: "max_shift_ratio",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn dense_colour_names_parse_as_bundles_store_them() {
+        for colour in [DenseColour::None, DenseColour::Raw, DenseColour::Contrast] {
+            let name = serde_json::to_string(&colour).unwrap();
+            assert_eq!(name.trim_matches('"').parse::<DenseColour>(), Ok(colour));
+        }
+        assert!("bright".parse::<DenseColour>().is_err());
+    }
+}

@@ -1,0 +1,531 @@
+//! The one stage graph of every reconstruction program, whatever the
+//! source: a [`FrameSource`] (a recording, a live rig) on this thread into
+//! the synchronizer (and the ground-truth join when the source has truth),
+//! then a hand-over to the prepare stage, the model and the sinks, each on
+//! its own thread over bounded channels. Decode of set t+1 overlaps the
+//! model on t; a slow sink back-pressures the model.
+//!
+//! The hand-over is the program's policy: replay hands every set on in
+//! order (the source waits for the model), live keeps only the newest set
+//! ([`LatestSlot`]) so a model slower than the rig skips sets, counted,
+//! instead of falling behind. Every emitted set ends reconstructed, failed
+//! (with its reason) or replaced (live), and every frame is counted by the
+//! synchronizer.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use crossbeam_channel::{RecvTimeoutError, Sender, bounded};
+use nalgebra::Point3;
+use serde::Serialize;
+
+use super::accounting::{FailedSet, SinkTotals};
+use super::latest::{LatestSlot, Taken};
+use super::prepare::{Preparation, Prepared};
+use super::reconstruct::{Reconstructed, Reconstructor};
+use super::record::write_frames;
+use super::sinks::{SinkSettings, Sinks};
+use super::truth::{GroundTruthJoin, JoinedSet};
+use crate::frame::{Frame, ImageData};
+use crate::model::bundle::ModelBundle;
+use crate::model::config::TrackingSettings;
+use crate::recording::{ChunkCompression, ImageFormat};
+use crate::rig::Rig;
+use crate::sync::{SkippedSet, SyncConfig, SyncEvent, SyncReport, Synchronizer};
+
+/// What a frame source delivers.
+#[derive(Debug)]
+pub enum SourceEvent {
+    /// A camera's frame.
+    Frame(Frame),
+    /// The true mesh of a trigger (finest template vertices, metres).
+    GroundTruth {
+        /// Trigger counter.
+        trigger: u64,
+        /// Exposure time, ns.
+        exposure_ns: u64,
+        /// Vertices.
+        vertices: Vec<Point3<f32>>,
+    },
+    /// Something that could not be read; reading goes on.
+    Unreadable(String),
+}
+
+/// Where frames come from: a recording, a live rig, a network transport.
+pub trait FrameSource {
+    /// How the source ended (its own counts and reason).
+    type End;
+
+    /// Ground truth may follow a set's frames: sets are held for it.
+    fn has_ground_truth(&self) -> bool;
+
+    /// Delivers events to `each` until the source ends or `each` returns
+    /// false (the consumer is gone or wants no more).
+    fn run(&mut self, each: &mut dyn FnMut(SourceEvent) -> bool) -> Result<Self::End>;
+}
+
+/// How emitted sets reach the prepare stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Handover {
+    /// Every set, in order; the source waits when the stages are busy.
+    InOrder,
+    /// Only the newest set; older ones waiting are replaced and counted.
+    NewestWins,
+}
+
+/// How a run drives its stages.
+#[derive(Debug, Clone)]
+pub struct DriveSettings {
+    /// Synchronizer settings.
+    pub sync: SyncConfig,
+    /// The hand-over policy.
+    pub handover: Handover,
+    /// Sets buffered between the stages after the hand-over.
+    pub queue: usize,
+    /// Stop after this many emitted sets.
+    pub max_sets: Option<u64>,
+    /// Where the meshes go.
+    pub sinks: SinkSettings,
+    /// Track from the previous set when possible (`crate::tracking`).
+    pub tracking: Option<TrackingSettings>,
+    /// Also record every frame (raw, LZ4 chunks) into this MCAP file, with
+    /// this many frames buffered for the writer.
+    pub record: Option<(std::path::PathBuf, usize)>,
+    /// How often counters and memory are sampled.
+    pub sample_every: Duration,
+}
+
+/// Counters and memory at one moment of a run.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct RunSample {
+    /// Since the run started, s.
+    pub seconds: f64,
+    /// Frames received, all cameras.
+    pub frames: u64,
+    /// Frame sets emitted by the synchronizer.
+    pub sets_emitted: u64,
+    /// Sets replaced by a newer one before reconstruction.
+    pub sets_replaced: u64,
+    /// Sets reconstructed.
+    pub sets_reconstructed: u64,
+    /// Resident memory of this process, MiB (none where /proc is missing).
+    pub rss_mib: Option<f64>,
+    /// Heap memory in use (allocated and not freed), MiB (glibc only): flat
+    /// while RSS grows means the allocator keeps freed memory, not a leak.
+    pub heap_mib: Option<f64>,
+}
+
+/// Everything a driven run did.
+#[derive(Debug)]
+pub struct Driven<E> {
+    /// How the source ended.
+    pub end: E,
+    /// The synchronizer's accounting.
+    pub sync: SyncReport,
+    /// Sets the synchronizer closed without emitting.
+    pub skipped: Vec<SkippedSet>,
+    /// What could not be read.
+    pub unreadable: Vec<String>,
+    /// Sets emitted by the synchronizer (up to the limit).
+    pub emitted: u64,
+    /// Sets replaced by newer ones before the prepare stage took them.
+    pub replaced: u64,
+    /// Reading stopped at `max_sets`.
+    pub stopped_at_max_sets: bool,
+    /// What the sinks saw.
+    pub totals: SinkTotals,
+    /// Counters and memory over time.
+    pub samples: Vec<RunSample>,
+    /// Frames recorded per camera, when recording.
+    pub recorded: Option<Vec<u64>>,
+    /// Wall time from the start of the run, s.
+    pub seconds: f64,
+}
+
+/// A set emitted by the synchronizer, when, and its ground truth.
+type Emitted = (JoinedSet<ImageData>, Instant);
+
+/// A stage's output: an item, or a set that failed on the way.
+enum Stage<T> {
+    Item(T),
+    Failed(FailedSet),
+}
+
+/// The sending side of the hand-over.
+enum Outbox<'a> {
+    InOrder(Sender<Emitted>),
+    Newest(&'a LatestSlot<Emitted>),
+}
+
+impl Outbox<'_> {
+    /// False once the prepare stage has gone.
+    fn put(&self, item: Emitted) -> bool {
+        match self {
+            Outbox::InOrder(sender) => sender.send(item).is_ok(),
+            Outbox::Newest(slot) => {
+                slot.put(item);
+                true
+            }
+        }
+    }
+}
+
+/// Counters shared by the stage threads.
+#[derive(Default)]
+struct Shared {
+    frames: AtomicU64,
+    emitted: AtomicU64,
+    /// A stage after the source has stopped: the source stops too.
+    downstream_gone: AtomicBool,
+}
+
+/// Drives `source` through the synchronizer, the model of `bundle` and the
+/// sinks; `progress` is called with the count of reconstructed sets.
+pub fn drive<S: FrameSource>(
+    source: &mut S,
+    rig: &Rig,
+    bundle: &ModelBundle,
+    settings: &DriveSettings,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Driven<S::End>> {
+    let preparation = Preparation::new(rig, bundle, settings.sinks.keep());
+    let mut reconstructor = Reconstructor::new(bundle, &preparation.rig, settings.tracking)?;
+    let mut sinks = Sinks::open(&settings.sinks, &preparation.rig, bundle)?;
+    let queue = settings.queue.max(1);
+    let slot = LatestSlot::<Emitted>::default();
+    let (to_prepare, from_source) = bounded::<Emitted>(queue);
+    let (to_model, from_prepare) = bounded::<Stage<Prepared>>(queue);
+    let (to_sinks, from_model) = bounded::<Stage<Reconstructed>>(queue);
+    let (to_recorder, from_receiver) =
+        bounded::<Frame>(settings.record.as_ref().map_or(1, |(_, q)| (*q).max(1)));
+    let shared = Shared::default();
+    let started = Instant::now();
+    let (preparation, slot, shared) = (&preparation, &slot, &shared);
+
+    std::thread::scope(|scope| {
+        let recording = settings.record.as_ref().map(|(path, _)| {
+            scope.spawn(move || {
+                write_frames(
+                    path,
+                    rig,
+                    ImageFormat::Raw,
+                    ChunkCompression::Lz4,
+                    from_receiver,
+                )
+            })
+        });
+        let newest = settings.handover == Handover::NewestWins;
+        let inbox = (!newest).then_some(from_source);
+        let preparing = scope.spawn(move || {
+            let span = tracing::info_span!("prepare");
+            let next = || -> Option<Emitted> {
+                match &inbox {
+                    Some(receiver) => receiver.recv().ok(),
+                    None => loop {
+                        match slot.take(Duration::from_millis(100)) {
+                            Taken::Item(item) => break Some(item),
+                            Taken::Empty => continue,
+                            Taken::Closed => break None,
+                        }
+                    },
+                }
+            };
+            while let Some(((set, truth), emitted)) = next() {
+                let index = set.index;
+                let prepared = span.in_scope(|| {
+                    tracing::debug_span!("set", index)
+                        .in_scope(|| preparation.prepare(set, emitted, truth))
+                });
+                let stage = match prepared {
+                    Ok(prepared) => Stage::Item(prepared),
+                    Err(failed) => Stage::Failed(failed),
+                };
+                if to_model.send(stage).is_err() {
+                    break;
+                }
+            }
+            shared.downstream_gone.store(true, Ordering::Relaxed);
+            slot.close();
+        });
+        let modelling = scope.spawn(move || {
+            let span = tracing::info_span!("reconstruct");
+            for stage in from_prepare {
+                let out = match stage {
+                    Stage::Failed(failed) => Stage::Failed(failed),
+                    Stage::Item(prepared) => {
+                        let index = prepared.index;
+                        let done = span.in_scope(|| {
+                            tracing::debug_span!("set", index)
+                                .in_scope(|| reconstructor.reconstruct(prepared))
+                        });
+                        match done {
+                            Ok(done) => Stage::Item(done),
+                            Err(failed) => Stage::Failed(failed),
+                        }
+                    }
+                };
+                if to_sinks.send(out).is_err() {
+                    break; // the sinks failed; their error is reported below
+                }
+            }
+        });
+        let sinking = scope.spawn(|| -> Result<(SinkTotals, Vec<RunSample>)> {
+            let span = tracing::info_span!("sinks");
+            let mut samples = Vec::new();
+            let mut next_sample = Instant::now();
+            let result = (|| -> Result<()> {
+                loop {
+                    if Instant::now() >= next_sample {
+                        samples.push(sample(started, shared, slot, &sinks.totals));
+                        next_sample += settings.sample_every;
+                    }
+                    let stage = match from_model.recv_timeout(Duration::from_millis(100)) {
+                        Ok(stage) => stage,
+                        Err(RecvTimeoutError::Timeout) => continue,
+                        Err(RecvTimeoutError::Disconnected) => break,
+                    };
+                    match stage {
+                        Stage::Failed(failed) => {
+                            tracing::debug!(set = failed.index, "failed: {}", failed.reason);
+                            sinks.fail(failed)
+                        }
+                        Stage::Item(done) => {
+                            let index = done.prepared.index;
+                            let metrics = [
+                                ("sets/replaced", slot.replaced() as f64),
+                                ("memory/rss_mib", resident_mib().unwrap_or(f64::NAN)),
+                                ("memory/heap_mib", heap_in_use_mib().unwrap_or(f64::NAN)),
+                            ];
+                            span.in_scope(|| {
+                                tracing::debug_span!("set", index)
+                                    .in_scope(|| sinks.push(done, &metrics))
+                            })?;
+                            progress(sinks.totals.reconstructed);
+                        }
+                    }
+                }
+                Ok(())
+            })();
+            drop(from_model);
+            shared.downstream_gone.store(true, Ordering::Relaxed);
+            result?;
+            samples.push(sample(started, shared, slot, &sinks.totals));
+            Ok((sinks.finish()?, samples))
+        });
+
+        let outbox = if newest {
+            drop(to_prepare);
+            Outbox::Newest(slot)
+        } else {
+            Outbox::InOrder(to_prepare)
+        };
+        let recording_frames = recording.is_some();
+        let mut reader = SourceStage {
+            sync: Synchronizer::new(settings.sync.clone()),
+            join: source
+                .has_ground_truth()
+                .then(|| GroundTruthJoin::new((rig.sync_tolerance_ms * 1e6) as u64)),
+            outbox,
+            limit: settings.max_sets.unwrap_or(u64::MAX),
+            shared,
+            skipped: Vec::new(),
+            unreadable: Vec::new(),
+            stopped: false,
+            going: true,
+        };
+        let end = {
+            let _stage = tracing::info_span!("source").entered();
+            source.run(&mut |event| {
+                if let SourceEvent::Frame(frame) = &event {
+                    shared.frames.fetch_add(1, Ordering::Relaxed);
+                    if recording_frames && to_recorder.send(frame.clone()).is_err() {
+                        return false; // the recorder failed; its error is reported below
+                    }
+                }
+                reader.event(event);
+                reader.going && !shared.downstream_gone.load(Ordering::Relaxed)
+            })
+        };
+        reader.finish();
+        let SourceStage {
+            sync,
+            skipped,
+            unreadable,
+            stopped,
+            outbox,
+            ..
+        } = reader;
+        drop(outbox);
+        slot.close();
+        drop(to_recorder);
+        let recorded = recording
+            .map(|writer| writer.join().expect("the writer thread does not panic"))
+            .transpose();
+        preparing.join().expect("the prepare thread does not panic");
+        modelling.join().expect("the model thread does not panic");
+        let sunk = sinking.join().expect("the sink thread does not panic");
+        let end = end?;
+        let recorded = recorded?;
+        let (totals, samples) = sunk?;
+        tracing::info!(
+            "{} sets emitted, {} reconstructed, {} failed",
+            shared.emitted.load(Ordering::Relaxed),
+            totals.reconstructed,
+            totals.failed.len()
+        );
+        Ok(Driven {
+            end,
+            sync: sync.report().clone(),
+            skipped,
+            unreadable,
+            emitted: shared.emitted.load(Ordering::Relaxed),
+            replaced: slot.replaced(),
+            stopped_at_max_sets: stopped,
+            totals,
+            samples,
+            recorded,
+            seconds: started.elapsed().as_secs_f64(),
+        })
+    })
+}
+
+/// The source's side: frames into the synchronizer, emitted sets through
+/// the ground-truth join (when there is truth) to the hand-over, up to the
+/// set limit.
+struct SourceStage<'a> {
+    sync: Synchronizer<ImageData>,
+    join: Option<GroundTruthJoin<ImageData>>,
+    outbox: Outbox<'a>,
+    limit: u64,
+    shared: &'a Shared,
+    skipped: Vec<SkippedSet>,
+    unreadable: Vec<String>,
+    /// The limit was reached.
+    stopped: bool,
+    /// False once nothing more is wanted from the source.
+    going: bool,
+}
+
+impl SourceStage<'_> {
+    fn event(&mut self, event: SourceEvent) {
+        let released = match event {
+            SourceEvent::Frame(frame) => {
+                let exposure_ns = frame.stamp.exposure_ns;
+                let events = self.sync.push(frame.stamp, frame.image);
+                self.take(events);
+                self.join.as_mut().map(|j| j.frame_read(exposure_ns))
+            }
+            SourceEvent::GroundTruth {
+                trigger,
+                exposure_ns,
+                vertices,
+            } => self
+                .join
+                .as_mut()
+                .map(|j| j.truth_read(trigger, exposure_ns, vertices)),
+            SourceEvent::Unreadable(problem) => {
+                self.unreadable.push(problem);
+                None
+            }
+        };
+        self.hand_over(released.unwrap_or_default());
+        let waiting = self.join.as_ref().map_or(0, |j| j.pending());
+        if self.stopped && waiting == 0 {
+            self.going = false;
+        }
+    }
+
+    /// The source ended (or stopped): the synchronizer's open sets, unless
+    /// the limit was reached, and every set still waiting for its truth.
+    fn finish(&mut self) {
+        if self.going && !self.stopped {
+            let events = self.sync.finish();
+            self.take(events);
+        }
+        let released = self.join.as_mut().map(|j| j.finish()).unwrap_or_default();
+        self.hand_over(released);
+    }
+
+    /// Emitted sets (up to the limit) on to the join or the hand-over;
+    /// skipped ones recorded.
+    fn take(&mut self, events: Vec<SyncEvent<ImageData>>) {
+        for event in events {
+            match event {
+                SyncEvent::Skipped(s) => self.skipped.push(s),
+                SyncEvent::Set(_) if self.shared.emitted.load(Ordering::Relaxed) >= self.limit => {
+                    self.stopped = true;
+                }
+                SyncEvent::Set(set) => {
+                    self.shared.emitted.fetch_add(1, Ordering::Relaxed);
+                    match self.join.as_mut() {
+                        Some(join) => join.push_set(set),
+                        None => self.hand_over(vec![(set, None)]),
+                    }
+                }
+            }
+        }
+    }
+
+    fn hand_over(&mut self, sets: Vec<JoinedSet<ImageData>>) {
+        for set in sets {
+            if !self.outbox.put((set, Instant::now())) {
+                self.going = false;
+                return;
+            }
+        }
+    }
+}
+
+fn sample(
+    started: Instant,
+    shared: &Shared,
+    slot: &LatestSlot<Emitted>,
+    totals: &SinkTotals,
+) -> RunSample {
+    return_freed_memory();
+    RunSample {
+        seconds: started.elapsed().as_secs_f64(),
+        frames: shared.frames.load(Ordering::Relaxed),
+        sets_emitted: shared.emitted.load(Ordering::Relaxed),
+        sets_replaced: slot.replaced(),
+        sets_reconstructed: totals.reconstructed,
+        rss_mib: resident_mib(),
+        heap_mib: heap_in_use_mib(),
+    }
+}
+
+/// Hands memory the allocator holds but nothing uses back to the system
+/// (glibc's `malloc_trim`): a long run's resident size then follows its heap
+/// instead of keeping the high-water mark of every arena, which grows in
+/// steps whenever the load changes (measured in `docs/soak.md`).
+fn return_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only releases free pages of the allocator's arenas.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
+/// Heap bytes in use by this process, MiB (glibc's `mallinfo2`: small
+/// blocks in use plus mmapped large ones).
+pub fn heap_in_use_mib() -> Option<f64> {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: mallinfo2 only reads the allocator's statistics.
+        let info = unsafe { libc::mallinfo2() };
+        Some((info.uordblks + info.hblkhd) as f64 / (1024.0 * 1024.0))
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        None
+    }
+}
+
+/// This process's resident set size, MiB (Linux /proc).
+pub fn resident_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
