@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use tofu_rig::pipeline::accounting::{FailedSet, LeftOutViews, StageLatencies};
+use tofu_rig::pipeline::accounting::{FailedSet, LeftOutViews, SkippedEntry, StageLatencies};
 use tofu_rig::recording::{ChunkCompression, ImageFormat};
 use tofu_rig::rig::Rig;
 use tofu_rig::tracking::TrackingCounts;
@@ -165,15 +165,7 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
     );
     print_failed(&s.failed);
     print_left_out(&s.views_left_out);
-    for k in &s.skipped {
-        println!(
-            "  skipped set at {} ns (trigger {:?}, cameras {:?}): {}",
-            k.reference_ns, k.trigger, k.cameras, k.reason
-        );
-    }
-    for e in &s.unreadable_messages {
-        println!("  unreadable: {e}");
-    }
+    print_skipped_and_unreadable(&s.skipped, &s.unreadable_messages);
     println!("{:.2} frame sets/s over {:.1} s", s.fps, s.seconds);
     print_tracking(s.tracking);
     print_latencies(&s.latency);
@@ -280,6 +272,18 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary) {
     }
 }
 
+fn print_skipped_and_unreadable(skipped: &[SkippedEntry], unreadable: &[String]) {
+    for k in skipped {
+        println!(
+            "  skipped set at {} ns (trigger {:?}, cameras {:?}): {}",
+            k.reference_ns, k.trigger, k.cameras, k.reason
+        );
+    }
+    for e in unreadable {
+        println!("  unreadable: {e}");
+    }
+}
+
 fn print_failed(failed: &[FailedSet]) {
     for f in failed {
         println!(
@@ -374,15 +378,9 @@ pub fn inspect(args: InspectArgs) -> anyhow::Result<()> {
     if report.unknown_camera > 0 {
         println!("frames of unknown cameras: {}", report.unknown_camera);
     }
-    for skipped in &result.skipped {
-        println!(
-            "skipped set at {} ns (trigger {:?}): {:?}, cameras {:?}",
-            skipped.reference_ns, skipped.trigger, skipped.reason, skipped.cameras
-        );
-    }
-    for error in &result.read_errors {
-        println!("unreadable: {error}");
-    }
+    let skipped: Vec<SkippedEntry> = result.skipped.iter().map(SkippedEntry::from).collect();
+    let unreadable: Vec<String> = result.read_errors.iter().map(|e| e.to_string()).collect();
+    print_skipped_and_unreadable(&skipped, &unreadable);
     Ok(())
 }
 

@@ -3,6 +3,7 @@
 
 use serde::Serialize;
 
+use crate::sync::SkippedSet;
 use crate::tracking::TrackingCounts;
 
 /// Latency percentiles of one stage, ms.
@@ -105,6 +106,30 @@ pub struct LeftOutViews {
     pub sets: u64,
     /// The first of them.
     pub first_set: u64,
+}
+
+/// A set the synchronizer closed without emitting.
+#[derive(Debug, Clone, Serialize)]
+pub struct SkippedEntry {
+    /// Exposure time of its first frame, ns.
+    pub reference_ns: u64,
+    /// Trigger, if any.
+    pub trigger: Option<u64>,
+    /// Cameras present.
+    pub cameras: Vec<usize>,
+    /// Why.
+    pub reason: String,
+}
+
+impl From<&SkippedSet> for SkippedEntry {
+    fn from(s: &SkippedSet) -> Self {
+        SkippedEntry {
+            reference_ns: s.reference_ns,
+            trigger: s.trigger,
+            cameras: s.cameras.clone(),
+            reason: format!("{:?}", s.reason),
+        }
+    }
 }
 
 /// What the sinks saw.

@@ -10,13 +10,13 @@ use anyhow::Result;
 use nalgebra::Point3;
 use serde::Serialize;
 
-use super::accounting::{FailedSet, LeftOutViews, StageLatencies};
+use super::accounting::{FailedSet, LeftOutViews, SkippedEntry, StageLatencies};
 use super::driver::{DriveSettings, FrameSource, Handover, SourceEvent, drive};
 use super::sinks::SinkSettings;
 use crate::model::bundle::ModelBundle;
 use crate::model::config::TrackingSettings;
 use crate::recording::{RecordedMessage, Recording, TimeRange, Truncation};
-use crate::sync::{SkippedSet, SyncConfig, SyncReport};
+use crate::sync::{SyncConfig, SyncReport};
 use crate::tracking::TrackingCounts;
 
 /// What to replay and where the results go.
@@ -34,30 +34,6 @@ pub struct ReplaySettings {
     pub sinks: SinkSettings,
     /// Track from the previous set when possible (`crate::tracking`).
     pub tracking: Option<TrackingSettings>,
-}
-
-/// A set the synchronizer closed without emitting.
-#[derive(Debug, Clone, Serialize)]
-pub struct SkippedEntry {
-    /// Exposure time of its first frame, ns.
-    pub reference_ns: u64,
-    /// Trigger, if any.
-    pub trigger: Option<u64>,
-    /// Cameras present.
-    pub cameras: Vec<usize>,
-    /// Why.
-    pub reason: String,
-}
-
-impl From<&SkippedSet> for SkippedEntry {
-    fn from(s: &SkippedSet) -> Self {
-        SkippedEntry {
-            reference_ns: s.reference_ns,
-            trigger: s.trigger,
-            cameras: s.cameras.clone(),
-            reason: format!("{:?}", s.reason),
-        }
-    }
 }
 
 /// Everything a replay did, machine-readable.
