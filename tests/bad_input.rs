@@ -396,7 +396,8 @@ fn replay_accounts_for_bad_views_and_sets_exactly() -> Result<()> {
     // Frame accounting adds up per camera; the extra frames are counted.
     let mut extra = 0;
     for camera in summary["sync"]["cameras"].as_array().context("cameras")? {
-        let parts = ["in_sets", "duplicate", "late", "unmatched"].map(|k| n(&camera[k]));
+        let parts =
+            ["in_sets", "duplicate", "late", "unmatched", "outliers"].map(|k| n(&camera[k]));
         assert_eq!(
             n(&camera["received"]),
             parts.iter().sum::<u64>(),

@@ -194,7 +194,10 @@ fn replayed_faulty_recording_synchronizes_with_exact_counts() -> Result<()> {
     assert_eq!(sets as u64, report.complete_sets + report.incomplete_sets);
     for (camera, c) in report.cameras.iter().enumerate() {
         assert_eq!(c.received, counts[camera]);
-        assert_eq!(c.received, c.in_sets + c.unmatched + c.duplicate + c.late);
+        assert_eq!(
+            c.received,
+            c.in_sets + c.unmatched + c.duplicate + c.late + c.outliers
+        );
         assert_eq!(c.in_sets + c.missing, sets as u64);
     }
     Ok(())

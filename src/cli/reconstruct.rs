@@ -7,6 +7,7 @@ use clap::Args;
 use tofu_rig::pipeline::accounting::{FailedSet, LeftOutViews, SkippedEntry, StageLatencies};
 use tofu_rig::recording::{ChunkCompression, ImageFormat};
 use tofu_rig::rig::Rig;
+use tofu_rig::sync::SyncReport;
 use tofu_rig::tracking::TrackingCounts;
 
 use super::args::{ReconstructionArgs, RecordingArgs, SinkArgs, StopArgs, SummaryArgs, seconds};
@@ -165,6 +166,7 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
     );
     print_failed(&s.failed);
     print_left_out(&s.views_left_out);
+    print_clocks(rig, &s.sync);
     print_skipped_and_unreadable(&s.skipped, &s.unreadable_messages);
     println!("{:.2} frame sets/s over {:.1} s", s.fps, s.seconds);
     print_tracking(s.tracking);
@@ -203,11 +205,11 @@ pub fn live(args: LiveArgs) -> anyhow::Result<()> {
             .unwrap_or_default()
     );
     let summary = run_live(&rig, &bundle, &settings)?;
-    print_live_summary(&summary);
+    print_live_summary(&summary, &rig);
     args.summary.write(&summary)
 }
 
-fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary) {
+fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary, rig: &Rig) {
     println!(
         "live rig `{}`: {:.1} s, stopped by {:?}",
         s.rig, s.seconds, s.stopped_by
@@ -252,6 +254,7 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary) {
             camera.recorded
         );
     }
+    print_clocks(rig, &s.sync);
     print_failed(&s.failed);
     print_left_out(&s.views_left_out);
     let views: Vec<String> = s
@@ -269,6 +272,33 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary) {
     }
     if let Some(path) = &s.recording {
         println!("frames recorded into {path}");
+    }
+}
+
+/// Names every camera whose clock or counter is off (`tolerance_ms`: the
+/// rig's sync tolerance).
+fn print_clocks(rig: &Rig, report: &SyncReport) {
+    for (camera, clock) in rig.cameras.iter().zip(&report.clocks) {
+        if !clock.is_off(rig.sync_tolerance_ms) {
+            continue;
+        }
+        let mut notes = Vec::new();
+        if let Some(offset) = clock.offset_ms {
+            notes.push(format!("offset {offset:+.1} ms against the others"));
+        }
+        if let Some(drift) = clock.drift_ppm {
+            notes.push(format!("drift {drift:+.1} ppm"));
+        }
+        if clock.outlier_stamps > 0 {
+            notes.push(format!("{} outlier stamps", clock.outlier_stamps));
+        }
+        if clock.trigger_resets > 0 {
+            notes.push(format!(
+                "trigger counter re-anchored on its exposure times {} times",
+                clock.trigger_resets
+            ));
+        }
+        println!("  clock of camera `{}`: {}", camera.name, notes.join(", "));
     }
 }
 
@@ -366,18 +396,26 @@ pub fn inspect(args: InspectArgs) -> anyhow::Result<()> {
         rig.min_views
     );
     println!(
-        "{:<10} {:>8} {:>8} {:>10} {:>6} {:>10} {:>8}",
-        "camera", "received", "in sets", "duplicate", "late", "unmatched", "missing"
+        "{:<10} {:>8} {:>8} {:>10} {:>6} {:>10} {:>8} {:>8}",
+        "camera", "received", "in sets", "duplicate", "late", "unmatched", "outliers", "missing"
     );
     for (camera, c) in rig.cameras.iter().zip(&report.cameras) {
         println!(
-            "{:<10} {:>8} {:>8} {:>10} {:>6} {:>10} {:>8}",
-            camera.name, c.received, c.in_sets, c.duplicate, c.late, c.unmatched, c.missing
+            "{:<10} {:>8} {:>8} {:>10} {:>6} {:>10} {:>8} {:>8}",
+            camera.name,
+            c.received,
+            c.in_sets,
+            c.duplicate,
+            c.late,
+            c.unmatched,
+            c.outliers,
+            c.missing
         );
     }
     if report.unknown_camera > 0 {
         println!("frames of unknown cameras: {}", report.unknown_camera);
     }
+    print_clocks(rig, report);
     let skipped: Vec<SkippedEntry> = result.skipped.iter().map(SkippedEntry::from).collect();
     let unreadable: Vec<String> = result.read_errors.iter().map(|e| e.to_string()).collect();
     print_skipped_and_unreadable(&skipped, &unreadable);

@@ -1,0 +1,141 @@
+//! Hostile and careless input that must not cost a take: the shipped sample
+//! recording rewritten with one camera's clock or trigger counter broken, as
+//! a capture rig breaks them. A careful person would still match every frame
+//! set; so must the synchronizer (`tofu inspect`, `tofu replay`).
+
+mod common;
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use tofu_rig::pipeline::inspect::synchronize_recording;
+use tofu_rig::recording::{
+    ChunkCompression, ImageFormat, RecordedMessage, Recording, RecordingOptions, RecordingWriter,
+    TimeRange, encode_image,
+};
+use tofu_rig::sync::SyncConfig;
+
+/// Trigger and exposure of one frame.
+type Stamp = (u64, u64);
+
+/// The sample recording rewritten to `path` with `fault` applied to every
+/// frame's (camera, trigger, exposure); JPEGs pass through unchanged.
+fn rewritten(path: &Path, fault: impl Fn(usize, Stamp) -> Stamp) -> Result<Recording> {
+    let sample = Recording::open(
+        &common::repo_root().join("recordings/sample-8cam.mcap"),
+        None,
+    )?;
+    let rig = sample.rig().clone();
+    let (start_ns, _) = sample.time_span_ns().context("time span")?;
+    let format = ImageFormat::Jpeg { quality: 95 };
+    let mut writer = RecordingWriter::create(
+        path,
+        &rig,
+        &RecordingOptions {
+            image_format: format,
+            chunk_compression: ChunkCompression::None,
+            start_time_ns: start_ns,
+            sequence_is_trigger: true,
+        },
+    )?;
+    for message in sample.messages(TimeRange::default())? {
+        let RecordedMessage::Frame(frame) = message? else {
+            continue;
+        };
+        let camera = frame.stamp.camera;
+        let trigger = frame.stamp.trigger.context("the sample has triggers")?;
+        let (trigger, exposure_ns) = fault(camera, (trigger, frame.stamp.exposure_ns));
+        let name = rig.cameras[camera].name.clone();
+        let image =
+            encode_image(format, name, exposure_ns, &frame.image).map_err(anyhow::Error::msg)?;
+        writer.write_image(camera, trigger as u32, exposure_ns, &image)?;
+    }
+    writer.finish()?;
+    Ok(Recording::open(path, None)?)
+}
+
+/// Emitted sets with all 8 views, emitted sets, skipped sets.
+fn synchronized(recording: &Recording) -> Result<(u64, u64, u64)> {
+    let config = SyncConfig::for_rig(recording.rig());
+    let result = synchronize_recording(recording, config, TimeRange::default())?;
+    let report = result.report;
+    for c in &report.cameras {
+        assert_eq!(
+            c.received,
+            c.in_sets + c.duplicate + c.late + c.unmatched + c.outliers,
+            "{c:?}"
+        );
+    }
+    Ok((
+        report.complete_sets,
+        report.complete_sets + report.incomplete_sets,
+        report.skipped_sets,
+    ))
+}
+
+const HOUR_NS: u64 = 3_600_000_000_000;
+const MS_NS: i64 = 1_000_000;
+
+#[test]
+fn one_stamp_hours_ahead_loses_no_set() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let recording = rewritten(&dir.path().join("ahead.mcap"), |camera, (trigger, t)| {
+        if camera == 3 && trigger == 5 {
+            (trigger, t + 10 * HOUR_NS)
+        } else {
+            (trigger, t)
+        }
+    })?;
+    let (complete, emitted, skipped) = synchronized(&recording)?;
+    // The frame is logged 10 h after the rest: its set goes on with 7 views.
+    assert_eq!((emitted, skipped), (60, 0));
+    assert_eq!(complete, 59);
+    Ok(())
+}
+
+#[test]
+fn a_camera_skewed_by_400_ms_loses_no_set() -> Result<()> {
+    for skew_ms in [400i64, -400] {
+        let dir = tempfile::tempdir()?;
+        let recording = rewritten(
+            &dir.path().join("skew.mcap"),
+            |camera, (trigger, t)| match camera {
+                6 => (trigger, t.saturating_add_signed(skew_ms * MS_NS)),
+                _ => (trigger, t),
+            },
+        )?;
+        let (complete, emitted, skipped) = synchronized(&recording)?;
+        assert_eq!(
+            (complete, emitted, skipped),
+            (60, 60, 0),
+            "skew {skew_ms} ms"
+        );
+        let config = SyncConfig::for_rig(recording.rig());
+        let report = synchronize_recording(&recording, config, TimeRange::default())?.report;
+        let offset = report.clocks[6].offset_ms.context("offset estimated")?;
+        assert!((offset - skew_ms as f64).abs() < 1.0, "{offset} ms");
+    }
+    Ok(())
+}
+
+#[test]
+fn trigger_counters_that_reset_or_stick_lose_no_set() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let reset = rewritten(
+        &dir.path().join("reset.mcap"),
+        |camera, (trigger, t)| match camera {
+            2 if trigger >= 30 => (trigger - 30, t),
+            _ => (trigger, t),
+        },
+    )?;
+    assert_eq!(synchronized(&reset)?, (60, 60, 0), "counter reset at 30");
+    let stuck = rewritten(
+        &dir.path().join("stuck.mcap"),
+        |camera, (trigger, t)| match camera {
+            4 => (0, t),
+            _ => (trigger, t),
+        },
+    )?;
+    assert_eq!(synchronized(&stuck)?, (60, 60, 0), "counter stuck at 0");
+    Ok(())
+}
