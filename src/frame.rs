@@ -144,7 +144,7 @@ impl ImageData {
                 Ok(image::RgbImage::from_raw(*width, *height, rgb)
                     .expect("buffer sized for width × height × 3"))
             }
-            ImageData::Jpeg(bytes) => decode(bytes, image::ImageFormat::Jpeg, "JPEG"),
+            ImageData::Jpeg(bytes) => decode_jpeg(bytes),
             ImageData::Png(bytes) => decode(bytes, image::ImageFormat::Png, "PNG"),
         }
     }
@@ -168,6 +168,37 @@ impl ImageData {
             ImageData::Png(bytes) => header(bytes, image::ImageFormat::Png, "PNG"),
         }
     }
+}
+
+/// A JPEG decoded strictly: a stream cut short or with corrupt entropy data
+/// is an error, not an image with a grey or smeared part.
+fn decode_jpeg(bytes: &[u8]) -> Result<image::RgbImage, DecodeError> {
+    use zune_core::bytestream::ZCursor;
+    use zune_core::colorspace::ColorSpace;
+    use zune_core::options::DecoderOptions;
+    let corrupt = |message: String| DecodeError::Codec {
+        format: "JPEG",
+        message,
+    };
+    let options = DecoderOptions::default()
+        .set_strict_mode(true)
+        .jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+    let pixels = decoder.decode().map_err(|e| corrupt(e.to_string()))?;
+    let (width, height) = decoder
+        .dimensions()
+        .ok_or_else(|| corrupt("no frame header".into()))?;
+    let expected = width * height * 3;
+    if pixels.len() != expected {
+        return Err(corrupt(format!(
+            "{} bytes of RGB for {width}×{height}",
+            pixels.len()
+        )));
+    }
+    Ok(
+        image::RgbImage::from_raw(width as u32, height as u32, pixels)
+            .expect("buffer sized for width × height × 3"),
+    )
 }
 
 fn decode(
@@ -268,5 +299,41 @@ mod tests {
             empty.to_rgb(),
             Err(DecodeError::Codec { format: "JPEG", .. })
         ));
+    }
+
+    /// A JPEG of a smooth pattern with detail, quality 90.
+    fn sample_jpeg() -> Vec<u8> {
+        let image = image::RgbImage::from_fn(160, 120, |x, y| {
+            image::Rgb([
+                (x * 3 % 256) as u8,
+                (y * 5 % 256) as u8,
+                ((x ^ y) % 256) as u8,
+            ])
+        });
+        let mut bytes = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 90)
+            .encode_image(&image)
+            .unwrap();
+        bytes
+    }
+
+    #[test]
+    fn jpeg_decodes_strictly() {
+        let good = sample_jpeg();
+        let rgb = ImageData::Jpeg(good.clone()).to_rgb().unwrap();
+        assert_eq!(rgb.dimensions(), (160, 120));
+        // Cut in half: the decoder must not fill the rest with grey.
+        let half = ImageData::Jpeg(good[..good.len() / 2].to_vec());
+        assert!(half.to_rgb().is_err(), "a truncated JPEG decoded");
+        // 40 bytes of entropy data overwritten.
+        let mut damaged = good.clone();
+        let at = damaged.len() / 2;
+        damaged[at..at + 40].fill(0xFF);
+        assert!(
+            ImageData::Jpeg(damaged).to_rgb().is_err(),
+            "a damaged JPEG decoded"
+        );
+        // Random bytes in the entropy data often still decode (into a
+        // garbled image): per-view checks and the other views catch those.
     }
 }

@@ -327,13 +327,17 @@ fn handmade(path: &Path, rig: &Rig, frames: &[(usize, u64, ImageData)]) -> Resul
     Ok(())
 }
 
-fn grey(width: u32, height: u32) -> ImageData {
+/// A raw test pattern; `variant` shifts it, as sensor noise makes every real
+/// frame differ (a camera repeating its bytes is frozen).
+fn grey(width: u32, height: u32, variant: u32) -> ImageData {
     ImageData::Raw {
         width,
         height,
         stride: width * 3,
         format: PixelFormat::Rgb8,
-        data: (0..width * height * 3).map(|i| (i % 251) as u8).collect(),
+        data: (0..width * height * 3)
+            .map(|i| ((i + variant) % 251) as u8)
+            .collect(),
     }
 }
 
@@ -355,20 +359,24 @@ fn replay_accounts_for_bad_views_and_sets_exactly() -> Result<()> {
     let dir = tempfile::tempdir()?;
     let rig = Rig::load(&common::rig_config("synthetic-8cam.toml"))?;
     let size = rig.cameras[0].resolution;
-    let good = || grey(size.width, size.height);
+    let good = |camera: u32, set: u32| grey(size.width, size.height, 8 * set + camera);
     let mut frames = Vec::new();
     for camera in 0..8 {
         // Set 0: all good. Set 1: cam00 the wrong size. Set 2: every view empty.
-        frames.push((camera, 0, good()));
-        let wrong = if camera == 0 { grey(100, 80) } else { good() };
+        frames.push((camera, 0, good(camera as u32, 0)));
+        let wrong = if camera == 0 {
+            grey(100, 80, 0)
+        } else {
+            good(camera as u32, 1)
+        };
         frames.push((camera, 1, wrong));
         frames.push((camera, 2, ImageData::Jpeg(Vec::new())));
     }
     // Set 3: one camera only (too few views). Then a second cam03 frame for
     // set 0 and a cam05 frame for set 1 written after later ones.
-    frames.push((4, 3, good()));
-    frames.push((3, 0, good()));
-    frames.push((5, 1, good()));
+    frames.push((4, 3, good(4, 3)));
+    frames.push((3, 0, good(3, 0)));
+    frames.push((5, 1, good(5, 1)));
     let path = dir.path().join("bad-views.mcap");
     handmade(&path, &rig, &frames)?;
 
@@ -416,7 +424,7 @@ fn a_recording_without_frame_sets_is_a_clear_error() -> Result<()> {
     let rig = Rig::load(&common::rig_config("synthetic-8cam.toml"))?;
     let size = rig.cameras[0].resolution;
     let frames: Vec<_> = (0..3)
-        .map(|t| (2, t, grey(size.width, size.height)))
+        .map(|t| (2, t, grey(size.width, size.height, t as u32)))
         .collect();
     let path = dir.path().join("one-camera.mcap");
     handmade(&path, &rig, &frames)?;

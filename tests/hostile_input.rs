@@ -8,7 +8,10 @@ mod common;
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use tofu_rig::frame::ImageData;
+use tofu_rig::model::bundle::ModelBundle;
 use tofu_rig::pipeline::inspect::synchronize_recording;
+use tofu_rig::pipeline::replay::{ReplaySettings, ReplaySummary, replay};
 use tofu_rig::recording::{
     ChunkCompression, ImageFormat, RecordedMessage, Recording, RecordingOptions, RecordingWriter,
     TimeRange, encode_image,
@@ -21,6 +24,16 @@ type Stamp = (u64, u64);
 /// The sample recording rewritten to `path` with `fault` applied to every
 /// frame's (camera, trigger, exposure); JPEGs pass through unchanged.
 fn rewritten(path: &Path, fault: impl Fn(usize, Stamp) -> Stamp) -> Result<Recording> {
+    rewritten_with(path, fault, |_, _, image| image)
+}
+
+/// The sample rewritten with `fault` on the stamps and `damage` on each
+/// (camera, trigger, image).
+fn rewritten_with(
+    path: &Path,
+    fault: impl Fn(usize, Stamp) -> Stamp,
+    damage: impl Fn(usize, u64, ImageData) -> ImageData,
+) -> Result<Recording> {
     let sample = Recording::open(
         &common::repo_root().join("recordings/sample-8cam.mcap"),
         None,
@@ -39,15 +52,24 @@ fn rewritten(path: &Path, fault: impl Fn(usize, Stamp) -> Stamp) -> Result<Recor
         },
     )?;
     for message in sample.messages(TimeRange::default())? {
-        let RecordedMessage::Frame(frame) = message? else {
-            continue;
+        let frame = match message? {
+            RecordedMessage::Frame(frame) => frame,
+            RecordedMessage::GroundTruth {
+                trigger,
+                exposure_ns,
+                truth,
+            } => {
+                writer.write_ground_truth(trigger, exposure_ns, &truth)?;
+                continue;
+            }
         };
         let camera = frame.stamp.camera;
         let trigger = frame.stamp.trigger.context("the sample has triggers")?;
         let (trigger, exposure_ns) = fault(camera, (trigger, frame.stamp.exposure_ns));
         let name = rig.cameras[camera].name.clone();
+        let damaged = damage(camera, trigger, frame.image);
         let image =
-            encode_image(format, name, exposure_ns, &frame.image).map_err(anyhow::Error::msg)?;
+            encode_image(format, name, exposure_ns, &damaged).map_err(anyhow::Error::msg)?;
         writer.write_image(camera, trigger as u32, exposure_ns, &image)?;
     }
     writer.finish()?;
@@ -137,5 +159,68 @@ fn trigger_counters_that_reset_or_stick_lose_no_set() -> Result<()> {
         },
     )?;
     assert_eq!(synchronized(&stuck)?, (60, 60, 0), "counter stuck at 0");
+    Ok(())
+}
+
+/// The first `sets` frame sets of `recording` replayed with the shipped model
+/// without its surface refinement (faster; what is measured here is which
+/// views are used).
+fn replayed(recording: &Recording, sets: u64) -> Result<ReplaySummary> {
+    let bundle = ModelBundle::load(
+        &common::repo_root().join("models/tofu-lite.safetensors"),
+        &candle_core::Device::Cpu,
+    )?
+    .without_surface_refinement();
+    let settings = ReplaySettings {
+        max_sets: Some(sets),
+        queue: 1,
+        ..ReplaySettings::default()
+    };
+    replay(recording, &bundle, &settings, &|_| {})
+}
+
+/// A black JPEG of the sample's size.
+fn black_jpeg(like: &ImageData) -> Result<ImageData> {
+    let (width, height) = like.dimensions()?;
+    let mut bytes = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 90)
+        .encode_image(&image::RgbImage::new(width, height))?;
+    Ok(ImageData::Jpeg(bytes))
+}
+
+#[test]
+fn black_truncated_and_frozen_views_are_left_out_with_their_reason() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let first_cam5 = std::sync::Mutex::new(None::<ImageData>);
+    let recording = rewritten_with(
+        &dir.path().join("views.mcap"),
+        |_, stamp| stamp,
+        |camera, _, image| match (camera, &image) {
+            (1, _) => black_jpeg(&image).expect("black JPEG"),
+            (3, ImageData::Jpeg(bytes)) => ImageData::Jpeg(bytes[..bytes.len() / 2].to_vec()),
+            (5, _) => {
+                // Camera 5 sends its first frame again and again.
+                let mut first = first_cam5.lock().unwrap();
+                first.get_or_insert(image).clone()
+            }
+            _ => image,
+        },
+    )?;
+    let summary = replayed(&recording, 2)?;
+    assert_eq!(summary.sets_reconstructed, 2, "{:?}", summary.failed);
+    let reasons: Vec<&str> = summary
+        .views_left_out
+        .iter()
+        .map(|l| l.reason.as_str())
+        .collect();
+    let has = |camera: &str, what: &str| {
+        reasons
+            .iter()
+            .any(|r| r.contains(&format!("camera `{camera}`")) && r.contains(what))
+    };
+    assert!(has("cam01", "black"), "{reasons:?}");
+    assert!(has("cam03", "cannot decode JPEG"), "{reasons:?}");
+    assert!(has("cam05", "frame set 0"), "{reasons:?}");
+    assert!(summary.median_v2v_mm.is_some());
     Ok(())
 }

@@ -355,3 +355,29 @@ fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
     assert!(error.contains("depth_weighting"), "{error}");
     Ok(())
 }
+
+#[test]
+fn non_finite_weights_are_refused_on_load_naming_the_tensor() -> Result<()> {
+    let shipped = common::repo_root().join("models/tofu-lite.safetensors");
+    let mut bundle = ModelBundle::load(&shipped, &Device::Cpu)?;
+    let name = bundle.global.keys().min().expect("weights").clone();
+    let tensor = &bundle.global[&name];
+    let mut values = tensor.flatten_all()?.to_vec1::<f32>()?;
+    let middle = values.len() / 2;
+    values[middle] = f32::NAN;
+    let poisoned = Tensor::from_vec(values, tensor.dims(), &Device::Cpu)?;
+    bundle.global.insert(name.clone(), poisoned);
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("nan.safetensors");
+    bundle.save(&path)?;
+    let message = ModelBundle::load(&path, &Device::Cpu)
+        .err()
+        .expect("NaN weights refused")
+        .to_string();
+    assert!(
+        message.contains(&format!("`global.{name}`")) && message.contains("non-finite"),
+        "{message}"
+    );
+    assert!(message.contains("nan.safetensors"), "{message}");
+    Ok(())
+}

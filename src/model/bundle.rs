@@ -200,6 +200,11 @@ impl ModelBundle {
         }
         let all = candle_core::safetensors::load_buffer(bytes, device)
             .map_err(|e| fail(e.to_string()))?;
+        for (name, tensor) in &all {
+            if let Some(problem) = non_finite(tensor).map_err(|e| fail(format!("`{name}`: {e}")))? {
+                return Err(fail(format!("`{name}` {problem}")));
+            }
+        }
         let mut global = HashMap::new();
         let mut dense = HashMap::new();
         let mut hierarchy_tensors = HashMap::new();
@@ -248,6 +253,25 @@ impl ModelBundle {
             surface_prior,
         })
     }
+}
+
+/// Where a floating-point tensor holds NaN or an infinity, if it does
+/// (weights like that reconstruct garbage, silently).
+fn non_finite(tensor: &Tensor) -> candle_core::Result<Option<String>> {
+    if tensor.dtype().is_int() {
+        return Ok(None);
+    }
+    let values = tensor
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    Ok(values.iter().position(|v| !v.is_finite()).map(|at| {
+        let count = values.iter().filter(|v| !v.is_finite()).count();
+        format!(
+            "holds {count} non-finite values (the first, {}, at element {at})",
+            values[at]
+        )
+    }))
 }
 
 /// A configured surface fit needs its prior, on a level nested in the

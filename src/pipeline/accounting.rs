@@ -79,6 +79,12 @@ pub enum SetFailure {
     /// The model failed on the set.
     #[error("reconstruction: {0}")]
     Reconstruction(String),
+    /// The model's output holds NaN or an infinity (a level's vertex).
+    #[error("reconstruction: level {level} has non-finite vertices")]
+    NonFinite {
+        /// Hierarchy level (0 finest).
+        level: usize,
+    },
 }
 
 fn problems_note(problems: &[String]) -> String {

@@ -14,3 +14,4 @@ pub mod record;
 pub mod replay;
 pub mod sinks;
 pub mod truth;
+pub mod view_check;

@@ -7,6 +7,7 @@ use candle_core::{Device, Tensor};
 use nalgebra::Point3;
 
 use super::accounting::{FailedSet, SetFailure};
+use super::view_check::{FrozenWatch, ViewStats, out_of_focus};
 use crate::frame::ImageData;
 use crate::model::bundle::ModelBundle;
 use crate::model::preprocess::network_views;
@@ -58,6 +59,7 @@ pub struct Preparation<'a> {
     maps: Vec<Option<UndistortMap>>,
     bundle: &'a ModelBundle,
     keep: Keep,
+    frozen: FrozenWatch,
 }
 
 impl<'a> Preparation<'a> {
@@ -69,6 +71,7 @@ impl<'a> Preparation<'a> {
             maps: rig.undistort_maps(),
             bundle,
             keep,
+            frozen: FrozenWatch::default(),
         }
     }
 
@@ -92,12 +95,20 @@ impl<'a> Preparation<'a> {
         let decoded: Vec<_> = views
             .par_iter()
             .map(|(camera, data)| {
-                decode_view(
+                let name = &self.cameras[*camera].name;
+                let named = |problem: String| format!("camera `{name}`: {problem}");
+                let (rgb, jpeg) = decode_view(
                     &self.cameras[*camera],
                     self.maps[*camera].as_ref(),
                     data,
                     self.keep.jpegs,
-                )
+                )?;
+                let stats = ViewStats::of(&rgb);
+                let frozen = || self.frozen.check(*camera, data.content_hash(), set.index);
+                match stats.own_problem().or_else(frozen) {
+                    Some(problem) => Err(named(problem)),
+                    None => Ok((rgb, jpeg, stats)),
+                }
             })
             .collect();
         let fail = |reason: SetFailure| FailedSet {
@@ -106,12 +117,20 @@ impl<'a> Preparation<'a> {
             reason,
         };
         let mut good = Vec::new();
+        let mut stats = Vec::new();
         let mut problems = Vec::new();
         for ((camera, _), result) in views.iter().zip(decoded) {
             match result {
-                Ok((rgb, jpeg)) => good.push((*camera, rgb, jpeg)),
+                Ok((rgb, jpeg, view_stats)) => {
+                    good.push((*camera, rgb, jpeg));
+                    stats.push(view_stats);
+                }
                 Err(problem) => problems.push(problem),
             }
+        }
+        for (i, problem) in out_of_focus(&stats).into_iter().rev() {
+            let (camera, _, _) = good.remove(i);
+            problems.push(format!("camera `{}`: {problem}", self.cameras[camera].name));
         }
         let needed = self.rig.min_views.max(2);
         if good.len() < needed {

@@ -81,6 +81,18 @@ impl Reconstructor {
                 .collect::<Result<Vec<Vec<Point3<f32>>>>>()?;
             Ok((levels, mode))
         });
+        let fail = |reason| FailedSet {
+            index: prepared.index,
+            reference_ns: prepared.reference_ns,
+            reason,
+        };
+        if let Ok((levels, _)) = &levels
+            && let Some(level) = levels
+                .iter()
+                .position(|l| l.iter().any(|p| !p.coords.iter().all(|c| c.is_finite())))
+        {
+            return Err(fail(SetFailure::NonFinite { level }));
+        }
         match levels {
             Ok((levels, mode)) => Ok(Reconstructed {
                 reconstruct_ms: started.elapsed().as_secs_f64() * 1e3,
@@ -88,11 +100,7 @@ impl Reconstructor {
                 levels,
                 mode,
             }),
-            Err(e) => Err(FailedSet {
-                index: prepared.index,
-                reference_ns: prepared.reference_ns,
-                reason: SetFailure::Reconstruction(e.to_string()),
-            }),
+            Err(e) => Err(fail(SetFailure::Reconstruction(e.to_string()))),
         }
     }
 }
