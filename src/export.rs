@@ -20,6 +20,52 @@ pub struct ExportTopology {
     pub uvs: Vec<[f32; 2]>,
 }
 
+/// Writes `path` through a temporary file beside it, renamed over `path`
+/// only once `write` succeeded: a full disk or a crash leaves the previous
+/// file (or none), never half of one. `write` is given the temporary path.
+pub fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let name = path
+        .file_name()
+        .with_context(|| format!("{}: not a file path", path.display()))?;
+    let temporary = path.with_file_name(format!(".{}.partial", name.to_string_lossy()));
+    let written = write(&temporary).and_then(|()| {
+        std::fs::rename(&temporary, path)
+            .with_context(|| format!("renaming {} to {}", temporary.display(), path.display()))
+    });
+    if written.is_err() {
+        let _ = std::fs::remove_file(&temporary);
+    }
+    written.with_context(|| format!("writing {}", path.display()))
+}
+
+/// Fails with the reason when files cannot be created in `dir` (checked by
+/// creating and removing one): before the first frame set, not after it.
+pub fn check_writable_dir(dir: &Path) -> Result<()> {
+    let probe = dir.join(format!(".tofu-probe-{}", std::process::id()));
+    File::create(&probe).with_context(|| format!("{}: cannot write files here", dir.display()))?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
+/// The folder a file at `path` goes to, checked writable.
+pub fn check_writable_file(path: &Path) -> Result<()> {
+    if path.is_dir() {
+        anyhow::bail!("{}: is a folder, not a file", path.display());
+    }
+    let dir = match path.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => dir,
+        _ => Path::new("."),
+    };
+    if !dir.is_dir() {
+        anyhow::bail!(
+            "{}: the folder {} does not exist",
+            path.display(),
+            dir.display()
+        );
+    }
+    check_writable_dir(dir)
+}
+
 /// Writes `frame_<index>.obj` into `dir`; returns its path.
 pub fn write_obj_frame(
     dir: &Path,
@@ -28,21 +74,22 @@ pub fn write_obj_frame(
     vertices: &[Point3<f32>],
 ) -> Result<PathBuf> {
     let path = dir.join(format!("frame_{index:06}.obj"));
-    let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
-    let mut out = BufWriter::new(file);
-    writeln!(out, "# tofu-rig frame set {index}, metres")?;
-    for p in vertices {
-        writeln!(out, "v {} {} {}", p.x, p.y, p.z)?;
-    }
-    for [u, v] in &topology.uvs {
-        writeln!(out, "vt {u} {v}")?;
-    }
-    for [a, b, c] in &topology.triangles {
-        let (a, b, c) = (a + 1, b + 1, c + 1);
-        writeln!(out, "f {a}/{a} {b}/{b} {c}/{c}")?;
-    }
-    out.flush()
-        .with_context(|| format!("writing {}", path.display()))?;
+    write_atomically(&path, |temporary| {
+        let mut out = BufWriter::new(File::create(temporary)?);
+        writeln!(out, "# tofu-rig frame set {index}, metres")?;
+        for p in vertices {
+            writeln!(out, "v {} {} {}", p.x, p.y, p.z)?;
+        }
+        for [u, v] in &topology.uvs {
+            writeln!(out, "vt {u} {v}")?;
+        }
+        for [a, b, c] in &topology.triangles {
+            let (a, b, c) = (a + 1, b + 1, c + 1);
+            writeln!(out, "f {a}/{a} {b}/{b} {c}/{c}")?;
+        }
+        out.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+        Ok(())
+    })?;
     Ok(path)
 }
 
@@ -135,7 +182,7 @@ impl UsdPointCache {
             let _ = writeln!(text, "        {index}: {},", points(vertices));
         }
         text.push_str("    }\n}\n");
-        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+        write_atomically(path, |temporary| Ok(std::fs::write(temporary, &text)?))
     }
 }
 

@@ -103,6 +103,8 @@ pub struct LoggedSet<'a> {
 pub struct RerunLog {
     stream: rerun::RecordingStream,
     cameras: Vec<String>,
+    /// An .rrd being written (beside it) and where it goes when closed.
+    file: Option<(PathBuf, PathBuf)>,
 }
 
 impl RerunLog {
@@ -114,13 +116,20 @@ impl RerunLog {
         uvs: &[[f32; 2]],
     ) -> Result<RerunLog> {
         let builder = rerun::RecordingStreamBuilder::new("tofu-rig");
+        let mut file = None;
         let stream = match target {
             RerunTarget::Save { path, manifest } => {
                 let options = rerun::sink::FileSinkOptions {
                     write_footer: *manifest,
                 };
-                let sink = rerun::sink::FileSink::with_options(path, options)
-                    .with_context(|| format!("creating {}", path.display()))?;
+                // Written beside the destination and renamed over it when
+                // closed: a run that fails keeps the previous .rrd, and its
+                // own log stays in the partial file.
+                let name = path.file_name().unwrap_or_default().to_string_lossy();
+                let partial = path.with_file_name(format!(".{name}.partial"));
+                let sink = rerun::sink::FileSink::with_options(&partial, options)
+                    .with_context(|| format!("creating {}", partial.display()))?;
+                file = Some((partial, path.clone()));
                 let stream = builder.buffered()?;
                 stream.set_sink(Box::new(sink));
                 stream
@@ -169,6 +178,7 @@ impl RerunLog {
         Ok(RerunLog {
             stream,
             cameras: rig.cameras.iter().map(|c| c.name.clone()).collect(),
+            file,
         })
     }
 
@@ -228,11 +238,18 @@ impl RerunLog {
         Ok(())
     }
 
-    /// Writes everything out (blocking).
-    pub fn flush(&self) -> Result<()> {
+    /// Writes everything out and closes the log; an .rrd gets its end
+    /// (and footer) and takes its place.
+    pub fn close(self) -> Result<()> {
         self.stream
             .flush_blocking()
             .context("flushing the rerun log")?;
+        // Dropping the file sink ends the stream and waits for its writer.
+        self.stream.disconnect();
+        if let Some((partial, path)) = &self.file {
+            std::fs::rename(partial, path)
+                .with_context(|| format!("renaming {} to {}", partial.display(), path.display()))?;
+        }
         Ok(())
     }
 }

@@ -224,3 +224,166 @@ fn black_truncated_and_frozen_views_are_left_out_with_their_reason() -> Result<(
     assert!(summary.median_v2v_mm.is_some());
     Ok(())
 }
+
+fn tofu() -> std::process::Command {
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_tofu"));
+    command.current_dir(common::repo_root());
+    command
+}
+
+const SAMPLE: &str = "recordings/sample-8cam.mcap";
+
+#[test]
+fn outputs_that_cannot_be_written_fail_before_the_first_set() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, "not a folder")?;
+    let under_file = file.join("objs");
+    let missing_dir = dir.path().join("missing").join("report.json");
+    for (flag, path, expect) in [
+        ("--out", &under_file, "a-file"),
+        ("--report", &missing_dir, "does not exist"),
+        (
+            "--rrd",
+            &dir.path().join("missing").join("x.rrd"),
+            "does not exist",
+        ),
+        ("--usd", &dir.path().to_path_buf(), "is a folder"),
+    ] {
+        let started = std::time::Instant::now();
+        let out = tofu()
+            .args(["replay", SAMPLE, "--max-sets", "1", flag])
+            .arg(path)
+            .output()?;
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{flag}: {stderr}");
+        assert!(stderr.contains(expect), "{flag}: {stderr}");
+        // Refused at the start: no frame set was reconstructed first.
+        assert!(
+            started.elapsed() < std::time::Duration::from_secs(4),
+            "{flag} took {:?}",
+            started.elapsed()
+        );
+    }
+    Ok(())
+}
+
+/// Waits until `path` exists (a replay's first output), at most a minute.
+fn wait_for(path: &Path) -> Result<()> {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while !path.exists() {
+        anyhow::ensure!(
+            std::time::Instant::now() < deadline,
+            "{} never appeared",
+            path.display()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    Ok(())
+}
+
+#[test]
+fn sigint_during_replay_finishes_the_sets_in_flight_and_writes_everything() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let (objs, report, rrd) = (
+        dir.path().join("objs"),
+        dir.path().join("replay.json"),
+        dir.path().join("replay.rrd"),
+    );
+    std::fs::write(&rrd, "the previous run's log")?;
+    let child = tofu()
+        .args([
+            "replay",
+            SAMPLE,
+            "--no-surface-sweep",
+            "--queue",
+            "1",
+            "--out",
+        ])
+        .arg(&objs)
+        .arg("--report")
+        .arg(&report)
+        .arg("--rrd")
+        .arg(&rrd)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()?;
+    wait_for(&objs.join("frame_000000.obj"))?;
+    // SAFETY: signalling our own child process.
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGINT);
+    }
+    let out = child.wait_with_output()?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("stopped by a signal"), "{stdout}");
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report)?)?;
+    assert_eq!(summary["interrupted"], true);
+    let reconstructed = summary["sets_reconstructed"].as_u64().context("count")?;
+    assert!((1..60).contains(&reconstructed), "{reconstructed}");
+    // Every reconstructed set is written, whole; the .rrd replaced the old one.
+    let objs_written = std::fs::read_dir(&objs)?
+        .filter(|e| {
+            e.as_ref()
+                .is_ok_and(|e| e.path().extension().is_some_and(|x| x == "obj"))
+        })
+        .count();
+    assert_eq!(objs_written as u64, reconstructed);
+    let log = std::fs::read(&rrd)?;
+    assert!(
+        log.starts_with(b"RRF") || log.len() > 1000,
+        "{} bytes",
+        log.len()
+    );
+    assert!(!dir.path().join(".replay.rrd.partial").exists());
+    Ok(())
+}
+
+#[test]
+fn a_sink_that_fails_mid_run_keeps_the_summary_and_names_its_path() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let (objs, report) = (dir.path().join("objs"), dir.path().join("replay.json"));
+    let child = tofu()
+        .args([
+            "replay",
+            SAMPLE,
+            "--no-surface-sweep",
+            "--max-sets",
+            "6",
+            "--out",
+        ])
+        .arg(&objs)
+        .arg("--report")
+        .arg(&report)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()?;
+    wait_for(&objs.join("frame_000000.obj"))?;
+    // The output folder vanishes under the run (a disk unmounted, a folder
+    // removed by someone else).
+    std::fs::remove_dir_all(&objs)?;
+    let out = child.wait_with_output()?;
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("frame_0000"), "{stderr}");
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report)?)?;
+    let emitted = summary["sets_emitted"].as_u64().context("emitted")?;
+    let reconstructed = summary["sets_reconstructed"]
+        .as_u64()
+        .context("reconstructed")?;
+    let failed = summary["failed"].as_array().context("failed")?;
+    assert!(reconstructed >= 1);
+    assert_eq!(emitted, reconstructed + failed.len() as u64, "{summary}");
+    assert!(
+        failed.iter().any(|f| f["reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("not written"))),
+        "{summary}"
+    );
+    assert!(summary["sink_failure"].is_string());
+    Ok(())
+}

@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Args;
+use tofu_rig::export::{check_writable_file, write_atomically};
 use tofu_rig::model::bundle::ModelBundle;
 use tofu_rig::model::config::{TrackingOverrides, TrackingSettings};
 use tofu_rig::pipeline::sinks::{SinkSettings, TextureOutput};
@@ -126,11 +127,11 @@ pub struct ReportArgs {
 }
 
 impl ReportArgs {
-    /// Prints the report and writes it when asked.
+    /// Prints the report and writes it (whole or not at all) when asked.
     pub fn publish(&self, text: &str) -> anyhow::Result<()> {
         println!("{text}");
         if let Some(path) = &self.report {
-            std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
+            write_atomically(path, |temporary| Ok(std::fs::write(temporary, text)?))?;
         }
         Ok(())
     }
@@ -145,11 +146,16 @@ pub struct SummaryArgs {
 }
 
 impl SummaryArgs {
-    /// Writes `summary` as JSON when asked.
+    /// Fails now, before any work, when the summary could not be written.
+    pub fn check(&self) -> anyhow::Result<()> {
+        self.report.as_deref().map_or(Ok(()), check_writable_file)
+    }
+
+    /// Writes `summary` as JSON (whole or not at all) when asked.
     pub fn write(&self, summary: &impl serde::Serialize) -> anyhow::Result<()> {
         if let Some(path) = &self.report {
-            std::fs::write(path, serde_json::to_string_pretty(summary)?)
-                .with_context(|| format!("writing {}", path.display()))?;
+            let text = serde_json::to_string_pretty(summary)?;
+            write_atomically(path, |temporary| Ok(std::fs::write(temporary, &text)?))?;
         }
         Ok(())
     }

@@ -99,6 +99,7 @@ pub fn image_format(name: &str, quality: u8) -> ImageFormat {
 pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     use tofu_rig::pipeline::replay::{ReplaySettings, replay};
 
+    args.summary.check()?;
     let recording = args.source.open()?;
     let (bundle, tracking) = args.reconstruction.load()?;
     let settings = ReplaySettings {
@@ -118,15 +119,20 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         )
         .expect("valid template"),
     );
+    // Ctrl-C finishes the sets in flight and writes everything out.
+    tofu_rig::pipeline::interrupt::stop_on_signals();
     let summary = replay(&recording, &bundle, &settings, &|done| {
         bar.set_position(done)
     })?;
     bar.finish_and_clear();
     print_replay_summary(&summary, recording.rig());
-    if let Some(path) = &args.sinks.rrd {
+    if let (Some(path), None) = (&args.sinks.rrd, &summary.sink_failure) {
         println!("rerun log: {}", path.display());
     }
     args.summary.write(&summary)?;
+    if let Some(failure) = &summary.sink_failure {
+        anyhow::bail!("{failure}");
+    }
     if summary.sets_reconstructed == 0 {
         anyhow::bail!(
             "{}: no frame set reconstructed ({} emitted, {} failed, {} skipped by the synchronizer, {} frames read)",
@@ -160,6 +166,8 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
         s.skipped.len(),
         if s.stopped_at_max_sets {
             " (stopped at --max-sets)"
+        } else if s.interrupted {
+            " (stopped by a signal; the sets in flight were finished)"
         } else {
             ""
         }
@@ -182,6 +190,7 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
 pub fn live(args: LiveArgs) -> anyhow::Result<()> {
     use tofu_rig::pipeline::live::{LiveSettings, run_live};
 
+    args.summary.check()?;
     let rig = Rig::load(&args.rig)?;
     let (bundle, tracking) = args.reconstruction.load()?;
     let sample_every = seconds(Some(args.sample_every_s), "--sample-every-s")?
@@ -206,7 +215,11 @@ pub fn live(args: LiveArgs) -> anyhow::Result<()> {
     );
     let summary = run_live(&rig, &bundle, &settings)?;
     print_live_summary(&summary, &rig);
-    args.summary.write(&summary)
+    args.summary.write(&summary)?;
+    match &summary.sink_failure {
+        Some(failure) => anyhow::bail!("{failure}"),
+        None => Ok(()),
+    }
 }
 
 fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary, rig: &Rig) {

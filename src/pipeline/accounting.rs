@@ -79,6 +79,9 @@ pub enum SetFailure {
     /// The model failed on the set.
     #[error("reconstruction: {0}")]
     Reconstruction(String),
+    /// A sink failed on the set (or before it); the run stopped.
+    #[error("not written: {0}")]
+    Sink(String),
     /// The model's output holds NaN or an infinity (a level's vertex).
     #[error("reconstruction: level {level} has non-finite vertices")]
     NonFinite {

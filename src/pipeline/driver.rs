@@ -20,7 +20,7 @@ use crossbeam_channel::{RecvTimeoutError, Sender, bounded};
 use nalgebra::Point3;
 use serde::Serialize;
 
-use super::accounting::{FailedSet, SinkTotals};
+use super::accounting::{FailedSet, SetFailure, SinkTotals};
 use super::latest::{LatestSlot, Taken};
 use super::prepare::{Preparation, Prepared};
 use super::reconstruct::{Reconstructed, Reconstructor};
@@ -139,6 +139,9 @@ pub struct Driven<E> {
     pub samples: Vec<RunSample>,
     /// Frames recorded per camera, when recording.
     pub recorded: Option<Vec<u64>>,
+    /// The first sink that failed (naming its path); the run stopped there
+    /// and the sets after it are failed for it.
+    pub sink_failure: Option<String>,
     /// Wall time from the start of the run, s.
     pub seconds: f64,
 }
@@ -178,6 +181,8 @@ struct Shared {
     emitted: AtomicU64,
     /// A stage after the source has stopped: the source stops too.
     downstream_gone: AtomicBool,
+    /// A sink failed: the sets still on the way are not reconstructed.
+    sinks_failed: AtomicBool,
 }
 
 /// Drives `source` through the synchronizer, the model of `bundle` and the
@@ -253,6 +258,13 @@ pub fn drive<S: FrameSource>(
             for stage in from_prepare {
                 let out = match stage {
                     Stage::Failed(failed) => Stage::Failed(failed),
+                    Stage::Item(prepared) if shared.sinks_failed.load(Ordering::Relaxed) => {
+                        Stage::Failed(FailedSet {
+                            index: prepared.index,
+                            reference_ns: prepared.reference_ns,
+                            reason: SetFailure::Sink("a sink had failed before it".into()),
+                        })
+                    }
                     Stage::Item(prepared) => {
                         let index = prepared.index;
                         let done = span.in_scope(|| {
@@ -270,48 +282,66 @@ pub fn drive<S: FrameSource>(
                 }
             }
         });
-        let sinking = scope.spawn(|| -> Result<(SinkTotals, Vec<RunSample>)> {
+        let sinking = scope.spawn(|| {
             let span = tracing::info_span!("sinks");
             let mut samples = Vec::new();
             let mut next_sample = Instant::now();
-            let result = (|| -> Result<()> {
-                loop {
-                    if Instant::now() >= next_sample {
-                        samples.push(sample(started, shared, slot, &sinks.totals));
-                        next_sample += settings.sample_every;
+            // After a sink fails, the source stops and the sets still on the
+            // way are counted as failed for it: every set stays accounted for.
+            let mut failure: Option<anyhow::Error> = None;
+            loop {
+                if Instant::now() >= next_sample {
+                    samples.push(sample(started, shared, slot, &sinks.totals));
+                    next_sample += settings.sample_every;
+                }
+                let stage = match from_model.recv_timeout(Duration::from_millis(100)) {
+                    Ok(stage) => stage,
+                    Err(RecvTimeoutError::Timeout) => continue,
+                    Err(RecvTimeoutError::Disconnected) => break,
+                };
+                match stage {
+                    Stage::Failed(failed) => {
+                        tracing::debug!(set = failed.index, "failed: {}", failed.reason);
+                        sinks.fail(failed)
                     }
-                    let stage = match from_model.recv_timeout(Duration::from_millis(100)) {
-                        Ok(stage) => stage,
-                        Err(RecvTimeoutError::Timeout) => continue,
-                        Err(RecvTimeoutError::Disconnected) => break,
-                    };
-                    match stage {
-                        Stage::Failed(failed) => {
-                            tracing::debug!(set = failed.index, "failed: {}", failed.reason);
-                            sinks.fail(failed)
-                        }
-                        Stage::Item(done) => {
-                            let index = done.prepared.index;
-                            let metrics = [
-                                ("sets/replaced", slot.replaced() as f64),
-                                ("memory/rss_mib", resident_mib().unwrap_or(f64::NAN)),
-                                ("memory/heap_mib", heap_in_use_mib().unwrap_or(f64::NAN)),
-                            ];
-                            span.in_scope(|| {
-                                tracing::debug_span!("set", index)
-                                    .in_scope(|| sinks.push(done, &metrics))
-                            })?;
-                            progress(sinks.totals.reconstructed);
+                    Stage::Item(done) => {
+                        let (index, reference_ns) =
+                            (done.prepared.index, done.prepared.reference_ns);
+                        let pushed = match &failure {
+                            Some(e) => Err(anyhow::anyhow!("{}", crate::error_report(e))),
+                            None => {
+                                let metrics = [
+                                    ("sets/replaced", slot.replaced() as f64),
+                                    ("memory/rss_mib", resident_mib().unwrap_or(f64::NAN)),
+                                    ("memory/heap_mib", heap_in_use_mib().unwrap_or(f64::NAN)),
+                                ];
+                                span.in_scope(|| {
+                                    tracing::debug_span!("set", index)
+                                        .in_scope(|| sinks.push(done, &metrics))
+                                })
+                            }
+                        };
+                        match pushed {
+                            Ok(()) => progress(sinks.totals.reconstructed),
+                            Err(e) => {
+                                sinks.fail(FailedSet {
+                                    index,
+                                    reference_ns,
+                                    reason: SetFailure::Sink(crate::error_report(&e)),
+                                });
+                                shared.downstream_gone.store(true, Ordering::Relaxed);
+                                shared.sinks_failed.store(true, Ordering::Relaxed);
+                                failure.get_or_insert(e);
+                            }
                         }
                     }
                 }
-                Ok(())
-            })();
+            }
             drop(from_model);
             shared.downstream_gone.store(true, Ordering::Relaxed);
-            result?;
             samples.push(sample(started, shared, slot, &sinks.totals));
-            Ok((sinks.finish()?, samples))
+            let (totals, failure) = sinks.finish(failure);
+            (totals, samples, failure)
         });
 
         let outbox = if newest {
@@ -367,7 +397,7 @@ pub fn drive<S: FrameSource>(
         let sunk = sinking.join().expect("the sink thread does not panic");
         let end = end?;
         let recorded = recorded?;
-        let (totals, samples) = sunk?;
+        let (totals, samples, sink_failure) = sunk;
         tracing::info!(
             "{} sets emitted, {} reconstructed, {} failed",
             shared.emitted.load(Ordering::Relaxed),
@@ -385,6 +415,7 @@ pub fn drive<S: FrameSource>(
             totals,
             samples,
             recorded,
+            sink_failure: sink_failure.map(|e| crate::error_report(&e)),
             seconds: started.elapsed().as_secs_f64(),
         })
     })

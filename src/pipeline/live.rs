@@ -117,6 +117,8 @@ pub struct LiveSummary {
     pub tracking: Option<TrackingCounts>,
     /// The MCAP file the frames went to, if any.
     pub recording: Option<String>,
+    /// The sink that failed, naming its path; the run stopped there.
+    pub sink_failure: Option<String>,
     /// Counters and memory over time.
     pub samples: Vec<LiveSample>,
 }
@@ -212,6 +214,7 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
         tracking: totals.tracking,
         recording: settings.record.as_ref().map(|p| p.display().to_string()),
         samples: driven.samples,
+        sink_failure: driven.sink_failure,
         views_left_out: totals.left_out,
         failed: totals.failed,
     })

@@ -6,6 +6,7 @@
 pub mod accounting;
 pub mod driver;
 pub mod inspect;
+pub mod interrupt;
 pub mod latest;
 pub mod live;
 pub mod prepare;

@@ -12,6 +12,7 @@ use serde::Serialize;
 
 use super::accounting::{FailedSet, LeftOutViews, SkippedEntry, StageLatencies};
 use super::driver::{DriveSettings, FrameSource, Handover, SourceEvent, drive};
+use super::interrupt;
 use super::sinks::SinkSettings;
 use crate::model::bundle::ModelBundle;
 use crate::model::config::TrackingSettings;
@@ -62,6 +63,10 @@ pub struct ReplaySummary {
     pub truncated: Option<Truncation>,
     /// Reading stopped at `max_sets`.
     pub stopped_at_max_sets: bool,
+    /// Reading stopped at SIGINT or SIGTERM (the sets in flight finished).
+    pub interrupted: bool,
+    /// The sink that failed, naming its path; the replay stopped there.
+    pub sink_failure: Option<String>,
     /// Wall time, s.
     pub seconds: f64,
     /// Reconstructed sets per second of wall time.
@@ -93,14 +98,18 @@ impl<'a> RecordingSource<'a> {
 }
 
 impl FrameSource for RecordingSource<'_> {
-    type End = ();
+    /// Whether SIGINT or SIGTERM stopped the reading.
+    type End = bool;
 
     fn has_ground_truth(&self) -> bool {
         true
     }
 
-    fn run(&mut self, each: &mut dyn FnMut(SourceEvent) -> bool) -> Result<()> {
+    fn run(&mut self, each: &mut dyn FnMut(SourceEvent) -> bool) -> Result<bool> {
         for message in self.recording.messages(self.range)? {
+            if interrupt::requested() {
+                return Ok(true);
+            }
             let event = match message {
                 Ok(RecordedMessage::Frame(frame)) => SourceEvent::Frame(frame),
                 Ok(RecordedMessage::GroundTruth {
@@ -118,7 +127,7 @@ impl FrameSource for RecordingSource<'_> {
                 break;
             }
         }
-        Ok(())
+        Ok(false)
     }
 }
 
@@ -159,6 +168,8 @@ pub fn replay(
         skipped: driven.skipped.iter().map(SkippedEntry::from).collect(),
         unreadable_messages: driven.unreadable,
         stopped_at_max_sets: driven.stopped_at_max_sets,
+        interrupted: driven.end,
+        sink_failure: driven.sink_failure,
         truncated: recording.truncation().cloned(),
         seconds: driven.seconds,
         fps: totals.reconstructed as f64 / driven.seconds.max(1e-9),

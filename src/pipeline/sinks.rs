@@ -10,7 +10,10 @@ use nalgebra::Point3;
 use super::accounting::{FailedSet, SinkTotals};
 use super::prepare::Keep;
 use super::reconstruct::Reconstructed;
-use crate::export::{ExportTopology, UsdPointCache, write_obj_frame};
+use crate::export::{
+    ExportTopology, UsdPointCache, check_writable_dir, check_writable_file, write_atomically,
+    write_obj_frame,
+};
 use crate::mesh::vertex_normals;
 use crate::model::bundle::ModelBundle;
 use crate::rig::Rig;
@@ -102,18 +105,26 @@ impl<'a> Sinks<'a> {
             .as_deref()
             .map(|landmarks| landmark_rows(landmarks, level0.template_ids.as_deref()))
             .transpose()?;
-        let rerun = settings
-            .rerun
-            .as_ref()
-            .map(|target| RerunLog::open(target, rig, &topology.triangles, &topology.uvs))
-            .transpose()?;
+        // Every output checked before the first set, not after it.
         for dir in settings
             .obj_dir
             .iter()
             .chain(settings.texture.as_ref().map(|t| &t.dir))
         {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            check_writable_dir(dir)?;
         }
+        if let Some(path) = &settings.usd {
+            check_writable_file(path)?;
+        }
+        if let Some(RerunTarget::Save { path, .. }) = &settings.rerun {
+            check_writable_file(path)?;
+        }
+        let rerun = settings
+            .rerun
+            .as_ref()
+            .map(|target| RerunLog::open(target, rig, &topology.triangles, &topology.uvs))
+            .transpose()?;
         Ok(Sinks {
             settings,
             rig,
@@ -277,23 +288,32 @@ impl<'a> Sinks<'a> {
         Ok(())
     }
 
-    /// Writes what is written at the end (USD) and flushes rerun.
-    pub fn finish(mut self) -> Result<SinkTotals> {
+    /// Writes what is written at the end (the smoother's last sets, USD)
+    /// and closes rerun; the totals whatever happened, with the first
+    /// failure (`failure`: one from before, if any). Each sink is finished
+    /// even when another failed.
+    pub fn finish(mut self, failure: Option<anyhow::Error>) -> (SinkTotals, Option<anyhow::Error>) {
+        let mut failure = failure;
+        let mut note = |result: Result<()>| {
+            if let Err(e) = result {
+                failure.get_or_insert(e);
+            }
+        };
         if let Some(smoother) = self.smoother.take() {
             for (smoothed, (mut done, metrics)) in smoother.finish() {
                 done.levels[0] = smoothed;
-                self.sink(done, &metrics)?;
+                note(self.sink(done, &metrics));
             }
         }
         if let (Some(cache), Some(path)) = (&self.usd, &self.settings.usd) {
-            cache.write(path)?;
+            note(cache.write(path));
         }
-        if let Some(log) = &self.rerun {
-            log.flush()?;
+        if let Some(log) = self.rerun.take() {
+            note(log.close());
         }
         let mut totals = self.totals;
         totals.failed.sort_by_key(|f| f.index);
-        Ok(totals)
+        (totals, failure)
     }
 }
 
@@ -342,12 +362,12 @@ fn write_texture(
     let albedo = baked.albedo_image();
     let index = done.prepared.index;
     let png = output.dir.join(format!("frame_{index:06}_albedo.png"));
-    albedo
-        .save(&png)
-        .with_context(|| format!("writing {}", png.display()))?;
+    write_atomically(&png, |temporary| {
+        Ok(albedo.save_with_format(temporary, image::ImageFormat::Png)?)
+    })?;
     if output.geometry_map {
         let exr = output.dir.join(format!("frame_{index:06}_geometry.exr"));
-        baked.write_geometry_exr(&exr)?;
+        write_atomically(&exr, |temporary| Ok(baked.write_geometry_exr(temporary)?))?;
     }
     Ok(albedo)
 }
