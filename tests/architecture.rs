@@ -93,7 +93,9 @@ fn the_module_table_matches_the_imports() {
         let mut imported = BTreeSet::new();
         for file in &files {
             let source = std::fs::read_to_string(file).unwrap();
-            for name in imported_modules(&source) {
+            // Items of the crate root itself (`crate::error_report`) are no module.
+            for name in imported_modules(&source).intersection(&listed) {
+                let name = name.clone();
                 if &name != module {
                     assert!(
                         declared.contains(&name),

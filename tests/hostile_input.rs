@@ -387,3 +387,219 @@ fn a_sink_that_fails_mid_run_keeps_the_summary_and_names_its_path() -> Result<()
     assert!(summary["sink_failure"].is_string());
     Ok(())
 }
+
+/// The sample's bytes with `damage` done to them, written to `path`.
+fn damaged_copy(path: &Path, damage: impl FnOnce(&mut Vec<u8>, &mcap::Summary)) -> Result<()> {
+    let mut bytes = std::fs::read(common::repo_root().join(SAMPLE))?;
+    let summary = mcap::Summary::read(&bytes)?.context("the sample has a summary")?;
+    damage(&mut bytes, &summary);
+    std::fs::write(path, bytes)?;
+    Ok(())
+}
+
+#[test]
+fn a_bit_flip_in_the_rig_attachment_falls_back_to_the_calibration_or_the_given_rig() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("flipped.mcap");
+    damaged_copy(&path, |bytes, summary| {
+        let rig = summary
+            .attachment_indexes
+            .iter()
+            .find(|a| a.name == "rig.toml")
+            .expect("rig attachment");
+        bytes[(rig.offset + rig.length / 2) as usize] ^= 0x10;
+    })?;
+    let recording = Recording::open(&path, None)?;
+    assert!(
+        recording
+            .notes()
+            .iter()
+            .any(|n| n.contains("rig.toml") && n.contains("calibration")),
+        "{:?}",
+        recording.notes()
+    );
+    assert_eq!(recording.rig().cameras.len(), 8);
+    assert_eq!(synchronized(&recording)?, (60, 60, 0));
+    let given = tofu_rig::rig::Rig::load(&common::rig_config("synthetic-8cam.toml"))?;
+    let with_rig = Recording::open(&path, Some(&given))?;
+    assert!(with_rig.notes().is_empty(), "{:?}", with_rig.notes());
+    Ok(())
+}
+
+#[test]
+fn a_chunk_whose_crc_alone_is_wrong_is_read_and_reported() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("crc.mcap");
+    damaged_copy(&path, |bytes, summary| {
+        let chunk = &summary.chunk_indexes[1];
+        // Opcode, record length, start and end time, uncompressed size: the
+        // CRC follows.
+        let crc = chunk.chunk_start_offset as usize + 1 + 8 + 8 + 8 + 8;
+        bytes[crc] ^= 0xFF;
+    })?;
+    let recording = Recording::open(&path, None)?;
+    let (mut frames, mut notes) = (0, Vec::new());
+    for message in recording.messages(TimeRange::default())? {
+        match message {
+            Ok(RecordedMessage::Frame(_)) => frames += 1,
+            Ok(_) => {}
+            Err(e) => notes.push(e.to_string()),
+        }
+    }
+    assert_eq!(frames, 480, "{notes:?}");
+    assert_eq!(notes.len(), 1, "{notes:?}");
+    assert!(notes[0].contains("read although"), "{notes:?}");
+    Ok(())
+}
+
+#[test]
+fn a_rig_camera_without_images_leaves_the_others_in_use() -> Result<()> {
+    let sample = common::repo_root().join(SAMPLE);
+    let mut rig = Recording::open(&sample, None)?.rig().clone();
+    let mut extra = rig.cameras[7].clone();
+    extra.name = "cam08".into();
+    rig.cameras.push(extra);
+    let recording = Recording::open(&sample, Some(&rig))?;
+    assert!(
+        recording.notes().iter().any(|n| n.contains("cam08")),
+        "{:?}",
+        recording.notes()
+    );
+    let (complete, emitted, skipped) = synchronized(&recording)?;
+    assert_eq!((complete, emitted, skipped), (0, 60, 0));
+    Ok(())
+}
+
+#[test]
+fn sizes_that_files_control_are_bounded_before_anything_is_allocated() -> Result<()> {
+    use tofu_rig::rig::Rig;
+    let shipped = std::fs::read_to_string(common::rig_config("synthetic-8cam.toml"))?;
+    let block_at = shipped.find("[[camera]]").context("a camera block")?;
+    let (head, cameras) = shipped.split_at(block_at);
+    let first_block_end = cameras[1..]
+        .find("[[camera]]")
+        .map_or(cameras.len(), |i| i + 1);
+    let block = &cameras[..first_block_end];
+    // 600 cameras: refused by count (parsing them is cheap; building is not).
+    let many: String = (0..600)
+        .map(|i| block.replacen("name = \"cam00\"", &format!("name = \"c{i}\""), 1))
+        .collect();
+    let error = Rig::from_toml(&format!("{head}{many}"), "many.toml")
+        .err()
+        .context("600 cameras refused")?
+        .to_string();
+    assert!(error.contains("at most 512"), "{error}");
+    // A description far larger than any rig: refused unparsed.
+    let huge = format!("{head}{}", block.repeat(20_000));
+    let started = std::time::Instant::now();
+    let error = Rig::from_toml(&huge, "huge.toml")
+        .err()
+        .context("refused")?
+        .to_string();
+    assert!(error.contains("bytes"), "{error}");
+    assert!(started.elapsed() < std::time::Duration::from_secs(1));
+    // An absurd frame rate gets a message about the frame rate.
+    let fast = shipped.replacen("fps = 30.0", "fps = 1e300", 1);
+    let error = Rig::from_toml(&fast, "fast.toml")
+        .err()
+        .context("refused")?
+        .to_string();
+    assert!(error.contains("fps") && error.contains("10000"), "{error}");
+    // Calibration text nested thousands deep: refused before the parser walks it.
+    let nested = format!("{}{}", "[".repeat(5000), "]".repeat(5000));
+    let started = std::time::Instant::now();
+    let unit = tofu_rig::rig::import::LengthUnit::Metre;
+    let error = tofu_rig::rig::import::camera_from_camera_info_yaml_str(&nested, "deep.yaml", unit)
+        .err()
+        .context("refused")?
+        .to_string();
+    assert!(error.contains("nested"), "{error}");
+    assert!(started.elapsed() < std::time::Duration::from_secs(1));
+    Ok(())
+}
+
+#[test]
+fn a_bundle_whose_grid_would_not_fit_in_memory_is_refused_naming_the_field() -> Result<()> {
+    let shipped = common::repo_root().join("models/tofu-lite.safetensors");
+    let dir = tempfile::tempdir()?;
+    for (field, set) in [
+        (
+            "global_grid.dim",
+            (|c: &mut tofu_rig::model::config::ModelConfig| c.global_grid.dim = 4096) as fn(&mut _),
+        ),
+        ("global_rotations", |c| c.global_rotations = 1_000_000),
+    ] {
+        let mut bundle = ModelBundle::load(&shipped, &candle_core::Device::Cpu)?;
+        set(&mut bundle.config);
+        let path = dir.path().join("absurd.safetensors");
+        bundle.save(&path)?;
+        let error = ModelBundle::load(&path, &candle_core::Device::Cpu)
+            .err()
+            .context("refused")?
+            .to_string();
+        assert!(error.contains(field) && error.contains("absurd"), "{error}");
+    }
+    Ok(())
+}
+
+#[test]
+fn a_folder_given_as_the_recording_is_named_as_a_folder() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let error = Recording::open(dir.path(), None)
+        .err()
+        .context("refused")?
+        .to_string();
+    assert!(error.contains("is a folder"), "{error}");
+    Ok(())
+}
+
+#[test]
+fn chunks_that_overlap_in_time_are_read_in_log_time_order() -> Result<()> {
+    // Written one camera after another (as a recorder draining per-camera
+    // queues under load may): every chunk spans the whole take.
+    let sample = Recording::open(&common::repo_root().join(SAMPLE), None)?;
+    let rig = sample.rig().clone();
+    let mut frames: Vec<_> = sample
+        .messages(TimeRange::default())?
+        .filter_map(|m| match m {
+            Ok(RecordedMessage::Frame(f)) => Some(f),
+            _ => None,
+        })
+        .collect();
+    frames.sort_by_key(|f| (f.stamp.camera, f.stamp.exposure_ns));
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("by-camera.mcap");
+    let format = ImageFormat::Jpeg { quality: 95 };
+    let (start_ns, _) = sample.time_span_ns().context("span")?;
+    let mut writer = RecordingWriter::create(
+        &path,
+        &rig,
+        &RecordingOptions {
+            image_format: format,
+            chunk_compression: ChunkCompression::None,
+            start_time_ns: start_ns,
+            sequence_is_trigger: true,
+        },
+    )?;
+    for f in &frames {
+        let name = rig.cameras[f.stamp.camera].name.clone();
+        let image = encode_image(format, name, f.stamp.exposure_ns, &f.image)
+            .map_err(anyhow::Error::msg)?;
+        let trigger = f.stamp.trigger.context("trigger")? as u32;
+        writer.write_image(f.stamp.camera, trigger, f.stamp.exposure_ns, &image)?;
+    }
+    writer.finish()?;
+    let recording = Recording::open(&path, None)?;
+    let mut last = 0;
+    let mut count = 0;
+    for message in recording.messages(TimeRange::default())? {
+        if let RecordedMessage::Frame(f) = message? {
+            assert!(f.stamp.exposure_ns >= last, "out of log-time order");
+            last = f.stamp.exposure_ns;
+            count += 1;
+        }
+    }
+    assert_eq!(count, 480);
+    assert_eq!(synchronized(&recording)?, (60, 60, 0));
+    Ok(())
+}

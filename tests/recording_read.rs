@@ -128,13 +128,27 @@ fn a_given_rig_must_match_the_recording() -> Result<()> {
         "{message}"
     );
 
+    // A rig camera the recording has no images of: named, the others used.
     let mut renamed = rig.clone();
     renamed.cameras[1].name = "side".into();
-    let error = Recording::open(&path, Some(&renamed))
-        .err()
-        .expect("missing channel");
+    let recording = Recording::open(&path, Some(&renamed))?;
     assert!(
-        matches!(error, RecordingOpenError::RigMismatch { ref camera, .. } if camera == "side"),
+        recording.notes().iter().any(|n| n.contains("`side`")),
+        "{:?}",
+        recording.notes()
+    );
+    // Too few cameras with images for the rig's minimum views: refused,
+    // naming the first camera without them.
+    let mut most_renamed = rig.clone();
+    for (i, camera) in most_renamed.cameras.iter_mut().enumerate().skip(1) {
+        camera.name = format!("side{i}");
+    }
+    most_renamed.min_views = 2;
+    let error = Recording::open(&path, Some(&most_renamed))
+        .err()
+        .expect("missing channels");
+    assert!(
+        matches!(error, RecordingOpenError::RigMismatch { ref camera, .. } if camera == "side1"),
         "{error}"
     );
     Ok(())

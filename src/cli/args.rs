@@ -34,9 +34,14 @@ pub struct ModelArgs {
 }
 
 impl ModelArgs {
-    /// The bundle, on the CPU.
+    /// The bundle, on the CPU, checked by building its networks (a
+    /// mis-shaped tensor is named with the file, not found mid-run).
     pub fn load(&self) -> anyhow::Result<ModelBundle> {
-        Ok(ModelBundle::load(&self.model, &candle_core::Device::Cpu)?)
+        let device = candle_core::Device::Cpu;
+        let bundle = ModelBundle::load(&self.model, &device)?;
+        tofu_rig::model::tofu::Tofu::new(&bundle, &device)
+            .with_context(|| format!("model bundle {}", self.model.display()))?;
+        Ok(bundle)
     }
 }
 

@@ -151,6 +151,9 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
     if let Some(truncation) = &s.truncated {
         println!("truncated: {truncation}");
     }
+    for note in &s.recording_notes {
+        println!("note: {note}");
+    }
     let frames: Vec<String> = rig
         .cameras
         .iter()
@@ -400,6 +403,9 @@ pub fn inspect(args: InspectArgs) -> anyhow::Result<()> {
     if let Some(truncation) = recording.truncation() {
         println!("truncated: {truncation}");
     }
+    for note in recording.notes() {
+        println!("note: {note}");
+    }
     println!(
         "frame sets: {} complete, {} incomplete, {} skipped (tolerance {} ms, min views {})",
         report.complete_sets,
@@ -439,6 +445,7 @@ pub fn record_live(args: LiveRecordArgs) -> anyhow::Result<()> {
     use tofu_rig::pipeline::record::{LiveRecordOptions, record_live};
 
     let rig = Rig::load(&args.rig)?;
+    tofu_rig::export::check_writable_file(&args.output)?;
     let options = LiveRecordOptions {
         image_format: image_format(&args.format, args.quality),
         stop: args.stop.stop_when()?,

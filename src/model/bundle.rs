@@ -189,6 +189,9 @@ impl ModelBundle {
             .ok_or_else(|| fail(format!("no `{CONFIG_KEY}` metadata")))?;
         let config: ModelConfig =
             serde_json::from_str(config_text).map_err(|e| fail(format!("`{CONFIG_KEY}`: {e}")))?;
+        config
+            .check()
+            .map_err(|e| fail(format!("`{CONFIG_KEY}`: {e}")))?;
         if let Some(sweep) = &config.surface_sweep {
             sweep
                 .check()

@@ -68,6 +68,14 @@ pub struct ModelConfig {
     pub surface_fit: Option<SurfaceFit>,
 }
 
+/// Largest global grid side (the reference's is 32): the global volume is
+/// side³ points × channels × views.
+pub const MAX_GLOBAL_GRID_DIM: usize = 128;
+/// Largest local grid side (the reference's is 8), per vertex.
+pub const MAX_LOCAL_GRID_DIM: usize = 32;
+/// Most global grids averaged.
+pub const MAX_GLOBAL_ROTATIONS: usize = 64;
+
 fn one_grid() -> usize {
     1
 }
@@ -203,6 +211,51 @@ impl ModelConfig {
             surface_sweep: None,
             surface_fit: None,
         }
+    }
+
+    /// Settings a model can be built and run with, checked before anything
+    /// is allocated (a bundle's configuration is input like any file):
+    /// grids and rotation counts within bounds, finite positive scales.
+    pub fn check(&self) -> Result<(), String> {
+        let grid = |name: &str, grid: &GridConfig, max_dim: usize| {
+            if !(2..=max_dim).contains(&grid.dim) {
+                return Err(format!("{name}.dim {} is outside 2…{max_dim}", grid.dim));
+            }
+            if !(grid.spacing.is_finite() && grid.spacing > 0.0) {
+                return Err(format!(
+                    "{name}.spacing {} is not a positive length",
+                    grid.spacing
+                ));
+            }
+            Ok(())
+        };
+        grid("global_grid", &self.global_grid, MAX_GLOBAL_GRID_DIM)?;
+        grid("local_grid", &self.local_grid, MAX_LOCAL_GRID_DIM)?;
+        if !(1..=MAX_GLOBAL_ROTATIONS).contains(&self.global_rotations) {
+            return Err(format!(
+                "global_rotations {} is outside 1…{MAX_GLOBAL_ROTATIONS}",
+                self.global_rotations
+            ));
+        }
+        if !(self.input_scale.is_finite() && self.input_scale > 0.0 && self.input_scale <= 4.0) {
+            return Err(format!(
+                "input_scale {} is outside (0, 4]",
+                self.input_scale
+            ));
+        }
+        if !(self.metres_per_unit.is_finite() && self.metres_per_unit > 0.0) {
+            return Err(format!(
+                "metres_per_unit {} is not a positive length",
+                self.metres_per_unit
+            ));
+        }
+        if !self.global_centre.iter().all(|c| c.is_finite()) {
+            return Err(format!(
+                "global_centre {:?} is not finite",
+                self.global_centre
+            ));
+        }
+        Ok(())
     }
 
     /// The lite architecture with `colour` sampled by the local stage: the

@@ -59,6 +59,9 @@ pub struct ReplaySummary {
     pub skipped: Vec<SkippedEntry>,
     /// Messages that could not be decoded, and damaged chunks skipped.
     pub unreadable_messages: Vec<String>,
+    /// What was read despite a problem (a damaged attachment, a rig camera
+    /// without images).
+    pub recording_notes: Vec<String>,
     /// Set when the file had no usable summary: how much of it was read.
     pub truncated: Option<Truncation>,
     /// Reading stopped at `max_sets`.
@@ -171,6 +174,7 @@ pub fn replay(
         interrupted: driven.end,
         sink_failure: driven.sink_failure,
         truncated: recording.truncation().cloned(),
+        recording_notes: recording.notes().to_vec(),
         seconds: driven.seconds,
         fps: totals.reconstructed as f64 / driven.seconds.max(1e-9),
         latency: totals.latencies(),

@@ -186,7 +186,10 @@ impl Scan {
         };
         match record {
             Record::Chunk { header, .. } => {
-                let Ok(records) = chunk_records(&header, record_bytes) else {
+                // A chunk whose CRC alone is wrong is indexed; reading reports it.
+                let records = chunk_records(&header, record_bytes, true)
+                    .or_else(|_| chunk_records(&header, record_bytes, false));
+                let Ok(records) = records else {
                     return;
                 };
                 let mut counts: BTreeMap<u16, u64> = BTreeMap::new();
@@ -299,7 +302,9 @@ pub(crate) struct ChunkMessage {
     pub data: Vec<u8>,
 }
 
-/// A chunk whose messages could not be read (they are skipped).
+/// A chunk whose messages could not be read (they are skipped), or were
+/// read despite a problem (a CRC that does not match data that decompresses
+/// and parses).
 #[derive(Debug, Clone)]
 pub(crate) struct ChunkFailure {
     /// Byte offset of the chunk record.
@@ -308,20 +313,29 @@ pub(crate) struct ChunkFailure {
     pub start_ns: u64,
     pub end_ns: u64,
     pub problem: String,
+    /// Its messages were read all the same.
+    pub read_anyway: bool,
 }
 
 impl std::fmt::Display for ChunkFailure {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let what = if self.read_anyway {
+            "read although"
+        } else {
+            "skipped:"
+        };
         write!(
             f,
-            "chunk at byte {} (log time {}–{} ns) skipped: {}",
+            "chunk at byte {} (log time {}–{} ns) {what} {}",
             self.offset, self.start_ns, self.end_ns, self.problem
         )
     }
 }
 
-/// Messages of the chosen channels within a time range, chunk after chunk in
-/// order of their first log time, each chunk's messages in log-time order.
+/// Messages of the chosen channels within a time range, in log-time order
+/// across chunks: chunks are read in order of their first log time, and a
+/// message waits until every chunk that may hold an earlier one has been
+/// read (chunks of a live recording overlap in time).
 pub(crate) struct ChunkMessages<R> {
     file: R,
     chunks: VecDeque<ChunkIndex>,
@@ -362,7 +376,9 @@ impl<R: ReadSeek> ChunkMessages<R> {
     }
 
     /// Reads and decompresses one chunk into `pending`.
-    fn load(&mut self, chunk: &ChunkIndex) -> Result<(), String> {
+    /// Queues the wanted messages of `chunk`; what was wrong with it when
+    /// they could be read anyway.
+    fn load(&mut self, chunk: &ChunkIndex) -> Result<Option<String>, String> {
         let record = read_span(&mut self.file, chunk.chunk_start_offset, chunk.chunk_length)
             .map_err(|e| format!("cannot read it: {e}"))?;
         let (prefix, body) = record
@@ -382,7 +398,16 @@ impl<R: ReadSeek> ChunkMessages<R> {
         let start = self.range.start_ns.unwrap_or(0);
         let end = self.range.end_ns.unwrap_or(u64::MAX);
         let mut messages = Vec::new();
-        for inner in chunk_records(&header, &record)? {
+        // A CRC over data that decompresses and parses into whole records
+        // is the CRC's damage, not the data's: read it, and say so.
+        let (records, note) = match chunk_records(&header, &record, true) {
+            Ok(records) => (records, None),
+            Err(problem) => match chunk_records(&header, &record, false) {
+                Ok(records) => (records, Some(problem)),
+                Err(_) => return Err(problem),
+            },
+        };
+        for inner in records {
             if let Record::Message { header, data } = inner {
                 let wanted = self.channels.contains(&header.channel_id)
                     && (start..end).contains(&header.log_time);
@@ -397,8 +422,31 @@ impl<R: ReadSeek> ChunkMessages<R> {
             }
         }
         messages.sort_by_key(|m| m.log_time);
-        self.pending.extend(messages);
-        Ok(())
+        self.merge(messages);
+        Ok(note)
+    }
+
+    /// Merges a chunk's sorted messages into the pending ones (earlier
+    /// chunks first among equal times).
+    fn merge(&mut self, messages: Vec<ChunkMessage>) {
+        if self.pending.back().is_none_or(|last| {
+            messages
+                .first()
+                .is_none_or(|first| last.log_time <= first.log_time)
+        }) {
+            self.pending.extend(messages);
+            return;
+        }
+        let mut merged = VecDeque::with_capacity(self.pending.len() + messages.len());
+        let mut incoming = messages.into_iter().peekable();
+        while let Some(old) = self.pending.pop_front() {
+            while incoming.peek().is_some_and(|m| m.log_time < old.log_time) {
+                merged.extend(incoming.next());
+            }
+            merged.push_back(old);
+        }
+        merged.extend(incoming);
+        self.pending = merged;
     }
 }
 
@@ -407,29 +455,42 @@ impl<R: ReadSeek> Iterator for ChunkMessages<R> {
 
     fn next(&mut self) -> Option<Self::Item> {
         loop {
-            if let Some(message) = self.pending.pop_front() {
-                return Some(Ok(message));
+            let earliest = self.pending.front().map(|m| m.log_time);
+            let next_start = self.chunks.front().map(|c| c.message_start_time);
+            let load_next = match (earliest, next_start) {
+                (Some(earliest), Some(start)) => start <= earliest,
+                (None, Some(_)) => true,
+                (_, None) => false,
+            };
+            if !load_next {
+                return self.pending.pop_front().map(Ok);
             }
             let chunk = self.chunks.pop_front()?;
-            if let Err(problem) = self.load(&chunk) {
-                return Some(Err(ChunkFailure {
-                    offset: chunk.chunk_start_offset,
-                    start_ns: chunk.message_start_time,
-                    end_ns: chunk.message_end_time,
-                    problem,
-                }));
+            let failure = |problem, read_anyway| ChunkFailure {
+                offset: chunk.chunk_start_offset,
+                start_ns: chunk.message_start_time,
+                end_ns: chunk.message_end_time,
+                problem,
+                read_anyway,
+            };
+            match self.load(&chunk) {
+                Ok(None) => {}
+                // Reported first; its messages follow.
+                Ok(Some(note)) => return Some(Err(failure(note, true))),
+                Err(problem) => return Some(Err(failure(problem, false))),
             }
         }
     }
 }
 
 /// The records inside one chunk record (opcode, length, body), decompressed
-/// with the chunk's CRC checked and no record longer than the chunk claims
-/// to hold: corrupt length fields give an error, not an allocation of their
-/// size.
+/// with the chunk's CRC checked (when `check_crc`) and no record longer than
+/// the chunk claims to hold: corrupt length fields give an error, not an
+/// allocation of their size.
 fn chunk_records(
     header: &mcap::records::ChunkHeader,
     record: &[u8],
+    check_crc: bool,
 ) -> Result<Vec<Record<'static>>, String> {
     if header.uncompressed_size > MAX_CHUNK_BYTES {
         return Err(format!(
@@ -440,7 +501,7 @@ fn chunk_records(
     let options = LinearReaderOptions::default()
         .with_skip_start_magic(true)
         .with_skip_end_magic(true)
-        .with_validate_chunk_crcs(true)
+        .with_validate_chunk_crcs(check_crc)
         .with_record_length_limit(header.uncompressed_size as usize);
     let mut reader = LinearReader::new_with_options(options);
     let mut rest = record;

@@ -114,12 +114,19 @@ pub struct Recording {
     roles: HashMap<u16, ChannelRole>,
     sequence_is_trigger: bool,
     truncation: Option<Truncation>,
+    notes: Vec<String>,
 }
 
 impl Recording {
     /// Opens a recording. With `rig`, the recording's calibration must match
     /// it; without, the recording's `rig.toml` attachment is used.
     pub fn open(path: &Path, rig: Option<&Rig>) -> Result<Recording, RecordingOpenError> {
+        if path.is_dir() {
+            return Err(RecordingOpenError::Read {
+                path: path.display().to_string(),
+                source: std::io::Error::other("is a folder, not an MCAP file"),
+            });
+        }
         Recording::from_source(
             Source::File(path.to_path_buf()),
             path.display().to_string(),
@@ -161,11 +168,26 @@ impl Recording {
                 (summary, Some(truncation))
             }
         };
-        let attached = read_rig_attachment(file, &summary, &origin)?;
-        let rig = match (rig, attached) {
-            (Some(given), _) => given.clone(),
-            (None, Some(attached)) => attached,
-            (None, None) => rig_from_calibration(file, &summary, &origin)?,
+        // What could be read despite a problem, said once the file is open.
+        let mut notes = Vec::new();
+        let rig = match rig {
+            // A given rig needs no attachment (a damaged one does not matter).
+            Some(given) => given.clone(),
+            None => match read_rig_attachment(file, &summary, &origin) {
+                Ok(Some(attached)) => attached,
+                Ok(None) => rig_from_calibration(file, &summary, &origin)?,
+                Err(damaged) => {
+                    let rig = rig_from_calibration(file, &summary, &origin).map_err(|e| {
+                        format(format!(
+                            "{damaged}; and the recorded calibration gives no rig either ({e})"
+                        ))
+                    })?;
+                    notes.push(format!(
+                        "{damaged}; the rig was built from the recorded calibration instead (or give --rig)"
+                    ));
+                    rig
+                }
+            },
         };
         let sequence_is_trigger = read_metadata_flag(file, &summary, "sequence", "trigger");
 
@@ -210,14 +232,23 @@ impl Recording {
             roles,
             sequence_is_trigger,
             truncation,
+            notes,
         };
-        recording.check_rig(file)?;
+        let mut recording = recording;
+        let missing = recording.check_rig(file)?;
+        recording.notes.extend(missing);
         Ok(recording)
     }
 
     /// The rig the recording is read with.
     pub fn rig(&self) -> &Rig {
         &self.rig
+    }
+
+    /// What was read despite a problem (a damaged attachment, a rig camera
+    /// without images), one sentence each.
+    pub fn notes(&self) -> &[String] {
+        &self.notes
     }
 
     /// Where a file without a usable summary ends, and what could be read.
@@ -267,9 +298,11 @@ impl Recording {
         })
     }
 
-    /// Every rig camera has an image channel, and each calibration and pose in
-    /// the recording matches the rig's camera.
-    fn check_rig(&self, file: &mut dyn ReadSeek) -> Result<(), RecordingOpenError> {
+    /// Each calibration and pose in the recording matches the rig's camera;
+    /// rig cameras without an image channel are returned as notes (their
+    /// sets go on without them), unless fewer than the rig's minimum views
+    /// have one.
+    fn check_rig(&self, file: &mut dyn ReadSeek) -> Result<Vec<String>, RecordingOpenError> {
         let mismatch = |camera: &str, problem: String| RecordingOpenError::RigMismatch {
             path: self.path.clone(),
             rig: self.rig.name.clone(),
@@ -278,17 +311,14 @@ impl Recording {
         };
         let names: Vec<String> = self.rig.cameras.iter().map(|c| c.name.clone()).collect();
         let recorded = recorded_cameras(file, &self.summary, &self.path, &names)?;
+        let mut without_images = Vec::new();
         for (index, camera) in self.rig.cameras.iter().enumerate() {
             let has_images = self
                 .roles
                 .values()
                 .any(|r| matches!(r, ChannelRole::Image { camera: c, .. } if *c == index));
             if !has_images {
-                let topic = image_topic(&camera.name);
-                return Err(mismatch(
-                    &camera.name,
-                    format!("no image channel `{topic}` in the recording"),
-                ));
+                without_images.push(camera.name.as_str());
             }
             let Some(seen) = recorded.get(&camera.name) else {
                 continue;
@@ -309,7 +339,28 @@ impl Recording {
                     .map_err(|problem| mismatch(&camera.name, problem))?;
             }
         }
-        Ok(())
+        let with_images = self.rig.cameras.len() - without_images.len();
+        if let Some(first) = without_images.first()
+            && with_images < self.rig.min_views.max(1)
+        {
+            return Err(mismatch(
+                first,
+                format!(
+                    "no image channel `{}` in the recording, and only {with_images} of the rig's cameras have one (the rig needs {})",
+                    image_topic(first),
+                    self.rig.min_views
+                ),
+            ));
+        }
+        Ok(without_images
+            .iter()
+            .map(|name| {
+                format!(
+                    "rig camera `{name}` has no image channel `{}`: its views are missing from every set",
+                    image_topic(name)
+                )
+            })
+            .collect())
     }
 
     fn decode(
@@ -497,19 +548,37 @@ fn recorded_cameras(
                 transform.translation.unwrap_or_default(),
                 transform.rotation.unwrap_or_default(),
             );
+            let camera = &transform.child_frame_id;
+            let values = [t.x, t.y, t.z, q.w, q.x, q.y, q.z];
+            if !values.iter().all(|v| v.is_finite()) {
+                return Err(format(format!(
+                    "topic `{TF_TOPIC}`: camera `{camera}` has a non-finite pose (translation {:?}, rotation {:?})",
+                    [t.x, t.y, t.z],
+                    [q.w, q.x, q.y, q.z]
+                )));
+            }
             let rotation = nalgebra::Quaternion::new(q.w, q.x, q.y, q.z);
             let Some(rotation) = nalgebra::UnitQuaternion::try_new(rotation, 1e-9) else {
                 return Err(format(format!(
-                    "topic `{TF_TOPIC}`: camera `{}` has a zero rotation quaternion",
-                    transform.child_frame_id
+                    "topic `{TF_TOPIC}`: camera `{camera}` has a zero rotation quaternion"
                 )));
             };
             let world_from_camera =
                 Isometry3::from_parts(nalgebra::Translation3::new(t.x, t.y, t.z), rotation);
-            cameras
-                .entry(transform.child_frame_id)
-                .or_default()
-                .camera_from_world = Some(world_from_camera.inverse());
+            let entry = cameras.entry(camera.clone()).or_default();
+            let pose = world_from_camera.inverse();
+            let differs = |first: &Isometry3<f64>| {
+                (first.translation.vector - pose.translation.vector).norm() > 1e-9
+                    || first.rotation.angle_to(&pose.rotation) > 1e-9
+            };
+            if let Some(first) = entry.camera_from_world.filter(differs) {
+                return Err(format(format!(
+                    "topic `{TF_TOPIC}`: camera `{camera}` has two different poses: translation {:?} and {:?} m (camera from world)",
+                    first.translation.vector.as_slice(),
+                    pose.translation.vector.as_slice()
+                )));
+            }
+            entry.camera_from_world = Some(pose);
         }
     }
     Ok(cameras)

@@ -195,6 +195,11 @@ fn rows(matrix: &Matrix3<f64>) -> [[f64; 3]; 3] {
     std::array::from_fn(|r| std::array::from_fn(|c| matrix[(r, c)]))
 }
 
+/// The fastest frame rate a rig may declare (high-speed cameras included).
+const MAX_FPS: f64 = 10_000.0;
+/// The most cameras a rig may have.
+pub const MAX_CAMERAS: usize = 512;
+
 fn build_rig(file: RigFile<CameraEntry>, origin: &str) -> Result<Rig> {
     let field = |location: &Location, field: &str, problem: String| RigError::Field {
         origin: origin.to_string(),
@@ -203,11 +208,24 @@ fn build_rig(file: RigFile<CameraEntry>, origin: &str) -> Result<Rig> {
         problem,
     };
     let rig_at = Location::Rig;
-    if !(file.fps.is_finite() && file.fps > 0.0) {
+    if !(file.fps.is_finite() && file.fps > 0.0 && file.fps <= MAX_FPS) {
         return Err(field(
             &rig_at,
             "fps",
-            format!("must be a positive frame rate, got {}", file.fps),
+            format!(
+                "must be a frame rate in (0, {MAX_FPS}] frames per second, got {}",
+                file.fps
+            ),
+        ));
+    }
+    if file.camera.len() > MAX_CAMERAS {
+        return Err(field(
+            &rig_at,
+            "camera",
+            format!(
+                "{} cameras; a rig has at most {MAX_CAMERAS}",
+                file.camera.len()
+            ),
         ));
     }
     let half_period_ms = 500.0 / file.fps;

@@ -105,6 +105,26 @@ pub fn assemble_rig(cameras: Vec<Camera>, settings: &RigSettings, origin: &str) 
     if cameras.is_empty() {
         return Err(field(Location::Rig, "camera", "no cameras were imported"));
     }
+    // A non-finite pose is named on its camera, not found later as axes
+    // that do not converge.
+    for camera in &cameras {
+        let pose = &camera.camera_from_world;
+        let translation = pose.translation.vector;
+        if !translation.iter().all(|v| v.is_finite()) {
+            return Err(field(
+                Location::Camera(camera.name.clone()),
+                "camera_from_world.translation_m",
+                &format!("must be finite, got {:?}", translation.as_slice()),
+            ));
+        }
+        if !pose.rotation.coords.iter().all(|v| v.is_finite()) {
+            return Err(field(
+                Location::Camera(camera.name.clone()),
+                "camera_from_world.rotation",
+                "must be finite",
+            ));
+        }
+    }
     let centre = match settings.volume_centre_m {
         Some(centre) => centre,
         None => axes_convergence_point(&cameras).ok_or_else(|| {
@@ -146,6 +166,7 @@ pub fn cameras_from_reference_json_str(
     unit: LengthUnit,
 ) -> Result<Vec<Camera>> {
     let origin = origin.to_string();
+    check_nesting(text, &origin)?;
     let root: Value = serde_json::from_str(text).map_err(|e| RigError::Syntax {
         origin: origin.clone(),
         location: Location::Rig,
@@ -203,6 +224,7 @@ pub fn camera_from_camera_info_yaml_str(
     unit: LengthUnit,
 ) -> Result<Camera> {
     let origin = origin.to_string();
+    check_nesting(text, &origin)?;
     let yaml: serde_yaml_ng::Value = serde_yaml_ng::from_str(&opencv_yaml_as_plain_yaml(text))
         .map_err(|e| RigError::Syntax {
             origin: origin.clone(),
@@ -266,10 +288,49 @@ pub fn camera_from_camera_info_yaml_str(
 }
 
 fn read(path: &Path) -> Result<String> {
-    std::fs::read_to_string(path).map_err(|source| RigError::Read {
-        origin: path.display().to_string(),
-        source,
-    })
+    super::read_description(path)
+}
+
+/// Deeper nesting than this in a calibration file is refused before it is
+/// parsed (camera calibrations nest three levels; a parser walks deep
+/// nesting slowly).
+const MAX_NESTING: usize = 32;
+
+/// The deepest `[`/`{` nesting of a JSON or YAML text, outside strings
+/// (roughly: quotes toggle), and the longest indentation.
+fn nesting_depth(text: &str) -> usize {
+    let (mut depth, mut deepest, mut quoted) = (0usize, 0usize, false);
+    for c in text.chars() {
+        match c {
+            '"' => quoted = !quoted,
+            '[' | '{' if !quoted => {
+                depth += 1;
+                deepest = deepest.max(depth);
+            }
+            ']' | '}' if !quoted => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+    }
+    let indent = text
+        .lines()
+        .map(|l| l.len() - l.trim_start().len())
+        .max()
+        .unwrap_or(0);
+    deepest.max(indent / 2)
+}
+
+fn check_nesting(text: &str, origin: &str) -> Result<()> {
+    let depth = nesting_depth(text);
+    if depth > MAX_NESTING {
+        return Err(RigError::Syntax {
+            origin: origin.to_string(),
+            location: Location::Rig,
+            message: format!(
+                "nested {depth} levels deep; a calibration file nests at most {MAX_NESTING}"
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// OpenCV FileStorage writes a `%YAML:1.0` directive and `!!opencv-matrix`

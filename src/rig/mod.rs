@@ -42,19 +42,48 @@ pub struct Rig {
     pub cameras: Vec<Camera>,
 }
 
+/// The largest rig or calibration file read, bytes: hundreds of cameras
+/// fit in far less; a larger file is refused before it is parsed.
+pub const MAX_DESCRIPTION_BYTES: u64 = 4 << 20;
+
+fn check_description_size(bytes: u64, origin: &str) -> Result<()> {
+    if bytes > MAX_DESCRIPTION_BYTES {
+        return Err(RigError::Syntax {
+            origin: origin.to_string(),
+            location: error::Location::Rig,
+            message: format!(
+                "{bytes} bytes; a rig or calibration file is at most {MAX_DESCRIPTION_BYTES}"
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// A rig or calibration file's text, refused unread when it is too large
+/// or not a file.
+pub(crate) fn read_description(path: &Path) -> Result<String> {
+    let origin = path.display().to_string();
+    let read_error = |source| RigError::Read {
+        origin: origin.clone(),
+        source,
+    };
+    let metadata = std::fs::metadata(path).map_err(read_error)?;
+    if metadata.is_dir() {
+        return Err(read_error(std::io::Error::other("is a folder, not a file")));
+    }
+    check_description_size(metadata.len(), &origin)?;
+    std::fs::read_to_string(path).map_err(read_error)
+}
+
 impl Rig {
     /// Reads and validates a rig TOML file.
     pub fn load(path: &Path) -> Result<Rig> {
-        let origin = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| RigError::Read {
-            origin: origin.clone(),
-            source,
-        })?;
-        Rig::from_toml(&text, &origin)
+        Rig::from_toml(&read_description(path)?, &path.display().to_string())
     }
 
     /// Parses and validates a rig TOML text; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Rig> {
+        check_description_size(text.len() as u64, origin)?;
         file::rig_from_toml(text, origin)
     }
 

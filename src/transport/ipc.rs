@@ -312,12 +312,18 @@ impl RigSubscriber {
     }
 
     /// Moves every queued frame of every camera into `out` (pixels copied out
-    /// of shared memory). Returns how many were added.
+    /// of shared memory), one frame of each camera in turn: a backlog of
+    /// several triggers comes out in time order, not one camera's queue
+    /// after another's. Returns how many were added.
     pub fn receive_into(&mut self, out: &mut Vec<Frame>) -> usize {
         let before = out.len();
-        for (camera, (subscriber, _)) in self.subscribers.iter().enumerate() {
-            let counts = &mut self.counts[camera];
-            loop {
+        let mut draining = vec![true; self.subscribers.len()];
+        while draining.iter().any(|&d| d) {
+            for (camera, (subscriber, _)) in self.subscribers.iter().enumerate() {
+                if !draining[camera] {
+                    continue;
+                }
+                let counts = &mut self.counts[camera];
                 match subscriber.receive() {
                     Ok(Some(sample)) => {
                         match frame_of(camera, sample.user_header(), sample.payload()) {
@@ -328,7 +334,7 @@ impl RigSubscriber {
                             None => counts.malformed += 1,
                         }
                     }
-                    Ok(None) => break,
+                    Ok(None) => draining[camera] = false,
                     // A receive error (publisher gone mid-read) ends this
                     // camera's drain for now; the next call tries again.
                     Err(e) => {
@@ -336,7 +342,7 @@ impl RigSubscriber {
                             tracing::warn!("{}: receive failed: {e:?}", self.services[camera]);
                         }
                         counts.receive_errors += 1;
-                        break;
+                        draining[camera] = false;
                     }
                 }
             }
