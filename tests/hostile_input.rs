@@ -325,6 +325,17 @@ fn sigint_during_replay_finishes_the_sets_in_flight_and_writes_everything() -> R
     assert_eq!(summary["interrupted"], true);
     let reconstructed = summary["sets_reconstructed"].as_u64().context("count")?;
     assert!((1..60).contains(&reconstructed), "{reconstructed}");
+    // Every emitted set is accounted for; those queued behind the one being
+    // reconstructed failed as interrupted instead of keeping the user waiting.
+    let emitted = summary["sets_emitted"].as_u64().context("emitted")?;
+    let failed = summary["failed"].as_array().context("failed")?;
+    assert_eq!(emitted, reconstructed + failed.len() as u64, "{summary}");
+    assert!(
+        failed.iter().all(|f| f["reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("interrupted"))),
+        "{summary}"
+    );
     // Every reconstructed set is written, whole; the .rrd replaced the old one.
     let objs_written = std::fs::read_dir(&objs)?
         .filter(|e| {

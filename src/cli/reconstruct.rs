@@ -170,7 +170,7 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
         if s.stopped_at_max_sets {
             " (stopped at --max-sets)"
         } else if s.interrupted {
-            " (stopped by a signal; the sets in flight were finished)"
+            " (stopped by a signal: the set being reconstructed was finished, those after it are failed as interrupted)"
         } else {
             ""
         }

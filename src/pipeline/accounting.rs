@@ -79,6 +79,10 @@ pub enum SetFailure {
     /// The model failed on the set.
     #[error("reconstruction: {0}")]
     Reconstruction(String),
+    /// SIGINT or SIGTERM came before its reconstruction began; the run
+    /// stopped after the set being reconstructed.
+    #[error("interrupted (SIGINT/SIGTERM) before its reconstruction began")]
+    Interrupted,
     /// A sink failed on the set (or before it); the run stopped.
     #[error("not written: {0}")]
     Sink(String),

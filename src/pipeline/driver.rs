@@ -21,6 +21,7 @@ use nalgebra::Point3;
 use serde::Serialize;
 
 use super::accounting::{FailedSet, SetFailure, SinkTotals};
+use super::interrupt;
 use super::latest::{LatestSlot, Taken};
 use super::prepare::{Preparation, Prepared};
 use super::reconstruct::{Reconstructed, Reconstructor};
@@ -237,6 +238,17 @@ pub fn drive<S: FrameSource>(
                 }
             };
             while let Some(((set, truth), emitted)) = next() {
+                if interrupt::requested() {
+                    let stage = Stage::Failed(FailedSet {
+                        index: set.index,
+                        reference_ns: set.reference_ns,
+                        reason: SetFailure::Interrupted,
+                    });
+                    if to_model.send(stage).is_err() {
+                        break;
+                    }
+                    continue;
+                }
                 let index = set.index;
                 let prepared = span.in_scope(|| {
                     tracing::debug_span!("set", index)
@@ -265,6 +277,11 @@ pub fn drive<S: FrameSource>(
                             reason: SetFailure::Sink("a sink had failed before it".into()),
                         })
                     }
+                    Stage::Item(prepared) if interrupt::requested() => Stage::Failed(FailedSet {
+                        index: prepared.index,
+                        reference_ns: prepared.reference_ns,
+                        reason: SetFailure::Interrupted,
+                    }),
                     Stage::Item(prepared) => {
                         let index = prepared.index;
                         let done = span.in_scope(|| {

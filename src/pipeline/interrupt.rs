@@ -1,6 +1,7 @@
 //! SIGINT and SIGTERM as a request to stop: a program that asks for it
-//! (replay) stops reading, finishes the sets in flight, closes its outputs
-//! and writes its summary, instead of dying with them half written. (Live
+//! (replay) stops reading, finishes the set being reconstructed (the sets
+//! queued behind it fail as interrupted), closes its outputs and writes its
+//! summary, instead of dying with them half written. (Live
 //! runs notice signals through iceoryx2's node.)
 
 use std::sync::atomic::{AtomicBool, Ordering};
