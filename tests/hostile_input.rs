@@ -614,3 +614,31 @@ fn chunks_that_overlap_in_time_are_read_in_log_time_order() -> Result<()> {
     assert_eq!(synchronized(&recording)?, (60, 60, 0));
     Ok(())
 }
+
+#[test]
+fn a_camera_service_made_by_someone_else_with_other_settings_leaves_the_rest_of_the_rig_working()
+-> Result<()> {
+    use iceoryx2::prelude::*;
+    use tofu_rig::transport::ipc::{FrameHeader, RigSubscriber, create_node, service_name};
+    let mut rig = tofu_rig::rig::Rig::load(&common::rig_config("synthetic-8cam.toml"))?;
+    rig.name = format!("hostile-{}", std::process::id());
+    let node = create_node(&format!("hostile-test-{}", std::process::id()))?;
+    // An outside grabber with iceoryx2's default settings got there first.
+    let name = ServiceName::new(&service_name(&rig.name, "cam03"))
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let _foreign = node
+        .service_builder(&name)
+        .publish_subscribe::<[u8]>()
+        .user_header::<FrameHeader>()
+        .create()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let subscriber = RigSubscriber::open(&node, &rig)?;
+    let unavailable = subscriber.unavailable();
+    let reason = unavailable[3].as_deref().context("cam03 left out")?;
+    assert!(
+        reason.contains("cam03") && reason.contains("subscriber buffer"),
+        "{reason}"
+    );
+    assert_eq!(unavailable.iter().filter(|u| u.is_some()).count(), 1);
+    Ok(())
+}

@@ -271,6 +271,11 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary, rig: &Rig) {
         );
     }
     print_clocks(rig, &s.sync);
+    for camera in &s.cameras {
+        if let Some(reason) = &camera.unavailable {
+            println!("  camera `{}` left out: {reason}", camera.name);
+        }
+    }
     print_failed(&s.failed);
     print_left_out(&s.views_left_out);
     let views: Vec<String> = s
@@ -486,6 +491,11 @@ pub fn record_live(args: LiveRecordArgs) -> anyhow::Result<()> {
             counts.malformed,
             counts.receive_errors
         );
+    }
+    for (camera, reason) in rig.cameras.iter().zip(&report.unavailable) {
+        if let Some(reason) = reason {
+            println!("  camera `{}` left out: {reason}", camera.name);
+        }
     }
     Ok(())
 }

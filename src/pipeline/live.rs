@@ -76,6 +76,9 @@ pub struct LiveCamera {
     pub malformed: u64,
     /// Receives that failed (logged).
     pub receive_errors: u64,
+    /// Why its service could not be opened (the run went on without it).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub unavailable: Option<String>,
     /// Frames written to the recording.
     pub recorded: u64,
 }
@@ -201,6 +204,7 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
                 trigger_gaps: received.counts[c].trigger_gaps,
                 malformed: received_counts[c].malformed,
                 receive_errors: received_counts[c].receive_errors,
+                unavailable: source.subscriber.unavailable()[c].clone(),
                 recorded: driven.recorded.as_ref().map_or(0, |r| r[c]),
             })
             .collect(),

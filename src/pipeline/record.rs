@@ -82,6 +82,8 @@ pub struct LiveRecordReport {
     pub seconds: f64,
     /// Bytes of pixel data received.
     pub pixel_bytes: u64,
+    /// Per camera, why its service could not be opened (recorded without it).
+    pub unavailable: Vec<Option<String>>,
 }
 
 /// Why a live recording failed (what was written up to then is closed properly
@@ -126,6 +128,7 @@ pub fn record_live(
             stopped_by: received.stopped_by,
             seconds: received.seconds,
             pixel_bytes: received.pixel_bytes,
+            unavailable: subscriber.unavailable().to_vec(),
         })
     })
 }

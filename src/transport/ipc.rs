@@ -131,8 +131,15 @@ fn openservice(
         .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(|e| error(format!("cannot open or create: {e:?}")))
+        .map_err(|e| {
+            error(format!(
+                "cannot open or create ({e:?}): {SERVICE_SETTINGS} (docs/transport.md); a service created by another process with other settings must be recreated with these"
+            ))
+        })
 }
+
+/// The settings every camera service has, as an error message states them.
+const SERVICE_SETTINGS: &str = "tofu needs publish-subscribe with payload `[u8]` and user header `tofu_rig::FrameHeader` (40 bytes, alignment 8), room for at least 1 publisher and 4 subscribers, history 0, a subscriber buffer of at least 8 frames, safe overflow on";
 
 /// Raw pixel rows to publish, borrowed from the grabber's buffer.
 #[derive(Debug, Clone, Copy)]
@@ -273,29 +280,67 @@ type FrameSubscriber = Subscriber<ipc::Service, [u8], FrameHeader>;
 
 /// The receiving side: one subscriber per camera of a rig.
 pub struct RigSubscriber {
-    subscribers: Vec<(FrameSubscriber, FramePortFactory)>,
+    /// Per camera (rig order); `None` when its service could not be opened.
+    subscribers: Vec<Option<(FrameSubscriber, FramePortFactory)>>,
+    /// Per camera, why its service could not be opened.
+    unavailable: Vec<Option<String>>,
     /// Service names, rig order.
     services: Vec<String>,
     counts: Vec<ReceiveCounts>,
 }
 
 impl RigSubscriber {
-    /// Subscribes to every camera of `rig` (creating services not yet there).
+    /// Subscribes to every camera of `rig` (creating services not yet
+    /// there). A camera whose service cannot be opened (created by another
+    /// process with other settings) is left out with its reason, logged and
+    /// in [`RigSubscriber::unavailable`]; the rig fails only when fewer than
+    /// its minimum views remain.
     pub fn open(node: &Node<ipc::Service>, rig: &Rig) -> Result<RigSubscriber, TransportOpenError> {
         let mut subscribers = Vec::with_capacity(rig.cameras.len());
+        let mut unavailable = Vec::with_capacity(rig.cameras.len());
         for camera in &rig.cameras {
-            let service = openservice(node, &rig.name, &camera.name)?;
-            let subscriber = service
-                .subscriber_builder()
-                .buffer_size(SUBSCRIBER_BUFFER)
-                .create()
-                .map_err(|e| TransportOpenError {
-                    service: service_name(&rig.name, &camera.name),
-                    problem: format!("cannot create subscriber: {e:?}"),
-                })?;
-            subscribers.push((subscriber, service));
+            let opened = openservice(node, &rig.name, &camera.name).and_then(|service| {
+                let subscriber = service
+                    .subscriber_builder()
+                    .buffer_size(SUBSCRIBER_BUFFER)
+                    .create()
+                    .map_err(|e| TransportOpenError {
+                        service: service_name(&rig.name, &camera.name),
+                        problem: format!("cannot create subscriber: {e:?}"),
+                    })?;
+                Ok((subscriber, service))
+            });
+            match opened {
+                Ok(ports) => {
+                    subscribers.push(Some(ports));
+                    unavailable.push(None);
+                }
+                Err(e) => {
+                    tracing::warn!("camera `{}` left out: {e}", camera.name);
+                    subscribers.push(None);
+                    unavailable.push(Some(e.to_string()));
+                }
+            }
+        }
+        let open = subscribers.iter().filter(|s| s.is_some()).count();
+        if open < rig.min_views.max(1) {
+            let (camera, reason) = rig
+                .cameras
+                .iter()
+                .zip(&unavailable)
+                .find_map(|(c, r)| r.as_ref().map(|r| (c, r)))
+                .expect("a camera failed");
+            return Err(TransportOpenError {
+                service: service_name(&rig.name, &camera.name),
+                problem: format!(
+                    "only {open} of {} camera services open (the rig needs {}); the first that failed: {reason}",
+                    rig.cameras.len(),
+                    rig.min_views
+                ),
+            });
         }
         Ok(RigSubscriber {
+            unavailable,
             counts: vec![ReceiveCounts::default(); subscribers.len()],
             services: rig
                 .cameras
@@ -311,6 +356,11 @@ impl RigSubscriber {
         &self.counts
     }
 
+    /// Per camera (rig order), why its service could not be opened.
+    pub fn unavailable(&self) -> &[Option<String>] {
+        &self.unavailable
+    }
+
     /// Moves every queued frame of every camera into `out` (pixels copied out
     /// of shared memory), one frame of each camera in turn: a backlog of
     /// several triggers comes out in time order, not one camera's queue
@@ -319,7 +369,11 @@ impl RigSubscriber {
         let before = out.len();
         let mut draining = vec![true; self.subscribers.len()];
         while draining.iter().any(|&d| d) {
-            for (camera, (subscriber, _)) in self.subscribers.iter().enumerate() {
+            for (camera, ports) in self.subscribers.iter().enumerate() {
+                let Some((subscriber, _)) = ports else {
+                    draining[camera] = false;
+                    continue;
+                };
                 if !draining[camera] {
                     continue;
                 }
