@@ -38,19 +38,7 @@ fn rewritten_with(
         &common::repo_root().join("recordings/sample-8cam.mcap"),
         None,
     )?;
-    let rig = sample.rig().clone();
-    let (start_ns, _) = sample.time_span_ns().context("time span")?;
-    let format = ImageFormat::Jpeg { quality: 95 };
-    let mut writer = RecordingWriter::create(
-        path,
-        &rig,
-        &RecordingOptions {
-            image_format: format,
-            chunk_compression: ChunkCompression::None,
-            start_time_ns: start_ns,
-            sequence_is_trigger: true,
-        },
-    )?;
+    let mut writer = writer_like(path, &sample)?;
     for message in sample.messages(TimeRange::default())? {
         let frame = match message? {
             RecordedMessage::Frame(frame) => frame,
@@ -66,14 +54,48 @@ fn rewritten_with(
         let camera = frame.stamp.camera;
         let trigger = frame.stamp.trigger.context("the sample has triggers")?;
         let (trigger, exposure_ns) = fault(camera, (trigger, frame.stamp.exposure_ns));
-        let name = rig.cameras[camera].name.clone();
         let damaged = damage(camera, trigger, frame.image);
-        let image =
-            encode_image(format, name, exposure_ns, &damaged).map_err(anyhow::Error::msg)?;
-        writer.write_image(camera, trigger as u32, exposure_ns, &image)?;
+        write_frame(
+            &mut writer,
+            sample.rig(),
+            camera,
+            (trigger, exposure_ns),
+            &damaged,
+        )?;
     }
     writer.finish()?;
     Ok(Recording::open(path, None)?)
+}
+
+/// JPEGs pass through the writers of these tests unchanged.
+const FORMAT: ImageFormat = ImageFormat::Jpeg { quality: 95 };
+
+/// A writer at `path` for a recording of `sample`'s rig and start time.
+fn writer_like(path: &Path, sample: &Recording) -> Result<RecordingWriter> {
+    let (start_ns, _) = sample.time_span_ns().context("time span")?;
+    Ok(RecordingWriter::create(
+        path,
+        sample.rig(),
+        &RecordingOptions {
+            image_format: FORMAT,
+            chunk_compression: ChunkCompression::None,
+            start_time_ns: start_ns,
+            sequence_is_trigger: true,
+        },
+    )?)
+}
+
+/// One frame of `camera` written with its (trigger, exposure).
+fn write_frame(
+    writer: &mut RecordingWriter,
+    rig: &tofu_rig::rig::Rig,
+    camera: usize,
+    (trigger, exposure_ns): Stamp,
+    image: &ImageData,
+) -> Result<()> {
+    let name = rig.cameras[camera].name.clone();
+    let encoded = encode_image(FORMAT, name, exposure_ns, image).map_err(anyhow::Error::msg)?;
+    Ok(writer.write_image(camera, trigger as u32, exposure_ns, &encoded)?)
 }
 
 /// Emitted sets with all 8 views, emitted sets, skipped sets.
@@ -580,24 +602,10 @@ fn chunks_that_overlap_in_time_are_read_in_log_time_order() -> Result<()> {
     frames.sort_by_key(|f| (f.stamp.camera, f.stamp.exposure_ns));
     let dir = tempfile::tempdir()?;
     let path = dir.path().join("by-camera.mcap");
-    let format = ImageFormat::Jpeg { quality: 95 };
-    let (start_ns, _) = sample.time_span_ns().context("span")?;
-    let mut writer = RecordingWriter::create(
-        &path,
-        &rig,
-        &RecordingOptions {
-            image_format: format,
-            chunk_compression: ChunkCompression::None,
-            start_time_ns: start_ns,
-            sequence_is_trigger: true,
-        },
-    )?;
+    let mut writer = writer_like(&path, &sample)?;
     for f in &frames {
-        let name = rig.cameras[f.stamp.camera].name.clone();
-        let image = encode_image(format, name, f.stamp.exposure_ns, &f.image)
-            .map_err(anyhow::Error::msg)?;
-        let trigger = f.stamp.trigger.context("trigger")? as u32;
-        writer.write_image(f.stamp.camera, trigger, f.stamp.exposure_ns, &image)?;
+        let stamp = (f.stamp.trigger.context("trigger")?, f.stamp.exposure_ns);
+        write_frame(&mut writer, &rig, f.stamp.camera, stamp, &f.image)?;
     }
     writer.finish()?;
     let recording = Recording::open(&path, None)?;
