@@ -650,3 +650,34 @@ fn a_camera_service_made_by_someone_else_with_other_settings_leaves_the_rest_of_
     assert_eq!(unavailable.iter().filter(|u| u.is_some()).count(), 1);
     Ok(())
 }
+
+#[test]
+fn two_different_rig_attachments_are_not_silently_picked_from() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("two-rigs.mcap");
+    let shipped = std::fs::read_to_string(common::rig_config("synthetic-8cam.toml"))?;
+    let mut writer = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(&path)?))?;
+    for text in [
+        shipped.clone(),
+        shipped.replacen("fps = 30.0", "fps = 60.0", 1),
+    ] {
+        writer.attach(&mcap::Attachment {
+            log_time: 0,
+            create_time: 0,
+            name: "rig.toml".into(),
+            media_type: "application/toml".into(),
+            data: text.into_bytes().into(),
+        })?;
+    }
+    writer.finish()?;
+    drop(writer);
+    let error = Recording::open(&path, None)
+        .err()
+        .context("refused")?
+        .to_string();
+    assert!(
+        error.contains("two different `rig.toml` attachments"),
+        "{error}"
+    );
+    Ok(())
+}

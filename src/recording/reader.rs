@@ -4,7 +4,7 @@
 //! `rig.toml` attachment, or is given, and is then checked against the
 //! recording's calibration.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::Path;
 
 use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader};
@@ -514,8 +514,9 @@ struct RecordedCamera {
     camera_from_world: Option<Isometry3<f64>>,
 }
 
-/// The first calibration of each named camera and its pose from the first
-/// `/tf` message.
+/// The calibration of each named camera and its pose from `/tf`; a camera
+/// recorded with two different calibrations or poses is an error naming
+/// both (which one is right cannot be known).
 fn recorded_cameras(
     file: &mut dyn ReadSeek,
     summary: &mcap::Summary,
@@ -528,16 +529,29 @@ fn recorded_cameras(
     };
     let mut topics: Vec<String> = names.iter().map(|n| calibration_topic(n)).collect();
     topics.push(TF_TOPIC.to_string());
-    let messages = first_messages(file, summary, &topics).map_err(format)?;
+    let messages = messages_on(file, summary, &topics).map_err(format)?;
     let mut cameras: HashMap<String, RecordedCamera> = HashMap::new();
     for name in names {
-        if let Some(data) = messages.get(&calibration_topic(name)) {
+        let topic = calibration_topic(name);
+        for (n, data) in messages.get(&topic).into_iter().flatten().enumerate() {
             let calibration = CameraCalibration::decode(data.as_slice())
-                .map_err(|e| format(format!("topic `{}`: {e}", calibration_topic(name))))?;
-            cameras.entry(name.clone()).or_default().calibration = Some(calibration);
+                .map_err(|e| format(format!("topic `{topic}`: {e}")))?;
+            let entry = cameras.entry(name.clone()).or_default();
+            match &entry.calibration {
+                Some(first) if *first != calibration => {
+                    return Err(format(format!(
+                        "topic `{topic}`: camera `{name}` has two different calibrations (message 1 and message {}): K {:?} and {:?}",
+                        n + 1,
+                        first.k,
+                        calibration.k
+                    )));
+                }
+                Some(_) => {}
+                None => entry.calibration = Some(calibration),
+            }
         }
     }
-    if let Some(data) = messages.get(TF_TOPIC) {
+    for data in messages.get(TF_TOPIC).into_iter().flatten() {
         let transforms = FrameTransforms::decode(data.as_slice())
             .map_err(|e| format(format!("topic `{TF_TOPIC}`: {e}")))?;
         for transform in transforms.transforms {
@@ -584,35 +598,48 @@ fn recorded_cameras(
     Ok(cameras)
 }
 
-/// The body of the first message on each of `topics` present in the file.
-fn first_messages(
+/// The bodies of the messages on each of `topics` present in the file, in
+/// log-time order (reading stops once the index's message counts are met).
+fn messages_on(
     file: &mut dyn ReadSeek,
     summary: &mcap::Summary,
     topics: &[String],
-) -> Result<HashMap<String, Vec<u8>>, String> {
+) -> Result<HashMap<String, Vec<Vec<u8>>>, String> {
     let wanted: Vec<String> = summary
         .channels
         .values()
         .map(|c| c.topic.clone())
         .filter(|t| topics.contains(t))
         .collect();
-    let mut found = HashMap::new();
+    let mut found: HashMap<String, Vec<Vec<u8>>> = HashMap::new();
     if wanted.is_empty() {
         return Ok(found);
     }
-    let channels = summary
+    let channels: HashSet<u16> = summary
         .channels
         .iter()
         .filter(|(_, c)| wanted.contains(&c.topic))
         .map(|(&id, _)| id)
         .collect();
+    // Without statistics (a salvaged index), every chunk is read.
+    let expected: Option<u64> = summary.stats.as_ref().map(|s| {
+        channels
+            .iter()
+            .map(|id| s.channel_message_counts.get(id).copied().unwrap_or(0))
+            .sum()
+    });
+    let mut read = 0u64;
     // A damaged chunk here is reported when the messages are read.
     for message in ChunkMessages::new(file, summary, channels, TimeRange::default()).flatten() {
         let Some(channel) = summary.channels.get(&message.channel_id) else {
             continue;
         };
-        found.entry(channel.topic.clone()).or_insert(message.data);
-        if found.len() == wanted.len() {
+        found
+            .entry(channel.topic.clone())
+            .or_default()
+            .push(message.data);
+        read += 1;
+        if expected.is_some_and(|e| read >= e) {
             break;
         }
     }
@@ -773,27 +800,36 @@ fn read_rig_attachment(
     summary: &mcap::Summary,
     origin: &str,
 ) -> Result<Option<Rig>, RecordingOpenError> {
-    let Some(index) = summary
-        .attachment_indexes
-        .iter()
-        .find(|a| a.name == RIG_ATTACHMENT)
-    else {
-        return Ok(None);
-    };
     let format = |problem: String| RecordingOpenError::Format {
         path: origin.to_string(),
         problem,
     };
-    let buffer = read_span(file, index.offset, index.length)
-        .map_err(|e| format(format!("attachment `{RIG_ATTACHMENT}`: {e}")))?;
-    let local = mcap::records::AttachmentIndex {
-        offset: 0,
-        ..index.clone()
+    let mut texts: Vec<(u64, String)> = Vec::new();
+    for index in summary
+        .attachment_indexes
+        .iter()
+        .filter(|a| a.name == RIG_ATTACHMENT)
+    {
+        let buffer = read_span(file, index.offset, index.length)
+            .map_err(|e| format(format!("attachment `{RIG_ATTACHMENT}`: {e}")))?;
+        let local = mcap::records::AttachmentIndex {
+            offset: 0,
+            ..index.clone()
+        };
+        let attachment = mcap::read::attachment(&buffer, &local)
+            .map_err(|e| format(format!("attachment `{RIG_ATTACHMENT}`: {e}")))?;
+        let text = String::from_utf8(attachment.data.into_owned())
+            .map_err(|e| format(format!("attachment `{RIG_ATTACHMENT}`: {e}")))?;
+        texts.push((index.offset, text));
+    }
+    let Some((first_at, text)) = texts.first() else {
+        return Ok(None);
     };
-    let attachment = mcap::read::attachment(&buffer, &local)
-        .map_err(|e| format(format!("attachment `{RIG_ATTACHMENT}`: {e}")))?;
-    let text = std::str::from_utf8(&attachment.data)
-        .map_err(|e| format(format!("attachment `{RIG_ATTACHMENT}`: {e}")))?;
+    if let Some((other_at, _)) = texts.iter().find(|(_, other)| other != text) {
+        return Err(format(format!(
+            "two different `{RIG_ATTACHMENT}` attachments (at bytes {first_at} and {other_at})"
+        )));
+    }
     let rig = Rig::from_toml(text, &format!("{origin} attachment {RIG_ATTACHMENT}"))
         .map_err(|e| format(e.to_string()))?;
     Ok(Some(rig))
