@@ -15,9 +15,9 @@
 //!   its counter, an untriggered one cannot be placed and is dropped; both
 //!   are counted, and an outlier moves nothing on.
 //! - A trigger counter that disagrees with the camera's own exposure times
-//!   (a reset, a stuck counter) is re-anchored on them: its next trigger is
-//!   the previous one plus the frame periods elapsed; each re-anchoring is
-//!   counted.
+//!   by more than stamp jitter explains (a reset, a stuck counter) is
+//!   re-anchored on them: its next trigger is the previous one plus the
+//!   frame periods elapsed; each re-anchoring is counted.
 //! - Each camera's clock offset against the others (the median of its
 //!   stamps minus each set's median stamp) and its drift are estimated from
 //!   the sets it is in, reported, and taken out of its stamps before they
@@ -228,6 +228,11 @@ impl<T> OpenSet<T> {
 /// Samples of a camera's clock kept for its estimate.
 const CLOCK_SAMPLES: usize = 64;
 
+/// How far a counter may disagree with its camera's exposure times before it
+/// is re-anchored (at least two frame periods): more than stamp jitter,
+/// less than a reset or a garbage counter.
+const COUNTER_JITTER_NS: u64 = 250_000_000;
+
 /// What the synchronizer knows of one camera.
 #[derive(Debug, Clone, Default)]
 struct CameraState {
@@ -241,6 +246,9 @@ struct CameraState {
     newest_trigger: Option<u64>,
     /// Rig trigger = its counter + this.
     trigger_offset: i64,
+    /// Its counter's period as its exposure times show it, ns (a rig may
+    /// run at another rate than its description says).
+    counter_period_ns: Option<f64>,
     /// (set's median stamp, its stamp − that), ns, the newest last.
     clock_samples: VecDeque<(f64, f64)>,
     /// Median of the samples' offsets, ns.
@@ -406,17 +414,34 @@ impl<T> Synchronizer<T> {
         stamp: FrameStamp,
         outlier: bool,
     ) -> u64 {
-        let period = self.config.frame_period_ns.max(1) as i128;
         let state = &mut self.cameras[camera];
+        let period = state
+            .counter_period_ns
+            .map_or(self.config.frame_period_ns as i128, |p| p.round() as i128)
+            .max(1);
         let mapped = (counter as i128 + state.trigger_offset as i128).max(0) as u64;
         if outlier {
             return mapped;
         }
         if let Some((last_trigger, last_ns)) = state.last_trigger {
             let elapsed = stamp.exposure_ns as i128 - last_ns as i128;
-            let steps = (elapsed + period.signum() * period / 2).div_euclid(period);
+            let counted = mapped as i128 - last_trigger as i128;
+            // Software exposure stamps jitter by tens of milliseconds on a
+            // loaded host (95 ms measured under a parallel build), so a
+            // counter is only distrusted when it disagrees with the time by
+            // more than that can explain, or stands still while time moves.
+            let tolerance = (COUNTER_JITTER_NS as i128).max(2 * period);
+            let disagrees = (elapsed - counted * period).abs() > tolerance;
+            let stuck = counted == 0 && elapsed >= period / 2;
+            let steps = (elapsed + period / 2).div_euclid(period);
             let predicted = (last_trigger as i128 + steps).max(0) as u64;
-            if predicted != mapped {
+            if !disagrees && counted > 0 && elapsed > 0 {
+                // Follow the rate the counter actually runs at.
+                let observed = elapsed as f64 / counted as f64;
+                let estimate = state.counter_period_ns.get_or_insert(observed);
+                *estimate += 0.1 * (observed - *estimate);
+            }
+            if (disagrees || stuck) && predicted != mapped {
                 state.trigger_offset = predicted as i64 - counter as i64;
                 self.report.clocks[camera].trigger_resets += 1;
                 state.last_trigger = Some((predicted, stamp.exposure_ns));
@@ -974,6 +999,19 @@ mod tests {
         assert_eq!(sets.len(), 60);
         assert_eq!(report.clocks[1].trigger_resets, 0);
         assert_eq!(report.cameras[1].missing, 20);
+        // Nor is a camera stamped in software on a loaded host: every third
+        // stamp 95 ms late (measured under a parallel build), delivered in
+        // capture order.
+        let jitter = |c: usize, t: u64, mut s: FrameStamp| {
+            if c == 3 && t % 3 == 1 {
+                s.exposure_ns += 95_000_000;
+            }
+            Some(s)
+        };
+        let (sets, skipped, report) = rig_stream(true, Arrival::Live, jitter);
+        assert!(all_complete(&sets, &skipped), "{skipped:?}");
+        assert_eq!(report.clocks[3].trigger_resets, 0);
+        assert_eq!(report.cameras[3].duplicate, 0);
     }
 
     #[test]

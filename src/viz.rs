@@ -11,7 +11,10 @@
 //!   frame set (vertex colours = error against ground truth when known);
 //! - `world/levels/<l>`: Points3D of coarser levels (option);
 //! - `world/ground_truth`: Points3D of the true vertices (when known);
-//! - `metrics/…`: Scalars (latency per stage in ms, views, error in mm).
+//! - `metrics/…`: Scalars (latency per stage in ms, views, error in mm);
+//!   `metrics/transport/<camera>/refused`: frames refused for their header;
+//! - `transport/<camera>`: TextLog (warning) of the first refused frame of
+//!   each reason, with its header's values.
 //!
 //! Timelines: `frame` (frame-set index) and `capture_time` (exposure time of
 //! the set's first frame).
@@ -238,6 +241,14 @@ impl RerunLog {
         Ok(())
     }
 
+    /// A handle for the receiving side's notes, logged beside the sets.
+    pub fn notes(&self) -> RerunNotes {
+        RerunNotes {
+            stream: self.stream.clone(),
+            cameras: self.cameras.clone(),
+        }
+    }
+
     /// Writes everything out and closes the log; an .rrd gets its end
     /// (and footer) and takes its place.
     pub fn close(self) -> Result<()> {
@@ -251,5 +262,85 @@ impl RerunLog {
                 .with_context(|| format!("renaming {} to {}", partial.display(), path.display()))?;
         }
         Ok(())
+    }
+}
+
+/// Transport events of a live run, logged from the receiving thread
+/// (timeline `capture_time`: this host's clock when it was received).
+#[derive(Clone)]
+pub struct RerunNotes {
+    stream: rerun::RecordingStream,
+    cameras: Vec<String>,
+}
+
+impl RerunNotes {
+    /// A frame of `camera` refused: the running count, and the reason with
+    /// the header's values when `first` of its reason.
+    pub fn frame_refused(
+        &self,
+        camera: usize,
+        refused: u64,
+        first: Option<(&str, &str)>,
+    ) -> Result<()> {
+        let s = &self.stream;
+        let now_ns = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as i64);
+        s.set_time(
+            "capture_time",
+            rerun::TimeCell::from_timestamp_nanos_since_epoch(now_ns),
+        );
+        let name = &self.cameras[camera];
+        s.log(
+            format!("metrics/transport/{name}/refused"),
+            &rerun::Scalars::single(refused as f64),
+        )?;
+        if let Some((reason, detail)) = first {
+            s.log(
+                format!("transport/{name}"),
+                &rerun::TextLog::new(format!(
+                    "camera `{name}`: frame refused, {reason}: {detail}"
+                ))
+                .with_level(rerun::TextLogLevel::WARN),
+            )?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_refused_frame_is_logged_under_its_camera() {
+        let (stream, storage) = rerun::RecordingStreamBuilder::new("notes-test")
+            .memory()
+            .expect("memory stream");
+        let notes = RerunNotes {
+            stream: stream.clone(),
+            cameras: vec!["cam00".into(), "cam01".into()],
+        };
+        notes
+            .frame_refused(
+                1,
+                1,
+                Some(("exposure clock is not Unix time", "exposure_ns 5")),
+            )
+            .expect("logged");
+        notes.frame_refused(1, 2, None).expect("logged");
+        stream.flush_blocking().expect("flushed");
+        let mut entities = Vec::new();
+        for message in storage.take() {
+            if let rerun::log::LogMsg::ArrowMsg(_, arrow) = message {
+                let chunk = rerun::log::Chunk::from_arrow_msg(&arrow).expect("chunk");
+                for _ in 0..chunk.num_rows() {
+                    entities.push(chunk.entity_path().to_string());
+                }
+            }
+        }
+        let count = |path: &str| entities.iter().filter(|e| e.as_str() == path).count();
+        assert_eq!(count("/transport/cam01"), 1, "{entities:?}");
+        assert_eq!(count("/metrics/transport/cam01/refused"), 2, "{entities:?}");
     }
 }

@@ -652,6 +652,144 @@ fn a_camera_service_made_by_someone_else_with_other_settings_leaves_the_rest_of_
 }
 
 #[test]
+fn frames_whose_header_disagrees_are_counted_per_camera_with_their_reason() -> Result<()> {
+    use iceoryx2::prelude::*;
+    use tofu_rig::frame::PixelFormat;
+    use tofu_rig::transport::ipc::{
+        CameraPublisher, Delivery, FrameHeader, HAS_TRIGGER, HeaderProblem, MAX_SUBSCRIBERS,
+        RawPixels, RigSubscriber, SUBSCRIBER_BUFFER, create_node, service_name,
+    };
+    let mut rig = tofu_rig::rig::Rig::load(&common::rig_config("synthetic-8cam.toml"))?;
+    rig.name = format!("headers-{}", std::process::id());
+    let node = create_node(&format!("headers-test-{}", std::process::id()))?;
+    let mut subscriber = RigSubscriber::open(&node, &rig)?;
+    // cam03: an outside grabber with the right settings and wrong headers.
+    let name = ServiceName::new(&service_name(&rig.name, "cam03"))
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let service = node
+        .service_builder(&name)
+        .publish_subscribe::<[u8]>()
+        .user_header::<FrameHeader>()
+        .max_publishers(1)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .history_size(0)
+        .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+        .enable_safe_overflow(true)
+        .open()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let foreign = service
+        .publisher_builder()
+        .initial_max_slice_len(512 * 376 * 3)
+        .create()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let now_ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)?
+        .as_nanos() as u64;
+    let good = FrameHeader {
+        pixel_format: PixelFormat::Rgb8 as u32,
+        width: 512,
+        height: 376,
+        stride: 512 * 3,
+        flags: HAS_TRIGGER,
+        reserved: 0,
+        trigger: 0,
+        exposure_ns: now_ns,
+    };
+    let bad = [
+        (
+            FrameHeader {
+                stride: 512 * 3 + 4,
+                ..good
+            },
+            512 * 376 * 3,
+        ),
+        (
+            FrameHeader {
+                pixel_format: 7,
+                ..good
+            },
+            512 * 376 * 3,
+        ),
+        (
+            FrameHeader {
+                width: 256,
+                height: 188,
+                stride: 256 * 3,
+                ..good
+            },
+            256 * 188 * 3,
+        ),
+        // CLOCK_MONOTONIC: an hour since boot.
+        (
+            FrameHeader {
+                exposure_ns: 3_600_000_000_000,
+                ..good
+            },
+            512 * 376 * 3,
+        ),
+        (
+            FrameHeader {
+                exposure_ns: 3_600_000_000_000,
+                ..good
+            },
+            512 * 376 * 3,
+        ),
+    ];
+    for (header, bytes) in bad {
+        let mut sample = foreign
+            .loan_slice_uninit(bytes)
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        *sample.user_header_mut() = header;
+        sample
+            .write_from_fn(|_| 0u8)
+            .send()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    }
+    // cam00: tofu's own publisher, a good frame.
+    let publisher = CameraPublisher::create(&node, &rig, 0)?;
+    let pixels = vec![0u8; 512 * 376 * 3];
+    let image = RawPixels {
+        width: 512,
+        height: 376,
+        stride: 512 * 3,
+        format: PixelFormat::Rgb8,
+        pixels: &pixels,
+    };
+    publisher.publish(Some(0), now_ns, &image)?;
+
+    let mut deliveries = Vec::new();
+    subscriber.receive_into(&mut deliveries);
+    let frames: Vec<usize> = deliveries
+        .iter()
+        .filter_map(|d| match d {
+            Delivery::Frame(f) => Some(f.stamp.camera),
+            Delivery::Rejected(_) => None,
+        })
+        .collect();
+    assert_eq!(frames, vec![0], "the good frame of cam00 only");
+    let cam03 = &subscriber.counts()[3];
+    let refused: Vec<(HeaderProblem, u64)> =
+        cam03.rejected.iter().map(|(p, r)| (*p, r.frames)).collect();
+    assert_eq!(
+        refused,
+        vec![
+            (HeaderProblem::PixelFormat, 1),
+            (HeaderProblem::Size, 1),
+            (HeaderProblem::Resolution, 1),
+            (HeaderProblem::Clock, 2),
+        ]
+    );
+    let first = &cam03.rejected[&HeaderProblem::Resolution].first;
+    assert!(
+        first.contains("256×188") && first.contains("512×376"),
+        "{first}"
+    );
+    assert_eq!(cam03.frames, 0);
+    assert_eq!(subscriber.counts()[0].frames, 1);
+    Ok(())
+}
+
+#[test]
 fn two_different_rig_attachments_are_not_silently_picked_from() -> Result<()> {
     let dir = tempfile::tempdir()?;
     let path = dir.path().join("two-rigs.mcap");
@@ -677,6 +815,89 @@ fn two_different_rig_attachments_are_not_silently_picked_from() -> Result<()> {
         .to_string();
     assert!(
         error.contains("two different `rig.toml` attachments"),
+        "{error}"
+    );
+    Ok(())
+}
+
+/// The sample's calibration and pose messages and each camera's first image
+/// copied into a file without the rig attachment, with `extra` messages
+/// (topic, bytes) added.
+fn calibration_only_copy(path: &Path, extra: &[(&str, Vec<u8>)]) -> Result<()> {
+    let bytes = std::fs::read(common::repo_root().join(SAMPLE))?;
+    let mut writer = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(path)?))?;
+    let mut channels = std::collections::HashMap::new();
+    for message in mcap::MessageStream::new(&bytes)? {
+        let message = message?;
+        let topic = message.channel.topic.clone();
+        let first_image = topic.ends_with("/image") && !channels.contains_key(&topic);
+        if first_image || topic.ends_with("/calibration") || topic == "/tf" {
+            channels.insert(topic, message.channel.clone());
+            writer.write(&message)?;
+        }
+    }
+    for (topic, data) in extra {
+        writer.write(&mcap::Message {
+            channel: channels[*topic].clone(),
+            sequence: 1,
+            log_time: 1,
+            publish_time: 1,
+            data: std::borrow::Cow::Owned(data.clone()),
+        })?;
+    }
+    writer.finish()?;
+    Ok(())
+}
+
+#[test]
+fn a_camera_recorded_with_two_calibrations_or_poses_is_refused_naming_both() -> Result<()> {
+    use prost::Message as _;
+    use tofu_rig::recording::schemas::{CameraCalibration, FrameTransforms};
+    let bytes = std::fs::read(common::repo_root().join(SAMPLE))?;
+    let (mut calibration, mut transforms) = (None, None);
+    for message in mcap::MessageStream::new(&bytes)? {
+        let message = message?;
+        match message.channel.topic.as_str() {
+            "/cam02/calibration" => calibration = Some(CameraCalibration::decode(&*message.data)?),
+            "/tf" => transforms = Some(FrameTransforms::decode(&*message.data)?),
+            _ => {}
+        }
+    }
+    let dir = tempfile::tempdir()?;
+    // The copy alone opens, its rig from the recorded calibration.
+    let path = dir.path().join("calibrations.mcap");
+    calibration_only_copy(&path, &[])?;
+    assert_eq!(Recording::open(&path, None)?.rig().cameras.len(), 8);
+
+    let mut recalibrated = calibration.context("cam02 calibration")?;
+    recalibrated.k[0] += 5.0;
+    calibration_only_copy(
+        &path,
+        &[("/cam02/calibration", recalibrated.encode_to_vec())],
+    )?;
+    let error = Recording::open(&path, None)
+        .err()
+        .context("refused")?
+        .to_string();
+    assert!(
+        error.contains("camera `cam02` has two different calibrations") && error.contains("805"),
+        "{error}"
+    );
+
+    let mut moved = transforms.context("poses")?;
+    let cam05 = moved
+        .transforms
+        .iter_mut()
+        .find(|t| t.child_frame_id == "cam05")
+        .context("cam05 pose")?;
+    cam05.translation.as_mut().context("translation")?.x += 0.01;
+    calibration_only_copy(&path, &[("/tf", moved.encode_to_vec())])?;
+    let error = Recording::open(&path, None)
+        .err()
+        .context("refused")?
+        .to_string();
+    assert!(
+        error.contains("camera `cam05` has two different poses"),
         "{error}"
     );
     Ok(())

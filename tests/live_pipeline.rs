@@ -1,6 +1,7 @@
 //! `tofu live` against `rig-sim` over iceoryx2: a camera process that dies and
-//! comes back, the processor restarted (and killed) while the rig publishes,
-//! and live recordings stopped by signals stay complete and readable.
+//! comes back, a camera on the wrong clock, the processor restarted (and
+//! killed) while the rig publishes, and live recordings stopped by signals
+//! stay complete and readable.
 
 mod common;
 
@@ -47,6 +48,13 @@ fn succeeded(output: &std::process::Output, what: &str) -> Result<String> {
         String::from_utf8_lossy(&output.stderr)
     );
     Ok(stdout)
+}
+
+/// Waits for rig-sim, then for `tofu live`, both successful; live's stdout.
+fn both_finish(sim: &mut Reaped, live: &mut Reaped) -> Result<String> {
+    let limit = Duration::from_secs(120);
+    succeeded(&wait_with_deadline(sim, limit, "rig-sim")?, "rig-sim")?;
+    succeeded(&wait_with_deadline(live, limit, "tofu live")?, "tofu live")
 }
 
 fn signal(child: &Reaped, name: &str) -> Result<()> {
@@ -139,14 +147,7 @@ fn a_camera_that_goes_away_is_left_out_then_used_again() -> Result<()> {
             manifest.to_str().context("path")?,
         ],
     )?;
-    succeeded(
-        &wait_with_deadline(&mut sim, Duration::from_secs(120), "rig-sim")?,
-        "rig-sim",
-    )?;
-    let stdout = succeeded(
-        &wait_with_deadline(&mut live, Duration::from_secs(120), "tofu live")?,
-        "tofu live",
-    )?;
+    let stdout = both_finish(&mut sim, &mut live)?;
     assert!(stdout.contains("stopped by Idle"), "{stdout}");
 
     let summary = report(&report_path)?;
@@ -157,12 +158,14 @@ fn a_camera_that_goes_away_is_left_out_then_used_again() -> Result<()> {
         assert_eq!(
             as_u64(&sync["received"], "received")?,
             sent,
-            "camera {camera}"
+            "camera {camera}: {}",
+            summary["cameras"][camera]
         );
         assert_eq!(
             as_u64(&sync["in_sets"], "in sets")?,
             sent,
-            "camera {camera}"
+            "camera {camera}: {sync} {}",
+            summary["sync"]["clocks"][camera]
         );
         let recorded = as_u64(&summary["cameras"][camera]["recorded"], "recorded")?;
         assert_eq!(
@@ -197,6 +200,77 @@ fn a_camera_that_goes_away_is_left_out_then_used_again() -> Result<()> {
             .iter()
             .any(|&t| (STALL_AT..STALL_AT + STALL_FOR).contains(&t))
     );
+    Ok(())
+}
+
+#[test]
+fn a_camera_on_its_own_clock_is_refused_and_named_while_the_rig_goes_on() -> Result<()> {
+    const TRIGGERS: u64 = 20;
+    let dir = tempfile::tempdir()?;
+    let (rig, rig_path) = common::rig_of_its_own("synthetic-8cam.toml", "live-clock", dir.path())?;
+    let report_path = dir.path().join("live.json");
+    let rig_arg = rig_path.to_str().context("path")?;
+    let mut live = tofu(&[
+        "live",
+        "--rig",
+        rig_arg,
+        "--no-surface-sweep",
+        "--idle-timeout-s",
+        "2",
+        "--report",
+        report_path.to_str().context("path")?,
+        "--rrd",
+        dir.path().join("live.rrd").to_str().context("path")?,
+    ])?;
+    let mut sim = rig_sim(
+        &rig_path,
+        &[
+            "--triggers",
+            &TRIGGERS.to_string(),
+            "--fps",
+            "10",
+            "--free-running-clock",
+            "cam05",
+            "--wait-subscribers",
+            "1",
+            "--wait-timeout-s",
+            "60",
+        ],
+    )?;
+    let stdout = both_finish(&mut sim, &mut live)?;
+    assert!(
+        stdout.contains(&format!(
+            "camera `cam05`: {TRIGGERS} frames refused, exposure clock is not Unix time"
+        )),
+        "{stdout}"
+    );
+    let summary = report(&report_path)?;
+    for (camera, counts) in summary["cameras"]
+        .as_array()
+        .context("cameras")?
+        .iter()
+        .enumerate()
+    {
+        let refused = &counts["rejected"];
+        let received = as_u64(&summary["sync"]["cameras"][camera]["received"], "received")?;
+        if camera == 5 {
+            assert_eq!(as_u64(&refused["clock"]["frames"], "refused")?, TRIGGERS);
+            assert_eq!(received, 0);
+        } else {
+            assert!(
+                refused.as_object().is_some_and(|r| r.is_empty()),
+                "{counts}"
+            );
+            assert_eq!(received, TRIGGERS, "camera {}", rig.cameras[camera].name);
+        }
+    }
+    // The other seven cameras make every set.
+    assert_eq!(as_u64(&summary["sets_emitted"], "emitted")?, TRIGGERS);
+    assert_eq!(
+        as_u64(&summary["sync"]["incomplete_sets"], "incomplete")?,
+        TRIGGERS
+    );
+    assert!(as_u64(&summary["sets_reconstructed"], "reconstructed")? >= 1);
     Ok(())
 }
 

@@ -9,6 +9,7 @@ use tofu_rig::recording::{ChunkCompression, ImageFormat};
 use tofu_rig::rig::Rig;
 use tofu_rig::sync::SyncReport;
 use tofu_rig::tracking::TrackingCounts;
+use tofu_rig::transport::ipc::ReceiveCounts;
 
 use super::args::{ReconstructionArgs, RecordingArgs, SinkArgs, StopArgs, SummaryArgs, seconds};
 
@@ -79,9 +80,9 @@ pub struct LiveRecordArgs {
     quality: u8,
     #[command(flatten)]
     stop: StopArgs,
-    /// Frames buffered between receiving and writing.
-    #[arg(long, default_value_t = 64)]
-    queue: usize,
+    /// Frames buffered between receiving and writing [default: 2 s of the rig's frames].
+    #[arg(long)]
+    queue: Option<usize>,
     /// Chunk compression: lz4 (keeps up with raw frames), zstd (smaller) or none.
     #[arg(long, default_value = "lz4", value_parser = ["lz4", "zstd", "none"])]
     compression: String,
@@ -250,7 +251,7 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary, rig: &Rig) {
         "late",
         "unmatched",
         "trig gaps",
-        "malformed",
+        "refused",
         "rx errs",
         "recorded"
     );
@@ -265,8 +266,8 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary, rig: &Rig) {
             counts.late,
             counts.unmatched,
             camera.trigger_gaps,
-            camera.malformed,
-            camera.receive_errors,
+            camera.transport.rejected_frames(),
+            camera.transport.receive_errors,
             camera.recorded
         );
     }
@@ -275,6 +276,7 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary, rig: &Rig) {
         if let Some(reason) = &camera.unavailable {
             println!("  camera `{}` left out: {reason}", camera.name);
         }
+        print_refused(&camera.name, &camera.transport);
     }
     print_failed(&s.failed);
     print_left_out(&s.views_left_out);
@@ -293,6 +295,17 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary, rig: &Rig) {
     }
     if let Some(path) = &s.recording {
         println!("frames recorded into {path}");
+    }
+}
+
+/// Names each reason a camera's frames were refused for, with the first
+/// one's header values.
+fn print_refused(camera: &str, counts: &ReceiveCounts) {
+    for (problem, refused) in &counts.rejected {
+        println!(
+            "  camera `{camera}`: {} frames refused, {problem} (first: {})",
+            refused.frames, refused.first
+        );
     }
 }
 
@@ -454,7 +467,9 @@ pub fn record_live(args: LiveRecordArgs) -> anyhow::Result<()> {
     let options = LiveRecordOptions {
         image_format: image_format(&args.format, args.quality),
         stop: args.stop.stop_when()?,
-        queue_frames: args.queue,
+        queue_frames: args
+            .queue
+            .unwrap_or_else(|| tofu_rig::pipeline::record::record_queue_frames(&rig)),
         chunk_compression: match args.compression.as_str() {
             "zstd" => ChunkCompression::Zstd,
             "none" => ChunkCompression::None,
@@ -480,7 +495,7 @@ pub fn record_live(args: LiveRecordArgs) -> anyhow::Result<()> {
     );
     println!(
         "{:<10} {:>8} {:>13} {:>10} {:>14}",
-        "camera", "written", "trigger gaps", "malformed", "receive errors"
+        "camera", "written", "trigger gaps", "refused", "receive errors"
     );
     for (camera, counts) in rig.cameras.iter().zip(&report.cameras) {
         println!(
@@ -488,14 +503,20 @@ pub fn record_live(args: LiveRecordArgs) -> anyhow::Result<()> {
             camera.name,
             counts.written,
             counts.trigger_gaps,
-            counts.malformed,
-            counts.receive_errors
+            counts.received.rejected_frames(),
+            counts.received.receive_errors
         );
     }
-    for (camera, reason) in rig.cameras.iter().zip(&report.unavailable) {
+    for ((camera, reason), counts) in rig
+        .cameras
+        .iter()
+        .zip(&report.unavailable)
+        .zip(&report.cameras)
+    {
         if let Some(reason) = reason {
             println!("  camera `{}` left out: {reason}", camera.name);
         }
+        print_refused(&camera.name, &counts.received);
     }
     Ok(())
 }

@@ -12,6 +12,7 @@
 //! (with its reason) or replaced (live), and every frame is counted by the
 //! synchronizer.
 
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
@@ -34,6 +35,8 @@ use crate::model::config::TrackingSettings;
 use crate::recording::{ChunkCompression, ImageFormat};
 use crate::rig::Rig;
 use crate::sync::{SkippedSet, SyncConfig, SyncEvent, SyncReport, Synchronizer};
+use crate::transport::ipc::{HeaderProblem, Rejection};
+use crate::viz::RerunNotes;
 
 /// What a frame source delivers.
 #[derive(Debug)]
@@ -51,6 +54,8 @@ pub enum SourceEvent {
     },
     /// Something that could not be read; reading goes on.
     Unreadable(String),
+    /// A live frame refused for its header (counted by the transport).
+    Rejected(Rejection),
 }
 
 /// Where frames come from: a recording, a live rig, a network transport.
@@ -95,6 +100,10 @@ pub struct DriveSettings {
     pub record: Option<(std::path::PathBuf, usize)>,
     /// How often counters and memory are sampled.
     pub sample_every: Duration,
+    /// Receiving and recording come first: prepare and reconstruct (and
+    /// their compute threads) run at a lower CPU priority, so a busy model
+    /// or machine delays meshes, never frames (live).
+    pub capture_first: bool,
 }
 
 /// Counters and memory at one moment of a run.
@@ -198,6 +207,7 @@ pub fn drive<S: FrameSource>(
     let preparation = Preparation::new(rig, bundle, settings.sinks.keep());
     let mut reconstructor = Reconstructor::new(bundle, &preparation.rig, settings.tracking)?;
     let mut sinks = Sinks::open(&settings.sinks, &preparation.rig, bundle)?;
+    let notes = sinks.notes();
     let queue = settings.queue.max(1);
     let slot = LatestSlot::<Emitted>::default();
     let (to_prepare, from_source) = bounded::<Emitted>(queue);
@@ -207,7 +217,8 @@ pub fn drive<S: FrameSource>(
         bounded::<Frame>(settings.record.as_ref().map_or(1, |(_, q)| (*q).max(1)));
     let shared = Shared::default();
     let started = Instant::now();
-    let (preparation, slot, shared) = (&preparation, &slot, &shared);
+    let compute = Compute::new(settings.capture_first)?;
+    let (preparation, slot, shared, compute) = (&preparation, &slot, &shared, &compute);
 
     std::thread::scope(|scope| {
         let recording = settings.record.as_ref().map(|(path, _)| {
@@ -224,6 +235,9 @@ pub fn drive<S: FrameSource>(
         let newest = settings.handover == Handover::NewestWins;
         let inbox = (!newest).then_some(from_source);
         let preparing = scope.spawn(move || {
+            if settings.capture_first {
+                lower_this_threads_priority();
+            }
             let span = tracing::info_span!("prepare");
             let next = || -> Option<Emitted> {
                 match &inbox {
@@ -252,7 +266,7 @@ pub fn drive<S: FrameSource>(
                 let index = set.index;
                 let prepared = span.in_scope(|| {
                     tracing::debug_span!("set", index)
-                        .in_scope(|| preparation.prepare(set, emitted, truth))
+                        .in_scope(|| compute.run(|| preparation.prepare(set, emitted, truth)))
                 });
                 let stage = match prepared {
                     Ok(prepared) => Stage::Item(prepared),
@@ -266,6 +280,9 @@ pub fn drive<S: FrameSource>(
             slot.close();
         });
         let modelling = scope.spawn(move || {
+            if settings.capture_first {
+                lower_this_threads_priority();
+            }
             let span = tracing::info_span!("reconstruct");
             for stage in from_prepare {
                 let out = match stage {
@@ -286,7 +303,7 @@ pub fn drive<S: FrameSource>(
                         let index = prepared.index;
                         let done = span.in_scope(|| {
                             tracing::debug_span!("set", index)
-                                .in_scope(|| reconstructor.reconstruct(prepared))
+                                .in_scope(|| compute.run(|| reconstructor.reconstruct(prepared)))
                         });
                         match done {
                             Ok(done) => Stage::Item(done),
@@ -378,16 +395,24 @@ pub fn drive<S: FrameSource>(
             shared,
             skipped: Vec::new(),
             unreadable: Vec::new(),
+            notes,
+            refused: Default::default(),
             stopped: false,
             going: true,
         };
+        let mut waited_for_recorder = Duration::ZERO;
         let end = {
             let _stage = tracing::info_span!("source").entered();
             source.run(&mut |event| {
                 if let SourceEvent::Frame(frame) = &event {
                     shared.frames.fetch_add(1, Ordering::Relaxed);
-                    if recording_frames && to_recorder.send(frame.clone()).is_err() {
-                        return false; // the recorder failed; its error is reported below
+                    if recording_frames {
+                        let frame = frame.clone();
+                        let asked = Instant::now();
+                        if to_recorder.send(frame).is_err() {
+                            return false; // the recorder failed; its error is reported below
+                        }
+                        waited_for_recorder += asked.elapsed();
                     }
                 }
                 reader.event(event);
@@ -395,6 +420,12 @@ pub fn drive<S: FrameSource>(
             })
         };
         reader.finish();
+        if recording_frames {
+            tracing::info!(
+                "the source waited {:.3} s in all for the recorder's queue",
+                waited_for_recorder.as_secs_f64()
+            );
+        }
         let SourceStage {
             sync,
             skipped,
@@ -438,6 +469,60 @@ pub fn drive<S: FrameSource>(
     })
 }
 
+/// How much lower than the receiving threads the model's threads run when
+/// capture comes first (Linux nice levels: about a tenth of the CPU share
+/// against a thread at the normal level).
+const COMPUTE_NICENESS: i32 = 10;
+
+/// Where the parallel work of prepare and reconstruct runs: rayon's global
+/// pool, or with `capture_first` a pool as large whose threads run at a
+/// lower priority.
+enum Compute {
+    Global,
+    Background(rayon::ThreadPool),
+}
+
+impl Compute {
+    fn new(capture_first: bool) -> Result<Compute> {
+        if !capture_first {
+            return Ok(Compute::Global);
+        }
+        let pool = rayon::ThreadPoolBuilder::new()
+            .thread_name(|i| format!("compute-{i}"))
+            .start_handler(|_| lower_this_threads_priority())
+            .build()?;
+        Ok(Compute::Background(pool))
+    }
+
+    fn run<T: Send>(&self, work: impl FnOnce() -> T + Send) -> T {
+        match self {
+            Compute::Global => work(),
+            Compute::Background(pool) => pool.install(work),
+        }
+    }
+}
+
+/// Lowers the calling thread's CPU priority by [`COMPUTE_NICENESS`] (a
+/// thread's own nice level on Linux; elsewhere, or without permission,
+/// nothing changes and that is logged once).
+fn lower_this_threads_priority() {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: plain system calls on this thread's id, no memory shared.
+        let failed = unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            let current = libc::getpriority(libc::PRIO_PROCESS, tid);
+            libc::setpriority(libc::PRIO_PROCESS, tid, current + COMPUTE_NICENESS) != 0
+        };
+        if failed {
+            tracing::debug!(
+                "cannot lower a compute thread's priority: {}",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+}
+
 /// The source's side: frames into the synchronizer, emitted sets through
 /// the ground-truth join (when there is truth) to the hand-over, up to the
 /// set limit.
@@ -449,6 +534,10 @@ struct SourceStage<'a> {
     shared: &'a Shared,
     skipped: Vec<SkippedSet>,
     unreadable: Vec<String>,
+    /// Where refused frames are noted, when logging to rerun.
+    notes: Option<RerunNotes>,
+    /// Frames refused so far, per camera and reason.
+    refused: BTreeMap<(usize, HeaderProblem), u64>,
     /// The limit was reached.
     stopped: bool,
     /// False once nothing more is wanted from the source.
@@ -476,11 +565,38 @@ impl SourceStage<'_> {
                 self.unreadable.push(problem);
                 None
             }
+            SourceEvent::Rejected(rejection) => {
+                self.note_refused(&rejection);
+                None
+            }
         };
         self.hand_over(released.unwrap_or_default());
         let waiting = self.join.as_ref().map_or(0, |j| j.pending());
         if self.stopped && waiting == 0 {
             self.going = false;
+        }
+    }
+
+    /// A refused frame in rerun: its camera's count, and its reason the
+    /// first time. A failed note is logged, not fatal: the sets matter more.
+    fn note_refused(&mut self, rejection: &Rejection) {
+        let count = self
+            .refused
+            .entry((rejection.camera, rejection.problem))
+            .or_default();
+        *count += 1;
+        let first = *count == 1;
+        let Some(notes) = &self.notes else { return };
+        let refused = self
+            .refused
+            .iter()
+            .filter(|((camera, _), _)| *camera == rejection.camera)
+            .map(|(_, n)| n)
+            .sum();
+        let reason = rejection.problem.to_string();
+        let first = first.then_some((reason.as_str(), rejection.detail.as_str()));
+        if let Err(e) = notes.frame_refused(rejection.camera, refused, first) {
+            tracing::warn!("rerun: cannot log a refused frame: {e:#}");
         }
     }
 

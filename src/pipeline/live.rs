@@ -18,7 +18,7 @@ use serde::Serialize;
 
 use super::accounting::{FailedSet, LeftOutViews, StageLatencies};
 use super::driver::{DriveSettings, FrameSource, Handover, RunSample, SourceEvent, drive};
-use super::record::{Received, StopReason, StopWhen, receive_frames};
+use super::record::{Received, StopReason, StopWhen, receive_frames, record_queue_frames};
 use super::sinks::SinkSettings;
 use crate::model::bundle::ModelBundle;
 use crate::model::config::TrackingSettings;
@@ -26,7 +26,7 @@ use crate::rig::Rig;
 use crate::sync::{SyncConfig, SyncReport};
 use crate::temporal::TemporalFilter;
 use crate::tracking::TrackingCounts;
-use crate::transport::ipc::{self, RigSubscriber};
+use crate::transport::ipc::{self, Delivery, ReceiveCounts, RigSubscriber};
 
 /// What to run and where the results go.
 #[derive(Debug, Clone)]
@@ -42,8 +42,9 @@ pub struct LiveSettings {
     pub tracking: Option<TrackingSettings>,
     /// Also record every received frame (raw, LZ4 chunks) into this MCAP file.
     pub record: Option<PathBuf>,
-    /// Frames buffered for the recorder.
-    pub record_queue: usize,
+    /// Frames buffered for the recorder [default: 2 s of the rig's frames,
+    /// `record::record_queue_frames`].
+    pub record_queue: Option<usize>,
     /// How often counters and memory are sampled.
     pub sample_every: Duration,
 }
@@ -56,7 +57,7 @@ impl Default for LiveSettings {
             sinks: SinkSettings::default(),
             tracking: None,
             record: None,
-            record_queue: 64,
+            record_queue: None,
             sample_every: Duration::from_secs(10),
         }
     }
@@ -72,10 +73,10 @@ pub struct LiveCamera {
     pub name: String,
     /// Triggers skipped between consecutive frames (lost before or in transport).
     pub trigger_gaps: u64,
-    /// Frames whose header did not match their payload (dropped).
-    pub malformed: u64,
-    /// Receives that failed (logged).
-    pub receive_errors: u64,
+    /// What its service delivered: frames, frames refused for their header
+    /// (by reason, with the first one's values), failed receives.
+    #[serde(flatten)]
+    pub transport: ReceiveCounts,
     /// Why its service could not be opened (the run went on without it).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub unavailable: Option<String>,
@@ -159,7 +160,12 @@ impl FrameSource for RigSource<'_> {
             &self.node,
             &mut self.subscriber,
             self.stop,
-            &mut |frame| each(SourceEvent::Frame(frame)),
+            &mut |delivery| {
+                each(match delivery {
+                    Delivery::Frame(frame) => SourceEvent::Frame(frame),
+                    Delivery::Rejected(rejection) => SourceEvent::Rejected(rejection),
+                })
+            },
         ))
     }
 }
@@ -176,14 +182,15 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
     let drive_settings = DriveSettings {
         sync,
         handover: Handover::NewestWins,
+        capture_first: true,
         queue: 1,
         max_sets: None,
         sinks: settings.sinks.clone(),
         tracking: settings.tracking,
-        record: settings
-            .record
-            .clone()
-            .map(|path| (path, settings.record_queue)),
+        record: settings.record.clone().map(|path| {
+            let queue = settings.record_queue;
+            (path, queue.unwrap_or_else(|| record_queue_frames(rig)))
+        }),
         sample_every: settings.sample_every,
     };
     let mut source = RigSource::open(rig, &settings.stop)?;
@@ -202,8 +209,7 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
             .map(|(c, camera)| LiveCamera {
                 name: camera.name.clone(),
                 trigger_gaps: received.counts[c].trigger_gaps,
-                malformed: received_counts[c].malformed,
-                receive_errors: received_counts[c].receive_errors,
+                transport: received_counts[c].clone(),
                 unavailable: source.subscriber.unavailable()[c].clone(),
                 recorded: driven.recorded.as_ref().map_or(0, |r| r[c]),
             })

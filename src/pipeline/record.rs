@@ -17,7 +17,7 @@ use crate::recording::{
     encode_image,
 };
 use crate::rig::Rig;
-use crate::transport::ipc::{self, RigSubscriber, TransportOpenError};
+use crate::transport::ipc::{self, Delivery, ReceiveCounts, RigSubscriber, TransportOpenError};
 
 /// When a live recording stops (whichever comes first; SIGINT/SIGTERM always).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -39,8 +39,21 @@ pub struct LiveRecordOptions {
     pub stop: StopWhen,
     /// How chunks are compressed (LZ4 keeps up with raw frames live).
     pub chunk_compression: ChunkCompression,
-    /// Frames buffered between the receiving and the writing thread.
+    /// Frames buffered between the receiving and the writing thread
+    /// (default: [`record_queue_frames`]).
     pub queue_frames: usize,
+}
+
+/// The recorder's queue by default: this long of the rig's frames, so that
+/// a writer held up by a loaded machine (a parallel build, a model using every
+/// core) catches up instead of the frames being overwritten in shared
+/// memory. Memory is spent only while the writer is behind.
+pub const RECORD_BUFFER: Duration = Duration::from_secs(2);
+
+/// Frames in [`RECORD_BUFFER`] of `rig` (every camera at its frame rate).
+pub fn record_queue_frames(rig: &Rig) -> usize {
+    let frames = rig.cameras.len() as f64 * rig.fps * RECORD_BUFFER.as_secs_f64();
+    (frames.ceil() as usize).max(1)
 }
 
 /// Why recording stopped.
@@ -59,16 +72,15 @@ pub enum StopReason {
 }
 
 /// Per-camera accounting of a live recording.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct LiveCameraCounts {
     /// Frames written.
     pub written: u64,
     /// Triggers skipped between consecutive frames (lost before or in transport).
     pub trigger_gaps: u64,
-    /// Frames whose header did not match their payload (dropped).
-    pub malformed: u64,
-    /// Receives that failed (logged).
-    pub receive_errors: u64,
+    /// What its service delivered: frames, frames refused for their header
+    /// (by reason), failed receives.
+    pub received: ReceiveCounts,
 }
 
 /// What a live recording did.
@@ -112,16 +124,22 @@ pub fn record_live(
     std::thread::scope(|scope| {
         let writing = scope
             .spawn(move || write_frames(path, rig, format, options.chunk_compression, receiver));
-        let received = receive_frames(&node, &mut subscriber, &options.stop, &mut |frame| {
-            sender.send(frame).is_ok()
-        });
+        let received =
+            receive_frames(
+                &node,
+                &mut subscriber,
+                &options.stop,
+                &mut |delivery| match delivery {
+                    Delivery::Frame(frame) => sender.send(frame).is_ok(),
+                    Delivery::Rejected(_) => true, // counted by the subscriber
+                },
+            );
         drop(sender);
         let written = writing.join().expect("the writer thread does not panic")?;
         let mut counts = received.counts;
         for (camera, count) in counts.iter_mut().enumerate() {
             count.written = written[camera];
-            count.malformed = subscriber.counts()[camera].malformed;
-            count.receive_errors = subscriber.counts()[camera].receive_errors;
+            count.received = subscriber.counts()[camera].clone();
         }
         Ok(LiveRecordReport {
             cameras: counts,
@@ -141,17 +159,18 @@ pub struct Received {
     pub seconds: f64,
     /// Bytes of raw pixels received.
     pub pixel_bytes: u64,
-    /// Per camera: trigger gaps (`written` and `malformed` left to the caller).
+    /// Per camera: trigger gaps (`written` and `received` left to the caller).
     pub counts: Vec<LiveCameraCounts>,
 }
 
-/// Drains the rig's shared-memory queues into `on_frame` until `stop` says
-/// so, a signal arrives, or `on_frame` returns false (its consumer is gone).
+/// Drains the rig's shared-memory queues into `on_delivery` until `stop`
+/// says so, a signal arrives, or `on_delivery` returns false (its consumer
+/// is gone).
 pub(crate) fn receive_frames(
     node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
     subscriber: &mut RigSubscriber,
     stop: &StopWhen,
-    on_frame: &mut dyn FnMut(Frame) -> bool,
+    on_delivery: &mut dyn FnMut(Delivery) -> bool,
 ) -> Received {
     let cameras = subscriber.counts().len();
     let mut counts = vec![LiveCameraCounts::default(); cameras];
@@ -170,21 +189,25 @@ pub(crate) fn receive_frames(
         if consumer_gone {
             break StopReason::ConsumerFailed;
         }
+        // A refused frame is activity too: the idle timeout and the
+        // duration run from it, so a rig whose every frame is refused ends.
         if subscriber.receive_into(&mut batch) > 0 {
             last_frame = Instant::now();
             first_frame.get_or_insert(last_frame);
         }
-        for frame in batch.drain(..) {
-            let camera = frame.stamp.camera;
-            received[camera] += 1;
-            if let (Some(trigger), Some(last)) = (frame.stamp.trigger, last_trigger[camera]) {
-                counts[camera].trigger_gaps += trigger.saturating_sub(last + 1);
+        for delivery in batch.drain(..) {
+            if let Delivery::Frame(frame) = &delivery {
+                let camera = frame.stamp.camera;
+                received[camera] += 1;
+                if let (Some(trigger), Some(last)) = (frame.stamp.trigger, last_trigger[camera]) {
+                    counts[camera].trigger_gaps += trigger.saturating_sub(last + 1);
+                }
+                last_trigger[camera] = frame.stamp.trigger.or(last_trigger[camera]);
+                if let crate::frame::ImageData::Raw { data, .. } = &frame.image {
+                    pixel_bytes += data.len() as u64;
+                }
             }
-            last_trigger[camera] = frame.stamp.trigger.or(last_trigger[camera]);
-            if let crate::frame::ImageData::Raw { data, .. } = &frame.image {
-                pixel_bytes += data.len() as u64;
-            }
-            if !consumer_gone && !on_frame(frame) {
+            if !consumer_gone && !on_delivery(delivery) {
                 consumer_gone = true;
             }
         }

@@ -146,6 +146,7 @@ pub fn replay(
     let drive_settings = DriveSettings {
         sync,
         handover: Handover::InOrder,
+        capture_first: false,
         queue: settings.queue,
         max_sets: settings.max_sets,
         sinks: settings.sinks.clone(),

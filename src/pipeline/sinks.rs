@@ -153,6 +153,11 @@ impl<'a> Sinks<'a> {
         })
     }
 
+    /// The rerun log's handle for notes from the receiving side, if logging.
+    pub fn notes(&self) -> Option<crate::viz::RerunNotes> {
+        self.rerun.as_ref().map(RerunLog::notes)
+    }
+
     /// Records a set that was not reconstructed.
     pub fn fail(&mut self, failed: FailedSet) {
         self.totals.failed.push(failed);

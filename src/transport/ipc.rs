@@ -1,17 +1,23 @@
 //! Live frames over iceoryx2 shared memory: one publish-subscribe service per
 //! camera, a `#[repr(C)]` header and the pixel bytes as a dynamic slice.
 //!
-//! Service contract (both sides open or create the service with these
-//! settings, so either may start first):
-//! - name `tofu/<rig>/<camera>/frames` ([`service_name`]);
+//! Service contract (docs/transport.md states it for other languages; both
+//! sides open or create the service with these settings, so either may start
+//! first):
+//! - name `tofu/<rig>/<camera>/frames` ([`service_name`]): the service alone
+//!   says which camera a frame is from;
 //! - payload `[u8]` (pixel rows, `stride · height` bytes) with user header
-//!   [`FrameHeader`] (type name `tofu_rig::FrameHeader`);
+//!   [`FrameHeader`] (type name [`HEADER_TYPE_NAME`], versioned: a header of
+//!   another layout is another type, refused when the service is opened);
 //! - 1 publisher, up to [`MAX_SUBSCRIBERS`] subscribers, no history;
 //! - each subscriber queues [`SUBSCRIBER_BUFFER`] frames; when full, the
 //!   oldest is overwritten (safe overflow): a slow consumer sees the newest
 //!   frames, and what it missed shows as a gap in the trigger counter;
 //! - the publisher's slices start at the camera's `width · height · 3` bytes
 //!   and grow (power of two) for larger frames.
+//!
+//! A frame whose header disagrees with its payload or its camera is not
+//! handed on; it is counted per camera with a [`HeaderProblem`].
 //!
 //! iceoryx2 `ipc::Service` ports are not `Send`: run the receive loop on its
 //! own thread and hand frames on.
@@ -22,6 +28,11 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::PortFactory;
 
+use std::collections::BTreeMap;
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use serde::Serialize;
+
 use crate::frame::{Frame, FrameStamp, ImageData, PixelFormat};
 use crate::rig::Rig;
 
@@ -30,28 +41,40 @@ pub const MAX_SUBSCRIBERS: usize = 4;
 /// Frames queued per subscriber before the oldest is overwritten.
 pub const SUBSCRIBER_BUFFER: usize = 8;
 
-const HAS_TRIGGER: u32 = 1;
+/// The header's iceoryx2 type name; its suffix is the layout's version,
+/// changed with any change of the layout or of a field's meaning.
+pub const HEADER_TYPE_NAME: &str = "tofu_rig::FrameHeader.v1";
 
-/// The fixed-size header in front of every frame's pixels.
+/// `flags` bit 0: `trigger` is valid.
+pub const HAS_TRIGGER: u32 = 1;
+
+/// Exposure stamps further than this from the receiving host's clock are not
+/// Unix-epoch time (a monotonic or free-running clock): refused, so that a
+/// recording's times are never in 1970. A day leaves room for any offset a
+/// real clock has (TAI vs UTC, an unsynchronized host).
+pub const MAX_CLOCK_DIFFERENCE_NS: u64 = 86_400 * 1_000_000_000;
+
+/// The fixed-size header in front of every frame's pixels (40 bytes,
+/// alignment 8, no padding).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("tofu_rig::FrameHeader")]
+#[type_name("tofu_rig::FrameHeader.v1")]
 pub struct FrameHeader {
-    /// Camera index in the rig.
-    pub camera_index: u32,
-    /// [`PixelFormat`] as u32.
+    /// [`PixelFormat`] as u32: 0 rgb8, 1 bgr8, 2 mono8.
     pub pixel_format: u32,
     /// Columns.
     pub width: u32,
     /// Rows.
     pub height: u32,
-    /// Bytes per row.
+    /// Bytes per row (at least `width · bytes per pixel`).
     pub stride: u32,
-    /// Bit 0: `trigger` is valid.
+    /// Bit 0 ([`HAS_TRIGGER`]): `trigger` is valid; other bits are 0.
     pub flags: u32,
-    /// Hardware trigger / frame counter.
+    /// 0 (room for a later field of this version).
+    pub reserved: u32,
+    /// Hardware trigger / frame counter: +1 per frame period.
     pub trigger: u64,
-    /// Exposure time, ns since the Unix epoch (the camera's clock).
+    /// Start of exposure, ns since the Unix epoch (UTC, the camera's clock).
     pub exposure_ns: u64,
 }
 
@@ -139,7 +162,7 @@ fn openservice(
 }
 
 /// The settings every camera service has, as an error message states them.
-const SERVICE_SETTINGS: &str = "tofu needs publish-subscribe with payload `[u8]` and user header `tofu_rig::FrameHeader` (40 bytes, alignment 8), room for at least 1 publisher and 4 subscribers, history 0, a subscriber buffer of at least 8 frames, safe overflow on";
+const SERVICE_SETTINGS: &str = "tofu needs publish-subscribe with payload `[u8]` (type name `u8`) and user header `tofu_rig::FrameHeader.v1` (40 bytes, alignment 8), room for at least 1 publisher and 4 subscribers, history 0, a subscriber buffer of at least 8 frames, safe overflow on";
 
 /// Raw pixel rows to publish, borrowed from the grabber's buffer.
 #[derive(Debug, Clone, Copy)]
@@ -248,12 +271,12 @@ impl CameraPublisher {
             .loan_slice_uninit(pixels.len())
             .map_err(|e| transport(format!("cannot loan {} bytes: {e:?}", pixels.len())))?;
         *sample.user_header_mut() = FrameHeader {
-            camera_index: camera as u32,
             pixel_format: format as u32,
             width,
             height,
             stride,
             flags: if trigger.is_some() { HAS_TRIGGER } else { 0 },
+            reserved: 0,
             trigger: trigger.unwrap_or(0),
             exposure_ns,
         };
@@ -264,16 +287,91 @@ impl CameraPublisher {
     }
 }
 
+/// Why a received frame was not handed on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeaderProblem {
+    /// `pixel_format` is not a known format.
+    PixelFormat,
+    /// Width, height, stride and payload length do not agree.
+    Size,
+    /// The image is not the camera's calibrated resolution.
+    Resolution,
+    /// `exposure_ns` is not Unix-epoch time (further than
+    /// [`MAX_CLOCK_DIFFERENCE_NS`] from this host's clock).
+    Clock,
+    /// `flags` bits or `reserved` set that this version does not define.
+    UnknownFields,
+}
+
+impl std::fmt::Display for HeaderProblem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            HeaderProblem::PixelFormat => "unknown pixel format",
+            HeaderProblem::Size => "size disagrees with the payload",
+            HeaderProblem::Resolution => "not the calibrated resolution",
+            HeaderProblem::Clock => "exposure clock is not Unix time",
+            HeaderProblem::UnknownFields => "unknown flags or reserved fields",
+        })
+    }
+}
+
+/// A frame refused for its header.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Rejection {
+    /// Camera (rig index).
+    pub camera: usize,
+    /// Why.
+    pub problem: HeaderProblem,
+    /// The header's values that show it.
+    pub detail: String,
+}
+
+/// What a receive gives: a frame, or a frame refused for its header.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Delivery {
+    /// A frame whose header agrees with its payload and camera.
+    Frame(Frame),
+    /// A refused frame.
+    Rejected(Rejection),
+}
+
+/// Frames of one reason refused, and the first one's detail.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct RejectedFrames {
+    /// How many.
+    pub frames: u64,
+    /// The first one's header values.
+    pub first: String,
+}
+
 /// What one camera's service delivered.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize)]
 pub struct ReceiveCounts {
     /// Frames received and handed on.
     pub frames: u64,
-    /// Frames whose header disagrees with their service or payload (dropped).
-    pub malformed: u64,
+    /// Frames refused for their header, by reason.
+    pub rejected: BTreeMap<HeaderProblem, RejectedFrames>,
     /// Receives that failed (a publisher gone mid-read…); the first of each
     /// camera is logged as a warning naming the camera and the error.
     pub receive_errors: u64,
+}
+
+impl ReceiveCounts {
+    /// Frames refused for their header, all reasons.
+    pub fn rejected_frames(&self) -> u64 {
+        self.rejected.values().map(|r| r.frames).sum()
+    }
+
+    fn reject(&mut self, problem: HeaderProblem, detail: &str) {
+        self.rejected
+            .entry(problem)
+            .and_modify(|r| r.frames += 1)
+            .or_insert_with(|| RejectedFrames {
+                frames: 1,
+                first: detail.to_string(),
+            });
+    }
 }
 
 type FrameSubscriber = Subscriber<ipc::Service, [u8], FrameHeader>;
@@ -286,6 +384,8 @@ pub struct RigSubscriber {
     unavailable: Vec<Option<String>>,
     /// Service names, rig order.
     services: Vec<String>,
+    /// Calibrated (width, height), rig order.
+    resolutions: Vec<(u32, u32)>,
     counts: Vec<ReceiveCounts>,
 }
 
@@ -347,6 +447,11 @@ impl RigSubscriber {
                 .iter()
                 .map(|c| service_name(&rig.name, &c.name))
                 .collect(),
+            resolutions: rig
+                .cameras
+                .iter()
+                .map(|c| (c.resolution.width, c.resolution.height))
+                .collect(),
             subscribers,
         })
     }
@@ -361,12 +466,14 @@ impl RigSubscriber {
         &self.unavailable
     }
 
-    /// Moves every queued frame of every camera into `out` (pixels copied out
-    /// of shared memory), one frame of each camera in turn: a backlog of
+    /// Moves every queued frame of every camera into `out` (pixels copied
+    /// out of shared memory), one frame of each camera in turn: a backlog of
     /// several triggers comes out in time order, not one camera's queue
-    /// after another's. Returns how many were added.
-    pub fn receive_into(&mut self, out: &mut Vec<Frame>) -> usize {
+    /// after another's. Frames refused for their header come out as
+    /// [`Delivery::Rejected`] (and are counted). Returns how many were added.
+    pub fn receive_into(&mut self, out: &mut Vec<Delivery>) -> usize {
         let before = out.len();
+        let now_ns = unix_now_ns();
         let mut draining = vec![true; self.subscribers.len()];
         while draining.iter().any(|&d| d) {
             for (camera, ports) in self.subscribers.iter().enumerate() {
@@ -380,12 +487,32 @@ impl RigSubscriber {
                 let counts = &mut self.counts[camera];
                 match subscriber.receive() {
                     Ok(Some(sample)) => {
-                        match frame_of(camera, sample.user_header(), sample.payload()) {
-                            Some(frame) => {
+                        let expected = self.resolutions[camera];
+                        match frame_of(
+                            camera,
+                            expected,
+                            now_ns,
+                            sample.user_header(),
+                            sample.payload(),
+                        ) {
+                            Ok(frame) => {
                                 counts.frames += 1;
-                                out.push(frame);
+                                out.push(Delivery::Frame(frame));
                             }
-                            None => counts.malformed += 1,
+                            Err((problem, detail)) => {
+                                if counts.rejected_frames() == 0 {
+                                    tracing::warn!(
+                                        "{}: frame refused, {problem}: {detail}",
+                                        self.services[camera]
+                                    );
+                                }
+                                counts.reject(problem, &detail);
+                                out.push(Delivery::Rejected(Rejection {
+                                    camera,
+                                    problem,
+                                    detail,
+                                }));
+                            }
                         }
                     }
                     Ok(None) => draining[camera] = false,
@@ -405,26 +532,84 @@ impl RigSubscriber {
     }
 }
 
-/// A frame from a header and payload, if they agree with each other and with
-/// the service's camera.
-fn frame_of(camera: usize, header: &FrameHeader, payload: &[u8]) -> Option<Frame> {
-    let format = PixelFormat::from_u32(header.pixel_format)?;
-    let row = header.width as usize * format.bytes_per_pixel();
-    let consistent = header.camera_index as usize == camera
-        && header.width > 0
-        && header.height > 0
-        && header.stride as usize >= row
-        && payload.len() == header.stride as usize * header.height as usize;
-    consistent.then(|| Frame {
+fn unix_now_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// A frame from a header and payload, if they agree with each other, with
+/// the camera's calibrated resolution `expected` and with the receiving
+/// host's clock; else the problem and the values that show it.
+fn frame_of(
+    camera: usize,
+    expected: (u32, u32),
+    now_ns: u64,
+    header: &FrameHeader,
+    payload: &[u8],
+) -> Result<Frame, (HeaderProblem, String)> {
+    let FrameHeader {
+        pixel_format,
+        width,
+        height,
+        stride,
+        flags,
+        reserved,
+        trigger,
+        exposure_ns,
+    } = *header;
+    let format = PixelFormat::from_u32(pixel_format).ok_or_else(|| {
+        (
+            HeaderProblem::PixelFormat,
+            format!("pixel_format {pixel_format} (0 rgb8, 1 bgr8, 2 mono8)"),
+        )
+    })?;
+    if flags & !HAS_TRIGGER != 0 || reserved != 0 {
+        return Err((
+            HeaderProblem::UnknownFields,
+            format!("flags {flags:#x} (only bit 0 is defined), reserved {reserved} (must be 0)"),
+        ));
+    }
+    let row = width as usize * format.bytes_per_pixel();
+    let needed = stride as usize * height as usize;
+    if width == 0 || height == 0 || (stride as usize) < row || payload.len() != needed {
+        return Err((
+            HeaderProblem::Size,
+            format!(
+                "{width}×{height} {} with stride {stride} (rows of at least {row} bytes) needs {needed} payload bytes, got {}",
+                format.encoding(),
+                payload.len()
+            ),
+        ));
+    }
+    if (width, height) != expected {
+        return Err((
+            HeaderProblem::Resolution,
+            format!(
+                "{width}×{height}, the camera is calibrated at {}×{}",
+                expected.0, expected.1
+            ),
+        ));
+    }
+    if now_ns.abs_diff(exposure_ns) > MAX_CLOCK_DIFFERENCE_NS {
+        return Err((
+            HeaderProblem::Clock,
+            format!(
+                "exposure_ns {exposure_ns} is {:.0} s from this host's Unix time {now_ns}",
+                now_ns.abs_diff(exposure_ns) as f64 * 1e-9
+            ),
+        ));
+    }
+    Ok(Frame {
         stamp: FrameStamp {
             camera,
-            trigger: (header.flags & HAS_TRIGGER != 0).then_some(header.trigger),
-            exposure_ns: header.exposure_ns,
+            trigger: (flags & HAS_TRIGGER != 0).then_some(trigger),
+            exposure_ns,
         },
         image: ImageData::Raw {
-            width: header.width,
-            height: header.height,
-            stride: header.stride,
+            width,
+            height,
+            stride,
             format,
             data: payload.to_vec(),
         },
@@ -443,32 +628,82 @@ mod tests {
     }
 
     #[test]
-    fn inconsistent_headers_are_rejected() {
+    fn the_type_name_is_the_versioned_one() {
+        use iceoryx2::prelude::ZeroCopySend;
+        assert_eq!(unsafe { FrameHeader::type_name() }, HEADER_TYPE_NAME);
+    }
+
+    #[test]
+    fn headers_that_disagree_are_refused_with_their_reason() {
+        let now = 1_800_000_000_000_000_000;
         let header = FrameHeader {
-            camera_index: 1,
             pixel_format: PixelFormat::Rgb8 as u32,
             width: 2,
             height: 2,
             stride: 6,
             flags: HAS_TRIGGER,
+            reserved: 0,
             trigger: 7,
-            exposure_ns: 100,
+            exposure_ns: now - 5_000_000,
         };
-        let frame = frame_of(1, &header, &[0; 12]).expect("consistent");
-        assert_eq!(frame.stamp.trigger, Some(7));
-        assert!(frame_of(0, &header, &[0; 12]).is_none(), "wrong camera");
-        assert!(frame_of(1, &header, &[0; 11]).is_none(), "short payload");
-        assert!(
-            frame_of(
-                1,
-                &FrameHeader {
+        let check = |header: FrameHeader, payload: usize| {
+            frame_of(1, (2, 2), now, &header, &vec![0; payload]).map_err(|(problem, _)| problem)
+        };
+        let frame = frame_of(1, (2, 2), now, &header, &[0; 12]).expect("consistent");
+        assert_eq!((frame.stamp.camera, frame.stamp.trigger), (1, Some(7)));
+        let refused = [
+            (header, 11, HeaderProblem::Size),
+            (
+                FrameHeader {
+                    stride: 5,
+                    ..header
+                },
+                10,
+                HeaderProblem::Size,
+            ),
+            (FrameHeader { width: 0, ..header }, 12, HeaderProblem::Size),
+            (
+                FrameHeader {
                     pixel_format: 9,
                     ..header
                 },
-                &[0; 12]
-            )
-            .is_none(),
-            "unknown format"
-        );
+                12,
+                HeaderProblem::PixelFormat,
+            ),
+            (
+                FrameHeader { flags: 3, ..header },
+                12,
+                HeaderProblem::UnknownFields,
+            ),
+            (
+                FrameHeader {
+                    reserved: 1,
+                    ..header
+                },
+                12,
+                HeaderProblem::UnknownFields,
+            ),
+            (
+                FrameHeader {
+                    width: 1,
+                    stride: 3,
+                    ..header
+                },
+                6,
+                HeaderProblem::Resolution,
+            ),
+            // A monotonic clock: seconds since boot.
+            (
+                FrameHeader {
+                    exposure_ns: 3_600_000_000_000,
+                    ..header
+                },
+                12,
+                HeaderProblem::Clock,
+            ),
+        ];
+        for (header, payload, problem) in refused {
+            assert_eq!(check(header, payload).err(), Some(problem), "{header:?}");
+        }
     }
 }

@@ -68,6 +68,10 @@ struct Args {
     /// Triggers it stays away.
     #[arg(long, default_value_t = 30)]
     stall_for: u64,
+    /// A camera that stamps its exposures with its own free-running clock
+    /// (ns since it started) instead of Unix time (by name).
+    #[arg(long)]
+    free_running_clock: Option<String>,
     /// Before streaming, wait until every camera has this many subscribers.
     #[arg(long, default_value_t = 0)]
     wait_subscribers: usize,
@@ -97,17 +101,18 @@ fn run(args: Args) -> anyhow::Result<()> {
     if !(fps.is_finite() && fps > 0.0) || args.rendered_frames == 0 {
         bail!("--fps must be positive and --rendered-frames at least 1");
     }
-    let stall_camera = match &args.stall_camera {
-        Some(name) => Some(
-            rig.cameras
-                .iter()
-                .position(|c| &c.name == name)
-                .with_context(|| {
-                    format!("--stall-camera: no camera `{name}` in rig `{}`", rig.name)
-                })?,
-        ),
-        None => None,
+    let camera_named = |flag: &str, name: &Option<String>| -> anyhow::Result<Option<usize>> {
+        name.as_ref()
+            .map(|name| {
+                rig.cameras
+                    .iter()
+                    .position(|c| &c.name == name)
+                    .with_context(|| format!("{flag}: no camera `{name}` in rig `{}`", rig.name))
+            })
+            .transpose()
     };
+    let stall_camera = camera_named("--stall-camera", &args.stall_camera)?;
+    let free_running_camera = camera_named("--free-running-clock", &args.free_running_clock)?;
 
     let started = Instant::now();
     let frames = render(&args, &rig, fps)?;
@@ -182,7 +187,10 @@ fn run(args: Args) -> anyhow::Result<()> {
                 stats[camera].stalled += 1;
                 continue;
             };
-            let (exposure_ns, dropped) = timing[camera];
+            let (mut exposure_ns, dropped) = timing[camera];
+            if free_running_camera == Some(camera) {
+                exposure_ns = stream_start.elapsed().as_nanos() as u64;
+            }
             if dropped {
                 stats[camera].dropped += 1;
                 continue;
