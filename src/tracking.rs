@@ -161,6 +161,25 @@ impl Tracker {
         Ok((full, mode))
     }
 
+    /// The last set's result replaced by `full`, the whole network run again
+    /// on fewer views (the last result, in mode `was`, had a view that
+    /// disagreed with the others): tracking goes on from `full`, and the set
+    /// counts as a whole-network set. Returns its mode.
+    pub fn replace_last(&mut self, full: &Reconstruction, was: FrameMode) -> FrameMode {
+        let mode = match was {
+            FrameMode::Tracked => FrameMode::Full(FullReason::LowConfidence),
+            full_mode => full_mode,
+        };
+        if was == FrameMode::Tracked {
+            self.counts.tracked -= 1;
+            self.counts.count(mode);
+        }
+        self.full = full.refined.first().copied();
+        self.previous = Some(full.levels[0].clone());
+        self.tracked_since_full = 0;
+        mode
+    }
+
     /// Whether a tracked result is as sure as the last full one.
     fn confident(&self, tracked: &Reconstruction) -> bool {
         let (Some(now), Some(full)) = (tracked.refined.first(), self.full) else {

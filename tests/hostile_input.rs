@@ -247,6 +247,81 @@ fn black_truncated_and_frozen_views_are_left_out_with_their_reason() -> Result<(
     Ok(())
 }
 
+/// `jpeg` with 40 bytes a third into its entropy-coded data replaced by
+/// pseudo-random ones other than 0xFF (no marker appears, so the damage is
+/// not seen by the decoder's structure checks).
+fn scrambled_entropy(jpeg: &[u8], seed: u64) -> Vec<u8> {
+    let start_of_scan = jpeg
+        .windows(2)
+        .position(|w| w == [0xFF, 0xDA])
+        .expect("a JPEG has a scan");
+    let header = u16::from_be_bytes([jpeg[start_of_scan + 2], jpeg[start_of_scan + 3]]) as usize;
+    let entropy = start_of_scan + 2 + header;
+    let at = entropy + (jpeg.len() - 2 - entropy) / 3;
+    let mut damaged = jpeg.to_vec();
+    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    for byte in &mut damaged[at..at + 40] {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        *byte = (state % 255) as u8;
+    }
+    damaged
+}
+
+#[test]
+fn a_jpeg_whose_entropy_data_is_scrambled_but_decodes_is_left_out_as_disagreeing() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let recording = rewritten_with(
+        &dir.path().join("scrambled.mcap"),
+        |_, stamp| stamp,
+        |camera, trigger, image| match (camera, &image) {
+            (3, ImageData::Jpeg(bytes)) => ImageData::Jpeg(scrambled_entropy(bytes, trigger + 1)),
+            _ => image,
+        },
+    )?;
+    let summary = replayed(&recording, 2)?;
+    assert_eq!(summary.sets_reconstructed, 2, "{:?}", summary.failed);
+    let left_out: Vec<(&str, u64)> = summary
+        .views_left_out
+        .iter()
+        .map(|l| (l.reason.as_str(), l.sets))
+        .collect();
+    assert!(
+        left_out
+            .iter()
+            .all(|(reason, _)| reason.contains("camera `cam03`")),
+        "only the damaged camera is left out: {left_out:?}"
+    );
+    let disagreeing: u64 = left_out
+        .iter()
+        .filter(|(reason, _)| reason.contains("disagrees with the other views"))
+        .map(|(_, sets)| sets)
+        .sum();
+    // Damage that lands where the face is not may leave a view that is
+    // still right; the mesh is what must not be wrong.
+    assert!(
+        disagreeing >= 1,
+        "the damage decodes and is still found: {left_out:?}"
+    );
+    // Seven good views make nearly the mesh that eight do.
+    let sample = Recording::open(
+        &common::repo_root().join("recordings/sample-8cam.mcap"),
+        None,
+    )?;
+    let clean = replayed(&sample, 2)?
+        .median_v2v_mm
+        .context("ground truth")?;
+    let v2v = summary
+        .median_v2v_mm
+        .context("the sample has ground truth")?;
+    assert!(
+        v2v < clean + 0.3,
+        "median v2v {v2v} mm, undamaged {clean} mm"
+    );
+    Ok(())
+}
+
 fn tofu() -> std::process::Command {
     let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_tofu"));
     command.current_dir(common::repo_root());

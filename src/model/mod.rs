@@ -17,6 +17,7 @@ pub mod sampler;
 pub mod tofu;
 pub mod upsample;
 pub mod v2v;
+pub mod view_image;
 pub mod volume;
 
 /// Serde default `true` (fields added after the first bundles).

@@ -209,6 +209,11 @@ impl Tofu {
         &self.upsampler
     }
 
+    /// Triangles of the finest level.
+    pub fn finest_faces(&self) -> &[[u32; 3]] {
+        &self.finest_faces
+    }
+
     /// Levels of the hierarchy.
     pub fn levels(&self) -> usize {
         self.levels

@@ -40,6 +40,28 @@ pub struct Prepared {
     pub prepare_ms: f64,
 }
 
+impl Prepared {
+    /// Keeps only the views at `keep` (indices into `cameras`, ascending).
+    pub fn keep_views(&mut self, keep: &[usize]) -> candle_core::Result<()> {
+        let rows = Tensor::new(
+            keep.iter().map(|&v| v as u32).collect::<Vec<_>>(),
+            self.inputs.device(),
+        )?;
+        self.inputs = self.inputs.index_select(&rows, 0)?;
+        self.projections = self.projections.index_select(&rows, 0)?;
+        let cameras: Vec<usize> = keep.iter().map(|&v| self.cameras[v]).collect();
+        if !self.images.is_empty() {
+            let mut images = std::mem::take(&mut self.images);
+            self.images = keep
+                .iter()
+                .map(|&v| std::mem::take(&mut images[v]))
+                .collect();
+        }
+        self.cameras = cameras;
+        Ok(())
+    }
+}
+
 /// What a prepared set keeps for the sinks besides the network inputs.
 #[derive(Debug, Clone, Copy)]
 pub struct Keep {

@@ -1,5 +1,7 @@
 //! Reconstruct: the model (and the tracker when tracking) turning prepared
-//! sets into meshes in metres, one after the other.
+//! sets into meshes in metres, one after the other. A view that disagrees
+//! with the others on the reconstructed surface is left out and the set
+//! reconstructed again without it.
 
 use std::time::Instant;
 
@@ -9,9 +11,12 @@ use nalgebra::Point3;
 
 use super::accounting::{FailedSet, SetFailure};
 use super::prepare::Prepared;
+use super::view_check::ViewAgreement;
 use crate::model::bundle::ModelBundle;
 use crate::model::config::TrackingSettings;
-use crate::model::tofu::Tofu;
+use crate::model::tensor_points;
+use crate::model::tofu::{Reconstruction, Tofu};
+use crate::model::view_image::ViewImage;
 use crate::rig::Rig;
 use crate::tracking::{FrameMode, Tracker};
 
@@ -33,6 +38,10 @@ pub struct Reconstructor {
     tofu: Tofu,
     tracker: Option<Tracker>,
     metres_per_unit: f32,
+    /// Rig camera names, for the views left out.
+    camera_names: Vec<String>,
+    /// Views a set needs.
+    min_views: usize,
 }
 
 impl Reconstructor {
@@ -47,60 +56,133 @@ impl Reconstructor {
             tofu: Tofu::for_rig(bundle, rig, &Device::Cpu)?,
             tracker: tracking.map(Tracker::new),
             metres_per_unit: bundle.config.metres_per_unit as f32,
+            camera_names: rig.cameras.iter().map(|c| c.name.clone()).collect(),
+            min_views: rig.min_views.max(2),
         })
     }
 
     /// Reconstructs one prepared set: every level in metres.
-    pub fn reconstruct(&mut self, prepared: Prepared) -> Result<Reconstructed, FailedSet> {
+    pub fn reconstruct(&mut self, mut prepared: Prepared) -> Result<Reconstructed, FailedSet> {
         let started = Instant::now();
-        let (inputs, projections) = (&prepared.inputs, &prepared.projections);
-        let result = match self.tracker.as_mut() {
-            Some(tracker) => {
-                let capture_s = prepared.reference_ns as f64 * 1e-9;
-                tracker
-                    .reconstruct(&self.tofu, inputs, projections, capture_s)
-                    .map(|(r, mode)| (r, Some(mode)))
-            }
-            None => self
-                .tofu
-                .reconstruct(inputs, projections)
-                .map(|r| (r, None)),
-        };
-        let metres = self.metres_per_unit;
-        let levels = result.map_err(anyhow::Error::from).and_then(|(r, mode)| {
-            let levels = r
-                .levels
-                .iter()
-                .map(|level| {
-                    Ok(level
-                        .to_vec2::<f32>()?
-                        .into_iter()
-                        .map(|p| Point3::new(p[0], p[1], p[2]) * metres)
-                        .collect())
-                })
-                .collect::<Result<Vec<Vec<Point3<f32>>>>>()?;
-            Ok((levels, mode))
-        });
-        let fail = |reason| FailedSet {
+        let fail = |prepared: &Prepared, reason| FailedSet {
             index: prepared.index,
             reference_ns: prepared.reference_ns,
             reason,
         };
-        if let Ok((levels, _)) = &levels
-            && let Some(level) = levels
-                .iter()
-                .position(|l| l.iter().any(|p| !p.coords.iter().all(|c| c.is_finite())))
+        let (mut reconstruction, mut mode) = self
+            .run(&prepared)
+            .map_err(|e| fail(&prepared, SetFailure::Reconstruction(e.to_string())))?;
+        let disagreeing = self
+            .disagreeing_views(&prepared, &reconstruction)
+            .map_err(|e| fail(&prepared, SetFailure::Reconstruction(e.to_string())))?;
+        if !disagreeing.is_empty() {
+            self.leave_out(&mut prepared, disagreeing)
+                .map_err(|reason| fail(&prepared, reason))?;
+            reconstruction = self
+                .tofu
+                .reconstruct(&prepared.inputs, &prepared.projections)
+                .map_err(|e| fail(&prepared, SetFailure::Reconstruction(e.to_string())))?;
+            if let (Some(tracker), Some(was)) = (self.tracker.as_mut(), mode) {
+                mode = Some(tracker.replace_last(&reconstruction, was));
+            }
+        }
+        let levels = self
+            .in_metres(&reconstruction)
+            .map_err(|e| fail(&prepared, SetFailure::Reconstruction(e.to_string())))?;
+        if let Some(level) = levels
+            .iter()
+            .position(|l| l.iter().any(|p| !p.coords.iter().all(|c| c.is_finite())))
         {
-            return Err(fail(SetFailure::NonFinite { level }));
+            return Err(fail(&prepared, SetFailure::NonFinite { level }));
         }
-        match levels {
-            Ok((levels, mode)) => Ok(Reconstructed {
-                reconstruct_ms: started.elapsed().as_secs_f64() * 1e3,
-                prepared,
-                levels,
-                mode,
-            }),
-            Err(e) => Err(fail(SetFailure::Reconstruction(e.to_string()))),
+        Ok(Reconstructed {
+            reconstruct_ms: started.elapsed().as_secs_f64() * 1e3,
+            prepared,
+            levels,
+            mode,
+        })
+    }
+
+    /// The model's reconstruction of a set, through the tracker when
+    /// tracking.
+    fn run(&mut self, prepared: &Prepared) -> Result<(Reconstruction, Option<FrameMode>)> {
+        let (inputs, projections) = (&prepared.inputs, &prepared.projections);
+        Ok(match self.tracker.as_mut() {
+            Some(tracker) => {
+                let capture_s = prepared.reference_ns as f64 * 1e-9;
+                let (r, mode) = tracker.reconstruct(&self.tofu, inputs, projections, capture_s)?;
+                (r, Some(mode))
+            }
+            None => (self.tofu.reconstruct(inputs, projections)?, None),
+        })
+    }
+
+    /// The views of `prepared` (indices into its views) that disagree with
+    /// the others on the finest level of `reconstruction`, with the reason.
+    fn disagreeing_views(
+        &self,
+        prepared: &Prepared,
+        reconstruction: &Reconstruction,
+    ) -> Result<Vec<(usize, String)>> {
+        let finest = tensor_points(&reconstruction.levels[0])?;
+        if !finest
+            .iter()
+            .all(|p| p.coords.iter().all(|c| c.is_finite()))
+        {
+            return Ok(Vec::new());
         }
+        let views = ViewImage::all(&prepared.inputs, &prepared.projections)?;
+        let agreement = ViewAgreement::of(&views, &finest, self.tofu.finest_faces());
+        tracing::debug!(set = prepared.index, shares = ?agreement.disagreeing_share, "view agreement");
+        Ok(agreement.disagreeing())
+    }
+
+    /// `prepared` without the `disagreeing` views (their reasons added to
+    /// its views left out); too few views left fails the set.
+    fn leave_out(
+        &self,
+        prepared: &mut Prepared,
+        disagreeing: Vec<(usize, String)>,
+    ) -> Result<(), SetFailure> {
+        let reasons: Vec<String> = disagreeing
+            .iter()
+            .map(|(v, why)| {
+                format!(
+                    "camera `{}`: {why}",
+                    self.camera_names[prepared.cameras[*v]]
+                )
+            })
+            .collect();
+        let keep: Vec<usize> = (0..prepared.cameras.len())
+            .filter(|v| disagreeing.iter().all(|(d, _)| d != v))
+            .collect();
+        if keep.len() < self.min_views {
+            let mut problems = prepared.left_out.clone();
+            problems.extend(reasons);
+            return Err(SetFailure::TooFewViews {
+                usable: keep.len(),
+                needed: self.min_views,
+                problems,
+            });
+        }
+        prepared
+            .keep_views(&keep)
+            .map_err(|e| SetFailure::NetworkInput(e.to_string()))?;
+        prepared.left_out.extend(reasons);
+        Ok(())
+    }
+
+    /// Every level of `reconstruction` in metres.
+    fn in_metres(&self, reconstruction: &Reconstruction) -> Result<Vec<Vec<Point3<f32>>>> {
+        reconstruction
+            .levels
+            .iter()
+            .map(|level| {
+                Ok(tensor_points(level)?
+                    .into_iter()
+                    .map(|p| p * self.metres_per_unit)
+                    .collect())
+            })
+            .collect()
     }
 }

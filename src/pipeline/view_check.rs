@@ -1,9 +1,17 @@
 //! Views checked before they are trusted: an image that decodes can still be
-//! useless (a camera capped or blinded, a stuck sensor, a lens out of focus)
-//! and a single such view pulls the whole mesh off. Each check names the
-//! problem; the prepare stage leaves such a view out of its set.
+//! useless (a camera capped or blinded, a stuck sensor, a lens out of focus,
+//! a JPEG whose damaged entropy data decodes into shifted, recoloured
+//! blocks) and a single such view pulls the whole mesh off. Each check names
+//! the problem; the prepare stage leaves a view that fails on its own out of
+//! its set, and the reconstruct stage one that disagrees with the others on
+//! the reconstructed surface.
 
 use std::sync::Mutex;
+
+use nalgebra::Point3;
+
+use crate::mesh::vertex_normals;
+use crate::model::view_image::ViewImage;
 
 /// A view's level, contrast, clipping and sharpness, from every second
 /// pixel of every second row (luma, 0–255).
@@ -106,16 +114,201 @@ pub fn out_of_focus(stats: &[ViewStats]) -> Vec<(usize, String)> {
             let median = others[others.len() / 2];
             let share = stats[i].sharpness / median.max(1e-6);
             (median > 0.0 && share < FOCUS_SHARE).then(|| {
+                tracing::debug!(view = i, share, "out of focus");
                 (
                     i,
                     format!(
-                        "image is out of focus (detail {:.0} % of the other views' median)",
-                        100.0 * share
+                        "image is out of focus (under {:.0} % of the other views' median detail)",
+                        100.0 * FOCUS_SHARE
                     ),
                 )
             })
         })
         .collect()
+}
+
+/// A view is compared at a vertex that it faces by at least this cosine
+/// (60°): at grazing angles a pixel spans too much skin to compare.
+const AGREEMENT_FACING: f32 = 0.5;
+/// A view disagrees at a vertex where its colour (its gain removed) is this
+/// far from the other views' median colour there, relative to that colour.
+const COLOUR_TOLERANCE: f32 = 0.25;
+/// A view disagreeing over more than this share of the surface it sees…
+const DISAGREEING_SHARE: f32 = 0.06;
+/// …and over more than this many times the other views' median share is
+/// left out.
+const DISAGREEING_RATIO: f32 = 3.0;
+/// Views a set needs before one can be told to disagree with the rest.
+const AGREEMENT_MIN_VIEWS: usize = 4;
+/// Vertices a view must be compared at for its share to mean anything.
+const AGREEMENT_MIN_VERTICES: usize = 200;
+
+/// How each view of a set agrees with the others on a reconstructed
+/// surface: per view, the share of the vertices it faces where its colour
+/// is off the other views' (`None` where it faces too few vertices shared
+/// with two others).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViewAgreement {
+    /// Per view, the share of its compared vertices where it disagrees.
+    pub disagreeing_share: Vec<Option<f32>>,
+}
+
+impl ViewAgreement {
+    /// The agreement of `views` on the surface `points` (mesh `faces`),
+    /// model world units. Each view's per-channel gain is estimated first
+    /// (cameras differ in exposure and white balance), so what remains is a
+    /// view seeing something else than the others where the surface is:
+    /// damaged pixels, a moved camera, a wrong calibration.
+    pub fn of(views: &[ViewImage], points: &[Point3<f32>], faces: &[[u32; 3]]) -> ViewAgreement {
+        let normals = vertex_normals(points, faces);
+        let colours: Vec<Vec<Option<[f32; 3]>>> = views
+            .iter()
+            .map(|view| {
+                points
+                    .iter()
+                    .zip(&normals)
+                    .map(|(p, n)| {
+                        view.faces(p, n, AGREEMENT_FACING)
+                            .then(|| view.colour(p))
+                            .flatten()
+                    })
+                    .collect()
+            })
+            .collect();
+        let gains = view_gains(&colours);
+        let disagreeing_share = (0..views.len())
+            .map(|v| disagreeing_share(v, &colours, &gains))
+            .collect();
+        ViewAgreement { disagreeing_share }
+    }
+
+    /// The views (indices) that disagree with the others, with the reason;
+    /// none with fewer than [`AGREEMENT_MIN_VIEWS`] views to compare.
+    pub fn disagreeing(&self) -> Vec<(usize, String)> {
+        let shares = &self.disagreeing_share;
+        if shares.iter().flatten().count() < AGREEMENT_MIN_VIEWS {
+            return Vec::new();
+        }
+        shares
+            .iter()
+            .enumerate()
+            .filter_map(|(v, share)| {
+                let share = (*share)?;
+                let mut others: Vec<f32> = shares
+                    .iter()
+                    .enumerate()
+                    .filter(|&(u, _)| u != v)
+                    .filter_map(|(_, s)| *s)
+                    .collect();
+                let typical = median(&mut others);
+                (share > DISAGREEING_SHARE && share > DISAGREEING_RATIO * typical).then(|| {
+                    tracing::debug!(view = v, share, typical, "view disagrees");
+                    (v, disagreeing_reason())
+                })
+            })
+            .collect()
+    }
+}
+
+/// Why a disagreeing view is left out: the rule, not the set's figures, so
+/// that a camera has one reason in the summaries.
+fn disagreeing_reason() -> String {
+    format!(
+        "image disagrees with the other views on the reconstructed surface (colour over \
+         {:.0} % off theirs on over {:.0} % of the skin it sees, {DISAGREEING_RATIO} times \
+         their median share)",
+        100.0 * COLOUR_TOLERANCE,
+        100.0 * DISAGREEING_SHARE
+    )
+}
+
+/// The share of the vertices view `v` is compared at where its colour
+/// (`colours` per view and vertex, `gains` removed) is off the median of
+/// the other views seeing it; `None` under [`AGREEMENT_MIN_VERTICES`].
+fn disagreeing_share(
+    v: usize,
+    colours: &[Vec<Option<[f32; 3]>>],
+    gains: &[[f32; 3]],
+) -> Option<f32> {
+    let mut scratch = Vec::with_capacity(colours.len());
+    let (mut compared, mut off) = (0usize, 0usize);
+    for (i, own) in colours[v].iter().enumerate() {
+        let Some(own) = own else { continue };
+        let mut consensus = [0f32; 3];
+        for (c, value) in consensus.iter_mut().enumerate() {
+            scratch.clear();
+            scratch.extend(
+                (0..colours.len())
+                    .filter(|&u| u != v)
+                    .filter_map(|u| colours[u][i].map(|colour| colour[c] / gains[u][c])),
+            );
+            *value = median(&mut scratch);
+        }
+        if scratch.len() < 2 {
+            continue;
+        }
+        compared += 1;
+        let difference: f32 = (0..3)
+            .map(|c| (own[c] / gains[v][c] - consensus[c]).abs())
+            .sum();
+        if difference > COLOUR_TOLERANCE * consensus.iter().sum::<f32>().max(0.05) {
+            off += 1;
+        }
+    }
+    (compared >= AGREEMENT_MIN_VERTICES).then(|| off as f32 / compared as f32)
+}
+
+/// Per view and channel, its gain against the median of all views at the
+/// vertices three or more views see (1 where it cannot be told).
+fn view_gains(colours: &[Vec<Option<[f32; 3]>>]) -> Vec<[f32; 3]> {
+    let vertices = colours.first().map_or(0, Vec::len);
+    let mut ratios: Vec<[Vec<f32>; 3]> = vec![Default::default(); colours.len()];
+    let mut scratch = Vec::with_capacity(colours.len());
+    for i in 0..vertices {
+        for c in 0..3 {
+            scratch.clear();
+            scratch.extend(
+                colours
+                    .iter()
+                    .filter_map(|view| view[i].map(|colour| colour[c])),
+            );
+            if scratch.len() < 3 {
+                continue;
+            }
+            let all = median(&mut scratch);
+            if all < 0.02 {
+                continue;
+            }
+            for (view, ratios) in colours.iter().zip(ratios.iter_mut()) {
+                if let Some(colour) = view[i] {
+                    ratios[c].push(colour[c] / all);
+                }
+            }
+        }
+    }
+    ratios
+        .into_iter()
+        .map(|mut per_channel| {
+            std::array::from_fn(|c| {
+                let gain = median(&mut per_channel[c]);
+                if gain.is_finite() && gain > 0.05 {
+                    gain
+                } else {
+                    1.0
+                }
+            })
+        })
+        .collect()
+}
+
+/// The median of `values` (reordered; NaN when empty).
+fn median(values: &mut [f32]) -> f32 {
+    if values.is_empty() {
+        return f32::NAN;
+    }
+    let middle = values.len() / 2;
+    let (_, m, _) = values.select_nth_unstable_by(middle, f32::total_cmp);
+    *m
 }
 
 /// Per camera, the last frame's bytes (hash) and frame set: a camera that
@@ -149,6 +342,7 @@ impl FrozenWatch {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Matrix3x4;
 
     fn textured(gain: f32, offset: f32, blur: bool) -> image::RgbImage {
         image::RgbImage::from_fn(128, 96, |x, y| {
@@ -195,5 +389,132 @@ mod tests {
         assert!(watch.check(2, 8, 2).unwrap().contains("frame set 1"));
         assert_eq!(watch.check(1, 8, 2), None, "another camera");
         assert_eq!(watch.check(1, 8, 9), None, "sets apart");
+    }
+
+    /// Skin-like texture on the plane z = 1 m: smooth blobs and finer
+    /// detail, a different pattern per channel.
+    fn skin(x: f32, y: f32, channel: usize) -> f32 {
+        use std::f32::consts::TAU;
+        let c = channel as f32;
+        0.5 + 0.2 * (TAU * x / (0.05 + 0.01 * c)).sin() * (TAU * y / 0.04).cos()
+            + 0.1 * (TAU * (x + y) / 0.017).sin()
+    }
+
+    /// A 160×120 pinhole view from (`centre_x`, 0, 0) looking along +z at
+    /// the plane z = 1, with per-channel `gain`, of `texture` (a shift of
+    /// the texture is a view that sees something else).
+    fn plane_view(centre_x: f32, gain: [f32; 3], shift_x: f32) -> ViewImage {
+        let (width, height, focal) = (160usize, 120usize, 200.0f32);
+        let (cx, cy) = (80.0f32, 60.0f32);
+        let projection = Matrix3x4::new(
+            focal,
+            0.0,
+            cx,
+            -focal * centre_x,
+            0.0,
+            focal,
+            cy,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+            0.0,
+        );
+        // The inverse of ViewImage::colour's pixel convention.
+        let projected =
+            |index: usize, size: usize| (index as f32 + 0.5) * (size as f32 - 1.0) / size as f32;
+        let mut rgb = vec![0.0; 3 * width * height];
+        for c in 0..3 {
+            for row in 0..height {
+                for column in 0..width {
+                    let x = centre_x + (projected(column, width) - cx) / focal;
+                    let y = (projected(row, height) - cy) / focal;
+                    rgb[(c * height + row) * width + column] = gain[c] * skin(x + shift_x, y, c);
+                }
+            }
+        }
+        ViewImage::new(rgb, width, height, projection).unwrap()
+    }
+
+    /// A 40×30 vertex patch of the plane z = 1 facing the cameras.
+    fn plane_patch() -> (Vec<Point3<f32>>, Vec<[u32; 3]>) {
+        let (columns, rows) = (40u32, 30u32);
+        let points = (0..rows)
+            .flat_map(|r| (0..columns).map(move |c| (c, r)))
+            .map(|(c, r)| {
+                Point3::new(
+                    -0.15 + 0.3 * c as f32 / 39.0,
+                    -0.1 + 0.2 * r as f32 / 29.0,
+                    1.0,
+                )
+            })
+            .collect();
+        let mut faces = Vec::new();
+        for r in 0..rows - 1 {
+            for c in 0..columns - 1 {
+                let at = |c: u32, r: u32| r * columns + c;
+                faces.push([at(c, r), at(c, r + 1), at(c + 1, r)]);
+                faces.push([at(c + 1, r), at(c, r + 1), at(c + 1, r + 1)]);
+            }
+        }
+        (points, faces)
+    }
+
+    #[test]
+    fn a_view_that_sees_something_else_disagrees_and_gains_do_not() {
+        let (points, faces) = plane_patch();
+        let normals = vertex_normals(&points, &faces);
+        assert!(
+            normals[0].z < -0.99,
+            "the patch faces the cameras: {:?}",
+            normals[0]
+        );
+        let gains = [
+            [1.0, 1.0, 1.0],
+            [0.8, 0.9, 1.1],
+            [1.2, 1.0, 0.9],
+            [0.9, 0.9, 0.9],
+            [1.1, 1.2, 1.0],
+        ];
+        let mut views: Vec<ViewImage> = gains
+            .iter()
+            .enumerate()
+            .map(|(i, gain)| plane_view(-0.1 + 0.05 * i as f32, *gain, 0.0))
+            .collect();
+        let agreeing = ViewAgreement::of(&views, &points, &faces);
+        assert!(agreeing.disagreeing().is_empty(), "{agreeing:?}");
+        assert!(
+            agreeing
+                .disagreeing_share
+                .iter()
+                .all(|s| s.is_some_and(|s| s < 0.05)),
+            "{agreeing:?}"
+        );
+
+        views.push(plane_view(0.02, [1.0; 3], 0.025));
+        let agreement = ViewAgreement::of(&views, &points, &faces);
+        let disagreeing = agreement.disagreeing();
+        assert_eq!(disagreeing.len(), 1, "{agreement:?}");
+        assert_eq!(disagreeing[0].0, 5);
+        assert!(
+            disagreeing[0].1.contains("disagrees with the other views"),
+            "{}",
+            disagreeing[0].1
+        );
+    }
+
+    #[test]
+    fn three_views_cannot_tell_which_one_disagrees() {
+        let (points, faces) = plane_patch();
+        let views = [
+            plane_view(-0.05, [1.0; 3], 0.0),
+            plane_view(0.0, [1.0; 3], 0.0),
+            plane_view(0.05, [1.0; 3], 0.025),
+        ];
+        assert!(
+            ViewAgreement::of(&views, &points, &faces)
+                .disagreeing()
+                .is_empty()
+        );
     }
 }

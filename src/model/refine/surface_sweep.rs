@@ -13,78 +13,12 @@
 //! faces it.
 
 use candle_core::{Result, Tensor};
-use nalgebra::{Matrix3, Matrix3x4, Point3, Vector3, Vector4};
+use nalgebra::{Point3, Vector3};
 
 use super::RefineSettingsError;
 use crate::mesh::vertex_normals;
 use crate::model::config::SurfaceSweep;
-use crate::model::preprocess::unnormalized_rgb;
-
-/// One view as the sweep reads it.
-struct SweepView {
-    /// RGB planes in 0…1, row-major (3, H, W).
-    rgb: Vec<f32>,
-    width: usize,
-    height: usize,
-    /// `K·[R|t]`, model world units, at the network input's scale.
-    projection: Matrix3x4<f32>,
-    /// Camera centre, world.
-    centre: Point3<f32>,
-}
-
-impl SweepView {
-    /// The views of network inputs (V, 3, H, W) and projections (V, 3, 4).
-    fn all(inputs: &Tensor, projections: &Tensor) -> Result<Vec<SweepView>> {
-        let (views, _, height, width) = inputs.dims4()?;
-        let rgb = unnormalized_rgb(inputs)?;
-        let matrices = projections.to_vec3::<f32>()?;
-        (0..views)
-            .map(|v| {
-                let rows = &matrices[v];
-                let projection = Matrix3x4::from_fn(|r, c| rows[r][c]);
-                let m: Matrix3<f32> = projection.fixed_columns::<3>(0).into_owned();
-                let centre = m
-                    .try_inverse()
-                    .map(|inverse| Point3::from(-(inverse * projection.column(3))))
-                    .ok_or_else(|| {
-                        candle_core::Error::Msg(format!("view {v}: singular projection"))
-                    })?;
-                Ok(SweepView {
-                    rgb: rgb.get(v)?.flatten_all()?.to_vec1::<f32>()?,
-                    width,
-                    height,
-                    projection,
-                    centre,
-                })
-            })
-            .collect()
-    }
-
-    /// Bilinear RGB at world point `p`, `None` outside the image or behind
-    /// the camera. Pixel positions are read as the local stage reads them
-    /// (grid_sample, `align_corners` false, of corner-aligned coordinates).
-    fn colour(&self, p: &Point3<f32>) -> Option<[f32; 3]> {
-        let h = self.projection * Vector4::new(p.x, p.y, p.z, 1.0);
-        if h.z <= 0.0 {
-            return None;
-        }
-        let (w, hgt) = (self.width as f32, self.height as f32);
-        let x = h.x / h.z * w / (w - 1.0) - 0.5;
-        let y = h.y / h.z * hgt / (hgt - 1.0) - 0.5;
-        if !(0.0..=w - 1.0).contains(&x) || !(0.0..=hgt - 1.0).contains(&y) {
-            return None;
-        }
-        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
-        let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
-        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-        let plane = self.width * self.height;
-        let at = |c: usize, xi: usize, yi: usize| self.rgb[c * plane + yi * self.width + xi];
-        Some(std::array::from_fn(|c| {
-            (at(c, x0, y0) * (1.0 - fx) + at(c, x1, y0) * fx) * (1.0 - fy)
-                + (at(c, x0, y1) * (1.0 - fx) + at(c, x1, y1) * fx) * fy
-        }))
-    }
-}
+use crate::model::view_image::ViewImage;
 
 impl SurfaceSweep {
     /// Settings a sweep can run with: a positive finite range, a finite
@@ -144,7 +78,7 @@ impl SurfaceSweep {
         points: &Tensor,
         faces: &'a [[u32; 3]],
     ) -> Result<impl Iterator<Item = Vec<Point3<f32>>> + 'a> {
-        let views = SweepView::all(inputs, projections)?;
+        let views = ViewImage::all(inputs, projections)?;
         let mut current = crate::model::tensor_points(points)?;
         let neighbours = neighbours(current.len(), faces);
         Ok((0..self.rounds).map(move |_| {
@@ -156,7 +90,7 @@ impl SurfaceSweep {
     /// One sweep over every vertex, the offsets smoothed and applied.
     fn round(
         &self,
-        views: &[SweepView],
+        views: &[ViewImage],
         points: &[Point3<f32>],
         faces: &[[u32; 3]],
         neighbours: &[Vec<u32>],
@@ -186,7 +120,7 @@ impl SurfaceSweep {
         points: &[Point3<f32>],
         faces: &[[u32; 3]],
     ) -> Result<Vec<Option<f32>>> {
-        let views = SweepView::all(inputs, projections)?;
+        let views = ViewImage::all(inputs, projections)?;
         let normals = vertex_normals(points, faces);
         let neighbours = neighbours(points.len(), faces);
         Ok(self
@@ -199,7 +133,7 @@ impl SurfaceSweep {
     /// Every vertex's cost profile along its normal, pooled.
     fn pooled_costs(
         &self,
-        views: &[SweepView],
+        views: &[ViewImage],
         points: &[Point3<f32>],
         normals: &[Vector3<f32>],
         neighbours: &[Vec<u32>],
@@ -225,7 +159,7 @@ impl SurfaceSweep {
     /// offsets; `None` where fewer than two views see the whole profile.
     fn costs(
         &self,
-        views: &[SweepView],
+        views: &[ViewImage],
         point: &Point3<f32>,
         normal: &Vector3<f32>,
     ) -> Option<Vec<f32>> {
@@ -243,11 +177,7 @@ impl SurfaceSweep {
             .collect();
         let profiles: Vec<Vec<[f32; 3]>> = views
             .iter()
-            .filter(|view| {
-                (view.centre - point)
-                    .try_normalize(1e-12)
-                    .is_some_and(|to_camera| normal.dot(&to_camera) >= self.min_facing)
-            })
+            .filter(|view| view.faces(point, normal, self.min_facing))
             .filter_map(|view| {
                 probes
                     .iter()

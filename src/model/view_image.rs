@@ -1,0 +1,92 @@
+//! A network input view as the classical steps around the networks read it:
+//! its RGB in 0…1 at the network's image scale, its projection and camera
+//! centre, and a bilinear colour lookup at world points. The surface sweep
+//! and the multi-view consistency check of a set both read views this way.
+
+use candle_core::{Result, Tensor};
+use nalgebra::{Matrix3, Matrix3x4, Point3, Vector3, Vector4};
+
+use super::preprocess::unnormalized_rgb;
+
+/// One view of a set, read at world points.
+pub struct ViewImage {
+    /// RGB planes in 0…1, row-major (3, H, W).
+    rgb: Vec<f32>,
+    width: usize,
+    height: usize,
+    /// `K·[R|t]`, model world units, at the network input's scale.
+    projection: Matrix3x4<f32>,
+    /// Camera centre, world.
+    pub centre: Point3<f32>,
+}
+
+impl ViewImage {
+    /// The views of network inputs (V, 3, H, W) and projections (V, 3, 4).
+    pub fn all(inputs: &Tensor, projections: &Tensor) -> Result<Vec<ViewImage>> {
+        let (views, _, height, width) = inputs.dims4()?;
+        let rgb = unnormalized_rgb(inputs)?;
+        let matrices = projections.to_vec3::<f32>()?;
+        (0..views)
+            .map(|v| {
+                let rows = &matrices[v];
+                let rgb = rgb.get(v)?.flatten_all()?.to_vec1::<f32>()?;
+                ViewImage::new(rgb, width, height, Matrix3x4::from_fn(|r, c| rows[r][c]))
+                    .ok_or_else(|| {
+                        candle_core::Error::Msg(format!("view {v}: singular projection"))
+                    })
+            })
+            .collect()
+    }
+
+    /// A view of RGB planes `rgb` (3, `height`, `width`) in 0…1 seen
+    /// through `projection`; `None` for a singular projection.
+    pub fn new(
+        rgb: Vec<f32>,
+        width: usize,
+        height: usize,
+        projection: Matrix3x4<f32>,
+    ) -> Option<ViewImage> {
+        let m: Matrix3<f32> = projection.fixed_columns::<3>(0).into_owned();
+        let centre = Point3::from(-(m.try_inverse()? * projection.column(3)));
+        Some(ViewImage {
+            rgb,
+            width,
+            height,
+            projection,
+            centre,
+        })
+    }
+
+    /// Whether a surface at `point` with unit `normal` faces the camera at
+    /// least by the cosine `min_facing`.
+    pub fn faces(&self, point: &Point3<f32>, normal: &Vector3<f32>, min_facing: f32) -> bool {
+        (self.centre - point)
+            .try_normalize(1e-12)
+            .is_some_and(|to_camera| normal.dot(&to_camera) >= min_facing)
+    }
+
+    /// Bilinear RGB at world point `p`, `None` outside the image or behind
+    /// the camera. Pixel positions are read as the local stage reads them
+    /// (grid_sample, `align_corners` false, of corner-aligned coordinates).
+    pub fn colour(&self, p: &Point3<f32>) -> Option<[f32; 3]> {
+        let h = self.projection * Vector4::new(p.x, p.y, p.z, 1.0);
+        if h.z <= 0.0 {
+            return None;
+        }
+        let (w, hgt) = (self.width as f32, self.height as f32);
+        let x = h.x / h.z * w / (w - 1.0) - 0.5;
+        let y = h.y / h.z * hgt / (hgt - 1.0) - 0.5;
+        if !(0.0..=w - 1.0).contains(&x) || !(0.0..=hgt - 1.0).contains(&y) {
+            return None;
+        }
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
+        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+        let plane = self.width * self.height;
+        let at = |c: usize, xi: usize, yi: usize| self.rgb[c * plane + yi * self.width + xi];
+        Some(std::array::from_fn(|c| {
+            (at(c, x0, y0) * (1.0 - fx) + at(c, x1, y0) * fx) * (1.0 - fy)
+                + (at(c, x0, y1) * (1.0 - fx) + at(c, x1, y1) * fx) * fy
+        }))
+    }
+}
