@@ -58,6 +58,7 @@ fn sample_replays_into_rerun_obj_and_usd() {
                 geometry_map: true,
             }),
             filter: Some(tofu_rig::temporal::TemporalFilter::DEFAULT_SMOOTHER),
+            meshes: None,
         },
         ..Default::default()
     };

@@ -147,3 +147,84 @@ fn training_checkpoints_resume_and_the_bundle_evaluates() {
     assert!(evaluation.curves[0].1.is_sorted());
     assert_eq!(evaluation.per_vertex[0].1.len(), vertices);
 }
+
+/// The shipped model without its surface refinement (faster; the scoring is
+/// what is tested).
+fn shipped_without_refinement() -> ModelBundle {
+    ModelBundle::load(
+        &common::repo_root().join("models/tofu-lite.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .expect("shipped model")
+    .without_surface_refinement()
+}
+
+#[test]
+fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
+    use tofu_rig::eval::FACE_REGIONS;
+    use tofu_rig::eval::recording::{evaluate_recording, landmark_overlay, report};
+    use tofu_rig::eval::truth_file::TruthFile;
+    use tofu_rig::recording::Recording;
+    let model = common::face_model();
+    let bundle = shipped_without_refinement();
+
+    // The sample carries its truth: the scores agree with replay's own.
+    let sample = Recording::open(
+        &common::repo_root().join("recordings/sample-8cam.mcap"),
+        None,
+    )
+    .expect("sample");
+    let own = evaluate_recording(&sample, &bundle, model, None, Some(1)).expect("sample scored");
+    assert_eq!(own.frames.len(), 1);
+    let replayed = own.summary.median_v2v_mm.expect("replay measured it");
+    assert!(
+        (own.frames[0].v2v.median_mm - replayed).abs() < 1e-3,
+        "{own:?}"
+    );
+    assert_eq!(own.regions.len(), FACE_REGIONS.len());
+    assert_eq!(own.regions.iter().map(|r| r.vertices).sum::<usize>(), 9409);
+    assert!(
+        own.regions.iter().all(|r| r.vertices > 100),
+        "{:?}",
+        own.regions
+    );
+
+    // The outside recording's truth is beside it; s2m is never above v2v.
+    let shared = common::repo_root().join("../shared/recordings/pathtraced");
+    let outside = Recording::open(&shared.join("pathtraced-2001.mcap"), None).expect("outside");
+    let truth_path = shared.join("pathtraced-2001_gt.npz");
+    let truth = TruthFile::read(&truth_path).expect("truth");
+    assert!(
+        evaluate_recording(&outside, &bundle, model, None, Some(1))
+            .unwrap_err()
+            .to_string()
+            .contains("no reconstructed frame set has ground truth"),
+        "a recording without truth is named"
+    );
+    let scored = evaluate_recording(
+        &outside,
+        &bundle,
+        model,
+        Some((truth_path.as_path(), &truth)),
+        Some(1),
+    )
+    .expect("outside scored");
+    let frame = &scored.frames[0];
+    assert!(frame.s2m.median_mm <= frame.v2v.median_mm, "{frame:?}");
+    assert!(
+        frame.v2v.median_mm > 0.1 && frame.v2v.median_mm < 30.0,
+        "{frame:?}"
+    );
+    let text = report(&[own, scored.clone()], "tofu eval", "shipped", 1.0, "");
+    assert!(text.contains("| pathtraced-2001.mcap | 8 |"), "{text}");
+    assert!(text.contains("jaw/chin"), "{text}");
+
+    let picture = landmark_overlay(&outside, &scored, 0, model, &bundle).expect("overlay");
+    assert!(picture.width() > 200 && picture.height() > 100);
+    let green = picture.pixels().filter(|p| p.0 == [0, 200, 0]).count();
+    let red = picture.pixels().filter(|p| p.0 == [230, 0, 0]).count();
+    assert!(
+        green > 100 && red > 100,
+        "landmarks drawn: {green} green, {red} red"
+    );
+}

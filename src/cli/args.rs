@@ -317,6 +317,7 @@ impl SinkArgs {
                 MeshFilter::OneEuro => Some(TemporalFilter::OneEuro(MeshFilterSettings::default())),
                 MeshFilter::Smoother => Some(TemporalFilter::DEFAULT_SMOOTHER),
             },
+            meshes: None,
             texture: self.texture.clone().map(|dir| TextureOutput {
                 dir,
                 settings: TextureSettings {

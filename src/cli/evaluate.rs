@@ -31,10 +31,28 @@ pub struct EvalArgs {
     /// PNG of the mean per-vertex v2v error on the face, seen from the front, at the last view count of --views.
     #[arg(long)]
     heat_map: Option<PathBuf>,
+    /// Evaluate on these recordings with true meshes instead of the held-out synthetic set (repeatable): each replayed as `tofu replay` does, scored per region and per frame.
+    #[arg(long)]
+    recording: Vec<PathBuf>,
+    /// True meshes of the (one) recording as a numpy .npz (`verts`, `timestamps_ns`) [default: the recording's /ground_truth/face, else NAME_gt.npz beside it].
+    #[arg(long)]
+    truth: Option<PathBuf>,
+    /// Frame sets per recording (all when not given).
+    #[arg(long)]
+    max_sets: Option<u64>,
+    /// PNG of output (red) against true (green) landmarks on three views of one set of the first recording.
+    #[arg(long)]
+    landmarks_picture: Option<PathBuf>,
+    /// The set drawn by --landmarks-picture [default: the one with the worst jaw/chin].
+    #[arg(long)]
+    landmarks_set: Option<u64>,
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     use tofu_rig::eval::{EvalSettings, evaluate, report, write_pictures};
+    if !args.recording.is_empty() {
+        return eval_recordings(args);
+    }
     let (rig, model) = args.synthetic.load()?;
     for &views in &args.views {
         check_view_count(views, &rig, &args.synthetic.rig)?;
@@ -57,6 +75,78 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     )?;
     args.report
         .publish(&report(&evaluation, &settings, &run, &pictures))
+}
+
+/// `tofu eval --recording …`: accuracy on recordings with true meshes.
+fn eval_recordings(args: EvalArgs) -> anyhow::Result<()> {
+    use tofu_rig::eval::recording::{evaluate_recording, landmark_overlay, overlay_frame, report};
+    use tofu_rig::eval::truth_file::TruthFile;
+    use tofu_rig::recording::Recording;
+    if args.truth.is_some() && args.recording.len() > 1 {
+        bail!(
+            "--truth names the true meshes of one recording; {} given",
+            args.recording.len()
+        );
+    }
+    let model = tofu_rig::synth::FaceModel::load(&tofu_rig::synth::face_model::face_model_dir(
+        args.synthetic.face_model.as_deref(),
+    ))?;
+    let bundle = args.model.load()?;
+    let started = Instant::now();
+    let mut scores = Vec::new();
+    let mut recordings = Vec::new();
+    for path in &args.recording {
+        let recording = Recording::open(path, None)?;
+        let beside = path.with_file_name(format!(
+            "{}_gt.npz",
+            path.file_stem().unwrap_or_default().to_string_lossy()
+        ));
+        let truth_path = args
+            .truth
+            .clone()
+            .or_else(|| beside.exists().then_some(beside));
+        let truth = truth_path
+            .as_deref()
+            .map(|p| TruthFile::read(p).map(|t| (p.to_path_buf(), t)))
+            .transpose()?;
+        let score = evaluate_recording(
+            &recording,
+            &bundle,
+            &model,
+            truth.as_ref().map(|(p, t)| (p.as_path(), t)),
+            args.max_sets,
+        )?;
+        scores.push(score);
+        recordings.push(recording);
+    }
+    let mut pictures = String::new();
+    if let Some(path) = &args.landmarks_picture {
+        let score = &scores[0];
+        let frame = overlay_frame(score, args.landmarks_set).with_context(|| {
+            format!(
+                "--landmarks-set: set {:?} was not scored",
+                args.landmarks_set
+            )
+        })?;
+        landmark_overlay(&recordings[0], score, frame, &model, &bundle)?
+            .save(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+        pictures = format!(
+            "Landmarks of set {} of {} (its worst jaw/chin unless chosen): `{}`, three views cropped to the face and enlarged 2×: true (green) and output (red) landmark vertices, joined by yellow lines.\n\n",
+            score.frames[frame].index,
+            score.recording,
+            path.display()
+        );
+    }
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let model_path = args.model.model.display().to_string();
+    args.report.publish(&report(
+        &scores,
+        &command,
+        &model_path,
+        started.elapsed().as_secs_f64(),
+        &pictures,
+    ))
 }
 
 #[derive(Args)]

@@ -11,8 +11,10 @@
 //! - landmarks: v2v of the face model's 68 landmark vertices.
 
 pub mod plot;
+pub mod recording;
 pub mod temporal;
 pub mod texture;
+pub mod truth_file;
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -37,6 +39,36 @@ use crate::train::data::SampleSource;
 /// Held-out subjects: seeds 1 … this.
 pub const EVAL_SUBJECTS: u64 = 8;
 
+/// Regions of the face that figures are split by (index = region).
+pub const FACE_REGIONS: [&str; 4] = ["lips", "jaw/chin", "eyes", "rest"];
+
+/// How [`face_regions`] assigns them, for reports.
+pub const FACE_REGIONS_RULE: &str = "lips = output vertices within 1.5 cm of a mouth landmark (48–67) on the neutral face, eyes = within 1.5 cm of an eye landmark (36–47), jaw/chin = within 2 cm of a lower jaw-line landmark (4–12), rest = the others, in that order";
+
+/// The region (index into [`FACE_REGIONS`]) of each output vertex, given
+/// by its template vertex `ids`: see [`FACE_REGIONS_RULE`].
+pub fn face_regions(model: &FaceModel, ids: &[u32]) -> Vec<usize> {
+    let neutral = model.evaluate(&crate::synth::FaceParams::neutral());
+    let near = |t: u32, landmarks: std::ops::Range<usize>, radius_m: f32| {
+        model.landmarks[landmarks]
+            .iter()
+            .any(|&l| (neutral[t as usize] - neutral[l as usize]).norm() < radius_m)
+    };
+    ids.iter()
+        .map(|&t| {
+            if near(t, 48..68, 0.015) {
+                0
+            } else if near(t, 36..48, 0.015) {
+                2
+            } else if near(t, 4..13, 0.02) {
+                1
+            } else {
+                3
+            }
+        })
+        .collect()
+}
+
 /// Error statistics of one set of distances, millimetres.
 #[derive(Debug, Clone, Copy)]
 pub struct Stats {
@@ -49,7 +81,8 @@ pub struct Stats {
 }
 
 impl Stats {
-    fn of(mut distances_mm: Vec<f64>) -> Stats {
+    /// The statistics of `distances_mm`.
+    pub fn of(mut distances_mm: Vec<f64>) -> Stats {
         distances_mm.sort_by(f64::total_cmp);
         let n = distances_mm.len().max(1) as f64;
         Stats {

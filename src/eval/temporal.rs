@@ -2,7 +2,7 @@
 //! held-out subject performs (speech, blinks, gaze, head motion), and holds
 //! a still pose under changing sensor noise; every frame is reconstructed,
 //! then compared frame by frame, after the One-Euro filter and after the
-//! non-causal smoother, per region (lips, eyes, rest). Each predicted frame is
+//! non-causal smoother, per region (lips, jaw/chin, eyes, rest). Each predicted frame is
 //! first rigidly aligned to its true frame (Kabsch), so the figures measure
 //! shape, not pose.
 
@@ -48,7 +48,7 @@ pub struct TemporalEvalSettings {
 }
 
 /// Regions of the face the figures are split by.
-pub const REGIONS: [&str; 3] = ["lips", "eyes", "rest"];
+use super::{FACE_REGIONS as REGIONS, face_regions};
 
 /// Figures of one method in one region.
 #[derive(Debug, Clone)]
@@ -263,7 +263,7 @@ pub fn reconstruct_sequences(
     Ok(Sequences {
         performance,
         hold,
-        regions: regions(model, ids),
+        regions: face_regions(model, ids),
         full_seconds_per_frame: full_seconds / frames,
         full_confidence,
         tracked,
@@ -272,28 +272,6 @@ pub fn reconstruct_sequences(
 
 /// Predicted and true frames, metres.
 pub type Sequence = (Vec<Vec<Point3<f32>>>, Vec<Vec<Point3<f32>>>);
-
-/// Lips: within 1.5 cm of a mouth landmark (48–67) on the neutral face;
-/// eyes: within 1.5 cm of an eye landmark (36–47); the rest otherwise.
-fn regions(model: &FaceModel, ids: &[u32]) -> Vec<usize> {
-    let neutral = model.evaluate(&FaceParams::neutral());
-    let near = |t: u32, landmarks: std::ops::Range<usize>| {
-        model.landmarks[landmarks]
-            .iter()
-            .any(|&l| (neutral[t as usize] - neutral[l as usize]).norm() < 0.015)
-    };
-    ids.iter()
-        .map(|&t| {
-            if near(t, 48..68) {
-                0
-            } else if near(t, 36..48) {
-                1
-            } else {
-                2
-            }
-        })
-        .collect()
-}
 
 /// Each frame of `predicted` rigidly aligned to the same frame of `truth`.
 fn aligned(predicted: &[Vec<Point3<f32>>], truth: &[Vec<Point3<f32>>]) -> Vec<Vec<Point3<f32>>> {
@@ -822,7 +800,7 @@ pub fn report(
         None => "\nNo tracking setting stays within 5 % of frame-by-frame v2v (aligned and in the world).\n".to_string(),
     });
     let text = format!(
-        "# Temporal evaluation of {}\n\nCommand: `{}`\n\nSynthetic sequence on rig {} ({} cameras, {} fps): held-out subject {}, a {}-frame performance (speech, blinks, gaze, head motion; seed {}) and a {}-frame still pose under fresh sensor noise per frame. Every frame reconstructed independently, then each method applied; every output frame rigidly aligned to its true frame before measuring. Regions: lips / eyes = output vertices within 1.5 cm of a mouth / eye landmark on the neutral face, rest = the others. On true motion: each method applied to the true sequence itself, its mean distance from the truth and the delay that best aligns it with the truth (what the filter alone costs on this motion). Means over regions, frame by frame: v2v {:.2} mm, acceleration error {:.2} mm/frame². Choice per family: the lowest acceleration error (mean over regions) among the settings within 5 % of frame-by-frame v2v and at most 1 mm (mean) from the true motion when applied to it.\n\nBest One-Euro: {}.\n\nBest smoother: {}.\n\nTracking (the same rendered frames; each run starts with the whole network; lag: against frame by frame; capture time and model time measured on this machine, rendering excluded):\n\n{}\n{}\n{}",
+        "# Temporal evaluation of {}\n\nCommand: `{}`\n\nSynthetic sequence on rig {} ({} cameras, {} fps): held-out subject {}, a {}-frame performance (speech, blinks, gaze, head motion; seed {}) and a {}-frame still pose under fresh sensor noise per frame. Every frame reconstructed independently, then each method applied; every output frame rigidly aligned to its true frame before measuring. Regions: {}. On true motion: each method applied to the true sequence itself, its mean distance from the truth and the delay that best aligns it with the truth (what the filter alone costs on this motion). Means over regions, frame by frame: v2v {:.2} mm, acceleration error {:.2} mm/frame². Choice per family: the lowest acceleration error (mean over regions) among the settings within 5 % of frame-by-frame v2v and at most 1 mm (mean) from the true motion when applied to it.\n\nBest One-Euro: {}.\n\nBest smoother: {}.\n\nTracking (the same rendered frames; each run starts with the whole network; lag: against frame by frame; capture time and model time measured on this machine, rendering excluded):\n\n{}\n{}\n{}",
         run.model,
         run.command,
         run.rig,
@@ -832,6 +810,7 @@ pub fn report(
         settings.frames,
         settings.seed,
         settings.hold_frames,
+        super::FACE_REGIONS_RULE,
         raw.v2v,
         raw.acceleration,
         describe("One-Euro"),

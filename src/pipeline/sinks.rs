@@ -42,6 +42,23 @@ pub struct SinkSettings {
     pub texture: Option<TextureOutput>,
     /// Temporal filter of the finest mesh before every sink, if any.
     pub filter: Option<TemporalFilter>,
+    /// Every finished mesh sent here too, with its truth (for evaluation).
+    pub meshes: Option<crossbeam_channel::Sender<OutputMesh>>,
+}
+
+/// A finished set's finest mesh, as the other sinks got it.
+#[derive(Debug, Clone)]
+pub struct OutputMesh {
+    /// Frame-set index.
+    pub index: u64,
+    /// Exposure time of its first frame, ns.
+    pub reference_ns: u64,
+    /// Finest level, metres, world frame.
+    pub vertices: Vec<Point3<f32>>,
+    /// The true vertices in the same order, when the source had them.
+    pub truth: Option<Vec<Point3<f32>>>,
+    /// Cameras of the views used, rig order.
+    pub cameras: Vec<usize>,
 }
 
 impl SinkSettings {
@@ -267,6 +284,16 @@ impl<'a> Sinks<'a> {
         if let Some(cache) = self.usd.as_mut() {
             cache.push(done.prepared.index, finest);
         }
+        if let Some(meshes) = &self.settings.meshes {
+            // A receiver that went away wants no more meshes.
+            let _ = meshes.send(OutputMesh {
+                index: done.prepared.index,
+                reference_ns: capture_ns,
+                vertices: finest.clone(),
+                truth: truth.clone(),
+                cameras: done.prepared.cameras.clone(),
+            });
+        }
         let totals = &mut self.totals;
         if let Some(m) = median_mm {
             totals.v2v_medians.push(m);
@@ -379,7 +406,7 @@ fn write_texture(
 
 /// Ground truth per predicted vertex: through the level's template indices
 /// when it has them, else directly when the counts agree.
-fn match_truth(
+pub(crate) fn match_truth(
     truth: &[Point3<f32>],
     template_ids: Option<&[u32]>,
     vertices: usize,
