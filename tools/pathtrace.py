@@ -257,17 +257,21 @@ class Renderer:
             self.parts[material] = (order[:, 0], model.texcoords[order[:, 1]], index)
         iris = rng.choice([[0.25, 0.15, 0.08], [0.12, 0.18, 0.28], [0.2, 0.22, 0.12], [0.06, 0.04, 0.03]])
         self.colours = {
-            "M_GumsTongue": [0.45, 0.12, 0.12], "M_Teeth": [0.75, 0.72, 0.62],
-            "M_ScleraLeft": [0.75, 0.72, 0.70], "M_ScleraRight": [0.75, 0.72, 0.70],
+            "M_GumsTongue": [0.45, 0.12, 0.12], "M_Teeth": [0.55, 0.52, 0.44],
+            "M_ScleraLeft": [0.62, 0.58, 0.55], "M_ScleraRight": [0.62, 0.58, 0.55],
             "M_IrisLeft": iris, "M_IrisRight": iris, "M_EyeLashes": [0.03, 0.02, 0.02],
             # The back of the head shares texture space with the face: its tone only.
             "M_BackHead": np.median(albedo.reshape(-1, 3), axis=0).tolist(),
         }
         key_yaw, fill_yaw = rng.uniform(-50, 50), rng.uniform(-60, 60)
-        self.lights = [self.rectangle_light(key_yaw, rng.uniform(10, 40), rng.uniform(0.9, 1.4),
-                                            rng.uniform(0.25, 0.5), rng.uniform(6, 12) * self.warmth(rng)),
-                       self.rectangle_light(fill_yaw, rng.uniform(-20, 20), rng.uniform(1.0, 1.6),
-                                            rng.uniform(0.5, 1.0), rng.uniform(1, 4) * self.warmth(rng))]
+        # Lights behind the cameras (a rectangle is opaque: nearer, it could
+        # hide the face from a camera), radiance scaled to the same light on
+        # the face as from 1 m.
+        key_m, fill_m = args.distance_m * rng.uniform(1.3, 1.7), args.distance_m * rng.uniform(1.4, 1.9)
+        self.lights = [self.rectangle_light(key_yaw, rng.uniform(10, 40), key_m, rng.uniform(0.25, 0.5) * key_m,
+                                            rng.uniform(6, 12) * self.warmth(rng)),
+                       self.rectangle_light(fill_yaw, rng.uniform(-20, 20), fill_m, rng.uniform(0.5, 1.0) * fill_m,
+                                            rng.uniform(1, 4) * self.warmth(rng))]
         # The backdrop: from a dark studio to a bright cyclorama.
         level = BACKDROPS[args.backdrop] if args.backdrop != "random" else rng.choice(list(BACKDROPS.values()))
         self.ambient = level * rng.uniform(0.7, 1.3)

@@ -195,21 +195,23 @@ pub fn report(
     pictures: &str,
 ) -> String {
     let mut out = format!(
-        "# Evaluation on recordings\n\nCommand: `{command}`\n\nModel: `{model}`. Every recording replayed as `tofu replay` replays it; every reconstructed set scored against its truth over the face region, world frame, no alignment (v2v: distance between corresponding vertices; s2m: from each true vertex to the output surface). {seconds:.0} s in all.\n\n| recording | cameras | focal length | sets scored | median v2v | median s2m | s2m < 1 mm |\n|---|---|---|---|---|---|---|\n"
+        "# Evaluation on recordings\n\nCommand: `{command}`\n\nModel: `{model}`. Every recording replayed as `tofu replay` replays it; every reconstructed set scored against its truth over the face region, world frame, no alignment (v2v: distance between corresponding vertices; s2m: from each true vertex to the output surface near its corresponding vertex and that vertex's two-ring). Medians and shares pool every vertex of every scored set; the per-set column is the median over sets of each set's median v2v, as `tofu replay` reports it. {seconds:.0} s in all.\n\n| recording | cameras | focal length | sets scored | median v2v | per-set median v2v | median s2m | s2m < 1 mm |\n|---|---|---|---|---|---|---|---|\n"
     );
     for s in scores {
         let name = Path::new(&s.recording)
             .file_name()
             .map_or(s.recording.clone(), |n| n.to_string_lossy().into_owned());
+        let per_set = Stats::of(s.frames.iter().map(|f| f.v2v.median_mm).collect());
         let _ = writeln!(
             out,
-            "| {name} | {} | {:.0} px ({:.0}–{:.0}) | {} | {:.2} mm | {:.2} mm | {:.0} % |",
+            "| {name} | {} | {:.0} px ({:.0}–{:.0}) | {} | {:.2} mm | {:.2} mm | {:.2} mm | {:.0} % |",
             s.cameras,
             s.focal_px.0,
             s.focal_px.1,
             s.focal_px.2,
             s.frames.len(),
             s.v2v.median_mm,
+            per_set.median_mm,
             s.s2m.median_mm,
             s.s2m.under_1mm_percent
         );
