@@ -124,6 +124,7 @@ impl Reconstructor {
         prepared: &Prepared,
         reconstruction: &Reconstruction,
     ) -> Result<Vec<(usize, String)>> {
+        let _span = tracing::debug_span!("view_agreement").entered();
         let finest = tensor_points(&reconstruction.levels[0])?;
         if !finest
             .iter()
