@@ -159,3 +159,106 @@ fn expression_archetypes_use_existing_blendshapes() {
         );
     }
 }
+
+#[test]
+fn shadows_sheen_backdrop_and_optics_change_what_they_should() -> Result<()> {
+    let rig = Rig::load(&common::rig_config("sparse-4cam.toml"))?;
+    let camera = frontal_camera(&rig).clone();
+    let subject = Subject::sample(common::face_model(), 12);
+    let params = FaceParams {
+        identity: subject.identity.clone(),
+        ..FaceParams::neutral()
+    };
+    let sharp = Exposure {
+        noise_sigma: 0.0,
+        ..Exposure::default()
+    };
+    let view = |lighting: &Lighting, exposure: &Exposure| {
+        let (_, views) = render_frame(
+            common::face_model(),
+            &subject.appearance,
+            &params,
+            std::slice::from_ref(&camera),
+            lighting,
+            std::slice::from_ref(exposure),
+        );
+        views.into_iter().next().expect("one view")
+    };
+    let mean = |v: &RenderedView, face: bool| {
+        let values: Vec<f64> = v
+            .image
+            .pixels()
+            .zip(&v.depth_m)
+            .filter(|(_, d)| d.is_finite() == face)
+            .map(|(p, _)| p.0.iter().map(|&c| c as f64).sum::<f64>() / 3.0)
+            .collect();
+        values.iter().sum::<f64>() / values.len() as f64
+    };
+    // A light from above and in front: the chin shades the neck.
+    let overhead = Lighting {
+        ambient: 0.1,
+        lights: vec![(nalgebra::Vector3::new(0.0, 0.8, 0.6).normalize(), 0.9)],
+        light_colours: vec![[1.0; 3]],
+        ..Lighting::default()
+    };
+    let unshadowed = view(&overhead, &sharp);
+    let shadowed = view(
+        &Lighting {
+            shadows: true,
+            ..overhead.clone()
+        },
+        &sharp,
+    );
+    let darker = unshadowed
+        .image
+        .pixels()
+        .zip(shadowed.image.pixels())
+        .filter(|(a, b)| b.0[0] + 10 < a.0[0])
+        .count();
+    let brighter = unshadowed
+        .image
+        .pixels()
+        .zip(shadowed.image.pixels())
+        .filter(|(a, b)| b.0[0] > a.0[0] + 1)
+        .count();
+    assert!(darker > 500, "shadows darkened only {darker} pixels");
+    assert_eq!(brighter, 0, "a shadow brightened pixels");
+    let sheen = view(
+        &Lighting {
+            specular: 0.3,
+            ..overhead.clone()
+        },
+        &sharp,
+    );
+    assert!(mean(&sheen, true) > mean(&unshadowed, true) + 0.5);
+    // The backdrop is drawn where no surface is, the face left alone.
+    let bright_room = view(
+        &Lighting {
+            backdrop: [[0.8; 3], [0.6; 3]],
+            ..overhead.clone()
+        },
+        &sharp,
+    );
+    assert!(mean(&bright_room, false) > 150.0);
+    assert_eq!(mean(&bright_room, true), mean(&unshadowed, true));
+    // Optics: vignetting darkens, blur and JPEG keep the mean brightness.
+    let vignetted = view(
+        &overhead,
+        &Exposure {
+            vignetting: 0.4,
+            ..sharp
+        },
+    );
+    assert!(mean(&vignetted, true) < mean(&unshadowed, true) - 1.0);
+    let soft = view(
+        &overhead,
+        &Exposure {
+            blur_px: 1.0,
+            jpeg_quality: Some(70),
+            ..sharp
+        },
+    );
+    assert_ne!(soft.image.as_raw(), unshadowed.image.as_raw());
+    assert!((mean(&soft, true) - mean(&unshadowed, true)).abs() < 4.0);
+    Ok(())
+}

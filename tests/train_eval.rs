@@ -9,6 +9,7 @@ mod common;
 use tofu_rig::eval::{EvalSettings, evaluate};
 use tofu_rig::model::bundle::ModelBundle;
 use tofu_rig::rig::Rig;
+use tofu_rig::train::data::Conditions;
 use tofu_rig::train::{RateChange, TrainSettings, TrainedStages, train};
 
 #[test]
@@ -35,6 +36,8 @@ fn training_checkpoints_resume_and_the_bundle_evaluates() {
         local_start_noise_cm: None,
         init_from: None,
         dense_colour: Default::default(),
+        // Randomised samples must resume bit for bit too.
+        conditions: Conditions::Randomised,
     };
     train(model, &rig, &settings, &run, &bundle_path).expect("two steps");
     let weights_after_two = std::fs::read(run.join("checkpoint.safetensors")).expect("checkpoint");
@@ -130,6 +133,7 @@ fn training_checkpoints_resume_and_the_bundle_evaluates() {
             frames: 1,
             view_counts: vec![4],
             seed: 1,
+            conditions: Conditions::Studio,
         },
     )
     .expect("evaluation");
@@ -187,6 +191,18 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
         own.regions.iter().all(|r| r.vertices > 100),
         "{:?}",
         own.regions
+    );
+    // Every stage the bundle runs is scored (without the sweep and fit: the
+    // global stage, then the local stages' output), the output last and the
+    // same as the whole-recording figure; the local stages bring the surface
+    // nearer.
+    let stages: Vec<&str> = own.stages.iter().map(|s| s.stage).collect();
+    assert_eq!(stages, ["global stage", "output"]);
+    assert_eq!(own.stages[1].v2v.median_mm, own.v2v.median_mm);
+    assert!(
+        own.stages[0].s2m.median_mm > own.s2m.median_mm,
+        "{:?}",
+        own.stages
     );
 
     // The outside recording's truth is beside it; s2m is never above v2v.

@@ -23,6 +23,10 @@ pub struct EvalArgs {
     /// Seed of the held-out poses.
     #[arg(long, default_value_t = 2024)]
     seed: u64,
+    /// Capture conditions of the held-out sets: studio (the rig's cameras,
+    /// fixed lighting) or randomised (as training's randomised samples).
+    #[arg(long, default_value = "studio")]
+    conditions: tofu_rig::train::data::Conditions,
     #[command(flatten)]
     report: ReportArgs,
     /// PNG of the cumulative level-0 v2v error curves (full face), one per view count.
@@ -62,6 +66,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         frames: args.frames.max(1),
         view_counts: args.views.clone(),
         seed: args.seed,
+        conditions: args.conditions,
     };
     let started = Instant::now();
     let evaluation = evaluate(&model, &rig, &bundle, &settings)?;

@@ -162,26 +162,49 @@ pub struct SheetArgs {
     /// Also write the subject's albedo texture (UV layout) to this PNG.
     #[arg(long)]
     albedo: Option<PathBuf>,
+    /// Render under randomised conditions, as training does (lighting,
+    /// shadows, backdrop, camera response and optics, moved cameras).
+    #[arg(long)]
+    randomised: bool,
 }
 
 fn sheet(args: SheetArgs) -> anyhow::Result<()> {
     use rand::SeedableRng;
+    use tofu_rig::synth::conditions::{perturbed_camera, random_exposure, random_lighting};
     use tofu_rig::synth::{self, Exposure, Lighting, Subject};
 
     let (rig, model) = args.synthetic.load()?;
     let subject = Subject::sample(&model, args.seed);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ 0x5eed);
     let params = synth::sample_still(&model, &subject, &mut rng);
-    let exposures: Vec<Exposure> = (0..rig.cameras.len() as u64)
-        .map(|camera| Exposure::for_frame(args.seed, 0, camera))
-        .collect();
+    let (cameras, lighting, exposures): (Vec<_>, _, Vec<Exposure>) = if args.randomised {
+        (
+            rig.cameras
+                .iter()
+                .map(|c| perturbed_camera(c, &mut rng))
+                .collect(),
+            random_lighting(&mut rng),
+            rig.cameras
+                .iter()
+                .map(|_| random_exposure(&mut rng))
+                .collect(),
+        )
+    } else {
+        (
+            rig.cameras.clone(),
+            Lighting::default(),
+            (0..rig.cameras.len() as u64)
+                .map(|camera| Exposure::for_frame(args.seed, 0, camera))
+                .collect(),
+        )
+    };
     let started = std::time::Instant::now();
     let (_, views) = synth::render_frame(
         &model,
         &subject.appearance,
         &params,
-        &rig.cameras,
-        &Lighting::default(),
+        &cameras,
+        &lighting,
         &exposures,
     );
     let elapsed = started.elapsed().as_secs_f64();

@@ -299,6 +299,11 @@ pub struct TrainArgs {
     /// network input) or contrast (normalised over each vertex's grid per view).
     #[arg(long, default_value = "none")]
     dense_colour: DenseColour,
+    /// Capture conditions of the training samples: studio (the rig's cameras,
+    /// fixed lighting) or randomised (lighting, shadows, backdrop, camera
+    /// response and optics, moved cameras; `tofu synth sheet --randomised`).
+    #[arg(long, default_value = "studio")]
+    conditions: tofu_rig::train::data::Conditions,
 }
 
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
@@ -327,9 +332,61 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         local_start_noise_cm: args.local_start_noise_cm,
         init_from: args.init_from,
         dense_colour: args.dense_colour,
+        conditions: args.conditions,
     };
     if let Some(parent) = args.bundle.parent() {
         std::fs::create_dir_all(parent)?;
     }
     tofu_rig::train::train(&model, &rig, &settings, &args.run, &args.bundle)
+}
+
+#[derive(Args)]
+pub struct ViewScaleArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Output bundle (may be the input).
+    #[arg(long)]
+    out: PathBuf,
+    /// Network-input pixels per metre at the capture volume's centre (the
+    /// shipped lite model learned 400: 800 px focal length at 1 m, halved).
+    #[arg(long, default_value_t = 400.0)]
+    pixels_per_metre: f64,
+    /// Network input width, pixels.
+    #[arg(long, default_value_t = 256)]
+    width: u32,
+    /// Network input height, pixels.
+    #[arg(long, default_value_t = 188)]
+    height: u32,
+    /// Resize each image by the bundle's input scale instead.
+    #[arg(long)]
+    off: bool,
+}
+
+pub fn view_scale(args: ViewScaleArgs) -> anyhow::Result<()> {
+    let mut bundle = args.model.load()?;
+    bundle.config.view_scale = (!args.off).then_some(tofu_rig::model::config::ViewScale {
+        pixels_per_metre: args.pixels_per_metre,
+        width: args.width,
+        height: args.height,
+    });
+    bundle
+        .config
+        .check()
+        .map_err(|problem| anyhow::anyhow!("{problem}"))?;
+    bundle.save(&args.out)?;
+    match bundle.config.view_scale {
+        Some(v) => println!(
+            "wrote {}: views resampled to {} px per metre at the capture volume, {}×{} px",
+            args.out.display(),
+            v.pixels_per_metre,
+            v.width,
+            v.height
+        ),
+        None => println!(
+            "wrote {}: views resized by {}",
+            args.out.display(),
+            bundle.config.input_scale
+        ),
+    }
+    Ok(())
 }

@@ -34,7 +34,7 @@ use crate::report::RunInfo;
 use crate::rig::Rig;
 use crate::synth::FaceModel;
 use crate::synth::face_model::NARROW_FACE_VERTICES;
-use crate::train::data::SampleSource;
+use crate::train::data::{Conditions, SampleSource};
 
 /// Held-out subjects: seeds 1 … this.
 pub const EVAL_SUBJECTS: u64 = 8;
@@ -130,6 +130,9 @@ pub struct EvalSettings {
     pub view_counts: Vec<usize>,
     /// Seed of poses and view choice.
     pub seed: u64,
+    /// Capture conditions of the held-out sets (studio: the conditions the
+    /// reports compare over time; randomised: shifted rigs and lighting).
+    pub conditions: Conditions,
 }
 
 /// Evaluates `bundle` on the held-out synthetic set rendered on `rig`.
@@ -142,7 +145,8 @@ pub fn evaluate(
     let device = Device::Cpu;
     let config = &bundle.config;
     let tofu = Tofu::for_rig(bundle, rig, &device)?;
-    let source = SampleSource::new(model, rig, 1..=EVAL_SUBJECTS, config.metres_per_unit);
+    let source = SampleSource::new(model, rig, 1..=EVAL_SUBJECTS, config.metres_per_unit)
+        .under(settings.conditions);
     let mm_per_unit = config.metres_per_unit * 1000.0;
     let hierarchy = &bundle.hierarchy;
     let template_ids: Vec<&Vec<u32>> = hierarchy
@@ -175,8 +179,14 @@ pub fn evaluate(
         for _ in 0..settings.frames {
             let sample = source.sample(views, &mut rng);
             let images: Vec<_> = sample.images.iter().collect();
-            let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
-            let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
+            let cameras: Vec<_> = sample.views.iter().collect();
+            let (inputs, projections) = network_views(
+                &images,
+                &cameras,
+                config,
+                &rig.capture_volume.centre_in_world(),
+                &device,
+            )?;
             let reconstruction = tofu.reconstruct(&inputs, &projections)?;
             let levels = &reconstruction.levels;
             let truth = &sample.face_vertices;

@@ -50,6 +50,19 @@ pub struct RegionScore {
     pub s2m: Stats,
 }
 
+/// The finest level after one stage of the model, over every frame.
+#[derive(Debug, Clone)]
+pub struct StageScore {
+    /// The stage (`global stage`, `local stages`, `surface sweep`, `output`).
+    pub stage: &'static str,
+    /// Over the face region.
+    pub v2v: Stats,
+    /// Over the face region.
+    pub s2m: Stats,
+    /// Median v2v per region ([`FACE_REGIONS`]), mm.
+    pub region_v2v_mm: Vec<f64>,
+}
+
 /// Everything measured on one recording.
 #[derive(Debug, Clone)]
 pub struct RecordingScore {
@@ -69,6 +82,8 @@ pub struct RecordingScore {
     pub regions: Vec<RegionScore>,
     /// Per scored frame, in order.
     pub frames: Vec<FrameScore>,
+    /// After each stage of the model, the output last.
+    pub stages: Vec<StageScore>,
     /// The replay's own summary (views left out, failures…).
     pub summary: ReplaySummary,
     /// The scored meshes, in order (for pictures).
@@ -126,34 +141,41 @@ pub fn evaluate_recording(
     }
     let regions = face_regions(model, ids);
     let surface = NearSurface::new(level0.vertex_count, &level0.faces);
-    let mut all = (Vec::new(), Vec::new());
-    let mut by_region = vec![(Vec::new(), Vec::new()); FACE_REGIONS.len()];
+    let score = |vertices: &[Point3<f32>], truth: &[Point3<f32>]| {
+        let mut scored = Scored::new();
+        for (i, (p, t)) in vertices.iter().zip(truth).enumerate() {
+            let v2v = (p - t).norm() as f64 * 1e3;
+            let s2m = surface.distance(t, i, vertices) as f64 * 1e3;
+            scored.push(regions[i], v2v, s2m);
+        }
+        scored
+    };
+    let mut all = Scored::new();
+    let mut stages: Vec<(&'static str, Scored)> = Vec::new();
     let mut frames = Vec::new();
     for (mesh, truth) in &meshes {
-        let mut frame = (Vec::new(), Vec::new());
-        let mut frame_regions = vec![Vec::new(); FACE_REGIONS.len()];
-        for (i, (p, t)) in mesh.vertices.iter().zip(truth).enumerate() {
-            let v2v = (p - t).norm() as f64 * 1e3;
-            let s2m = surface.distance(t, i, &mesh.vertices) as f64 * 1e3;
-            frame.0.push(v2v);
-            frame.1.push(s2m);
-            frame_regions[regions[i]].push(v2v);
-            by_region[regions[i]].0.push(v2v);
-            by_region[regions[i]].1.push(s2m);
+        for stage in &mesh.stages {
+            let scored = score(&stage.vertices, truth);
+            match stages.iter_mut().find(|(name, _)| *name == stage.stage) {
+                Some((_, pooled)) => pooled.extend(scored),
+                None => stages.push((stage.stage, scored)),
+            }
         }
-        all.0.extend_from_slice(&frame.0);
-        all.1.extend_from_slice(&frame.1);
+        let frame = score(&mesh.vertices, truth);
         frames.push(FrameScore {
             index: mesh.index,
             views: mesh.cameras.len(),
-            v2v: Stats::of(frame.0),
-            s2m: Stats::of(frame.1),
-            region_v2v_mm: frame_regions
-                .into_iter()
-                .map(|d| Stats::of(d).median_mm)
+            v2v: Stats::of(frame.v2v.clone()),
+            s2m: Stats::of(frame.s2m.clone()),
+            region_v2v_mm: frame
+                .regions
+                .iter()
+                .map(|(v2v, _)| Stats::of(v2v.clone()).median_mm)
                 .collect(),
         });
+        all.extend(frame);
     }
+    stages.push(("output", all.clone()));
     let mut focal: Vec<f64> = rig.cameras.iter().map(|c| c.intrinsics.fx).collect();
     focal.sort_by(f64::total_cmp);
     Ok(RecordingScore {
@@ -164,25 +186,77 @@ pub fn evaluate_recording(
         },
         cameras: rig.cameras.len(),
         focal_px: (focal[focal.len() / 2], focal[0], focal[focal.len() - 1]),
-        v2v: Stats::of(all.0),
-        s2m: Stats::of(all.1),
         regions: FACE_REGIONS
             .iter()
-            .zip(by_region)
+            .zip(&all.regions)
             .map(|(region, (v2v, s2m))| RegionScore {
                 region,
                 vertices: regions
                     .iter()
                     .filter(|&&r| FACE_REGIONS[r] == *region)
                     .count(),
-                v2v: Stats::of(v2v),
-                s2m: Stats::of(s2m),
+                v2v: Stats::of(v2v.clone()),
+                s2m: Stats::of(s2m.clone()),
             })
             .collect(),
+        stages: stages
+            .into_iter()
+            .map(|(stage, scored)| scored.stage_score(stage))
+            .collect(),
+        v2v: Stats::of(all.v2v),
+        s2m: Stats::of(all.s2m),
         frames,
         summary,
         meshes,
     })
+}
+
+/// Distances pooled over vertices (and frames), mm: all and per region.
+#[derive(Debug, Clone)]
+struct Scored {
+    v2v: Vec<f64>,
+    s2m: Vec<f64>,
+    /// Per region ([`FACE_REGIONS`]): v2v, s2m.
+    regions: Vec<(Vec<f64>, Vec<f64>)>,
+}
+
+impl Scored {
+    fn new() -> Scored {
+        Scored {
+            v2v: Vec::new(),
+            s2m: Vec::new(),
+            regions: vec![(Vec::new(), Vec::new()); FACE_REGIONS.len()],
+        }
+    }
+
+    fn push(&mut self, region: usize, v2v: f64, s2m: f64) {
+        self.v2v.push(v2v);
+        self.s2m.push(s2m);
+        self.regions[region].0.push(v2v);
+        self.regions[region].1.push(s2m);
+    }
+
+    fn extend(&mut self, other: Scored) {
+        self.v2v.extend(other.v2v);
+        self.s2m.extend(other.s2m);
+        for (mine, theirs) in self.regions.iter_mut().zip(other.regions) {
+            mine.0.extend(theirs.0);
+            mine.1.extend(theirs.1);
+        }
+    }
+
+    fn stage_score(self, stage: &'static str) -> StageScore {
+        StageScore {
+            stage,
+            region_v2v_mm: self
+                .regions
+                .into_iter()
+                .map(|(v2v, _)| Stats::of(v2v).median_mm)
+                .collect(),
+            v2v: Stats::of(self.v2v),
+            s2m: Stats::of(self.s2m),
+        }
+    }
 }
 
 /// The report of `scores` (one row per recording, then per recording its
@@ -248,6 +322,24 @@ pub fn report(
                 r.s2m.median_mm,
                 r.s2m.under_1mm_percent
             );
+        }
+        out += "\nAfter each stage (the finest level as the stage left it; the global stage's coarsest level upsampled without refinement):\n\n| stage | median v2v | median s2m | s2m < 1 mm |";
+        for region in FACE_REGIONS {
+            let _ = write!(out, " {region} v2v |");
+        }
+        out += "\n|---|---|---|---|";
+        out += &"---|".repeat(FACE_REGIONS.len());
+        out += "\n";
+        for stage in &s.stages {
+            let _ = write!(
+                out,
+                "| {} | {:.2} mm | {:.2} mm | {:.0} % |",
+                stage.stage, stage.v2v.median_mm, stage.s2m.median_mm, stage.s2m.under_1mm_percent
+            );
+            for m in &stage.region_v2v_mm {
+                let _ = write!(out, " {m:.2} mm |");
+            }
+            out += "\n";
         }
         out += "\n| set | views | median v2v | median s2m | s2m < 1 mm |";
         for region in FACE_REGIONS {

@@ -219,7 +219,13 @@ pub fn reconstruct_sequences(
             );
             let images: Vec<_> = views.iter().map(|v| &v.image).collect();
             let camera_refs: Vec<_> = cameras.iter().collect();
-            let (inputs, projections) = network_views(&images, &camera_refs, config, &device)?;
+            let (inputs, projections) = network_views(
+                &images,
+                &camera_refs,
+                config,
+                &rig.capture_volume.centre_in_world(),
+                &device,
+            )?;
             let started = std::time::Instant::now();
             let full = tofu.reconstruct(&inputs, &projections)?;
             full_seconds += started.elapsed().as_secs_f64();

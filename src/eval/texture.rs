@@ -102,9 +102,15 @@ pub fn evaluate_texture(
     let mut contact_sheet = None;
     for frame in 0..settings.frames {
         let sample = source.sample(settings.views, &mut rng);
-        let cameras: Vec<&Camera> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
+        let cameras: Vec<&Camera> = sample.views.iter().collect();
         let images: Vec<_> = sample.images.iter().collect();
-        let (inputs, projections) = network_views(&images, &cameras, config, &device)?;
+        let (inputs, projections) = network_views(
+            &images,
+            &cameras,
+            config,
+            &rig.capture_volume.centre_in_world(),
+            &device,
+        )?;
         let levels = tofu.reconstruct(&inputs, &projections)?.levels;
         let predicted: Vec<Point3<f32>> = tensor_points(&levels[0])?
             .into_iter()

@@ -66,6 +66,27 @@ pub struct ModelConfig {
     /// bundle's `surface_prior.*`); `None` in bundles that predate it.
     #[serde(default)]
     pub surface_fit: Option<SurfaceFit>,
+    /// Every view resampled to one image scale at the capture volume before
+    /// the feature net, instead of resized by `input_scale`; `None` in
+    /// bundles that predate it.
+    #[serde(default)]
+    pub view_scale: Option<ViewScale>,
+}
+
+/// A fixed image scale at the capture volume, whatever the rig's focal
+/// lengths, distances and image sizes: each view zoomed so that a metre at
+/// the volume's centre spans `pixels_per_metre` input pixels, and cropped or
+/// padded (edge pixels repeated) to `width × height` around the centre's
+/// image. The network then sees a face at the size it learned, and its cost
+/// does not grow with the sensor.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ViewScale {
+    /// Network-input pixels per metre at the capture volume's centre.
+    pub pixels_per_metre: f64,
+    /// Network input width, pixels.
+    pub width: u32,
+    /// Network input height, pixels.
+    pub height: u32,
 }
 
 /// Largest global grid side (the reference's is 32): the global volume is
@@ -180,6 +201,7 @@ impl ModelConfig {
             global_rotations: 1,
             surface_sweep: None,
             surface_fit: None,
+            view_scale: None,
         }
     }
 
@@ -210,6 +232,7 @@ impl ModelConfig {
             global_rotations: 1,
             surface_sweep: None,
             surface_fit: None,
+            view_scale: None,
         }
     }
 
@@ -241,6 +264,16 @@ impl ModelConfig {
             return Err(format!(
                 "input_scale {} is outside (0, 4]",
                 self.input_scale
+            ));
+        }
+        if let Some(v) = self.view_scale
+            && !(v.pixels_per_metre.is_finite()
+                && v.pixels_per_metre > 0.0
+                && (16..=4096).contains(&v.width)
+                && (16..=4096).contains(&v.height))
+        {
+            return Err(format!(
+                "view_scale {v:?} needs a positive scale and sides of 16…4096 pixels"
             ));
         }
         if !(self.metres_per_unit.is_finite() && self.metres_per_unit > 0.0) {

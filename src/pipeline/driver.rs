@@ -205,7 +205,8 @@ pub fn drive<S: FrameSource>(
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<Driven<S::End>> {
     let preparation = Preparation::new(rig, bundle, settings.sinks.keep());
-    let mut reconstructor = Reconstructor::new(bundle, &preparation.rig, settings.tracking)?;
+    let mut reconstructor = Reconstructor::new(bundle, &preparation.rig, settings.tracking)?
+        .keep_stages(settings.sinks.meshes.is_some());
     let mut sinks = Sinks::open(&settings.sinks, &preparation.rig, bundle)?;
     let notes = sinks.notes();
     let queue = settings.queue.max(1);

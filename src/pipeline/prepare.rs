@@ -164,9 +164,14 @@ impl<'a> Preparation<'a> {
         }
         let images: Vec<_> = good.iter().map(|(_, rgb, _)| rgb).collect();
         let cameras: Vec<_> = good.iter().map(|(c, _, _)| &self.rig.cameras[*c]).collect();
-        let (inputs, projections) =
-            network_views(&images, &cameras, &self.bundle.config, &Device::Cpu)
-                .map_err(|e| fail(SetFailure::NetworkInput(e.to_string())))?;
+        let (inputs, projections) = network_views(
+            &images,
+            &cameras,
+            &self.bundle.config,
+            &self.rig.capture_volume.centre_in_world(),
+            &Device::Cpu,
+        )
+        .map_err(|e| fail(SetFailure::NetworkInput(e.to_string())))?;
         Ok(Prepared {
             index: set.index,
             reference_ns: set.reference_ns,

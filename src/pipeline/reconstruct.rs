@@ -30,6 +30,18 @@ pub struct Reconstructed {
     pub reconstruct_ms: f64,
     /// How, when tracking.
     pub mode: Option<FrameMode>,
+    /// The finest level after each stage before the last, when asked for
+    /// ([`Reconstructor::keep_stages`]).
+    pub stages: Vec<StageMesh>,
+}
+
+/// The finest level as one stage of the model left it, metres.
+#[derive(Debug, Clone)]
+pub struct StageMesh {
+    /// The stage: `global stage`, `local stages`, `surface sweep`.
+    pub stage: &'static str,
+    /// Finest-level vertices, metres, world frame.
+    pub vertices: Vec<Point3<f32>>,
 }
 
 /// The model, and the tracker when tracking: turns prepared sets into
@@ -42,6 +54,8 @@ pub struct Reconstructor {
     camera_names: Vec<String>,
     /// Views a set needs.
     min_views: usize,
+    /// Keep the finest level after each stage (for evaluation).
+    keep_stages: bool,
 }
 
 impl Reconstructor {
@@ -58,7 +72,14 @@ impl Reconstructor {
             metres_per_unit: bundle.config.metres_per_unit as f32,
             camera_names: rig.cameras.iter().map(|c| c.name.clone()).collect(),
             min_views: rig.min_views.max(2),
+            keep_stages: false,
         })
+    }
+
+    /// Also hand on the finest level as each stage left it.
+    pub fn keep_stages(mut self, keep: bool) -> Reconstructor {
+        self.keep_stages = keep;
+        self
     }
 
     /// Reconstructs one prepared set: every level in metres.
@@ -95,11 +116,18 @@ impl Reconstructor {
         {
             return Err(fail(&prepared, SetFailure::NonFinite { level }));
         }
+        let stages = if self.keep_stages {
+            self.stage_meshes(&reconstruction)
+                .map_err(|e| fail(&prepared, SetFailure::Reconstruction(e.to_string())))?
+        } else {
+            Vec::new()
+        };
         Ok(Reconstructed {
             reconstruct_ms: started.elapsed().as_secs_f64() * 1e3,
             prepared,
             levels,
             mode,
+            stages,
         })
     }
 
@@ -173,17 +201,46 @@ impl Reconstructor {
         Ok(())
     }
 
+    /// The finest level after each stage but the last, metres: the coarsest
+    /// level upsampled to the finest unrefined (`global stage`), the
+    /// finest before the sweep (`local stages`) and before the fit
+    /// (`surface sweep`), those the model ran.
+    fn stage_meshes(&self, reconstruction: &Reconstruction) -> Result<Vec<StageMesh>> {
+        let coarsest = reconstruction.levels.len() - 1;
+        let mut global = reconstruction.levels[coarsest].clone();
+        for level in (0..coarsest).rev() {
+            global = self.tofu.upsampler().upsample(&global, level)?;
+        }
+        let stages = [
+            ("global stage", Some(&global)),
+            ("local stages", reconstruction.finest_before_sweep.as_ref()),
+            ("surface sweep", reconstruction.finest_before_fit.as_ref()),
+        ];
+        stages
+            .into_iter()
+            .filter_map(|(stage, points)| Some((stage, points?)))
+            .map(|(stage, points)| {
+                Ok(StageMesh {
+                    stage,
+                    vertices: self.metres(points)?,
+                })
+            })
+            .collect()
+    }
+
+    fn metres(&self, points: &candle_core::Tensor) -> Result<Vec<Point3<f32>>> {
+        Ok(tensor_points(points)?
+            .into_iter()
+            .map(|p| p * self.metres_per_unit)
+            .collect())
+    }
+
     /// Every level of `reconstruction` in metres.
     fn in_metres(&self, reconstruction: &Reconstruction) -> Result<Vec<Vec<Point3<f32>>>> {
         reconstruction
             .levels
             .iter()
-            .map(|level| {
-                Ok(tensor_points(level)?
-                    .into_iter()
-                    .map(|p| p * self.metres_per_unit)
-                    .collect())
-            })
+            .map(|level| self.metres(level))
             .collect()
     }
 }

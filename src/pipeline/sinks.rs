@@ -9,7 +9,7 @@ use nalgebra::Point3;
 
 use super::accounting::{FailedSet, SinkTotals};
 use super::prepare::Keep;
-use super::reconstruct::Reconstructed;
+use super::reconstruct::{Reconstructed, StageMesh};
 use crate::export::{
     ExportTopology, UsdPointCache, check_writable_dir, check_writable_file, write_atomically,
     write_obj_frame,
@@ -59,6 +59,8 @@ pub struct OutputMesh {
     pub truth: Option<Vec<Point3<f32>>>,
     /// Cameras of the views used, rig order.
     pub cameras: Vec<usize>,
+    /// The finest level after each earlier stage of the model.
+    pub stages: Vec<StageMesh>,
 }
 
 impl SinkSettings {
@@ -217,7 +219,7 @@ impl<'a> Sinks<'a> {
     }
 
     /// Hands a filtered set to every sink.
-    fn sink(&mut self, done: Reconstructed, metrics: &[(&'static str, f64)]) -> Result<()> {
+    fn sink(&mut self, mut done: Reconstructed, metrics: &[(&'static str, f64)]) -> Result<()> {
         let started = Instant::now();
         let fps = self.rate();
         let capture_ns = done.prepared.reference_ns;
@@ -292,6 +294,7 @@ impl<'a> Sinks<'a> {
                 vertices: finest.clone(),
                 truth: truth.clone(),
                 cameras: done.prepared.cameras.clone(),
+                stages: std::mem::take(&mut done.stages),
             });
         }
         let totals = &mut self.totals;

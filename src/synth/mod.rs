@@ -2,6 +2,7 @@
 //! and expressions, rendered from calibrated cameras with exact ground truth.
 
 pub mod appearance;
+pub mod conditions;
 pub mod face_model;
 pub mod faults;
 pub mod record;

@@ -7,7 +7,8 @@ use nalgebra::Point3;
 use rand::Rng;
 use rand::seq::index::sample as sample_indices;
 
-use crate::rig::Rig;
+use crate::rig::{Camera, Rig};
+use crate::synth::conditions::{perturbed_camera, random_exposure, random_lighting};
 use crate::synth::face_model::FACE_VERTICES;
 use crate::synth::{Exposure, FaceModel, Lighting, Subject, render_frame, sample_still};
 
@@ -20,10 +21,37 @@ pub struct Sample {
     pub subject: usize,
     /// Indices of the rig cameras used, ascending.
     pub cameras: Vec<usize>,
+    /// Those cameras as rendered (moved when the conditions are randomised).
+    pub views: Vec<Camera>,
     /// One image per used camera.
     pub images: Vec<image::RgbImage>,
     /// Face-region vertices (template topology), model world units.
     pub face_vertices: Vec<Point3<f32>>,
+}
+
+/// The capture conditions samples are rendered under.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Conditions {
+    /// The rig's cameras under the studio lighting, per-camera gain and
+    /// noise only (the held-out evaluation's conditions).
+    #[default]
+    Studio,
+    /// Every sample under its own lighting, backdrop, camera response and
+    /// optics, its cameras moved ([`crate::synth::conditions`]).
+    Randomised,
+}
+
+impl std::str::FromStr for Conditions {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Conditions, String> {
+        match text {
+            "studio" => Ok(Conditions::Studio),
+            "randomised" => Ok(Conditions::Randomised),
+            _ => Err(format!("`{text}` is neither studio nor randomised")),
+        }
+    }
 }
 
 /// Renders samples of a pool of subjects on a rig.
@@ -32,6 +60,7 @@ pub struct SampleSource<'a> {
     rig: &'a Rig,
     subjects: Vec<Subject>,
     metres_per_unit: f64,
+    conditions: Conditions,
 }
 
 impl<'a> SampleSource<'a> {
@@ -50,7 +79,14 @@ impl<'a> SampleSource<'a> {
                 .map(|seed| Subject::sample(model, seed))
                 .collect(),
             metres_per_unit,
+            conditions: Conditions::Studio,
         }
+    }
+
+    /// The same source rendering under `conditions`.
+    pub fn under(mut self, conditions: Conditions) -> SampleSource<'a> {
+        self.conditions = conditions;
+        self
     }
 
     /// The subject of a sample (its appearance is the ground-truth albedo).
@@ -67,31 +103,43 @@ impl<'a> SampleSource<'a> {
         let count = self.rig.cameras.len();
         let mut cameras: Vec<usize> = sample_indices(rng, count, views.clamp(1, count)).into_vec();
         cameras.sort_unstable();
-        let chosen: Vec<_> = cameras
-            .iter()
-            .map(|&i| self.rig.cameras[i].clone())
-            .collect();
-        let exposures: Vec<Exposure> = cameras
-            .iter()
-            .map(|_| Exposure {
-                gain: rng.random_range(0.8..1.2),
-                noise_sigma: rng.random_range(0.5..3.0),
-                noise_seed: rng.random(),
-            })
-            .collect();
-        let (vertices, views) = render_frame(
+        let (views, lighting, exposures) = match self.conditions {
+            Conditions::Studio => {
+                let exposures: Vec<Exposure> = cameras
+                    .iter()
+                    .map(|_| Exposure {
+                        gain: rng.random_range(0.8..1.2),
+                        noise_sigma: rng.random_range(0.5..3.0),
+                        noise_seed: rng.random(),
+                        ..Exposure::default()
+                    })
+                    .collect();
+                let views = cameras.iter().map(|&i| self.rig.cameras[i].clone());
+                (views.collect(), Lighting::default(), exposures)
+            }
+            Conditions::Randomised => {
+                let views: Vec<Camera> = cameras
+                    .iter()
+                    .map(|&i| perturbed_camera(&self.rig.cameras[i], rng))
+                    .collect();
+                let exposures = cameras.iter().map(|_| random_exposure(rng)).collect();
+                (views, random_lighting(rng), exposures)
+            }
+        };
+        let (vertices, rendered) = render_frame(
             self.model,
             &subject.appearance,
             &params,
-            &chosen,
-            &Lighting::default(),
+            &views,
+            &lighting,
             &exposures,
         );
         let scale = (1.0 / self.metres_per_unit) as f32;
         Sample {
             subject: subject_index,
             cameras,
-            images: views.into_iter().map(|v| v.image).collect(),
+            views,
+            images: rendered.into_iter().map(|v| v.image).collect(),
             face_vertices: vertices[FACE_VERTICES].iter().map(|p| p * scale).collect(),
         }
     }

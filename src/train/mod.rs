@@ -38,7 +38,7 @@ use crate::rig::Rig;
 use crate::synth::face_model::FACE_VERTICES;
 use crate::synth::{FaceModel, FaceParams};
 use adam::Adam;
-use data::{SampleSource, TRAINING_SEED_BASE};
+use data::{Conditions, SampleSource, TRAINING_SEED_BASE};
 
 /// Vertex counts of the face hierarchy below the template (9409 vertices).
 pub const FACE_LEVEL_COUNTS: [usize; 3] = [3400, 1200, 341];
@@ -105,6 +105,9 @@ pub struct TrainSettings {
     /// of the same architecture); variables the file lacks are initialised.
     #[serde(default)]
     pub init_from: Option<PathBuf>,
+    /// Capture conditions of the samples.
+    #[serde(default)]
+    pub conditions: Conditions,
 }
 
 /// The networks a run trains.
@@ -246,7 +249,8 @@ pub fn train(
         rig,
         (0..settings.subjects as u64).map(|i| TRAINING_SEED_BASE + i),
         config.metres_per_unit,
-    );
+    )
+    .under(settings.conditions);
     let stages = settings.stages;
     let mut optimiser = Adam::new(&varmap, settings.learning_rate, |name| {
         stages == TrainedStages::All || name.starts_with(LOCAL_NET_PREFIX)
@@ -278,8 +282,14 @@ pub fn train(
         let views = rng.random_range(settings.min_views..=rig.cameras.len());
         let sample = source.sample(views, &mut rng);
         let images: Vec<_> = sample.images.iter().collect();
-        let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
-        let (inputs, projections) = network_views(&images, &cameras, &config, &device)?;
+        let cameras: Vec<_> = sample.views.iter().collect();
+        let (inputs, projections) = network_views(
+            &images,
+            &cameras,
+            &config,
+            &rig.capture_volume.centre_in_world(),
+            &device,
+        )?;
         let truth = level_truth(&hierarchy, &sample.face_vertices, &device)?;
         let rotation = random_rotation(&mut rng, &device)?;
         let losses = step_losses(
@@ -643,6 +653,7 @@ mod tests {
             local_start_noise_cm: None,
             init_from: None,
             dense_colour: DenseColour::None,
+            conditions: Conditions::Studio,
         };
         let rates: Vec<f64> = [0, 1, 2, 4, 5, 9]
             .map(|step| settings.learning_rate_at(step))

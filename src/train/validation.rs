@@ -79,8 +79,14 @@ impl ValidationSet {
         (0..self.frames).map(move |_| {
             let sample = source.sample(views, &mut rng);
             let images: Vec<_> = sample.images.iter().collect();
-            let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
-            let (inputs, projections) = network_views(&images, &cameras, config, device)?;
+            let cameras: Vec<_> = sample.views.iter().collect();
+            let (inputs, projections) = network_views(
+                &images,
+                &cameras,
+                config,
+                &rig.capture_volume.centre_in_world(),
+                device,
+            )?;
             Ok(ValidationFrame {
                 sample,
                 inputs,
