@@ -159,7 +159,13 @@ fn lite(device: &Device) -> anyhow::Result<()> {
     let cameras: Vec<_> = rig.cameras.iter().collect();
     let model = Tofu::new(&bundle, device)?;
     let (inputs, projections) = timed("lite: decode-free input preparation, 8 views", 0.0, || {
-        network_views(&image_refs, &cameras, &bundle.config, device)
+        network_views(
+            &image_refs,
+            &cameras,
+            &bundle.config,
+            &rig.capture_volume.centre_in_world(),
+            device,
+        )
     })?;
     let work = Work {
         feature_nets: 1,
@@ -196,8 +202,9 @@ fn finest_steps(
     );
     let sample = source.sample(8, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
     let images: Vec<_> = sample.images.iter().collect();
-    let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
-    let (inputs, projections) = network_views(&images, &cameras, &bundle.config, device)?;
+    let cameras: Vec<_> = sample.views.iter().collect();
+    let focus = rig.capture_volume.centre_in_world();
+    let (inputs, projections) = network_views(&images, &cameras, &bundle.config, &focus, device)?;
     let mut plain = bundle.clone();
     plain.config.surface_sweep = None;
     plain.config.surface_fit = None;

@@ -55,7 +55,8 @@ fn main() -> Result<()> {
     for _ in 0..frames {
         let sample = source.sample(rig.cameras.len(), &mut rng);
         let images: Vec<_> = sample.images.iter().collect();
-        let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
+        let cameras: Vec<_> = sample.views.iter().collect();
+        let focus = rig.capture_volume.centre_in_world();
         let points: Vec<_> = template_ids
             .iter()
             .map(|&t| sample.face_vertices[t as usize])
@@ -73,7 +74,8 @@ fn main() -> Result<()> {
         let probes = Tensor::from_vec(probes, (vertices * OFFSETS_MM.len(), 3), &Device::Cpu)?;
         for (s, &(scale, contrast)) in scales.iter().enumerate() {
             config.input_scale = scale;
-            let (inputs, projections) = network_views(&images, &cameras, &config, &Device::Cpu)?;
+            let (inputs, projections) =
+                network_views(&images, &cameras, &config, &focus, &Device::Cpu)?;
             let colour = unnormalized_rgb(&inputs)?;
             let fused = sample_and_fuse_with(&colour, &projections, &probes, |samples| {
                 if contrast {

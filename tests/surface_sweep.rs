@@ -38,8 +38,10 @@ fn the_sweep_brings_vertices_pushed_off_the_surface_back() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     let sample = source.sample(8, &mut rng);
     let images: Vec<_> = sample.images.iter().collect();
-    let cameras: Vec<_> = sample.cameras.iter().map(|&i| &rig.cameras[i]).collect();
-    let (inputs, projections) = network_views(&images, &cameras, config, &device).expect("views");
+    let cameras: Vec<_> = sample.views.iter().collect();
+    let focus = rig.capture_volume.centre_in_world();
+    let (inputs, projections) =
+        network_views(&images, &cameras, config, &focus, &device).expect("views");
     let truth: Vec<Point3<f32>> = ids
         .iter()
         .map(|&t| sample.face_vertices[t as usize])

@@ -59,6 +59,7 @@ impl Scene {
             &images,
             &camera_refs,
             &self.bundle.config,
+            &self.rig.capture_volume.centre_in_world(),
             &Device::Cpu,
         )?)
     }
