@@ -218,7 +218,9 @@ impl Room<'_> {
         skin: bool,
     ) -> Rgb {
         let l = self.lighting;
-        let mut diffuse = l.ambient_colour.map(|c| c * l.ambient);
+        // Lights summed before the ambient is added: the studio's images
+        // stay bit for bit what they were before lights had colours.
+        let mut diffuse = [0.0f32; 3];
         let mut sheen = [0.0f32; 3];
         for (i, ((direction, intensity), colour)) in
             l.lights.iter().zip(&l.light_colours).enumerate()
@@ -242,7 +244,7 @@ impl Room<'_> {
                 sheen[c] += intensity * colour[c] * highlight * lit;
             }
         }
-        [0, 1, 2].map(|c| albedo[c] * diffuse[c] + sheen[c])
+        [0, 1, 2].map(|c| albedo[c] * (l.ambient * l.ambient_colour[c] + diffuse[c]) + sheen[c])
     }
 }
 
