@@ -142,6 +142,9 @@ fn a_rig_with_lens_distortion_reconstructs_like_its_pinhole_twin() {
     let mut bundle = shipped_model();
     bundle.config.surface_fit = None;
     bundle.surface_prior = None;
+    // One sweep: repeated passes would compound its sub-millimetre answer to
+    // resampling differences, which is not what this compares.
+    bundle.config.surface_passes = 1;
     let mut meshes = Vec::new();
     for (name, rig) in [("distorted", &distorted), ("pinhole", &pinhole)] {
         let path = dir.path().join(format!("{name}.mcap"));

@@ -244,3 +244,40 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
         "landmarks drawn: {green} green, {red} red"
     );
 }
+
+/// On an outside recording whose learned stages land centimetres off, one
+/// pass of the sweep and fit gets only part of the way; a second, from
+/// where the first ended, gets much further.
+#[test]
+fn a_second_pass_of_the_sweep_and_fit_goes_on_from_the_first() {
+    use tofu_rig::eval::recording::evaluate_recording;
+    use tofu_rig::eval::truth_file::TruthFile;
+    use tofu_rig::recording::Recording;
+    let model = common::face_model();
+    let shared = common::repo_root().join("../shared/recordings/pathtraced");
+    let outside = Recording::open(&shared.join("pathtraced-2001.mcap"), None).expect("outside");
+    let truth_path = shared.join("pathtraced-2001_gt.npz");
+    let truth = TruthFile::read(&truth_path).expect("truth");
+    let mut bundle = ModelBundle::load(
+        &common::repo_root().join("models/tofu-lite.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .expect("shipped model");
+    let mut v2v = Vec::new();
+    for passes in [1, 2] {
+        bundle.config.surface_passes = passes;
+        let score = evaluate_recording(
+            &outside,
+            &bundle,
+            model,
+            Some((&truth_path, &truth)),
+            Some(1),
+        )
+        .expect("scored");
+        v2v.push(score.v2v.median_mm);
+    }
+    assert!(
+        v2v[1] < 0.8 * v2v[0],
+        "v2v with one and two passes: {v2v:?}"
+    );
+}

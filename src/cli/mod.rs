@@ -52,8 +52,8 @@ pub enum Command {
     SurfaceSweep(tune::SurfaceSweepArgs),
     /// Give a model with a surface sweep the surface fit (a shape prior of a finer level fitted to the swept surface, then swept again) that measures best on validation subjects.
     SurfaceFit(tune::SurfaceFitArgs),
-    /// Set how a bundle frames its views: resampled to one scale at the capture volume, or (--off) resized by its input scale.
-    ViewScale(tune::ViewScaleArgs),
+    /// Change a bundle's inference settings: how it frames its views, how many passes of the sweep and fit it runs.
+    Configure(tune::ConfigureArgs),
     /// Temporal stability on a synthetic 30 fps sequence: frame by frame vs the One-Euro filter vs the smoother.
     EvalTemporal(evaluate::EvalTemporalArgs),
     /// Bake textures on the held-out synthetic set and score them against the ground-truth albedo.
@@ -78,7 +78,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::ShapePrior(args) => tune::shape_prior(args),
         Command::SurfaceSweep(args) => tune::surface_sweep(args),
         Command::SurfaceFit(args) => tune::surface_fit(args),
-        Command::ViewScale(args) => tune::view_scale(args),
+        Command::Configure(args) => tune::configure(args),
         Command::EvalTemporal(args) => evaluate::eval_temporal(args),
         Command::EvalTexture(args) => evaluate::eval_texture(args),
         Command::Parity(args) => reference::parity(args),

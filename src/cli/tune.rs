@@ -341,52 +341,75 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
 }
 
 #[derive(Args)]
-pub struct ViewScaleArgs {
+pub struct ConfigureArgs {
     #[command(flatten)]
     model: ModelArgs,
     /// Output bundle (may be the input).
     #[arg(long)]
     out: PathBuf,
-    /// Network-input pixels per metre at the capture volume's centre (the
-    /// shipped lite model learned 400: 800 px focal length at 1 m, halved).
-    #[arg(long, default_value_t = 400.0)]
-    pixels_per_metre: f64,
-    /// Network input width, pixels.
-    #[arg(long, default_value_t = 256)]
-    width: u32,
-    /// Network input height, pixels.
-    #[arg(long, default_value_t = 188)]
-    height: u32,
-    /// Resize each image by the bundle's input scale instead.
+    /// Resample every view so that a metre at the capture volume's centre
+    /// spans this many network-input pixels (the shipped lite model learned
+    /// 400: 800 px focal length at 1 m, halved).
+    #[arg(long, value_name = "PX_PER_M")]
+    view_scale: Option<f64>,
+    /// Network input size of the view scale, pixels.
+    #[arg(long, value_name = "WIDTHxHEIGHT", default_value = "256x188", value_parser = parse_size)]
+    view_size: (u32, u32),
+    /// Resize each image by the bundle's input scale instead of a view scale.
+    #[arg(long, conflicts_with = "view_scale")]
+    no_view_scale: bool,
+    /// Most passes of the surface sweep and fit, each from where the last ended.
     #[arg(long)]
-    off: bool,
+    surface_passes: Option<usize>,
+    /// Stop the passes once one moved the mesh by less than this (median), mm.
+    #[arg(long, value_name = "MM")]
+    surface_settled_mm: Option<f64>,
 }
 
-pub fn view_scale(args: ViewScaleArgs) -> anyhow::Result<()> {
+fn parse_size(text: &str) -> Result<(u32, u32), String> {
+    let (w, h) = text
+        .split_once('x')
+        .ok_or_else(|| format!("`{text}` is not WIDTHxHEIGHT"))?;
+    let side = |s: &str| s.trim().parse::<u32>().map_err(|e| format!("`{s}`: {e}"));
+    Ok((side(w)?, side(h)?))
+}
+
+pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
     let mut bundle = args.model.load()?;
-    bundle.config.view_scale = (!args.off).then_some(tofu_rig::model::config::ViewScale {
-        pixels_per_metre: args.pixels_per_metre,
-        width: args.width,
-        height: args.height,
-    });
-    bundle
-        .config
-        .check()
-        .map_err(|problem| anyhow::anyhow!("{problem}"))?;
-    bundle.save(&args.out)?;
-    match bundle.config.view_scale {
-        Some(v) => println!(
-            "wrote {}: views resampled to {} px per metre at the capture volume, {}×{} px",
-            args.out.display(),
-            v.pixels_per_metre,
-            v.width,
-            v.height
-        ),
-        None => println!(
-            "wrote {}: views resized by {}",
-            args.out.display(),
-            bundle.config.input_scale
-        ),
+    let config = &mut bundle.config;
+    if let Some(pixels_per_metre) = args.view_scale {
+        config.view_scale = Some(tofu_rig::model::config::ViewScale {
+            pixels_per_metre,
+            width: args.view_size.0,
+            height: args.view_size.1,
+        });
     }
+    if args.no_view_scale {
+        config.view_scale = None;
+    }
+    if let Some(passes) = args.surface_passes {
+        config.surface_passes = passes;
+    }
+    if let Some(mm) = args.surface_settled_mm {
+        config.surface_settled = (mm / 1000.0 / config.metres_per_unit) as f32;
+    }
+    config
+        .check()
+        .map_err(|problem| anyhow::anyhow!("{}: {problem}", args.model.model.display()))?;
+    bundle.save(&args.out)?;
+    let config = &bundle.config;
+    let views = match config.view_scale {
+        Some(v) => format!(
+            "views resampled to {} px per metre at the capture volume, {}×{} px",
+            v.pixels_per_metre, v.width, v.height
+        ),
+        None => format!("views resized by {}", config.input_scale),
+    };
+    println!(
+        "wrote {}: {views}; up to {} pass(es) of the surface sweep and fit, the last once one moves the mesh less than {:.2} mm",
+        args.out.display(),
+        config.surface_passes,
+        config.surface_settled as f64 * config.metres_per_unit * 1000.0
+    );
     Ok(())
 }

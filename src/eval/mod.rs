@@ -27,7 +27,6 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::mesh::closest::NearSurface;
 use crate::model::bundle::ModelBundle;
-use crate::model::preprocess::network_views;
 use crate::model::tensor_points;
 use crate::model::tofu::Tofu;
 use crate::report::RunInfo;
@@ -178,15 +177,7 @@ pub fn evaluate(
         let mut landmarks = Vec::new();
         for _ in 0..settings.frames {
             let sample = source.sample(views, &mut rng);
-            let images: Vec<_> = sample.images.iter().collect();
-            let cameras: Vec<_> = sample.views.iter().collect();
-            let (inputs, projections) = network_views(
-                &images,
-                &cameras,
-                config,
-                &rig.capture_volume.centre_in_world(),
-                &device,
-            )?;
+            let (inputs, projections) = sample.network_views(config, rig, &device)?;
             let reconstruction = tofu.reconstruct(&inputs, &projections)?;
             let levels = &reconstruction.levels;
             let truth = &sample.face_vertices;

@@ -17,7 +17,6 @@ use super::EVAL_SUBJECTS;
 use crate::colour::srgb_u8;
 use crate::mesh::raster::{ScreenVertex, rasterize};
 use crate::model::bundle::ModelBundle;
-use crate::model::preprocess::network_views;
 use crate::model::tensor_points;
 use crate::model::tofu::Tofu;
 use crate::report::RunInfo;
@@ -103,14 +102,7 @@ pub fn evaluate_texture(
     for frame in 0..settings.frames {
         let sample = source.sample(settings.views, &mut rng);
         let cameras: Vec<&Camera> = sample.views.iter().collect();
-        let images: Vec<_> = sample.images.iter().collect();
-        let (inputs, projections) = network_views(
-            &images,
-            &cameras,
-            config,
-            &rig.capture_volume.centre_in_world(),
-            &device,
-        )?;
+        let (inputs, projections) = sample.network_views(config, rig, &device)?;
         let levels = tofu.reconstruct(&inputs, &projections)?.levels;
         let predicted: Vec<Point3<f32>> = tensor_points(&levels[0])?
             .into_iter()

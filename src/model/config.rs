@@ -66,6 +66,15 @@ pub struct ModelConfig {
     /// bundle's `surface_prior.*`); `None` in bundles that predate it.
     #[serde(default)]
     pub surface_fit: Option<SurfaceFit>,
+    /// Passes of the sweep and the fit over the finest level, each starting
+    /// where the one before ended: a sweep searches a few millimetres along
+    /// the normals, so a start further off needs more than one.
+    #[serde(default = "one_pass")]
+    pub surface_passes: usize,
+    /// Passes stop early once one moved the finest level by less than this
+    /// (median over its vertices, model world units); 0 = every pass runs.
+    #[serde(default)]
+    pub surface_settled: f32,
     /// Every view resampled to one image scale at the capture volume before
     /// the feature net, instead of resized by `input_scale`; `None` in
     /// bundles that predate it.
@@ -100,6 +109,13 @@ pub const MAX_GLOBAL_ROTATIONS: usize = 64;
 fn one_grid() -> usize {
     1
 }
+
+fn one_pass() -> usize {
+    1
+}
+
+/// Most passes of the sweep and the fit.
+pub const MAX_SURFACE_PASSES: usize = 8;
 
 /// Colour the local stage samples beside the dense features.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -201,6 +217,8 @@ impl ModelConfig {
             global_rotations: 1,
             surface_sweep: None,
             surface_fit: None,
+            surface_passes: 1,
+            surface_settled: 0.0,
             view_scale: None,
         }
     }
@@ -232,6 +250,8 @@ impl ModelConfig {
             global_rotations: 1,
             surface_sweep: None,
             surface_fit: None,
+            surface_passes: 1,
+            surface_settled: 0.0,
             view_scale: None,
         }
     }
@@ -264,6 +284,18 @@ impl ModelConfig {
             return Err(format!(
                 "input_scale {} is outside (0, 4]",
                 self.input_scale
+            ));
+        }
+        if !(1..=MAX_SURFACE_PASSES).contains(&self.surface_passes) {
+            return Err(format!(
+                "surface_passes {} is outside 1…{MAX_SURFACE_PASSES}",
+                self.surface_passes
+            ));
+        }
+        if !(self.surface_settled.is_finite() && self.surface_settled >= 0.0) {
+            return Err(format!(
+                "surface_settled {} is not a non-negative distance",
+                self.surface_settled
             ));
         }
         if let Some(v) = self.view_scale

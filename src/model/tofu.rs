@@ -46,6 +46,11 @@ pub struct Tofu {
     surface_sweep: Option<SurfaceSweep>,
     /// Fits a prior to the swept finest surface, when configured.
     surface_fit: Option<FinestFit>,
+    /// Most passes of the sweep and the fit.
+    surface_passes: usize,
+    /// A pass that moved the finest level less than this (median, world
+    /// units) is the last.
+    surface_settled: f32,
     /// Triangles of the finest level (for its normals).
     finest_faces: Vec<[u32; 3]>,
 }
@@ -134,6 +139,8 @@ impl Tofu {
             shape_prior: None,
             surface_sweep: config.surface_sweep,
             surface_fit: None,
+            surface_passes: config.surface_passes.max(1),
+            surface_settled: config.surface_settled,
             finest_faces: hierarchy.levels[0].faces.clone(),
         })
     }
@@ -289,8 +296,33 @@ impl Tofu {
     }
 
     /// The configured surface sweep, then the surface fit and its resweep,
-    /// of the finest level, in place; the meshes before each are kept.
+    /// of the finest level, in place, as many passes as configured; the
+    /// meshes before the first pass's sweep and the last pass's fit are kept.
     fn finish_finest(
+        &self,
+        inputs: &Tensor,
+        projections: &Tensor,
+        reconstruction: &mut Reconstruction,
+    ) -> Result<()> {
+        if self.surface_sweep.is_none() {
+            return Ok(());
+        }
+        let unswept = reconstruction.levels[0].clone();
+        for pass in 0..self.surface_passes {
+            let start = reconstruction.levels[0].clone();
+            self.sweep_and_fit(inputs, projections, reconstruction)?;
+            let moved = median_distance(&start, &reconstruction.levels[0])?;
+            tracing::debug!(pass, moved, "surface pass");
+            if moved < self.surface_settled {
+                break;
+            }
+        }
+        reconstruction.finest_before_sweep = Some(unswept);
+        Ok(())
+    }
+
+    /// One pass of the sweep, the fit and its resweep over the finest level.
+    fn sweep_and_fit(
         &self,
         inputs: &Tensor,
         projections: &Tensor,
@@ -299,8 +331,8 @@ impl Tofu {
         let Some(sweep) = &self.surface_sweep else {
             return Ok(());
         };
-        let unswept = reconstruction.levels[0].clone();
-        let swept = sweep.refine(inputs, projections, &unswept, &self.finest_faces)?;
+        let start = reconstruction.levels[0].clone();
+        let swept = sweep.refine(inputs, projections, &start, &self.finest_faces)?;
         reconstruction.levels[0] = match &self.surface_fit {
             Some(fit) => {
                 let swept_points = super::tensor_points(&swept)?;
@@ -320,7 +352,6 @@ impl Tofu {
             }
             None => swept,
         };
-        reconstruction.finest_before_sweep = Some(unswept);
         Ok(())
     }
 
@@ -375,6 +406,17 @@ impl Tofu {
             finest_before_fit: None,
         })
     }
+}
+
+/// Median distance between corresponding rows of two (N, 3) point tensors.
+fn median_distance(a: &Tensor, b: &Tensor) -> Result<f32> {
+    let mut distances: Vec<f32> = (a - b)?.sqr()?.sum(1)?.sqrt()?.to_vec1()?;
+    if distances.is_empty() {
+        return Ok(0.0);
+    }
+    let middle = distances.len() / 2;
+    let (_, median, _) = distances.select_nth_unstable_by(middle, f32::total_cmp);
+    Ok(*median)
 }
 
 /// `count` rotations drawn from a fixed seed: the grids a model with

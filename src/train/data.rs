@@ -7,6 +7,10 @@ use nalgebra::Point3;
 use rand::Rng;
 use rand::seq::index::sample as sample_indices;
 
+use candle_core::{Device, Tensor};
+
+use crate::model::config::ModelConfig;
+use crate::model::preprocess::network_views;
 use crate::rig::{Camera, Rig};
 use crate::synth::conditions::{perturbed_camera, random_exposure, random_lighting};
 use crate::synth::face_model::FACE_VERTICES;
@@ -27,6 +31,22 @@ pub struct Sample {
     pub images: Vec<image::RgbImage>,
     /// Face-region vertices (template topology), model world units.
     pub face_vertices: Vec<Point3<f32>>,
+}
+
+impl Sample {
+    /// The network inputs and projections of this sample's views for a
+    /// model of `config` on `rig` ([`network_views`]).
+    pub fn network_views(
+        &self,
+        config: &ModelConfig,
+        rig: &Rig,
+        device: &Device,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let images: Vec<_> = self.images.iter().collect();
+        let cameras: Vec<_> = self.views.iter().collect();
+        let focus = rig.capture_volume.centre_in_world();
+        network_views(&images, &cameras, config, &focus, device)
+    }
 }
 
 /// The capture conditions samples are rendered under.

@@ -32,7 +32,6 @@ use crate::mesh::simplify::build_hierarchy;
 use crate::model::bundle::ModelBundle;
 use crate::model::config::{DenseColour, ModelConfig};
 use crate::model::global::random_rotation;
-use crate::model::preprocess::network_views;
 use crate::model::tofu::Tofu;
 use crate::rig::Rig;
 use crate::synth::face_model::FACE_VERTICES;
@@ -281,15 +280,7 @@ pub fn train(
         let mut rng = ChaCha8Rng::seed_from_u64(settings.seed ^ step.wrapping_mul(0x9E37_79B9));
         let views = rng.random_range(settings.min_views..=rig.cameras.len());
         let sample = source.sample(views, &mut rng);
-        let images: Vec<_> = sample.images.iter().collect();
-        let cameras: Vec<_> = sample.views.iter().collect();
-        let (inputs, projections) = network_views(
-            &images,
-            &cameras,
-            &config,
-            &rig.capture_volume.centre_in_world(),
-            &device,
-        )?;
+        let (inputs, projections) = sample.network_views(&config, rig, &device)?;
         let truth = level_truth(&hierarchy, &sample.face_vertices, &device)?;
         let rotation = random_rotation(&mut rng, &device)?;
         let losses = step_losses(

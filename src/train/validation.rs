@@ -15,7 +15,6 @@ use crate::mesh::closest::NearSurface;
 use crate::mesh::hierarchy::HierarchyLevel;
 use crate::model::bundle::ModelBundle;
 use crate::model::config::ModelConfig;
-use crate::model::preprocess::network_views;
 use crate::rig::Rig;
 use crate::synth::FaceModel;
 
@@ -78,15 +77,7 @@ impl ValidationSet {
         let views = self.views;
         (0..self.frames).map(move |_| {
             let sample = source.sample(views, &mut rng);
-            let images: Vec<_> = sample.images.iter().collect();
-            let cameras: Vec<_> = sample.views.iter().collect();
-            let (inputs, projections) = network_views(
-                &images,
-                &cameras,
-                config,
-                &rig.capture_volume.centre_in_world(),
-                device,
-            )?;
+            let (inputs, projections) = sample.network_views(config, rig, device)?;
             Ok(ValidationFrame {
                 sample,
                 inputs,
