@@ -323,13 +323,8 @@ pub fn report(
                 r.s2m.under_1mm_percent
             );
         }
-        out += "\nAfter each stage (the finest level as the stage left it; the global stage's coarsest level upsampled without refinement):\n\n| stage | median v2v | median s2m | s2m < 1 mm |";
-        for region in FACE_REGIONS {
-            let _ = write!(out, " {region} v2v |");
-        }
-        out += "\n|---|---|---|---|";
-        out += &"---|".repeat(FACE_REGIONS.len());
-        out += "\n";
+        out += "\nAfter each stage (the finest level as the stage left it; the global stage's coarsest level upsampled without refinement):\n\n";
+        out += &region_table_header(&["stage", "median v2v", "median s2m", "s2m < 1 mm"]);
         for stage in &s.stages {
             let _ = write!(
                 out,
@@ -341,13 +336,8 @@ pub fn report(
             }
             out += "\n";
         }
-        out += "\n| set | views | median v2v | median s2m | s2m < 1 mm |";
-        for region in FACE_REGIONS {
-            let _ = write!(out, " {region} v2v |");
-        }
-        out += "\n|---|---|---|---|---|";
-        out += &"---|".repeat(FACE_REGIONS.len());
         out += "\n";
+        out += &region_table_header(&["set", "views", "median v2v", "median s2m", "s2m < 1 mm"]);
         for f in &s.frames {
             let _ = write!(
                 out,
@@ -362,6 +352,21 @@ pub fn report(
         out += "\n";
     }
     out
+}
+
+/// The header of a markdown table: `columns`, then one v2v column per
+/// region ([`FACE_REGIONS`]).
+fn region_table_header(columns: &[&str]) -> String {
+    let names: Vec<String> = columns
+        .iter()
+        .map(|c| c.to_string())
+        .chain(FACE_REGIONS.iter().map(|r| format!("{r} v2v")))
+        .collect();
+    format!(
+        "| {} |\n|{}\n",
+        names.join(" | "),
+        "---|".repeat(names.len())
+    )
 }
 
 /// Landmark rows of the output: the position of each of the face model's
