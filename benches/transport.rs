@@ -2,7 +2,10 @@
 //! - iceoryx2: latency from publishing a frame set (8 × 512×376 RGB) on one
 //!   thread to having all of it on another, and the sustained frame-set rate;
 //! - MCAP replay of the shipped sample: frame sets/s read and synchronized,
-//!   and with JPEG decoding, against real time (30 fps).
+//!   and with JPEG decoding, against real time (30 fps);
+//! - the live recorder's writer: raw frames (the sample's images) encoded and
+//!   written per second by one thread, per chunk compression, against the
+//!   rig's rate (cameras × fps).
 //!
 //! `cargo bench --bench transport`
 
@@ -10,10 +13,13 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use tofu_rig::frame::{ImageData, PixelFormat};
-use tofu_rig::recording::{RecordedMessage, Recording, TimeRange};
+use tofu_rig::recording::{
+    ChunkCompression, ImageFormat, RecordedMessage, Recording, RecordingOptions, RecordingWriter,
+    TimeRange, encode_image,
+};
 use tofu_rig::rig::Rig;
 use tofu_rig::sync::{SyncConfig, SyncEvent, Synchronizer};
-use tofu_rig::transport::ipc::{self, CameraPublisher, RawPixels, RigSubscriber};
+use tofu_rig::transport::ipc::{self, CameraPublisher, Delivery, RawPixels, RigSubscriber};
 
 fn now_ns() -> u64 {
     SystemTime::now()
@@ -51,7 +57,10 @@ fn ipc_latency(rig: &Rig, sets: u64) -> anyhow::Result<()> {
             while done < sets && Instant::now() < deadline {
                 subscriber.receive_into(&mut batch);
                 let arrived = now_ns();
-                for frame in batch.drain(..) {
+                for delivery in batch.drain(..) {
+                    let Delivery::Frame(frame) = delivery else {
+                        continue;
+                    };
                     let set = frame.stamp.trigger.unwrap_or(0) as usize;
                     latest[set] = latest[set].max(arrived - frame.stamp.exposure_ns.min(arrived));
                     seen[set] += 1;
@@ -147,6 +156,88 @@ fn replay_throughput(path: &std::path::Path, decode: bool) -> anyhow::Result<()>
     Ok(())
 }
 
+/// The live recorder's work per frame (`pipeline::record::write_frames`):
+/// the copy handed to it, the message encoding, the chunked write.
+fn recorder_throughput(
+    sample: &std::path::Path,
+    frames: usize,
+    compression: ChunkCompression,
+) -> anyhow::Result<()> {
+    let recording = Recording::open(sample, None)?;
+    let rig = recording.rig().clone();
+    let mut images = Vec::new();
+    for message in recording.messages(TimeRange::default())? {
+        if let RecordedMessage::Frame(frame) = message? {
+            let rgb = frame.image.to_rgb()?;
+            let (width, height) = rgb.dimensions();
+            images.push((
+                frame.stamp.camera,
+                ImageData::Raw {
+                    width,
+                    height,
+                    stride: width * 3,
+                    format: PixelFormat::Rgb8,
+                    data: rgb.into_raw(),
+                },
+            ));
+            if images.len() == 8 * rig.cameras.len() {
+                break;
+            }
+        }
+    }
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("recorder.mcap");
+    let options = RecordingOptions {
+        image_format: ImageFormat::Raw,
+        chunk_compression: compression,
+        start_time_ns: now_ns(),
+        sequence_is_trigger: true,
+    };
+    let mut writer = RecordingWriter::create(&path, &rig, &options)?;
+    let (mut copying, mut encoding, mut writing) = (Duration::ZERO, Duration::ZERO, Duration::ZERO);
+    let mut bytes = 0u64;
+    let started = Instant::now();
+    for i in 0..frames {
+        let (camera, image) = &images[i % images.len()];
+        let t0 = Instant::now();
+        let image = std::hint::black_box(image.clone());
+        let t1 = Instant::now();
+        let name = rig.cameras[*camera].name.clone();
+        let encoded =
+            encode_image(ImageFormat::Raw, name, now_ns(), &image).map_err(anyhow::Error::msg)?;
+        let t2 = Instant::now();
+        let trigger = (i / rig.cameras.len()) as u32;
+        writer.write_image(*camera, trigger, now_ns(), &encoded)?;
+        let t3 = Instant::now();
+        (copying, encoding, writing) = (
+            copying + (t1 - t0),
+            encoding + (t2 - t1),
+            writing + (t3 - t2),
+        );
+        if let ImageData::Raw { data, .. } = &image {
+            bytes += data.len() as u64;
+        }
+    }
+    writer.finish()?;
+    let seconds = started.elapsed().as_secs_f64();
+    let file = std::fs::metadata(&path)?.len();
+    let per_frame = |d: Duration| d.as_secs_f64() * 1e3 / frames as f64;
+    let needed = rig.cameras.len() as f64 * rig.fps;
+    println!(
+        "recorder, raw frames, {compression:?} chunks: {frames} frames in {seconds:.2} s = {:.0} frames/s \
+         ({:.1} MB/s of pixels, file {:.0} % of them; the rig needs {needed:.0} frames/s); \
+         per frame: copy {:.2} ms, encode {:.2} ms, write {:.2} ms, close {:.0} ms",
+        frames as f64 / seconds,
+        bytes as f64 / seconds / 1e6,
+        100.0 * file as f64 / bytes as f64,
+        per_frame(copying),
+        per_frame(encoding),
+        per_frame(writing),
+        (seconds - (copying + encoding + writing).as_secs_f64()) * 1e3,
+    );
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
@@ -155,5 +246,8 @@ fn main() -> anyhow::Result<()> {
     let sample = root.join("recordings/sample-8cam.mcap");
     replay_throughput(&sample, false)?;
     replay_throughput(&sample, true)?;
+    for compression in [ChunkCompression::Lz4, ChunkCompression::None] {
+        recorder_throughput(&sample, 2400, compression)?;
+    }
     Ok(())
 }

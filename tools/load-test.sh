@@ -1,12 +1,17 @@
 #!/usr/bin/env bash
-# A live session on a loaded machine: rig-sim publishes synthetic-8cam
-# (8 × 512×376 rgb8, 30 fps) over iceoryx2 to `tofu live --record` while a
-# parallel build of this project keeps every core busy; then the session's
-# recording is read back with `tofu inspect`. Prints the frame sets that had
-# all their frames (rig-sim's manifest) against the complete sets live and
-# on replay, and the frames lost per camera.
+# A live session on a loaded machine: a camera process publishes
+# synthetic-8cam (8 × 512×376 rgb8, 30 fps) over iceoryx2 to `tofu live
+# --record` while a parallel build of this project keeps every core busy;
+# then the session's recording is read back with `tofu inspect`. Prints the
+# frame sets that had all their frames (the publisher's manifest) against the
+# complete sets live and on replay, and the frames lost per camera.
 #
 #   bash tools/load-test.sh [SECONDS] [OUT]
+#
+# PUBLISHER=python takes the reference Python publisher
+# (tools/camera_publisher.py, the sample recording's images; PYTHON names an
+# interpreter with tools/requirements.txt) instead of rig-sim. LOAD replaces
+# the build with another command (run in its own process group).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds="${1:-20}"
@@ -26,8 +31,14 @@ sleep 20 # the build is compiling in parallel by now
 target/debug/tofu live -v --rig "$out/rig.toml" --no-surface-sweep --idle-timeout-s 3 \
     --record "$out/session.mcap" --report "$out/live.json" > "$out/live.txt" 2>&1 &
 live=$!
-target/debug/rig-sim --rig "$out/rig.toml" --rendered-frames 4 --triggers "$triggers" \
-    --wait-subscribers 1 --wait-timeout-s 120 --manifest "$out/sent.jsonl" > "$out/sim.txt" 2>&1
+if [ "${PUBLISHER:-rig-sim}" = python ]; then
+    ${PYTHON:-python3} tools/camera_publisher.py --rig "$out/rig.toml" \
+        --recording recordings/sample-8cam.mcap --triggers "$triggers" \
+        --wait-subscribers 1 --wait-timeout-s 120 --manifest "$out/sent.jsonl" > "$out/sim.txt" 2>&1
+else
+    target/debug/rig-sim --rig "$out/rig.toml" --rendered-frames 4 --triggers "$triggers" \
+        --wait-subscribers 1 --wait-timeout-s 120 --manifest "$out/sent.jsonl" > "$out/sim.txt" 2>&1
+fi
 wait "$live"
 loadavg=$(cut -d' ' -f1 /proc/loadavg)
 kill -- -$load 2>/dev/null || true
@@ -56,3 +67,8 @@ lost = full - min(live["sync"]["complete_sets"], replayed)
 print("no set with all its frames lost" if lost <= 0 else f"{lost} sets with all their frames lost")
 sys.exit(1 if lost > 0 else 0)
 EOF
+if [ "${PUBLISHER:-rig-sim}" = python ]; then
+    # Byte for byte: every frame the publisher sent against the recording.
+    ${PYTHON:-python3} tools/check_sent_recorded.py "$out/sent.jsonl" "$out/session.mcap" \
+        --summary "$out/live.json"
+fi

@@ -260,7 +260,10 @@ pub(crate) fn write_frames(
     };
     let mut writer = RecordingWriter::create(path, rig, &options)?;
     let mut failure = None;
-    for frame in first.into_iter().chain(frames) {
+    // How far behind the writer fell: the diagnosis of frames lost to it.
+    let mut peak_backlog = 0;
+    for frame in first.into_iter().chain(&frames) {
+        peak_backlog = peak_backlog.max(frames.len());
         let camera = frame.stamp.camera;
         let stamp = frame.stamp;
         let result = encode_image(
@@ -289,6 +292,13 @@ pub(crate) fn write_frames(
             }
         }
     }
+    let rig_rate = rig.cameras.len() as f64 * rig.fps;
+    tracing::info!(
+        "recorder: {} frames written; its queue held at most {peak_backlog} of {} frames ({:.2} s of the rig's)",
+        written.iter().sum::<u64>(),
+        frames.capacity().unwrap_or(0),
+        peak_backlog as f64 / rig_rate.max(1e-9)
+    );
     // Close the file whatever happened, so what was written stays readable.
     let finished = writer.finish();
     match failure {
