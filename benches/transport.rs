@@ -1,6 +1,7 @@
 //! Transport and replay throughput:
-//! - iceoryx2: latency from publishing a frame set (8 × 512×376 RGB) on one
-//!   thread to having all of it on another, and the sustained frame-set rate;
+//! - iceoryx2 and Zenoh (loopback TCP): latency from publishing a frame set
+//!   (8 × 512×376 RGB) on one thread to having all of it on another, at the
+//!   rig's 30 sets/s, and how many sets arrived complete;
 //! - MCAP replay of the shipped sample: frame sets/s read and synchronized,
 //!   and with JPEG decoding, against real time (30 fps);
 //! - the live recorder's writer: raw frames (the sample's images) encoded and
@@ -13,13 +14,16 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use tofu_rig::frame::{ImageData, PixelFormat};
+use tofu_rig::pipeline::live_rig::{LiveRig, Transport};
 use tofu_rig::recording::{
     ChunkCompression, ImageFormat, RecordedMessage, Recording, RecordingOptions, RecordingWriter,
     TimeRange, encode_image,
 };
 use tofu_rig::rig::Rig;
 use tofu_rig::sync::{SyncConfig, SyncEvent, Synchronizer};
-use tofu_rig::transport::ipc::{self, CameraPublisher, Delivery, RawPixels, RigSubscriber};
+use tofu_rig::transport::contract::Delivery;
+use tofu_rig::transport::ipc::{self, CameraPublisher, RawPixels};
+use tofu_rig::transport::network::{self, Endpoints, NetworkPublisher};
 
 fn now_ns() -> u64 {
     SystemTime::now()
@@ -32,23 +36,45 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
-fn ipc_latency(rig: &Rig, sets: u64) -> anyhow::Result<()> {
+/// One camera's sending end over either transport.
+enum Sender {
+    SharedMemory(CameraPublisher),
+    Network(NetworkPublisher),
+}
+
+/// Latency from publishing a frame set on one thread to having all of it
+/// (copied out) on another: over iceoryx2, or over Zenoh on loopback TCP
+/// (two sessions, as two hosts would have).
+fn transport_latency(rig: &Rig, sets: u64, network: bool) -> anyhow::Result<()> {
     let mut rig = rig.clone();
-    rig.name = format!("bench-{}", std::process::id());
+    rig.name = format!("bench-{}-{}", std::process::id(), network);
     let cameras = rig.cameras.len();
     let (w, h) = (
         rig.cameras[0].resolution.width,
         rig.cameras[0].resolution.height,
     );
     let pixels = vec![128u8; (w * h * 3) as usize];
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let transport = if network {
+        Transport::Zenoh(Endpoints {
+            listen: vec![endpoint.clone()],
+            connect: Vec::new(),
+        })
+    } else {
+        Transport::SharedMemory
+    };
     let ready = std::sync::Barrier::new(2);
     let latencies = std::thread::scope(|scope| -> anyhow::Result<Vec<f64>> {
         let rig_ref = &rig;
         let ready_ref = &ready;
+        let transport = &transport;
         let receiver = scope.spawn(move || -> anyhow::Result<Vec<f64>> {
-            let node = ipc::create_node(&format!("bench-sub-{}", std::process::id()))?;
-            let mut subscriber = RigSubscriber::open(&node, rig_ref)?;
+            let opened = LiveRig::open(rig_ref, transport, "bench-sub");
             ready_ref.wait();
+            let mut subscriber = opened?;
             let mut latest = vec![0u64; sets as usize];
             let mut seen = vec![0usize; sets as usize];
             let mut done = 0;
@@ -76,13 +102,46 @@ fn ipc_latency(rig: &Rig, sets: u64) -> anyhow::Result<()> {
                 .map(|(l, _)| *l as f64 / 1e3)
                 .collect())
         });
-        let node = ipc::create_node(&format!("bench-pub-{}", std::process::id()))?;
-        let publishers: Vec<CameraPublisher> = (0..cameras)
-            .map(|i| CameraPublisher::create(&node, rig_ref, i))
-            .collect::<Result<_, _>>()?;
         ready.wait();
-        std::thread::sleep(Duration::from_millis(50));
-        publishers.iter().try_for_each(CameraPublisher::connect)?;
+        let node = ipc::create_node(&format!("bench-pub-{}", std::process::id()))?;
+        let session = if network {
+            Some(network::open_session(&Endpoints {
+                listen: Vec::new(),
+                connect: vec![endpoint.clone()],
+            })?)
+        } else {
+            None
+        };
+        let publishers: Vec<Sender> = (0..cameras)
+            .map(|i| -> anyhow::Result<Sender> {
+                Ok(match &session {
+                    None => Sender::SharedMemory(CameraPublisher::create(&node, rig_ref, i)?),
+                    Some(session) => Sender::Network(NetworkPublisher::create(
+                        session,
+                        &rig_ref.name,
+                        &rig_ref.cameras[i].name,
+                        "bench",
+                    )?),
+                })
+            })
+            .collect::<anyhow::Result<_>>()?;
+        // Until every camera's subscriber is reachable.
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while Instant::now() < deadline {
+            let connected = publishers.iter().all(|p| match p {
+                Sender::SharedMemory(p) => p.subscriber_count() > 0,
+                Sender::Network(p) => p.has_subscribers(),
+            });
+            if connected {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        for publisher in &publishers {
+            if let Sender::SharedMemory(p) = publisher {
+                p.connect()?;
+            }
+        }
         let image = RawPixels {
             width: w,
             height: h,
@@ -94,15 +153,26 @@ fn ipc_latency(rig: &Rig, sets: u64) -> anyhow::Result<()> {
         for trigger in 0..sets {
             let t0 = now_ns();
             for publisher in &publishers {
-                publisher.publish(Some(trigger), t0, &image)?;
+                match publisher {
+                    Sender::SharedMemory(p) => {
+                        p.publish(Some(trigger), t0, &image)?;
+                    }
+                    Sender::Network(p) => p.publish(Some(trigger), t0, &image)?,
+                }
             }
-            // 3 ms between sets: well under any rig's period, no queue overflow.
-            std::thread::sleep(Duration::from_millis(3));
+            // 33 ms between sets: the rig's rate.
+            std::thread::sleep(Duration::from_millis(33));
         }
         let send_seconds = started.elapsed().as_secs_f64();
         let latencies = receiver.join().expect("receiver thread")?;
         println!(
-            "iceoryx2: {sets} sets of {cameras} × {w}×{h} rgb8 published in {send_seconds:.2} s (3 ms pauses)"
+            "{}: {sets} sets of {cameras} × {w}×{h} rgb8 published in {send_seconds:.2} s (30 sets/s, {:.0} MB/s)",
+            if network {
+                "zenoh over loopback TCP"
+            } else {
+                "iceoryx2"
+            },
+            (sets * cameras as u64 * pixels.len() as u64) as f64 / send_seconds / 1e6
         );
         Ok(latencies)
     })?;
@@ -242,7 +312,8 @@ fn main() -> anyhow::Result<()> {
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let rig = Rig::load(&root.join("rig-config/synthetic-8cam.toml"))?;
-    ipc_latency(&rig, 300)?;
+    transport_latency(&rig, 300, false)?;
+    transport_latency(&rig, 300, true)?;
     let sample = root.join("recordings/sample-8cam.mcap");
     replay_throughput(&sample, false)?;
     replay_throughput(&sample, true)?;

@@ -381,6 +381,47 @@ pub struct StopArgs {
     pub idle_timeout_s: Option<f64>,
 }
 
+/// Where a live rig's frames come from.
+#[derive(Args)]
+pub struct TransportArgs {
+    /// The frames' transport: shm (iceoryx2 on this host) or zenoh (TCP, from other hosts: `tofu bridge`, camera hosts).
+    #[arg(long, default_value = "shm", value_parser = ["shm", "zenoh"])]
+    pub transport: String,
+    /// Zenoh endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447.
+    #[arg(long)]
+    pub zenoh_listen: Vec<String>,
+    /// Zenoh endpoint to connect to (repeatable), e.g. tcp/10.0.0.5:7447.
+    #[arg(long)]
+    pub zenoh_connect: Vec<String>,
+}
+
+impl TransportArgs {
+    /// The transport chosen.
+    pub fn transport(&self) -> anyhow::Result<tofu_rig::pipeline::live_rig::Transport> {
+        use tofu_rig::pipeline::live_rig::Transport;
+        use tofu_rig::transport::network::Endpoints;
+        match self.transport.as_str() {
+            "zenoh" => {
+                anyhow::ensure!(
+                    !self.zenoh_listen.is_empty() || !self.zenoh_connect.is_empty(),
+                    "--transport zenoh needs --zenoh-listen or --zenoh-connect (a Zenoh endpoint such as tcp/0.0.0.0:7447)"
+                );
+                Ok(Transport::Zenoh(Endpoints {
+                    listen: self.zenoh_listen.clone(),
+                    connect: self.zenoh_connect.clone(),
+                }))
+            }
+            _ => {
+                anyhow::ensure!(
+                    self.zenoh_listen.is_empty() && self.zenoh_connect.is_empty(),
+                    "--zenoh-listen and --zenoh-connect need --transport zenoh"
+                );
+                Ok(Transport::SharedMemory)
+            }
+        }
+    }
+}
+
 impl StopArgs {
     /// The stop conditions.
     pub fn stop_when(&self) -> anyhow::Result<tofu_rig::pipeline::record::StopWhen> {

@@ -38,8 +38,10 @@ pub enum Command {
     Record(reconstruct::LiveRecordArgs),
     /// Reconstruct every frame set of a recording: rerun log, exports, summary.
     Replay(reconstruct::ReplayArgs),
-    /// Reconstruct a running rig (iceoryx2 shared memory), newest frame set first: rerun, exports, summary.
+    /// Reconstruct a running rig (iceoryx2 shared memory or Zenoh), newest frame set first: rerun, exports, summary.
     Live(reconstruct::LiveArgs),
+    /// Forward this host's camera services (iceoryx2) to a processor on another host over Zenoh.
+    Bridge(reconstruct::BridgeArgs),
     /// Summarise a recording and how its frames synchronize into frame sets.
     Inspect(reconstruct::InspectArgs),
     /// Train the lite model on the synthetic rig (resumes from the run folder).
@@ -72,6 +74,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Record(args) => reconstruct::record_live(args),
         Command::Replay(args) => reconstruct::replay(args),
         Command::Live(args) => reconstruct::live(args),
+        Command::Bridge(args) => reconstruct::bridge(args),
         Command::Inspect(args) => reconstruct::inspect(args),
         Command::Train(args) => tune::train(args),
         Command::Eval(args) => evaluate::eval(args),

@@ -1,5 +1,5 @@
-//! Commands that read a rig's frames: `replay`, `live`, `record` and
-//! `inspect`, and the summaries they print.
+//! Commands that read a rig's frames: `replay`, `live`, `record`, `bridge`
+//! and `inspect`, and the summaries they print.
 
 use std::path::PathBuf;
 
@@ -9,9 +9,11 @@ use tofu_rig::recording::{ChunkCompression, ImageFormat};
 use tofu_rig::rig::Rig;
 use tofu_rig::sync::SyncReport;
 use tofu_rig::tracking::TrackingCounts;
-use tofu_rig::transport::ipc::ReceiveCounts;
+use tofu_rig::transport::contract::ReceiveCounts;
 
-use super::args::{ReconstructionArgs, RecordingArgs, SinkArgs, StopArgs, SummaryArgs, seconds};
+use super::args::{
+    ReconstructionArgs, RecordingArgs, SinkArgs, StopArgs, SummaryArgs, TransportArgs, seconds,
+};
 
 #[derive(Args)]
 pub struct ReplayArgs {
@@ -37,6 +39,8 @@ pub struct LiveArgs {
     #[arg(long)]
     rig: PathBuf,
     #[command(flatten)]
+    transport: TransportArgs,
+    #[command(flatten)]
     reconstruction: ReconstructionArgs,
     /// Also record every received frame (raw, LZ4) into this MCAP file.
     #[arg(long)]
@@ -59,6 +63,32 @@ pub struct LiveArgs {
 }
 
 #[derive(Args)]
+pub struct BridgeArgs {
+    /// Rig description (names the services to forward).
+    #[arg(long)]
+    rig: PathBuf,
+    /// A camera of the rig on this host (repeatable; all when none is given).
+    #[arg(long = "camera")]
+    cameras: Vec<String>,
+    /// Zenoh endpoint of the processor to connect to (repeatable), e.g. tcp/10.0.0.2:7447.
+    #[arg(long)]
+    zenoh_connect: Vec<String>,
+    /// Zenoh endpoint to listen on instead (repeatable).
+    #[arg(long)]
+    zenoh_listen: Vec<String>,
+    /// This host's name in every message [default: the host name].
+    #[arg(long)]
+    host: Option<String>,
+    /// JPEG-encode raw frames at this quality (1–100) before sending, for links slower than raw pixels need.
+    #[arg(long)]
+    jpeg_quality: Option<u8>,
+    #[command(flatten)]
+    stop: StopArgs,
+    #[command(flatten)]
+    summary: SummaryArgs,
+}
+
+#[derive(Args)]
 pub struct InspectArgs {
     #[command(flatten)]
     source: RecordingArgs,
@@ -69,6 +99,8 @@ pub struct LiveRecordArgs {
     /// Rig description (names the services to subscribe to).
     #[arg(long)]
     rig: PathBuf,
+    #[command(flatten)]
+    transport: TransportArgs,
     /// Output MCAP file.
     #[arg(short, long)]
     output: PathBuf,
@@ -200,6 +232,7 @@ pub fn live(args: LiveArgs) -> anyhow::Result<()> {
     let sample_every = seconds(Some(args.sample_every_s), "--sample-every-s")?
         .unwrap_or(std::time::Duration::from_secs(10));
     let settings = LiveSettings {
+        transport: args.transport.transport()?,
         stop: args.stop.stop_when()?,
         complete_only: args.complete_only,
         sinks: args.sinks.settings(args.rrd_manifest)?,
@@ -272,6 +305,7 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary, rig: &Rig) {
         );
     }
     print_clocks(rig, &s.sync);
+    print_network(&s.cameras);
     for camera in &s.cameras {
         if let Some(reason) = &camera.unavailable {
             println!("  camera `{}` left out: {reason}", camera.name);
@@ -300,6 +334,54 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary, rig: &Rig) {
 
 /// Names each reason a camera's frames were refused for, with the first
 /// one's header values.
+/// Over the network: each camera's host and its clock against this host's,
+/// naming the hosts whose clocks are off.
+fn print_network(cameras: &[tofu_rig::pipeline::live::LiveCamera]) {
+    if cameras.iter().all(|c| c.network.is_none()) {
+        return;
+    }
+    println!(
+        "{:<10} {:<16} {:>14} {:>12} {:>12}",
+        "camera", "host", "offset (ms)", "median (ms)", "drift (ppm)"
+    );
+    let mut off_hosts = std::collections::BTreeSet::new();
+    for camera in cameras {
+        let Some(network) = &camera.network else {
+            continue;
+        };
+        let hosts: Vec<&str> = network.hosts.keys().map(String::as_str).collect();
+        let host = if hosts.is_empty() {
+            "(none yet)".to_string()
+        } else {
+            hosts.join(",")
+        };
+        match &network.clock {
+            Some(clock) => {
+                println!(
+                    "{:<10} {:<16} {:>14.2} {:>12.2} {:>12.1}{}",
+                    camera.name,
+                    host,
+                    clock.offset_ms,
+                    clock.median_ms,
+                    clock.drift_ppm,
+                    if clock.off { "  clock off" } else { "" }
+                );
+                if clock.off {
+                    off_hosts.insert(host);
+                }
+            }
+            None => println!("{:<10} {:<16} {:>14}", camera.name, host, "-"),
+        }
+    }
+    for host in off_hosts {
+        println!(
+            "  host `{host}`: its capture clock is off against this host's (arrival minus exposure below -{} ms or above {} ms): sync its clock (PTP, chrony)",
+            tofu_rig::transport::network::CLOCK_AHEAD_LIMIT_MS,
+            tofu_rig::transport::network::CLOCK_BEHIND_LIMIT_MS
+        );
+    }
+}
+
 fn print_refused(camera: &str, counts: &ReceiveCounts) {
     for (problem, refused) in &counts.rejected {
         println!(
@@ -482,7 +564,7 @@ pub fn record_live(args: LiveRecordArgs) -> anyhow::Result<()> {
         rig.cameras.len(),
         args.output.display()
     );
-    let report = record_live(&rig, &args.output, &options)?;
+    let report = record_live(&rig, &args.transport.transport()?, &args.output, &options)?;
     let written: u64 = report.cameras.iter().map(|c| c.written).sum();
     let seconds = report.seconds.max(1e-9);
     println!(
@@ -519,4 +601,63 @@ pub fn record_live(args: LiveRecordArgs) -> anyhow::Result<()> {
         print_refused(&camera.name, &counts.received);
     }
     Ok(())
+}
+
+pub fn bridge(args: BridgeArgs) -> anyhow::Result<()> {
+    use tofu_rig::pipeline::bridge::{BridgeSettings, run_bridge};
+    use tofu_rig::transport::network::Endpoints;
+
+    args.summary.check()?;
+    anyhow::ensure!(
+        !args.zenoh_connect.is_empty() || !args.zenoh_listen.is_empty(),
+        "tofu bridge needs --zenoh-connect (the processor's Zenoh endpoint, e.g. tcp/10.0.0.2:7447) or --zenoh-listen"
+    );
+    let rig = Rig::load(&args.rig)?;
+    let host = args.host.clone().unwrap_or_else(host_name);
+    let settings = BridgeSettings {
+        cameras: args.cameras.clone(),
+        endpoints: Endpoints {
+            listen: args.zenoh_listen.clone(),
+            connect: args.zenoh_connect.clone(),
+        },
+        host: host.clone(),
+        jpeg_quality: args.jpeg_quality,
+        stop: args.stop.stop_when()?,
+    };
+    eprintln!(
+        "bridge: rig `{}` from this host's shared memory to Zenoh as host `{host}`; Ctrl-C stops",
+        rig.name
+    );
+    let report = run_bridge(&rig, &settings)?;
+    println!(
+        "bridged {:.1} s, stopped by {:?}",
+        report.seconds, report.stopped_by
+    );
+    println!(
+        "{:<10} {:>9} {:>10} {:>10} {:>12}",
+        "camera", "received", "forwarded", "trig gaps", "send errors"
+    );
+    for camera in &report.cameras {
+        println!(
+            "{:<10} {:>9} {:>10} {:>10} {:>12}",
+            camera.name,
+            camera.received.frames,
+            camera.forwarded,
+            camera.trigger_gaps,
+            camera.send_errors
+        );
+        print_refused(&camera.name, &camera.received);
+    }
+    args.summary.write(&report)?;
+    Ok(())
+}
+
+/// This host's name (`/etc/hostname`, else `HOSTNAME`, else "localhost").
+fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_else(|| "localhost".to_string())
 }

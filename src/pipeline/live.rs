@@ -18,6 +18,7 @@ use serde::Serialize;
 
 use super::accounting::{FailedSet, LeftOutViews, StageLatencies};
 use super::driver::{DriveSettings, FrameSource, Handover, RunSample, SourceEvent, drive};
+use super::live_rig::{LiveRig, Transport};
 use super::record::{Received, StopReason, StopWhen, receive_frames, record_queue_frames};
 use super::sinks::SinkSettings;
 use crate::model::bundle::ModelBundle;
@@ -26,11 +27,14 @@ use crate::rig::Rig;
 use crate::sync::{SyncConfig, SyncReport};
 use crate::temporal::TemporalFilter;
 use crate::tracking::TrackingCounts;
-use crate::transport::ipc::{self, Delivery, ReceiveCounts, RigSubscriber};
+use crate::transport::contract::{Delivery, ReceiveCounts};
+use crate::transport::network::NetworkCamera;
 
 /// What to run and where the results go.
 #[derive(Debug, Clone)]
 pub struct LiveSettings {
+    /// What the rig's frames come over.
+    pub transport: Transport,
     /// When to stop (SIGINT/SIGTERM always).
     pub stop: StopWhen,
     /// Reconstruct only complete sets (else sets with the rig's minimum views).
@@ -52,6 +56,7 @@ pub struct LiveSettings {
 impl Default for LiveSettings {
     fn default() -> Self {
         LiveSettings {
+            transport: Transport::default(),
             stop: StopWhen::default(),
             complete_only: false,
             sinks: SinkSettings::default(),
@@ -82,6 +87,10 @@ pub struct LiveCamera {
     pub unavailable: Option<String>,
     /// Frames written to the recording.
     pub recorded: u64,
+    /// Over the network: the hosts its frames came from, its clock against
+    /// this host's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub network: Option<NetworkCamera>,
 }
 
 /// Everything a live run did, machine-readable. Every emitted set is
@@ -127,24 +136,18 @@ pub struct LiveSummary {
     pub samples: Vec<LiveSample>,
 }
 
-/// A live rig as a frame source: its shared-memory queues drained until
-/// the stop conditions say so or a signal arrives.
+/// A live rig as a frame source: its transport's queues drained until the
+/// stop conditions say so or a signal arrives.
 pub struct RigSource<'a> {
-    node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
-    subscriber: RigSubscriber,
+    subscriber: LiveRig,
     stop: &'a StopWhen,
 }
 
 impl<'a> RigSource<'a> {
-    /// Subscribes to every camera service of `rig`.
-    pub fn open(rig: &Rig, stop: &'a StopWhen) -> Result<RigSource<'a>> {
-        let node = ipc::create_node(&format!("tofu-live-{}", std::process::id()))?;
-        let subscriber = RigSubscriber::open(&node, rig)?;
-        Ok(RigSource {
-            node,
-            subscriber,
-            stop,
-        })
+    /// Subscribes to every camera of `rig` over `transport`.
+    pub fn open(rig: &Rig, transport: &Transport, stop: &'a StopWhen) -> Result<RigSource<'a>> {
+        let subscriber = LiveRig::open(rig, transport, "tofu-live")?;
+        Ok(RigSource { subscriber, stop })
     }
 }
 
@@ -157,7 +160,6 @@ impl FrameSource for RigSource<'_> {
 
     fn run(&mut self, each: &mut dyn FnMut(SourceEvent) -> bool) -> Result<Received> {
         Ok(receive_frames(
-            &self.node,
             &mut self.subscriber,
             self.stop,
             &mut |delivery| {
@@ -193,11 +195,13 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
         }),
         sample_every: settings.sample_every,
     };
-    let mut source = RigSource::open(rig, &settings.stop)?;
+    let mut source = RigSource::open(rig, &settings.transport, &settings.stop)?;
     let driven = drive(&mut source, rig, bundle, &drive_settings, &|_| {})?;
     let received = driven.end;
     let totals = driven.totals;
     let received_counts = source.subscriber.counts();
+    let unavailable = source.subscriber.unavailable();
+    let mut network = source.subscriber.network_cameras().map(Vec::into_iter);
     Ok(LiveSummary {
         rig: rig.name.clone(),
         stopped_by: received.stopped_by,
@@ -210,8 +214,9 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
                 name: camera.name.clone(),
                 trigger_gaps: received.counts[c].trigger_gaps,
                 transport: received_counts[c].clone(),
-                unavailable: source.subscriber.unavailable()[c].clone(),
+                unavailable: unavailable[c].clone(),
                 recorded: driven.recorded.as_ref().map_or(0, |r| r[c]),
+                network: network.as_mut().and_then(Iterator::next),
             })
             .collect(),
         sync: driven.sync,

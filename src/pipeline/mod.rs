@@ -1,14 +1,18 @@
 //! Wiring of sources, stages and sinks into the programs users run: one
 //! stage graph (`driver`) of prepare, reconstruct and sinks, fed by a frame
-//! source (a recording in `replay`, a live rig in `live`); live recording
-//! (`record`) and recording synchronization (`inspect`).
+//! source (a recording in `replay`, a live rig in `live`, its frames over
+//! either transport in `live_rig`); live recording (`record`), the bridge of a
+//! host's cameras to the network (`bridge`) and recording synchronization
+//! (`inspect`).
 
 pub mod accounting;
+pub mod bridge;
 pub mod driver;
 pub mod inspect;
 pub mod interrupt;
 pub mod latest;
 pub mod live;
+pub mod live_rig;
 pub mod prepare;
 pub mod reconstruct;
 pub mod record;

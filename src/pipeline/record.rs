@@ -1,4 +1,4 @@
-//! `tofu record`: subscribe to a live rig over iceoryx2 and write every frame
+//! `tofu record`: subscribe to a live rig (iceoryx2 or Zenoh) and write every frame
 //! into an MCAP recording (same schemas and calibration as synthetic ones).
 //!
 //! Two threads: this one drains the shared-memory queues (iceoryx2 ports stay
@@ -11,13 +11,14 @@
 use std::path::Path;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use super::live_rig::{LiveRig, LiveRigError, Transport};
 use crate::frame::Frame;
 use crate::recording::{
     ChunkCompression, ImageFormat, RecordingOptions, RecordingWriteError, RecordingWriter,
     encode_image,
 };
 use crate::rig::Rig;
-use crate::transport::ipc::{self, Delivery, ReceiveCounts, RigSubscriber, TransportOpenError};
+use crate::transport::contract::{Delivery, ReceiveCounts};
 
 /// When a live recording stops (whichever comes first; SIGINT/SIGTERM always).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -104,36 +105,35 @@ pub struct LiveRecordReport {
 pub enum LiveRecordError {
     /// The transport could not be opened.
     #[error(transparent)]
-    Transport(#[from] TransportOpenError),
+    Transport(#[from] LiveRigError),
     /// The recording could not be written.
     #[error(transparent)]
     Write(#[from] RecordingWriteError),
 }
 
-/// Records the live rig into `path` until `options.stop` says so.
+/// Records the live rig, its frames over `transport`, into `path` until
+/// `options.stop` says so.
 pub fn record_live(
     rig: &Rig,
+    transport: &Transport,
     path: &Path,
     options: &LiveRecordOptions,
 ) -> Result<LiveRecordReport, LiveRecordError> {
-    let node = ipc::create_node(&format!("tofu-record-{}", std::process::id()))?;
-    let mut subscriber = RigSubscriber::open(&node, rig)?;
+    let mut subscriber = LiveRig::open(rig, transport, "tofu-record")?;
     let (sender, receiver) = crossbeam_channel::bounded::<Frame>(options.queue_frames.max(1));
     let format = options.image_format;
 
     std::thread::scope(|scope| {
         let writing = scope
             .spawn(move || write_frames(path, rig, format, options.chunk_compression, receiver));
-        let received =
-            receive_frames(
-                &node,
-                &mut subscriber,
-                &options.stop,
-                &mut |delivery| match delivery {
-                    Delivery::Frame(frame) => sender.send(frame).is_ok(),
-                    Delivery::Rejected(_) => true, // counted by the subscriber
-                },
-            );
+        let received = receive_frames(
+            &mut subscriber,
+            &options.stop,
+            &mut |delivery| match delivery {
+                Delivery::Frame(frame) => sender.send(frame).is_ok(),
+                Delivery::Rejected(_) => true, // counted by the subscriber
+            },
+        );
         drop(sender);
         let written = writing.join().expect("the writer thread does not panic")?;
         let mut counts = received.counts;
@@ -146,7 +146,7 @@ pub fn record_live(
             stopped_by: received.stopped_by,
             seconds: received.seconds,
             pixel_bytes: received.pixel_bytes,
-            unavailable: subscriber.unavailable().to_vec(),
+            unavailable: subscriber.unavailable(),
         })
     })
 }
@@ -167,8 +167,7 @@ pub struct Received {
 /// says so, a signal arrives, or `on_delivery` returns false (its consumer
 /// is gone).
 pub(crate) fn receive_frames(
-    node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
-    subscriber: &mut RigSubscriber,
+    subscriber: &mut LiveRig,
     stop: &StopWhen,
     on_delivery: &mut dyn FnMut(Delivery) -> bool,
 ) -> Received {
@@ -183,7 +182,7 @@ pub(crate) fn receive_frames(
     let mut consumer_gone = false;
     let reason = loop {
         // Also the place where SIGINT / SIGTERM are noticed.
-        if node.wait(Duration::from_millis(1)).is_err() {
+        if !subscriber.wait(Duration::from_millis(1)) {
             break StopReason::Signal;
         }
         if consumer_gone {

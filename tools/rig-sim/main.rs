@@ -5,6 +5,9 @@
 //! per-camera clock offsets, timestamp jitter, dropped frames, and a camera
 //! process that stops and restarts.
 //!
+//! With `--zenoh-connect` / `--zenoh-listen` the cameras publish over Zenoh
+//! instead (a camera host on the network, same contract).
+//!
 //! `rig-sim --rig rig-config/synthetic-8cam.toml --seconds 10`
 
 use std::io::Write;
@@ -19,11 +22,12 @@ use tofu_rig::synth::faults::{FaultInjector, TimingFaults};
 use tofu_rig::synth::sequence::{PerformanceSpec, performance};
 use tofu_rig::synth::{self, Exposure, FaceModel, Lighting, Subject};
 use tofu_rig::transport::ipc::{self, CameraPublisher, RawPixels};
+use tofu_rig::transport::network::{self, Endpoints, NetworkPublisher};
 
 #[derive(Parser)]
 #[command(
     name = "rig-sim",
-    about = "Publish a synthetic rig over iceoryx2 in real time"
+    about = "Publish a synthetic rig over iceoryx2 (or Zenoh) in real time"
 )]
 struct Args {
     /// Rig description.
@@ -81,6 +85,51 @@ struct Args {
     /// Write one JSON line per delivered frame (camera, trigger, exposure_ns, hash).
     #[arg(long)]
     manifest: Option<PathBuf>,
+    /// Publish over Zenoh to this endpoint (repeatable), e.g. tcp/127.0.0.1:7447.
+    #[arg(long)]
+    zenoh_connect: Vec<String>,
+    /// Publish over Zenoh, listening on this endpoint (repeatable).
+    #[arg(long)]
+    zenoh_listen: Vec<String>,
+    /// The host name Zenoh messages carry.
+    #[arg(long, default_value = "rig-sim")]
+    host: String,
+}
+
+/// One camera's way out: this host's shared memory or the network.
+enum CameraOutput {
+    SharedMemory(CameraPublisher),
+    Network(NetworkPublisher),
+}
+
+impl CameraOutput {
+    /// Sends a frame; how many subscribers it reached (over the network:
+    /// 1, Zenoh does not say).
+    fn publish(
+        &self,
+        trigger: Option<u64>,
+        exposure_ns: u64,
+        pixels: &RawPixels,
+    ) -> anyhow::Result<usize> {
+        Ok(match self {
+            CameraOutput::SharedMemory(p) => p.publish(trigger, exposure_ns, pixels)?,
+            CameraOutput::Network(p) => p.publish(trigger, exposure_ns, pixels).map(|()| 1)?,
+        })
+    }
+
+    fn ready(&self, wanted: usize) -> bool {
+        match self {
+            CameraOutput::SharedMemory(p) => p.subscriber_count() >= wanted,
+            CameraOutput::Network(p) => p.has_subscribers(),
+        }
+    }
+
+    fn connect(&self) -> anyhow::Result<()> {
+        if let CameraOutput::SharedMemory(p) = self {
+            p.connect()?;
+        }
+        Ok(())
+    }
 }
 
 fn main() -> std::process::ExitCode {
@@ -123,9 +172,29 @@ fn run(args: Args) -> anyhow::Result<()> {
         started.elapsed().as_secs_f64()
     );
 
+    // The node also notices Ctrl-C / SIGTERM, over either transport.
     let node = ipc::create_node(&format!("rig-sim-{}", std::process::id()))?;
-    let mut publishers: Vec<Option<CameraPublisher>> = (0..rig.cameras.len())
-        .map(|i| CameraPublisher::create(&node, &rig, i).map(Some))
+    let session = if args.zenoh_connect.is_empty() && args.zenoh_listen.is_empty() {
+        None
+    } else {
+        Some(network::open_session(&Endpoints {
+            listen: args.zenoh_listen.clone(),
+            connect: args.zenoh_connect.clone(),
+        })?)
+    };
+    let open = |camera: usize| -> anyhow::Result<CameraOutput> {
+        Ok(match &session {
+            None => CameraOutput::SharedMemory(CameraPublisher::create(&node, &rig, camera)?),
+            Some(session) => CameraOutput::Network(NetworkPublisher::create(
+                session,
+                &rig.name,
+                &rig.cameras[camera].name,
+                &args.host,
+            )?),
+        })
+    };
+    let mut publishers: Vec<Option<CameraOutput>> = (0..rig.cameras.len())
+        .map(|i| open(i).map(Some))
         .collect::<Result<_, _>>()?;
     if args.wait_subscribers > 0 {
         wait_for_subscribers(
@@ -179,7 +248,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 if stalled && publishers[camera].is_some() {
                     publishers[camera] = None; // the camera process goes away
                 } else if !stalled && publishers[camera].is_none() {
-                    publishers[camera] = Some(CameraPublisher::create(&node, &rig, camera)?);
+                    publishers[camera] = Some(open(camera)?);
                     stats[camera].restarts += 1;
                 }
             }
@@ -291,21 +360,18 @@ fn render(args: &Args, rig: &Rig, fps: f64) -> anyhow::Result<Vec<Vec<image::Rgb
 
 fn wait_for_subscribers(
     node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
-    publishers: &[Option<CameraPublisher>],
+    publishers: &[Option<CameraOutput>],
     wanted: usize,
     timeout_s: f64,
 ) -> anyhow::Result<()> {
     let deadline = Instant::now() + Duration::from_secs_f64(timeout_s);
     loop {
-        let ready = publishers
-            .iter()
-            .flatten()
-            .all(|p| p.subscriber_count() >= wanted);
+        let ready = publishers.iter().flatten().all(|p| p.ready(wanted));
         if ready {
             publishers
                 .iter()
                 .flatten()
-                .try_for_each(CameraPublisher::connect)?;
+                .try_for_each(CameraOutput::connect)?;
             return Ok(());
         }
         if Instant::now() > deadline {
