@@ -45,7 +45,13 @@ enum Sender {
 /// Latency from publishing a frame set on one thread to having all of it
 /// (copied out) on another: over iceoryx2, or over Zenoh on loopback TCP
 /// (two sessions, as two hosts would have).
-fn transport_latency(rig: &Rig, sets: u64, network: bool) -> anyhow::Result<()> {
+/// `jpeg`: over Zenoh, each frame is this JPEG file instead of raw rows.
+fn transport_latency(
+    rig: &Rig,
+    sets: u64,
+    network: bool,
+    jpeg: Option<&[u8]>,
+) -> anyhow::Result<()> {
     let mut rig = rig.clone();
     rig.name = format!("bench-{}-{}", std::process::id(), network);
     let cameras = rig.cameras.len();
@@ -157,7 +163,17 @@ fn transport_latency(rig: &Rig, sets: u64, network: bool) -> anyhow::Result<()> 
                     Sender::SharedMemory(p) => {
                         p.publish(Some(trigger), t0, &image)?;
                     }
-                    Sender::Network(p) => p.publish(Some(trigger), t0, &image)?,
+                    Sender::Network(p) => match jpeg {
+                        Some(file) => p.send(&tofu_rig::frame::Frame {
+                            stamp: tofu_rig::frame::FrameStamp {
+                                camera: 0,
+                                trigger: Some(trigger),
+                                exposure_ns: t0,
+                            },
+                            image: ImageData::Jpeg(file.to_vec()),
+                        })?,
+                        None => p.publish(Some(trigger), t0, &image)?,
+                    },
                 }
             }
             // 33 ms between sets: the rig's rate.
@@ -165,14 +181,16 @@ fn transport_latency(rig: &Rig, sets: u64, network: bool) -> anyhow::Result<()> 
         }
         let send_seconds = started.elapsed().as_secs_f64();
         let latencies = receiver.join().expect("receiver thread")?;
+        let frame_bytes = jpeg.map_or(pixels.len(), <[u8]>::len);
         println!(
-            "{}: {sets} sets of {cameras} × {w}×{h} rgb8 published in {send_seconds:.2} s (30 sets/s, {:.0} MB/s)",
+            "{}: {sets} sets of {cameras} × {w}×{h} {} published in {send_seconds:.2} s (30 sets/s, {:.1} MB/s)",
             if network {
                 "zenoh over loopback TCP"
             } else {
                 "iceoryx2"
             },
-            (sets * cameras as u64 * pixels.len() as u64) as f64 / send_seconds / 1e6
+            if jpeg.is_some() { "JPEG" } else { "rgb8" },
+            (sets * cameras as u64 * frame_bytes as u64) as f64 / send_seconds / 1e6
         );
         Ok(latencies)
     })?;
@@ -186,6 +204,19 @@ fn transport_latency(rig: &Rig, sets: u64, network: bool) -> anyhow::Result<()> 
         sorted.len()
     );
     Ok(())
+}
+
+/// The first JPEG image of a recording (a real frame's size and content).
+fn first_jpeg(path: &std::path::Path) -> anyhow::Result<Vec<u8>> {
+    let recording = Recording::open(path, None)?;
+    for message in recording.messages(TimeRange::default())? {
+        if let RecordedMessage::Frame(frame) = message?
+            && let ImageData::Jpeg(bytes) = frame.image
+        {
+            return Ok(bytes);
+        }
+    }
+    anyhow::bail!("{}: no JPEG image", path.display())
 }
 
 fn replay_throughput(path: &std::path::Path, decode: bool) -> anyhow::Result<()> {
@@ -312,8 +343,10 @@ fn main() -> anyhow::Result<()> {
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let rig = Rig::load(&root.join("rig-config/synthetic-8cam.toml"))?;
-    transport_latency(&rig, 300, false)?;
-    transport_latency(&rig, 300, true)?;
+    transport_latency(&rig, 300, false, None)?;
+    transport_latency(&rig, 300, true, None)?;
+    let sample_jpeg = first_jpeg(&root.join("recordings/sample-8cam.mcap"))?;
+    transport_latency(&rig, 300, true, Some(&sample_jpeg))?;
     let sample = root.join("recordings/sample-8cam.mcap");
     replay_throughput(&sample, false)?;
     replay_throughput(&sample, true)?;

@@ -239,7 +239,7 @@ fn a_bridge_that_dies_comes_back_within_a_second_and_its_gap_is_counted() -> Res
     bridging.0.wait()?;
     std::thread::sleep(Duration::from_secs(1));
     let restarted_ns = unix_ns();
-    let mut bridging = bridge()?;
+    let bridging = bridge()?;
     // Later the receiver is restarted mid-take (SIGTERM closes its take).
     std::thread::sleep(Duration::from_secs(3));
     let status = Command::new("kill")
@@ -310,5 +310,117 @@ fn a_bridge_that_dies_comes_back_within_a_second_and_its_gap_is_counted() -> Res
             "the host is named:\n{second_summary}"
         );
     }
+    Ok(())
+}
+
+#[test]
+fn a_receiver_that_falls_behind_keeps_the_newest_frames_and_counts_the_rest() -> Result<()> {
+    use tofu_rig::frame::{Frame, FrameStamp, ImageData, PixelFormat};
+    use tofu_rig::pipeline::record::TriggerGaps;
+    use tofu_rig::transport::contract::Delivery;
+    use tofu_rig::transport::network::{
+        Endpoints, NetworkPublisher, NetworkSubscriber, SUBSCRIBER_BUFFER, open_session,
+    };
+
+    let dir = tempfile::tempdir()?;
+    let (rig, _) = common::rig_of_its_own("sparse-4cam.toml", "zenoh-slow", dir.path())?;
+    let endpoint = free_endpoint()?;
+    let receiving = open_session(&Endpoints {
+        listen: vec![endpoint.clone()],
+        connect: Vec::new(),
+    })?;
+    let mut subscriber = NetworkSubscriber::open(&receiving, &rig)?;
+    let sending = open_session(&Endpoints {
+        listen: Vec::new(),
+        connect: vec![endpoint],
+    })?;
+    let camera = &rig.cameras[0];
+    let publisher = NetworkPublisher::create(&sending, &rig.name, &camera.name, "slow-host")?;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !publisher.has_subscribers() {
+        ensure!(
+            Instant::now() < deadline,
+            "the subscriber was never matched"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let (width, height) = (camera.resolution.width, camera.resolution.height);
+    let frame = |trigger: u64| Frame {
+        stamp: FrameStamp {
+            camera: 0,
+            trigger: Some(trigger),
+            exposure_ns: unix_ns(),
+        },
+        image: ImageData::Raw {
+            width,
+            height,
+            stride: width * 3,
+            format: PixelFormat::Rgb8,
+            data: vec![(trigger % 251) as u8; (width * height * 3) as usize],
+        },
+    };
+    // A first frame is read; then the receiver is busy for 59 frames' worth.
+    let mut deliveries = Vec::new();
+    publisher.send(&frame(0))?;
+    while deliveries.is_empty() {
+        ensure!(Instant::now() < deadline, "the first frame never came");
+        subscriber.receive_into(&mut deliveries);
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    for trigger in 1..60 {
+        publisher.send(&frame(trigger))?;
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    subscriber.receive_into(&mut deliveries);
+    // It comes back, and the next frame arrives.
+    publisher.send(&frame(60))?;
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let wanted = deliveries.len() + 1;
+    while deliveries.len() < wanted {
+        ensure!(
+            Instant::now() < deadline,
+            "the frame after the backlog never came"
+        );
+        subscriber.receive_into(&mut deliveries);
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let triggers: Vec<u64> = deliveries
+        .iter()
+        .filter_map(|d| match d {
+            Delivery::Frame(f) => f.stamp.trigger,
+            Delivery::Rejected(_) => None,
+        })
+        .collect();
+    ensure!(
+        triggers.len() <= SUBSCRIBER_BUFFER + 2,
+        "more than the queue kept: {triggers:?}"
+    );
+    ensure!(triggers[0] == 0, "the first frame: {triggers:?}");
+    ensure!(
+        triggers.windows(2).all(|w| w[0] < w[1]),
+        "in order: {triggers:?}"
+    );
+    ensure!(
+        *triggers.last().context("frames")? == 60,
+        "the newest arrived: {triggers:?}"
+    );
+    ensure!(
+        triggers.contains(&59),
+        "the newest of the backlog was kept: {triggers:?}"
+    );
+    let mut gaps = TriggerGaps::default();
+    for &trigger in &triggers {
+        gaps.add(Some(trigger));
+    }
+    ensure!(
+        gaps.gaps + triggers.len() as u64 == 61,
+        "every dropped frame counted: {} gaps, {triggers:?}",
+        gaps.gaps
+    );
+    let hosts = &subscriber.cameras()[0].hosts;
+    ensure!(
+        hosts.get("slow-host") == Some(&(triggers.len() as u64)),
+        "{hosts:?}"
+    );
     Ok(())
 }

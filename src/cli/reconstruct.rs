@@ -56,6 +56,15 @@ pub struct LiveArgs {
     /// Seconds between samples of counters and memory (in the report).
     #[arg(long, default_value_t = 10.0)]
     sample_every_s: f64,
+    /// Serve session control over HTTP on this address (GET /status, POST /takes, POST /takes/stop, GET /metrics), e.g. 127.0.0.1:8700.
+    #[arg(long)]
+    control: Option<std::net::SocketAddr>,
+    /// Token every control request must carry (Authorization: Bearer TOKEN) [default: $TOFU_CONTROL_TOKEN]; needed to bind beyond localhost.
+    #[arg(long, requires = "control")]
+    control_token: Option<String>,
+    /// Folder the takes started over --control are written to.
+    #[arg(long, default_value = "takes", requires = "control")]
+    takes_dir: PathBuf,
     #[command(flatten)]
     summary: SummaryArgs,
     #[command(flatten)]
@@ -231,7 +240,19 @@ pub fn live(args: LiveArgs) -> anyhow::Result<()> {
     let (bundle, tracking) = args.reconstruction.load()?;
     let sample_every = seconds(Some(args.sample_every_s), "--sample-every-s")?
         .unwrap_or(std::time::Duration::from_secs(10));
+    let control = args
+        .control
+        .map(|address| tofu_rig::pipeline::control::ControlSettings {
+            address,
+            token: args
+                .control_token
+                .clone()
+                .or_else(|| std::env::var("TOFU_CONTROL_TOKEN").ok())
+                .filter(|t| !t.is_empty()),
+            takes_dir: args.takes_dir.clone(),
+        });
     let settings = LiveSettings {
+        control,
         transport: args.transport.transport()?,
         stop: args.stop.stop_when()?,
         complete_only: args.complete_only,
@@ -329,6 +350,13 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary, rig: &Rig) {
     }
     if let Some(path) = &s.recording {
         println!("frames recorded into {path}");
+    }
+    for take in &s.takes {
+        let written: u64 = take.written.iter().flatten().sum();
+        println!(
+            "take `{}`: {written} frames in {:.1} s into {} ({} dropped by its writer's queue)",
+            take.request.name, take.seconds, take.path, take.dropped
+        );
     }
 }
 

@@ -13,6 +13,7 @@
 //! synchronizer.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
@@ -22,6 +23,7 @@ use nalgebra::Point3;
 use serde::Serialize;
 
 use super::accounting::{FailedSet, SetFailure, SinkTotals};
+use super::control::{SessionState, SetProgress};
 use super::interrupt;
 use super::latest::{LatestSlot, Taken};
 use super::prepare::{Preparation, Prepared};
@@ -104,6 +106,8 @@ pub struct DriveSettings {
     /// their compute threads) run at a lower CPU priority, so a busy model
     /// or machine delays meshes, never frames (live).
     pub capture_first: bool,
+    /// Told of every frame and set (a live session's control server).
+    pub observer: Option<Arc<SessionState>>,
 }
 
 /// Counters and memory at one moment of a run.
@@ -220,6 +224,7 @@ pub fn drive<S: FrameSource>(
     let started = Instant::now();
     let compute = Compute::new(settings.capture_first)?;
     let (preparation, slot, shared, compute) = (&preparation, &slot, &shared, &compute);
+    let observer = settings.observer.as_deref();
 
     std::thread::scope(|scope| {
         let recording = settings.record.as_ref().map(|(path, _)| {
@@ -230,6 +235,7 @@ pub fn drive<S: FrameSource>(
                     ImageFormat::Raw,
                     ChunkCompression::Lz4,
                     from_receiver,
+                    None,
                 )
             })
         });
@@ -329,6 +335,9 @@ pub fn drive<S: FrameSource>(
                     samples.push(sample(started, shared, slot, &sinks.totals));
                     next_sample += settings.sample_every;
                 }
+                if let Some(observer) = observer {
+                    observer.on_sets(progress_of(shared, slot, &sinks.totals), None);
+                }
                 let stage = match from_model.recv_timeout(Duration::from_millis(100)) {
                     Ok(stage) => stage,
                     Err(RecvTimeoutError::Timeout) => continue,
@@ -356,6 +365,11 @@ pub fn drive<S: FrameSource>(
                                 })
                             }
                         };
+                        if let Some(observer) = observer {
+                            let latencies = sinks.totals.latencies();
+                            observer
+                                .on_sets(progress_of(shared, slot, &sinks.totals), Some(latencies));
+                        }
                         match pushed {
                             Ok(()) => progress(sinks.totals.reconstructed),
                             Err(e) => {
@@ -405,6 +419,13 @@ pub fn drive<S: FrameSource>(
         let end = {
             let _stage = tracing::info_span!("source").entered();
             source.run(&mut |event| {
+                if let Some(observer) = observer {
+                    match &event {
+                        SourceEvent::Frame(frame) => observer.on_frame(frame),
+                        SourceEvent::Rejected(rejection) => observer.on_refused(rejection.camera),
+                        _ => {}
+                    }
+                }
                 if let SourceEvent::Frame(frame) = &event {
                     shared.frames.fetch_add(1, Ordering::Relaxed);
                     if recording_frames {
@@ -639,6 +660,17 @@ impl SourceStage<'_> {
                 return;
             }
         }
+    }
+}
+
+/// Where the sets stand, for an observer (cheap: no memory trimming).
+fn progress_of(shared: &Shared, slot: &LatestSlot<Emitted>, totals: &SinkTotals) -> SetProgress {
+    SetProgress {
+        emitted: shared.emitted.load(Ordering::Relaxed),
+        reconstructed: totals.reconstructed,
+        replaced: slot.replaced(),
+        failed: totals.failed.len() as u64,
+        rss_mib: resident_mib(),
     }
 }
 

@@ -17,6 +17,7 @@ use anyhow::Result;
 use serde::Serialize;
 
 use super::accounting::{FailedSet, LeftOutViews, StageLatencies};
+use super::control::{ControlServer, ControlSettings, SessionState, TakeStatus};
 use super::driver::{DriveSettings, FrameSource, Handover, RunSample, SourceEvent, drive};
 use super::live_rig::{LiveRig, Transport};
 use super::record::{Received, StopReason, StopWhen, receive_frames, record_queue_frames};
@@ -51,6 +52,8 @@ pub struct LiveSettings {
     pub record_queue: Option<usize>,
     /// How often counters and memory are sampled.
     pub sample_every: Duration,
+    /// Session control over HTTP (status, takes, metrics).
+    pub control: Option<ControlSettings>,
 }
 
 impl Default for LiveSettings {
@@ -64,6 +67,7 @@ impl Default for LiveSettings {
             record: None,
             record_queue: None,
             sample_every: Duration::from_secs(10),
+            control: None,
         }
     }
 }
@@ -134,6 +138,9 @@ pub struct LiveSummary {
     pub sink_failure: Option<String>,
     /// Counters and memory over time.
     pub samples: Vec<LiveSample>,
+    /// Takes recorded through the control server, in order.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub takes: Vec<TakeStatus>,
 }
 
 /// A live rig as a frame source: its transport's queues drained until the
@@ -181,7 +188,7 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
     }
     let mut sync = SyncConfig::for_rig(rig);
     sync.emit_incomplete = !settings.complete_only;
-    let drive_settings = DriveSettings {
+    let mut drive_settings = DriveSettings {
         sync,
         handover: Handover::NewestWins,
         capture_first: true,
@@ -194,9 +201,25 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
             (path, queue.unwrap_or_else(|| record_queue_frames(rig)))
         }),
         sample_every: settings.sample_every,
+        observer: None,
     };
     let mut source = RigSource::open(rig, &settings.transport, &settings.stop)?;
-    let driven = drive(&mut source, rig, bundle, &drive_settings, &|_| {})?;
+    let control = match &settings.control {
+        Some(control) => {
+            let session = settings.record.as_ref().map(|p| p.display().to_string());
+            let state = std::sync::Arc::new(SessionState::new(rig, session));
+            drive_settings.observer = Some(state.clone());
+            Some((ControlServer::start(control, state.clone())?, state))
+        }
+        None => None,
+    };
+    let driven = drive(&mut source, rig, bundle, &drive_settings, &|_| {});
+    // A take still running when the session ends is closed, whatever happened.
+    let takes = control.map_or_else(Vec::new, |(server, state)| {
+        drop(server);
+        state.finish()
+    });
+    let driven = driven?;
     let received = driven.end;
     let totals = driven.totals;
     let received_counts = source.subscriber.counts();
@@ -232,5 +255,6 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
         sink_failure: driven.sink_failure,
         views_left_out: totals.left_out,
         failed: totals.failed,
+        takes,
     })
 }

@@ -2,11 +2,12 @@
 //! stage graph (`driver`) of prepare, reconstruct and sinks, fed by a frame
 //! source (a recording in `replay`, a live rig in `live`, its frames over
 //! either transport in `live_rig`); live recording (`record`), the bridge of a
-//! host's cameras to the network (`bridge`) and recording synchronization
-//! (`inspect`).
+//! host's cameras to the network (`bridge`), session control over HTTP
+//! (`control`) and recording synchronization (`inspect`).
 
 pub mod accounting;
 pub mod bridge;
+pub mod control;
 pub mod driver;
 pub mod inspect;
 pub mod interrupt;

@@ -8,6 +8,7 @@
 //! shared memory; such losses show as trigger gaps, counted per camera.
 //! Stopping (limits, idle timeout, SIGINT, SIGTERM) closes the file properly.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -124,8 +125,9 @@ pub fn record_live(
     let format = options.image_format;
 
     std::thread::scope(|scope| {
-        let writing = scope
-            .spawn(move || write_frames(path, rig, format, options.chunk_compression, receiver));
+        let writing = scope.spawn(move || {
+            write_frames(path, rig, format, options.chunk_compression, receiver, None)
+        });
         let received = receive_frames(
             &mut subscriber,
             &options.stop,
@@ -151,6 +153,25 @@ pub fn record_live(
     })
 }
 
+/// Triggers skipped between one camera's consecutive frames: frames lost
+/// before or in transport.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TriggerGaps {
+    last: Option<u64>,
+    /// Triggers skipped so far.
+    pub gaps: u64,
+}
+
+impl TriggerGaps {
+    /// The next frame's trigger (none: untriggered, nothing to count).
+    pub fn add(&mut self, trigger: Option<u64>) {
+        if let (Some(trigger), Some(last)) = (trigger, self.last) {
+            self.gaps += trigger.saturating_sub(last + 1);
+        }
+        self.last = trigger.or(self.last);
+    }
+}
+
 /// What a receive loop saw.
 pub struct Received {
     /// Why receiving stopped.
@@ -174,7 +195,7 @@ pub(crate) fn receive_frames(
     let cameras = subscriber.counts().len();
     let mut counts = vec![LiveCameraCounts::default(); cameras];
     let mut received = vec![0u64; cameras];
-    let mut last_trigger: Vec<Option<u64>> = vec![None; cameras];
+    let mut gaps = vec![TriggerGaps::default(); cameras];
     let mut first_frame: Option<Instant> = None;
     let mut last_frame = Instant::now();
     let mut pixel_bytes = 0u64;
@@ -198,10 +219,8 @@ pub(crate) fn receive_frames(
             if let Delivery::Frame(frame) = &delivery {
                 let camera = frame.stamp.camera;
                 received[camera] += 1;
-                if let (Some(trigger), Some(last)) = (frame.stamp.trigger, last_trigger[camera]) {
-                    counts[camera].trigger_gaps += trigger.saturating_sub(last + 1);
-                }
-                last_trigger[camera] = frame.stamp.trigger.or(last_trigger[camera]);
+                gaps[camera].add(frame.stamp.trigger);
+                counts[camera].trigger_gaps = gaps[camera].gaps;
                 if let crate::frame::ImageData::Raw { data, .. } = &frame.image {
                     pixel_bytes += data.len() as u64;
                 }
@@ -240,6 +259,7 @@ pub(crate) fn write_frames(
     format: ImageFormat,
     chunk_compression: ChunkCompression,
     frames: crossbeam_channel::Receiver<Frame>,
+    metadata: Option<(&str, &BTreeMap<String, String>)>,
 ) -> Result<Vec<u64>, RecordingWriteError> {
     let mut written = vec![0u64; rig.cameras.len()];
     let first = frames.recv().ok();
@@ -258,6 +278,9 @@ pub(crate) fn write_frames(
         sequence_is_trigger: has_triggers,
     };
     let mut writer = RecordingWriter::create(path, rig, &options)?;
+    if let Some((name, entries)) = metadata {
+        writer.write_metadata(name, entries)?;
+    }
     let mut failure = None;
     // How far behind the writer fell: the diagnosis of frames lost to it.
     let mut peak_backlog = 0;

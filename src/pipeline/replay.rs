@@ -153,6 +153,7 @@ pub fn replay(
         tracking: settings.tracking,
         record: None,
         sample_every: Duration::from_secs(10),
+        observer: None,
     };
     let mut source = RecordingSource::new(recording, settings.range);
     let driven = drive(

@@ -278,6 +278,20 @@ impl RecordingWriter {
         Ok(())
     }
 
+    /// Writes a metadata record `name` (e.g. a take's name, slate and notes).
+    pub fn write_metadata(
+        &mut self,
+        name: &str,
+        entries: &BTreeMap<String, String>,
+    ) -> Result<(), RecordingWriteError> {
+        self.writer
+            .write_metadata(&mcap::records::Metadata {
+                name: name.to_string(),
+                metadata: entries.clone(),
+            })
+            .map_err(|e| self.io(&e))
+    }
+
     /// Writes the ground truth of trigger `frame_counter`.
     pub fn write_ground_truth(
         &mut self,

@@ -96,6 +96,16 @@ pub fn open_session(endpoints: &Endpoints) -> Result<zenoh::Session, NetworkErro
         // as a burst: the longest transmission queue Zenoh allows for their
         // priority, and a receive buffer for large messages.
         ("transport/link/tx/queue/size/data_high", "16".to_string()),
+        // A frame's fragments may wait this long for room (a busy host's
+        // sending thread) before the frame is dropped: µs.
+        (
+            "transport/link/tx/queue/congestion_control/drop/max_wait_before_drop_fragments",
+            "250000".to_string(),
+        ),
+        (
+            "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+            "10000".to_string(),
+        ),
         ("transport/link/rx/buffer_size", "16777216".to_string()),
     ];
     for (key, value) in settings {
