@@ -310,6 +310,69 @@ fn a_bridge_that_dies_comes_back_within_a_second_and_its_gap_is_counted() -> Res
             "the host is named:\n{second_summary}"
         );
     }
+    ensure!(
+        !second_summary.contains("clock is off"),
+        "a good clock named off:\n{second_summary}"
+    );
+    Ok(())
+}
+
+#[test]
+fn a_camera_host_whose_clock_is_off_is_named() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let (rig, rig_path) = common::rig_of_its_own("sparse-4cam.toml", "zenoh-clock", dir.path())?;
+    let endpoint = free_endpoint()?;
+    let report_path = dir.path().join("live.json");
+    let mut receiver = tofu(&[
+        "live",
+        "--rig",
+        rig_path.to_str().context("path")?,
+        "--transport",
+        "zenoh",
+        "--zenoh-listen",
+        &endpoint,
+        "--no-surface-sweep",
+        "--idle-timeout-s",
+        "3",
+        "--report",
+        report_path.to_str().context("path")?,
+    ])?;
+    wait_listening(&endpoint)?;
+    // Each camera's clock up to 0.8 s off (the same seed: the same offsets).
+    let mut camera_host = rig_sim(
+        &rig_path,
+        &[
+            "--zenoh-connect",
+            &endpoint,
+            "--host",
+            "skewed-host",
+            "--clock-offset-ms",
+            "800",
+            "--triggers",
+            "90",
+            "--wait-subscribers",
+            "1",
+        ],
+    )?;
+    finished(&mut camera_host, "rig-sim")?;
+    let summary = finished(&mut receiver, "tofu live")?;
+    ensure!(
+        summary.contains("host `skewed-host`: its capture clock is off"),
+        "the host is named:\n{summary}"
+    );
+    let report = report(&report_path)?;
+    let mut off = 0;
+    for camera in 0..rig.cameras.len() {
+        let clock = &report["cameras"][camera]["network"]["clock"];
+        let offset = clock["offset_ms"].as_f64().context("offset")?;
+        let named = clock["off"].as_bool().context("off")?;
+        ensure!(
+            named == !(-2.0..=100.0).contains(&offset),
+            "camera {camera}: {clock}"
+        );
+        off += usize::from(named);
+    }
+    ensure!(off > 0, "no camera named off:\n{summary}");
     Ok(())
 }
 

@@ -386,12 +386,14 @@ fn print_network(cameras: &[tofu_rig::pipeline::live::LiveCamera]) {
         match &network.clock {
             Some(clock) => {
                 println!(
-                    "{:<10} {:<16} {:>14.2} {:>12.2} {:>12.1}{}",
+                    "{:<10} {:<16} {:>14.2} {:>12.2} {:>12}{}",
                     camera.name,
                     host,
                     clock.offset_ms,
                     clock.median_ms,
-                    clock.drift_ppm,
+                    clock
+                        .drift_ppm
+                        .map_or("-".to_string(), |d| format!("{d:.1}")),
                     if clock.off { "  clock off" } else { "" }
                 );
                 if clock.off {

@@ -248,8 +248,12 @@ pub struct ClockCheck {
     first_arrival_ns: Option<u64>,
 }
 
-/// Frames a clock estimate looks back over.
-const CLOCK_WINDOW: usize = 300;
+/// Frames a clock estimate looks back over (30 s at 30 fps).
+const CLOCK_WINDOW: usize = 900;
+
+/// A drift is estimated over at least this long of frames: over shorter
+/// spans the senders' scheduling jitter reads as hundreds of ppm.
+const DRIFT_SPAN_S: f64 = 10.0;
 
 /// A camera clock more than this behind the receiver (or any amount ahead
 /// of it beyond the tolerance) is named as off.
@@ -267,8 +271,9 @@ pub struct ClockEstimate {
     pub offset_ms: f64,
     /// Arrival minus exposure, median, ms.
     pub median_ms: f64,
-    /// How fast the offset changes, µs per s (ppm).
-    pub drift_ppm: f64,
+    /// How fast the offset changes, µs per s (ppm); none before
+    /// [`DRIFT_SPAN_S`] of frames.
+    pub drift_ppm: Option<f64>,
     /// The camera's clock is off: ahead of the receiver, or further behind
     /// than [`CLOCK_BEHIND_LIMIT_MS`] (or a link that slow).
     pub off: bool,
@@ -303,11 +308,12 @@ impl ClockCheck {
     }
 
     /// Least-squares slope of the lag over arrival time, ms/s = 1000 ppm.
-    fn drift_ppm(&self) -> f64 {
-        let n = self.recent.len() as f64;
-        if n < 2.0 {
-            return 0.0;
+    fn drift_ppm(&self) -> Option<f64> {
+        let (first, last) = (self.recent.front()?, self.recent.back()?);
+        if last.0 - first.0 < DRIFT_SPAN_S {
+            return None;
         }
+        let n = self.recent.len() as f64;
         let (sx, sy) = self
             .recent
             .iter()
@@ -316,11 +322,7 @@ impl ClockCheck {
         let (sxy, sxx) = self.recent.iter().fold((0.0, 0.0), |(sxy, sxx), &(x, y)| {
             (sxy + (x - mx) * (y - my), sxx + (x - mx) * (x - mx))
         });
-        if sxx < 1.0 {
-            // Less than about a second of frames: no trend to speak of.
-            return 0.0;
-        }
-        sxy / sxx * 1e3
+        Some(sxy / sxx * 1e3)
     }
 }
 
@@ -479,7 +481,7 @@ mod tests {
         let base = 1_800_000_000_000_000_000u64;
         let estimate = |lead_ms: f64, drift_ppm: f64| {
             let mut check = ClockCheck::default();
-            for i in 0..300u64 {
+            for i in 0..600u64 {
                 let arrival = base + i * 33_333_333;
                 let lag_ms = 1.5 - lead_ms + drift_ppm * 1e-3 * (i as f64 / 30.0);
                 let exposure = (arrival as f64 - lag_ms * 1e6) as u64;
@@ -494,6 +496,15 @@ mod tests {
         let behind = estimate(-500.0, 0.0);
         assert!(behind.off, "{behind:?}");
         let drifting = estimate(0.0, 50.0);
-        assert!((drifting.drift_ppm - 50.0).abs() < 1.0, "{drifting:?}");
+        assert!(
+            drifting.drift_ppm.is_some_and(|d| (d - 50.0).abs() < 1.0),
+            "{drifting:?}"
+        );
+        // Under ten seconds of frames, no drift is claimed.
+        let mut short = ClockCheck::default();
+        for i in 0..200u64 {
+            short.add(base + i * 33_333_333, base + i * 33_333_333 + 1_500_000);
+        }
+        assert_eq!(short.estimate().expect("frames").drift_ppm, None);
     }
 }
