@@ -51,6 +51,7 @@ fn transport_latency(
     sets: u64,
     network: bool,
     jpeg: Option<&[u8]>,
+    pause: Duration,
 ) -> anyhow::Result<()> {
     let mut rig = rig.clone();
     rig.name = format!("bench-{}-{}", std::process::id(), network);
@@ -73,9 +74,12 @@ fn transport_latency(
         Transport::SharedMemory
     };
     let ready = std::sync::Barrier::new(2);
+    // Once everything is sent, the receiver has 2 s more to get it.
+    let sent = std::sync::OnceLock::<Instant>::new();
     let latencies = std::thread::scope(|scope| -> anyhow::Result<Vec<f64>> {
         let rig_ref = &rig;
         let ready_ref = &ready;
+        let sent_ref = &sent;
         let transport = &transport;
         let receiver = scope.spawn(move || -> anyhow::Result<Vec<f64>> {
             let opened = LiveRig::open(rig_ref, transport, "bench-sub");
@@ -86,7 +90,13 @@ fn transport_latency(
             let mut done = 0;
             let mut batch = Vec::new();
             let deadline = Instant::now() + Duration::from_secs(60);
-            while done < sets && Instant::now() < deadline {
+            let waiting = || {
+                Instant::now() < deadline
+                    && sent_ref
+                        .get()
+                        .is_none_or(|t| t.elapsed() < Duration::from_secs(2))
+            };
+            while done < sets && waiting() {
                 subscriber.receive_into(&mut batch);
                 let arrived = now_ns();
                 for delivery in batch.drain(..) {
@@ -176,20 +186,22 @@ fn transport_latency(
                     },
                 }
             }
-            // 33 ms between sets: the rig's rate.
-            std::thread::sleep(Duration::from_millis(33));
+            std::thread::sleep(pause);
         }
         let send_seconds = started.elapsed().as_secs_f64();
+        let _ = sent.set(Instant::now());
         let latencies = receiver.join().expect("receiver thread")?;
         let frame_bytes = jpeg.map_or(pixels.len(), <[u8]>::len);
         println!(
-            "{}: {sets} sets of {cameras} × {w}×{h} {} published in {send_seconds:.2} s (30 sets/s, {:.1} MB/s)",
+            "{}: {sets} sets of {cameras} × {w}×{h} {} published in {send_seconds:.2} s ({:.0} ms pauses: {:.1} sets/s, {:.1} MB/s)",
             if network {
                 "zenoh over loopback TCP"
             } else {
                 "iceoryx2"
             },
             if jpeg.is_some() { "JPEG" } else { "rgb8" },
+            pause.as_secs_f64() * 1e3,
+            sets as f64 / send_seconds,
             (sets * cameras as u64 * frame_bytes as u64) as f64 / send_seconds / 1e6
         );
         Ok(latencies)
@@ -343,10 +355,18 @@ fn main() -> anyhow::Result<()> {
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let rig = Rig::load(&root.join("rig-config/synthetic-8cam.toml"))?;
-    transport_latency(&rig, 300, false, None)?;
-    transport_latency(&rig, 300, true, None)?;
+    // At the rig's rate (33 ms between sets), then as fast as they go.
+    let rig_rate = Duration::from_millis(33);
+    transport_latency(&rig, 300, false, None, rig_rate)?;
+    transport_latency(&rig, 300, true, None, rig_rate)?;
     let sample_jpeg = first_jpeg(&root.join("recordings/sample-8cam.mcap"))?;
-    transport_latency(&rig, 300, true, Some(&sample_jpeg))?;
+    transport_latency(&rig, 300, true, Some(&sample_jpeg), rig_rate)?;
+    // Throughput: shorter pauses until sets no longer arrive complete.
+    for pause_ms in [16, 8, 4] {
+        let pause = Duration::from_millis(pause_ms);
+        transport_latency(&rig, 300, false, None, pause)?;
+        transport_latency(&rig, 300, true, None, pause)?;
+    }
     let sample = root.join("recordings/sample-8cam.mcap");
     replay_throughput(&sample, false)?;
     replay_throughput(&sample, true)?;
