@@ -174,7 +174,7 @@ fn transport_latency(
                         p.publish(Some(trigger), t0, &image)?;
                     }
                     Sender::Network(p) => match jpeg {
-                        Some(file) => p.send(&tofu_rig::frame::Frame {
+                        Some(file) => p.send(tofu_rig::frame::Frame {
                             stamp: tofu_rig::frame::FrameStamp {
                                 camera: 0,
                                 trigger: Some(trigger),

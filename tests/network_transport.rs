@@ -424,19 +424,19 @@ fn a_receiver_that_falls_behind_keeps_the_newest_frames_and_counts_the_rest() ->
     };
     // A first frame is read; then the receiver is busy for 59 frames' worth.
     let mut deliveries = Vec::new();
-    publisher.send(&frame(0))?;
+    publisher.send(frame(0))?;
     while deliveries.is_empty() {
         ensure!(Instant::now() < deadline, "the first frame never came");
         subscriber.receive_into(&mut deliveries);
         std::thread::sleep(Duration::from_millis(10));
     }
     for trigger in 1..60 {
-        publisher.send(&frame(trigger))?;
+        publisher.send(frame(trigger))?;
     }
     std::thread::sleep(Duration::from_millis(500));
     subscriber.receive_into(&mut deliveries);
     // It comes back, and the next frame arrives.
-    publisher.send(&frame(60))?;
+    publisher.send(frame(60))?;
     let deadline = Instant::now() + Duration::from_secs(5);
     let wanted = deliveries.len() + 1;
     while deliveries.len() < wanted {

@@ -137,7 +137,7 @@ pub fn run_bridge(rig: &Rig, settings: &BridgeSettings) -> Result<BridgeReport, 
         };
         let camera = frame.stamp.camera;
         let sent = compressed(frame, settings.jpeg_quality)
-            .and_then(|frame| publishers[camera].send(&frame).map_err(|e| e.to_string()));
+            .and_then(|frame| publishers[camera].send(frame).map_err(|e| e.to_string()));
         match sent {
             Ok(()) => cameras[camera].forwarded += 1,
             Err(e) => {

@@ -427,109 +427,40 @@ struct Status {
 impl Status {
     /// Prometheus text exposition format.
     fn metrics(&self) -> String {
+        let per_camera = |value: fn(&CameraStatus) -> f64| {
+            self.cameras
+                .iter()
+                .map(|c| (format!("{{camera=\"{}\"}}", c.name), value(c)))
+                .collect()
+        };
+        let one = |value: f64| vec![(String::new(), value)];
+        let take = self.recording.take.as_ref();
+        let model = self.latency.and_then(|l| l.reconstruct);
+        // (name, type, help, samples); a family without samples is left out.
+        #[rustfmt::skip]
+        let families: Vec<(&str, &str, &str, Vec<(String, f64)>)> = vec![
+            ("tofu_frames_received_total", "counter", "Frames received per camera.", per_camera(|c| c.received as f64)),
+            ("tofu_frames_refused_total", "counter", "Frames refused for their header per camera.", per_camera(|c| c.refused as f64)),
+            ("tofu_trigger_gaps_total", "counter", "Triggers missed between consecutive frames per camera.", per_camera(|c| c.trigger_gaps as f64)),
+            ("tofu_camera_fps", "gauge", "Frames received in the last second per camera.", per_camera(|c| c.fps)),
+            ("tofu_sets_emitted_total", "counter", "Frame sets emitted by the synchronizer.", one(self.sets.emitted as f64)),
+            ("tofu_sets_reconstructed_total", "counter", "Frame sets reconstructed.", one(self.sets.reconstructed as f64)),
+            ("tofu_sets_replaced_total", "counter", "Frame sets replaced by newer ones before the model was free.", one(self.sets.replaced as f64)),
+            ("tofu_sets_failed_total", "counter", "Frame sets that failed.", one(self.sets.failed as f64)),
+            ("tofu_model_latency_p50_seconds", "gauge", "Median model time per set.", model.map_or_else(Vec::new, |m| one(m.p50_ms / 1e3))),
+            ("tofu_model_latency_p95_seconds", "gauge", "95th percentile model time per set.", model.map_or_else(Vec::new, |m| one(m.p95_ms / 1e3))),
+            ("tofu_resident_memory_bytes", "gauge", "Resident memory of the process.", self.sets.rss_mib.map_or_else(Vec::new, |mib| one(mib * 1024.0 * 1024.0))),
+            ("tofu_take_recording", "gauge", "1 while a take is being recorded.", one(if take.is_some() { 1.0 } else { 0.0 })),
+            ("tofu_take_frames_total", "counter", "Frames handed to the current take.", one(take.map_or(0.0, |t| t.frames as f64))),
+            ("tofu_take_frames_dropped_total", "counter", "Frames the current take's writer could not take.", one(take.map_or(0.0, |t| t.dropped as f64))),
+        ];
         let mut out = String::new();
-        let mut family = |name: &str, kind: &str, help: &str, samples: Vec<(String, f64)>| {
+        for (name, kind, help, samples) in families.into_iter().filter(|f| !f.3.is_empty()) {
             out.push_str(&format!("# HELP {name} {help}\n# TYPE {name} {kind}\n"));
             for (labels, value) in samples {
                 out.push_str(&format!("{name}{labels} {value}\n"));
             }
-        };
-        let per_camera = |value: &dyn Fn(&CameraStatus) -> f64| {
-            self.cameras
-                .iter()
-                .map(|c| (format!("{{camera=\"{}\"}}", c.name), value(c)))
-                .collect::<Vec<_>>()
-        };
-        let one = |value: f64| vec![(String::new(), value)];
-        family(
-            "tofu_frames_received_total",
-            "counter",
-            "Frames received per camera.",
-            per_camera(&|c| c.received as f64),
-        );
-        family(
-            "tofu_frames_refused_total",
-            "counter",
-            "Frames refused for their header per camera.",
-            per_camera(&|c| c.refused as f64),
-        );
-        family(
-            "tofu_trigger_gaps_total",
-            "counter",
-            "Triggers missed between consecutive frames per camera.",
-            per_camera(&|c| c.trigger_gaps as f64),
-        );
-        family(
-            "tofu_camera_fps",
-            "gauge",
-            "Frames received in the last second per camera.",
-            per_camera(&|c| c.fps),
-        );
-        family(
-            "tofu_sets_emitted_total",
-            "counter",
-            "Frame sets emitted by the synchronizer.",
-            one(self.sets.emitted as f64),
-        );
-        family(
-            "tofu_sets_reconstructed_total",
-            "counter",
-            "Frame sets reconstructed.",
-            one(self.sets.reconstructed as f64),
-        );
-        family(
-            "tofu_sets_replaced_total",
-            "counter",
-            "Frame sets replaced by newer ones before the model was free.",
-            one(self.sets.replaced as f64),
-        );
-        family(
-            "tofu_sets_failed_total",
-            "counter",
-            "Frame sets that failed.",
-            one(self.sets.failed as f64),
-        );
-        if let Some(model) = self.latency.and_then(|l| l.reconstruct) {
-            family(
-                "tofu_model_latency_p50_seconds",
-                "gauge",
-                "Median model time per set.",
-                one(model.p50_ms / 1e3),
-            );
-            family(
-                "tofu_model_latency_p95_seconds",
-                "gauge",
-                "95th percentile model time per set.",
-                one(model.p95_ms / 1e3),
-            );
         }
-        if let Some(rss) = self.sets.rss_mib {
-            family(
-                "tofu_resident_memory_bytes",
-                "gauge",
-                "Resident memory of the process.",
-                one(rss * 1024.0 * 1024.0),
-            );
-        }
-        let take = self.recording.take.as_ref();
-        family(
-            "tofu_take_recording",
-            "gauge",
-            "1 while a take is being recorded.",
-            one(if take.is_some() { 1.0 } else { 0.0 }),
-        );
-        family(
-            "tofu_take_frames_total",
-            "counter",
-            "Frames handed to the current take.",
-            one(take.map_or(0.0, |t| t.frames as f64)),
-        );
-        family(
-            "tofu_take_frames_dropped_total",
-            "counter",
-            "Frames the current take's writer could not take.",
-            one(take.map_or(0.0, |t| t.dropped as f64)),
-        );
         out
     }
 }

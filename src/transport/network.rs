@@ -148,11 +148,17 @@ impl NetworkPublisher {
         })
     }
 
-    /// Sends a frame (raw rows or a JPEG file) with its stamp. A frame the
-    /// link cannot take now is dropped by Zenoh (the receiver sees the gap).
-    pub fn send(&self, frame: &Frame) -> Result<(), NetworkError> {
-        let (header, payload) = header_of(frame);
-        self.put(&header, payload)
+    /// Sends a frame (raw rows or a JPEG file) with its stamp; its pixels
+    /// go to Zenoh as they are, not copied. A frame the link cannot take
+    /// now is dropped by Zenoh (the receiver sees the gap).
+    pub fn send(&self, frame: Frame) -> Result<(), NetworkError> {
+        let header = header_of(&frame);
+        let payload = match frame.image {
+            ImageData::Raw { data, .. } => data,
+            ImageData::Jpeg(bytes) => bytes,
+            ImageData::Png(_) => Vec::new(),
+        };
+        self.put(&header, ZBytes::from(payload))
     }
 
     /// Sends raw pixel rows from a grabber's buffer (as
@@ -173,7 +179,7 @@ impl NetworkPublisher {
             trigger: trigger.unwrap_or(0),
             exposure_ns,
         };
-        self.put(&header, image.pixels)
+        self.put(&header, ZBytes::from(image.pixels.to_vec()))
     }
 
     /// Whether a subscriber anywhere on the network matches this camera's key.
@@ -184,13 +190,12 @@ impl NetworkPublisher {
             .is_ok_and(|status| status.matching())
     }
 
-    fn put(&self, header: &FrameHeader, payload: &[u8]) -> Result<(), NetworkError> {
-        let head = header.to_le_bytes();
-        let mut message = Vec::with_capacity(head.len() + payload.len());
-        message.extend_from_slice(&head);
-        message.extend_from_slice(payload);
+    fn put(&self, header: &FrameHeader, payload: ZBytes) -> Result<(), NetworkError> {
+        let mut message = ZBytes::writer();
+        message.append(ZBytes::from(header.to_le_bytes().to_vec()));
+        message.append(payload);
         self.publisher
-            .put(ZBytes::from(message))
+            .put(message.finish())
             .attachment(self.host.as_str())
             .wait()
             .map_err(network_error(format!(
@@ -200,14 +205,31 @@ impl NetworkPublisher {
     }
 }
 
-/// The contract's header for `frame`, and its payload.
-fn header_of(frame: &Frame) -> (FrameHeader, &[u8]) {
+/// The contract's header for `frame`.
+fn header_of(frame: &Frame) -> FrameHeader {
     let flags = if frame.stamp.trigger.is_some() {
         HAS_TRIGGER
     } else {
         0
     };
-    let stamp = |pixel_format, width, height, stride| FrameHeader {
+    let (pixel_format, width, height, stride) = match &frame.image {
+        ImageData::Raw {
+            width,
+            height,
+            stride,
+            format,
+            ..
+        } => (*format as u32, *width, *height, *stride),
+        // The size the header states is the file's own (0×0 for a file that
+        // does not decode: refused at the receiver with its reason). PNG is
+        // not part of the contract: sent as an empty JPEG, refused too.
+        ImageData::Jpeg(_) => {
+            let (width, height) = frame.image.dimensions().unwrap_or((0, 0));
+            (PIXEL_FORMAT_JPEG, width, height, 0)
+        }
+        ImageData::Png(_) => (PIXEL_FORMAT_JPEG, 0, 0, 0),
+    };
+    FrameHeader {
         pixel_format,
         width,
         height,
@@ -216,24 +238,6 @@ fn header_of(frame: &Frame) -> (FrameHeader, &[u8]) {
         reserved: 0,
         trigger: frame.stamp.trigger.unwrap_or(0),
         exposure_ns: frame.stamp.exposure_ns,
-    };
-    match &frame.image {
-        ImageData::Raw {
-            width,
-            height,
-            stride,
-            format,
-            data,
-        } => (stamp(*format as u32, *width, *height, *stride), data),
-        ImageData::Jpeg(bytes) => {
-            // The size the header states is the calibrated one the sender
-            // believes; the decoder checks the file's own.
-            let (width, height) = frame.image.dimensions().unwrap_or((0, 0));
-            (stamp(PIXEL_FORMAT_JPEG, width, height, 0), bytes)
-        }
-        // PNG is not part of the contract: sent as an empty JPEG, refused
-        // at the receiver with its reason.
-        ImageData::Png(_) => (stamp(PIXEL_FORMAT_JPEG, 0, 0, 0), &[]),
     }
 }
 
