@@ -9,7 +9,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, ensure};
-use common::{Reaped, wait_with_deadline};
+use common::{Reaped, succeeded, wait_with_deadline};
 use tofu_rig::recording::Recording;
 
 const TOKEN: &str = "s3cret-token";
@@ -240,15 +240,14 @@ fn an_operator_starts_and_stops_a_named_take_and_nobody_else_can() -> Result<()>
         );
     }
 
-    let output = wait_with_deadline(&mut cameras, Duration::from_secs(120), "rig-sim")?;
-    ensure!(output.status.success(), "rig-sim failed");
-    let output = wait_with_deadline(&mut live, Duration::from_secs(120), "tofu live")?;
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    ensure!(
-        output.status.success(),
-        "tofu live failed: {stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    succeeded(
+        &wait_with_deadline(&mut cameras, Duration::from_secs(120), "rig-sim")?,
+        "rig-sim",
+    )?;
+    let stdout = succeeded(
+        &wait_with_deadline(&mut live, Duration::from_secs(120), "tofu live")?,
+        "tofu live",
+    )?;
     ensure!(
         stdout.contains("take `take-01`"),
         "the summary names the take:\n{stdout}"

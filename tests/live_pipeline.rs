@@ -10,7 +10,7 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use anyhow::{Context, Result, ensure};
-use common::{Reaped, wait_with_deadline};
+use common::{Reaped, succeeded, wait_with_deadline};
 use tofu_rig::recording::{RecordedMessage, Recording, TimeRange};
 use tofu_rig::rig::Rig;
 
@@ -37,17 +37,6 @@ fn tofu(args: &[&str]) -> Result<Reaped> {
             .stderr(Stdio::piped())
             .spawn()?,
     ))
-}
-
-fn succeeded(output: &std::process::Output, what: &str) -> Result<String> {
-    let stdout = String::from_utf8_lossy(&output.stdout).into_owned();
-    ensure!(
-        output.status.success(),
-        "{what} failed ({}): {stdout}\n{}",
-        output.status,
-        String::from_utf8_lossy(&output.stderr)
-    );
-    Ok(stdout)
 }
 
 /// Waits for rig-sim, then for `tofu live`, both successful; live's stdout.

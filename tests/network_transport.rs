@@ -11,7 +11,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, ensure};
-use common::{Reaped, wait_with_deadline};
+use common::{Reaped, succeeded, wait_with_deadline};
 use tofu_rig::recording::{RecordedMessage, Recording, TimeRange};
 use tofu_rig::rig::Rig;
 
@@ -45,15 +45,10 @@ fn tofu(args: &[&str]) -> Result<Reaped> {
 }
 
 fn finished(child: &mut Reaped, what: &str) -> Result<String> {
-    let output = wait_with_deadline(child, Duration::from_secs(120), what)?;
-    let stdout = String::from_utf8_lossy(&output.stdout).into_owned();
-    ensure!(
-        output.status.success(),
-        "{what} failed ({}): {stdout}\n{}",
-        output.status,
-        String::from_utf8_lossy(&output.stderr)
-    );
-    Ok(stdout)
+    succeeded(
+        &wait_with_deadline(child, Duration::from_secs(120), what)?,
+        what,
+    )
 }
 
 /// A local TCP endpoint nobody listens on yet.

@@ -95,3 +95,16 @@ pub fn wait_with_deadline(
         stderr: stderr.into_bytes(),
     })
 }
+
+/// A finished child's stdout, if it succeeded; else its status and both
+/// outputs as the error.
+pub fn succeeded(output: &std::process::Output, what: &str) -> Result<String> {
+    let stdout = String::from_utf8_lossy(&output.stdout).into_owned();
+    anyhow::ensure!(
+        output.status.success(),
+        "{what} failed ({}): {stdout}\n{}",
+        output.status,
+        String::from_utf8_lossy(&output.stderr)
+    );
+    Ok(stdout)
+}
