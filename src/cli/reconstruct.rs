@@ -230,6 +230,9 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
             s.sets_with_ground_truth
         );
     }
+    if let Some(peak) = s.peak_resident_mib {
+        println!("peak resident memory: {peak:.0} MiB");
+    }
 }
 
 pub fn live(args: LiveArgs) -> anyhow::Result<()> {
@@ -347,6 +350,9 @@ fn print_live_summary(s: &tofu_rig::pipeline::live::LiveSummary, rig: &Rig) {
     if let Some(last) = s.samples.last().and_then(|l| l.rss_mib) {
         let first = s.samples.iter().find_map(|l| l.rss_mib).unwrap_or(last);
         println!("resident memory: {first:.0} MiB at start, {last:.0} MiB at the end");
+    }
+    if let Some(peak) = s.peak_resident_mib {
+        println!("peak resident memory: {peak:.0} MiB");
     }
     if let Some(path) = &s.recording {
         println!("frames recorded into {path}");

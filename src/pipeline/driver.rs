@@ -721,8 +721,18 @@ pub fn heap_in_use_mib() -> Option<f64> {
 
 /// This process's resident set size, MiB (Linux /proc).
 pub fn resident_mib() -> Option<f64> {
+    process_status_mib("VmRSS:")
+}
+
+/// The most memory this process has had resident so far, MiB (Linux /proc).
+pub fn peak_resident_mib() -> Option<f64> {
+    process_status_mib("VmHWM:")
+}
+
+/// A size field of /proc/self/status (in kB there), MiB.
+fn process_status_mib(field: &str) -> Option<f64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let line = status.lines().find(|l| l.starts_with(field))?;
     let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kib / 1024.0)
 }

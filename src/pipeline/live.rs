@@ -138,6 +138,8 @@ pub struct LiveSummary {
     pub sink_failure: Option<String>,
     /// Counters and memory over time.
     pub samples: Vec<LiveSample>,
+    /// The most memory the process had resident, MiB (Linux).
+    pub peak_resident_mib: Option<f64>,
     /// Takes recorded through the control server, in order.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub takes: Vec<TakeStatus>,
@@ -255,6 +257,7 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
         sink_failure: driven.sink_failure,
         views_left_out: totals.left_out,
         failed: totals.failed,
+        peak_resident_mib: super::driver::peak_resident_mib(),
         takes,
     })
 }

@@ -84,6 +84,8 @@ pub struct ReplaySummary {
     pub median_v2v_mm: Option<f64>,
     /// Sets that had ground truth.
     pub sets_with_ground_truth: u64,
+    /// The most memory the process had resident, MiB (Linux).
+    pub peak_resident_mib: Option<f64>,
 }
 
 /// A recording as a frame source: its frames and ground truth within a
@@ -183,6 +185,7 @@ pub fn replay(
         tracking: totals.tracking,
         median_v2v_mm: totals.median_v2v_mm(),
         sets_with_ground_truth: totals.v2v_medians.len() as u64,
+        peak_resident_mib: super::driver::peak_resident_mib(),
         views_left_out: totals.left_out,
         failed: totals.failed,
     })
