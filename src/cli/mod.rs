@@ -34,7 +34,7 @@ pub enum Command {
     /// The synthetic capture rig (face model rendered from a rig's cameras).
     #[command(subcommand)]
     Synth(synth::SynthCommand),
-    /// Record a live rig (iceoryx2 shared memory) into an MCAP file.
+    /// Record a live rig (iceoryx2 shared memory or Zenoh) into an MCAP file.
     Record(reconstruct::LiveRecordArgs),
     /// Reconstruct every frame set of a recording: rerun log, exports, summary.
     Replay(reconstruct::ReplayArgs),
