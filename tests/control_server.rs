@@ -96,23 +96,11 @@ fn an_operator_starts_and_stops_a_named_take_and_nobody_else_can() -> Result<()>
         );
         std::thread::sleep(Duration::from_millis(100));
     }
-    let mut cameras = Reaped(
-        Command::new(env!("CARGO_BIN_EXE_rig-sim"))
-            .arg("--rig")
-            .arg(&rig_path)
-            .args([
-                "--rendered-frames",
-                "2",
-                "--triggers",
-                "240",
-                "--wait-subscribers",
-                "1",
-            ])
-            .env("TOFU_FACE_MODEL", common::face_model_dir())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()?,
-    );
+    let mut cameras = common::rig_sim(
+        &rig_path,
+        1,
+        &["--triggers", "240", "--wait-subscribers", "1"],
+    )?;
 
     // Without the token (or with another), nothing is told and nothing changes.
     let take = serde_json::json!({

@@ -15,17 +15,7 @@ use tofu_rig::recording::{RecordedMessage, Recording, TimeRange};
 use tofu_rig::rig::Rig;
 
 fn rig_sim(rig_path: &Path, args: &[&str]) -> Result<Reaped> {
-    Ok(Reaped(
-        Command::new(env!("CARGO_BIN_EXE_rig-sim"))
-            .arg("--rig")
-            .arg(rig_path)
-            .args(["--rendered-frames", "2", "--seed", "3"])
-            .args(args)
-            .env("TOFU_FACE_MODEL", common::face_model_dir())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()?,
-    ))
+    common::rig_sim(rig_path, 3, args)
 }
 
 fn tofu(args: &[&str]) -> Result<Reaped> {

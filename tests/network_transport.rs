@@ -28,16 +28,7 @@ fn spawn(program: &str, args: &[&str]) -> Result<Reaped> {
 }
 
 fn rig_sim(rig_path: &Path, args: &[&str]) -> Result<Reaped> {
-    let mut all = vec![
-        "--rig",
-        rig_path.to_str().context("path")?,
-        "--rendered-frames",
-        "2",
-        "--seed",
-        "5",
-    ];
-    all.extend_from_slice(args);
-    spawn(env!("CARGO_BIN_EXE_rig-sim"), &all)
+    common::rig_sim(rig_path, 5, args)
 }
 
 fn tofu(args: &[&str]) -> Result<Reaped> {

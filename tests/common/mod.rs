@@ -108,3 +108,19 @@ pub fn succeeded(output: &std::process::Output, what: &str) -> Result<String> {
     );
     Ok(stdout)
 }
+
+/// `rig-sim` on `rig_path` (2 rendered frames, `seed`) with `args`, its
+/// output captured.
+pub fn rig_sim(rig_path: &Path, seed: u64, args: &[&str]) -> Result<Reaped> {
+    Ok(Reaped(
+        std::process::Command::new(env!("CARGO_BIN_EXE_rig-sim"))
+            .arg("--rig")
+            .arg(rig_path)
+            .args(["--rendered-frames", "2", "--seed", &seed.to_string()])
+            .args(args)
+            .env("TOFU_FACE_MODEL", face_model_dir())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()?,
+    ))
+}
