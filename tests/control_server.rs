@@ -5,7 +5,7 @@
 
 mod common;
 
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, ensure};
@@ -62,7 +62,7 @@ fn an_operator_starts_and_stops_a_named_take_and_nobody_else_can() -> Result<()>
         .local_addr()?
         .port();
     let base = format!("http://127.0.0.1:{port}");
-    let mut live = Reaped(
+    let mut live = Reaped::spawn(
         Command::new(env!("CARGO_BIN_EXE_tofu"))
             .current_dir(common::repo_root())
             .args([
@@ -82,11 +82,8 @@ fn an_operator_starts_and_stops_a_named_take_and_nobody_else_can() -> Result<()>
             .arg("--takes-dir")
             .arg(&takes)
             .arg("--report")
-            .arg(&report)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()?,
-    );
+            .arg(&report),
+    )?;
     let agent = agent();
     let deadline = Instant::now() + Duration::from_secs(60);
     while get(&agent, &format!("{base}/status"), Some(TOKEN)).is_err() {

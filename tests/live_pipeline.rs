@@ -6,7 +6,7 @@
 mod common;
 
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::Duration;
 
 use anyhow::{Context, Result, ensure};
@@ -19,14 +19,11 @@ fn rig_sim(rig_path: &Path, args: &[&str]) -> Result<Reaped> {
 }
 
 fn tofu(args: &[&str]) -> Result<Reaped> {
-    Ok(Reaped(
+    Reaped::spawn(
         Command::new(env!("CARGO_BIN_EXE_tofu"))
             .current_dir(common::repo_root())
-            .args(args)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()?,
-    ))
+            .args(args),
+    )
 }
 
 /// Waits for rig-sim, then for `tofu live`, both successful; live's stdout.
@@ -39,7 +36,7 @@ fn both_finish(sim: &mut Reaped, live: &mut Reaped) -> Result<String> {
 fn signal(child: &Reaped, name: &str) -> Result<()> {
     let status = Command::new("kill")
         .arg(format!("-{name}"))
-        .arg(child.0.id().to_string())
+        .arg(child.child.id().to_string())
         .status()?;
     ensure!(status.success(), "kill -{name} failed");
     Ok(())
@@ -285,8 +282,8 @@ fn the_processor_restarts_and_signals_close_live_recordings() -> Result<()> {
     // A second one is killed outright, leaving its shared-memory ports behind.
     let mut killed = tofu(&["live", "--rig", rig_arg, "--seconds", "60"])?;
     std::thread::sleep(Duration::from_secs(3));
-    killed.0.kill()?;
-    killed.0.wait()?;
+    killed.child.kill()?;
+    killed.child.wait()?;
 
     // The recorder after it still connects; SIGTERM closes its file properly.
     let recorded = dir.path().join("record.mcap");
@@ -343,7 +340,7 @@ fn the_processor_restarts_and_signals_close_live_recordings() -> Result<()> {
             "nothing received is lost, camera {camera}"
         );
     }
-    drop(sim.0.kill());
+    drop(sim.child.kill());
     let _ = wait_with_deadline(&mut sim, Duration::from_secs(10), "rig-sim");
     Ok(())
 }

@@ -5,7 +5,7 @@
 mod common;
 
 use std::collections::BTreeSet;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
@@ -56,18 +56,15 @@ fn rig_sim_to_record_to_replay_round_trip() -> Result<()> {
     let recording_path = dir.path().join("live.mcap");
     let manifest_path = dir.path().join("sent.jsonl");
 
-    let mut recorder = Reaped(
+    let mut recorder = Reaped::spawn(
         Command::new(env!("CARGO_BIN_EXE_tofu"))
             .args(["record", "--rig"])
             .arg(&rig_path)
             .arg("-o")
             .arg(&recording_path)
-            .args(["--idle-timeout-s", "3"])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()?,
-    );
-    let mut simulator = Reaped(
+            .args(["--idle-timeout-s", "3"]),
+    )?;
+    let mut simulator = Reaped::spawn(
         Command::new(env!("CARGO_BIN_EXE_rig-sim"))
             .arg("--rig")
             .arg(&rig_path)
@@ -89,11 +86,8 @@ fn rig_sim_to_record_to_replay_round_trip() -> Result<()> {
                 "--manifest",
             ])
             .arg(&manifest_path)
-            .env("TOFU_FACE_MODEL", common::face_model_dir())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()?,
-    );
+            .env("TOFU_FACE_MODEL", common::face_model_dir()),
+    )?;
     let sim = wait_with_deadline(&mut simulator, Duration::from_secs(120), "rig-sim")?;
     assert!(
         sim.status.success(),

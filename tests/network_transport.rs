@@ -7,7 +7,7 @@ mod common;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, ensure};
@@ -16,15 +16,12 @@ use tofu_rig::recording::{RecordedMessage, Recording, TimeRange};
 use tofu_rig::rig::Rig;
 
 fn spawn(program: &str, args: &[&str]) -> Result<Reaped> {
-    Ok(Reaped(
+    Reaped::spawn(
         Command::new(program)
             .current_dir(common::repo_root())
             .args(args)
-            .env("TOFU_FACE_MODEL", common::face_model_dir())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()?,
-    ))
+            .env("TOFU_FACE_MODEL", common::face_model_dir()),
+    )
 }
 
 fn rig_sim(rig_path: &Path, args: &[&str]) -> Result<Reaped> {
@@ -40,6 +37,15 @@ fn finished(child: &mut Reaped, what: &str) -> Result<String> {
         &wait_with_deadline(child, Duration::from_secs(120), what)?,
         what,
     )
+}
+
+/// SIGTERM: the child closes what it writes and exits.
+fn terminate(child: &Reaped) -> Result<()> {
+    let status = Command::new("kill")
+        .args(["-TERM", &child.child.id().to_string()])
+        .status()?;
+    ensure!(status.success(), "kill -TERM");
+    Ok(())
 }
 
 /// A local TCP endpoint nobody listens on yet.
@@ -172,23 +178,12 @@ fn a_bridge_that_dies_comes_back_within_a_second_and_its_gap_is_counted() -> Res
     let first_report = dir.path().join("first.json");
     let second_report = dir.path().join("second.json");
     let manifest = dir.path().join("sent.jsonl");
-    let live = |take: &Path, report: &Path, idle: &str| {
-        tofu(&[
-            "live",
-            "--rig",
-            rig_arg,
-            "--transport",
-            "zenoh",
-            "--zenoh-listen",
-            &endpoint,
-            "--no-surface-sweep",
-            "--idle-timeout-s",
-            idle,
-            "--record",
-            take.to_str().expect("path"),
-            "--report",
-            report.to_str().expect("path"),
-        ])
+    let live = |take: &Path, report: &Path, stop: &[&str]| {
+        let take = take.to_str().expect("path");
+        let report = report.to_str().expect("path");
+        let zenoh = ["--transport", "zenoh", "--zenoh-listen", &endpoint];
+        let rest = ["--no-surface-sweep", "--record", take, "--report", report];
+        tofu(&[&["live", "--rig", rig_arg][..], &zenoh, &rest, stop].concat())
     };
     let bridge = || {
         tofu(&[
@@ -203,14 +198,15 @@ fn a_bridge_that_dies_comes_back_within_a_second_and_its_gap_is_counted() -> Res
     };
 
     // The processor listens; the bridge connects; the cameras wait for it.
-    let mut receiver = live(&first_take, &first_report, "30")?;
+    let mut receiver = live(&first_take, &first_report, &["--idle-timeout-s", "30"])?;
     wait_listening(&endpoint)?;
     let mut bridging = bridge()?;
     let mut cameras = rig_sim(
         &rig_path,
         &[
+            // Enough triggers to outlast a slow machine; stopped by SIGTERM.
             "--triggers",
-            "360",
+            "3600",
             "--wait-subscribers",
             "1",
             "--wait-timeout-s",
@@ -221,21 +217,21 @@ fn a_bridge_that_dies_comes_back_within_a_second_and_its_gap_is_counted() -> Res
     )?;
     // Frames flow; then the bridge dies outright and comes back 1 s later.
     std::thread::sleep(Duration::from_secs(4));
-    bridging.0.kill()?;
-    bridging.0.wait()?;
+    bridging.child.kill()?;
+    bridging.child.wait()?;
     std::thread::sleep(Duration::from_secs(1));
     let restarted_ns = unix_ns();
     let bridging = bridge()?;
     // Later the receiver is restarted mid-take (SIGTERM closes its take).
     std::thread::sleep(Duration::from_secs(3));
-    let status = Command::new("kill")
-        .args(["-TERM", &receiver.0.id().to_string()])
-        .status()?;
-    ensure!(status.success(), "kill -TERM");
+    terminate(&receiver)?;
     finished(&mut receiver, "first tofu live")?;
-    let mut receiver = live(&second_take, &second_report, "3")?;
-    finished(&mut cameras, "rig-sim")?;
+    // However late the second receiver starts, the cameras still run: it
+    // stops once it has frames of every camera, then so do they.
+    let mut receiver = live(&second_take, &second_report, &["--frames", "15"])?;
     let second_summary = finished(&mut receiver, "second tofu live")?;
+    terminate(&cameras)?;
+    finished(&mut cameras, "rig-sim")?;
     drop(bridging);
 
     let sent = sent(&manifest, rig.cameras.len())?;

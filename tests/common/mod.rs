@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::Child;
 use std::time::{Duration, Instant};
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use tofu_rig::rig::Rig;
 
 /// The repository root.
@@ -56,13 +56,44 @@ pub fn rig_of_its_own(shipped: &str, purpose: &str, dir: &Path) -> Result<(Rig, 
     Ok((rig, path))
 }
 
-/// Kills a child left running when the test fails.
-pub struct Reaped(pub Child);
+/// A child process whose stdout and stderr are read as it runs (a full pipe
+/// would block a chatty child), killed if the test fails while it runs.
+pub struct Reaped {
+    pub child: Child,
+    output: Option<(Drain, Drain)>,
+}
+
+type Drain = std::thread::JoinHandle<Vec<u8>>;
+
+fn drain(pipe: Option<impl std::io::Read + Send + 'static>) -> Drain {
+    std::thread::spawn(move || {
+        let mut bytes = Vec::new();
+        if let Some(mut pipe) = pipe {
+            let _ = pipe.read_to_end(&mut bytes);
+        }
+        bytes
+    })
+}
+
+impl Reaped {
+    /// Spawns `command` with its stdout and stderr captured.
+    pub fn spawn(command: &mut std::process::Command) -> Result<Reaped> {
+        let mut child = command
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()?;
+        let output = (drain(child.stdout.take()), drain(child.stderr.take()));
+        Ok(Reaped {
+            child,
+            output: Some(output),
+        })
+    }
+}
 
 impl Drop for Reaped {
     fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 }
 
@@ -73,26 +104,22 @@ pub fn wait_with_deadline(
     what: &str,
 ) -> Result<std::process::Output> {
     let deadline = Instant::now() + limit;
-    while child.0.try_wait()?.is_none() {
+    while child.child.try_wait()?.is_none() {
         if Instant::now() > deadline {
             bail!("{what} did not finish within {limit:?}");
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    let mut stdout = String::new();
-    let mut stderr = String::new();
-    use std::io::Read;
-    if let Some(mut out) = child.0.stdout.take() {
-        out.read_to_string(&mut stdout)?;
-    }
-    if let Some(mut err) = child.0.stderr.take() {
-        err.read_to_string(&mut stderr)?;
-    }
-    let status = child.0.wait()?;
+    let status = child.child.wait()?;
+    let (stdout, stderr) = child
+        .output
+        .take()
+        .with_context(|| format!("{what} was waited for already"))?;
+    let joined = |d: Drain| d.join().unwrap_or_default();
     Ok(std::process::Output {
         status,
-        stdout: stdout.into_bytes(),
-        stderr: stderr.into_bytes(),
+        stdout: joined(stdout),
+        stderr: joined(stderr),
     })
 }
 
@@ -112,15 +139,12 @@ pub fn succeeded(output: &std::process::Output, what: &str) -> Result<String> {
 /// `rig-sim` on `rig_path` (2 rendered frames, `seed`) with `args`, its
 /// output captured.
 pub fn rig_sim(rig_path: &Path, seed: u64, args: &[&str]) -> Result<Reaped> {
-    Ok(Reaped(
+    Reaped::spawn(
         std::process::Command::new(env!("CARGO_BIN_EXE_rig-sim"))
             .arg("--rig")
             .arg(rig_path)
             .args(["--rendered-frames", "2", "--seed", &seed.to_string()])
             .args(args)
-            .env("TOFU_FACE_MODEL", face_model_dir())
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::piped())
-            .spawn()?,
-    ))
+            .env("TOFU_FACE_MODEL", face_model_dir()),
+    )
 }
