@@ -10,8 +10,16 @@
 //!   and surface fit on one rendered held-out frame set (their work depends
 //!   on the images: a blank view has nothing to sweep).
 //!
+//! - the CPU inference kernels of the V2V networks (`model/kernels.rs`)
+//!   against candle's path on the lite model's layers, and both as a
+//!   fraction of a large matrix product on this machine (the roofline).
+//!
+//! The model stages run twice: on the packed kernels (what `tofu` runs on
+//! the CPU) and on candle's path.
+//!
 //! `cargo bench --bench model` (`-- lite`: the lite model only,
-//! `-- reference`: the reference architecture only)
+//! `-- reference`: the reference architecture only, `-- kernels`: the
+//! kernels only)
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -64,15 +72,11 @@ fn stages(
         || model.features(inputs),
     )?;
     let global = model.global();
-    let volume = timed(&format!("{label}: global sampling, 32³"), 0.0, || {
-        global.volume(&features, projections)
-    })?;
-    let logits = timed(&format!("{label}: global V2V"), work.global_v2v, || {
-        global.logits(&volume)
-    })?;
-    let mut points = timed(&format!("{label}: global soft-argmax"), 0.0, || {
-        global.points(&logits)
-    })?;
+    let mut points = timed(
+        &format!("{label}: global stage (sampling, V2V, soft-argmax), one grid"),
+        work.global_v2v,
+        || global.predict(&features, projections),
+    )?;
     for level in (1..model.levels() - 1).rev() {
         let up = model.upsampler().upsample(&points, level)?;
         let n = up.dim(0)?;
@@ -103,11 +107,18 @@ fn main() -> anyhow::Result<()> {
         "model benchmark: {} threads (candle CPU)",
         candle_core::utils::get_num_threads()
     );
-    let only = |name: &str| std::env::args().any(|a| a == name);
-    if !only("lite") {
+    let only: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| ["lite", "reference", "kernels"].contains(&a.as_str()))
+        .collect();
+    let runs = |name: &str| only.is_empty() || only.iter().any(|a| a == name);
+    if runs("kernels") {
+        kernels::run()?;
+    }
+    if runs("reference") {
         reference(&device)?;
     }
-    if !only("reference") {
+    if runs("lite") {
         lite(&device)?;
     }
     Ok(())
@@ -120,6 +131,7 @@ fn reference(device: &Device) -> anyhow::Result<()> {
     let fixture = ParityFixture::open(&dir, device)?;
     let bundle = fixture.bundle()?;
     let model = Tofu::new(&bundle, device)?;
+    let candle_path = Tofu::new(&bundle, device)?.with_packed_networks(false)?;
     let (inputs, projections) = (fixture.inputs()?, fixture.projections()?);
     let repeat = |t: &Tensor| -> candle_core::Result<Tensor> {
         let views = t.dim(0)?;
@@ -132,11 +144,13 @@ fn reference(device: &Device) -> anyhow::Result<()> {
         global_v2v: 15.98,
         local_per_vertex: 0.24933,
     };
+    let (inputs, projections) = (repeat(&inputs)?, repeat(&projections)?);
+    stages("reference", &model, &inputs, &projections, &work)?;
     stages(
-        "reference",
-        &model,
-        &repeat(&inputs)?,
-        &repeat(&projections)?,
+        "reference, candle path",
+        &candle_path,
+        &inputs,
+        &projections,
         &work,
     )?;
     Ok(())
@@ -174,6 +188,14 @@ fn lite(device: &Device) -> anyhow::Result<()> {
         local_per_vertex: 0.0017,
     };
     stages("lite", &model, &inputs, &projections, &work)?;
+    let candle_path = Tofu::new(&bundle, device)?.with_packed_networks(false)?;
+    stages(
+        "lite, candle path",
+        &candle_path,
+        &inputs,
+        &projections,
+        &work,
+    )?;
     finest_steps(&bundle, &rig, device)
 }
 
@@ -252,4 +274,126 @@ fn finest_steps(
         )?;
     }
     Ok(())
+}
+
+/// The V2V kernels layer by layer and as whole networks, against candle's
+/// path and the machine's large-gemm rate.
+mod kernels {
+    use std::time::Instant;
+
+    use candle_core::{DType, Device, Module, Tensor};
+    use candle_nn::{VarBuilder, VarMap};
+    use tofu_rig::model::kernels::{Epilogue, ROW_PAD, Volumes};
+    use tofu_rig::model::layers::Norm;
+    use tofu_rig::model::v2v::{V2v, V2vConfig};
+    use tofu_rig::model::volume::Conv3d;
+
+    /// Best of `repeats` timings of `f`, seconds.
+    fn best(repeats: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<f64> {
+        let mut best = f64::INFINITY;
+        for _ in 0..repeats {
+            let started = Instant::now();
+            f()?;
+            best = best.min(started.elapsed().as_secs_f64());
+        }
+        Ok(best)
+    }
+
+    fn random(shape: &[usize]) -> anyhow::Result<Tensor> {
+        Ok(Tensor::randn(0f32, 1.0, shape, &Device::Cpu)?)
+    }
+
+    /// GMAC/s of a 2048³ f32 matrix product through candle (the gemm crate).
+    fn roofline() -> anyhow::Result<f64> {
+        let n = 2048;
+        let (a, b) = (random(&[n, n])?, random(&[n, n])?);
+        let seconds = best(3, || {
+            a.matmul(&b)?;
+            Ok(())
+        })?;
+        Ok((n * n * n) as f64 / seconds / 1e9)
+    }
+
+    pub fn run() -> anyhow::Result<()> {
+        let peak = roofline()?;
+        println!("kernels: large gemm (2048³ f32, candle/gemm): {peak:.1} GMAC/s");
+        let report = |what: &str, gmac: f64, fast: f64, candle: f64| {
+            println!(
+                "kernels: {what}: {gmac:.3} GMAC; packed {:.4} s ({:.1} GMAC/s, {:.0} % of gemm), candle {:.4} s ({:.1} GMAC/s), {:.1}× faster",
+                fast,
+                gmac / fast,
+                100.0 * gmac / fast / peak,
+                candle,
+                gmac / candle,
+                candle / fast
+            );
+        };
+        // Single layers of the lite networks: (what, batch, dim, in, out, kernel).
+        for (what, batch, dim, cin, cout, k) in [
+            ("global 3³ conv 8→8 on 32³", 1, 32, 8, 8, 3),
+            ("global 3³ conv 16→16 on 16³", 1, 16, 16, 16, 3),
+            ("global 1³ conv 8→341 on 32³", 1, 32, 8, 341, 1),
+            ("local 3³ conv 24→8 on 256 × 4³", 256, 4, 24, 8, 3),
+            ("local 3³ conv 8→8 on 256 × 4³", 256, 4, 8, 8, 3),
+            ("local 3³ conv 16→16 on 256 × 2³", 256, 2, 16, 16, 3),
+        ] {
+            let mut weights = std::collections::HashMap::new();
+            weights.insert("weight".to_string(), random(&[cout, cin, k, k, k])?);
+            weights.insert("bias".to_string(), random(&[cout])?);
+            let conv = Conv3d::new(
+                cin,
+                cout,
+                k,
+                VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu),
+            )?;
+            let packed = conv.packed(&Norm::none())?;
+            let xs = random(&[batch, cin, dim, dim, dim])?;
+            let input = Volumes::from_tensor(&xs, ROW_PAD)?;
+            let gmac = packed.macs(&input) as f64 / 1e9;
+            let fast = best(5, || {
+                packed.forward(&input, Epilogue::Relu, ROW_PAD)?;
+                Ok(())
+            })?;
+            let candle = best(5, || {
+                conv.forward(&xs)?.relu()?;
+                Ok(())
+            })?;
+            report(what, gmac, fast, candle);
+        }
+        // Whole networks (layout changes in and out included).
+        for (what, config, batch, dim, gmac) in [
+            (
+                "lite global V2V, 32³",
+                V2vConfig::lite_global(341),
+                1,
+                32,
+                1.03,
+            ),
+            (
+                "lite local V2V, 256 × 4³",
+                V2vConfig::lite_local(),
+                256,
+                4,
+                0.0017 * 256.0,
+            ),
+        ] {
+            let varmap = VarMap::new();
+            let net = V2v::new(
+                &config,
+                VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu),
+            )?;
+            let packed = net.packed_for_cpu()?;
+            let xs = random(&[batch, config.in_channels, dim, dim, dim])?;
+            let fast = best(3, || {
+                packed.forward(&xs)?;
+                Ok(())
+            })?;
+            let candle = best(3, || {
+                net.forward(&xs)?;
+                Ok(())
+            })?;
+            report(what, gmac, fast, candle);
+        }
+        Ok(())
+    }
 }

@@ -7,6 +7,7 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector4};
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 
+use super::kernels::ViewMaps;
 use super::sampler::{grid_offsets, sample_and_fuse, soft_argmax};
 use super::v2v::V2v;
 
@@ -39,6 +40,19 @@ impl GlobalStage {
             grid: Tensor::from_vec(points, (dim * dim * dim, 3), device)?,
             dim,
             spacing,
+        })
+    }
+
+    /// The same stage with its network packed for the CPU inference kernels
+    /// ([`V2v::packed_for_cpu`]), or unpacked (`packed` false).
+    pub fn with_packed_net(&self, packed: bool) -> Result<GlobalStage> {
+        Ok(GlobalStage {
+            net: if packed {
+                self.net.packed_for_cpu()?
+            } else {
+                self.net.unpacked()
+            },
+            ..self.clone()
         })
     }
 
@@ -89,7 +103,25 @@ impl GlobalStage {
 
     /// The coarsest points from per-view features (V, F, H, W): (C, 3), world units.
     pub fn predict(&self, features: &Tensor, projections: &Tensor) -> Result<Tensor> {
-        self.points(&self.logits(&self.volume(features, projections)?)?)
+        match self.net.packed_input_pad() {
+            // The CPU kernels: sampled straight into the packed network's
+            // volume, its logits soft-argmaxed where they lie.
+            Some(pad) if features.device().is_cpu() => {
+                let grid: Vec<[f32; 3]> = self
+                    .grid
+                    .to_vec2::<f32>()?
+                    .into_iter()
+                    .map(|p| [p[0], p[1], p[2]])
+                    .collect();
+                let maps = ViewMaps::new(features, projections)?;
+                let volume = maps.fuse_volumes(&grid, [self.dim; 3], pad, None, &[], 0)?;
+                let points = self.net.forward_to_volumes(&volume)?.soft_argmax(&grid)?;
+                let flat: Vec<f32> = points.into_iter().flatten().collect();
+                let channels = flat.len() / 3;
+                Tensor::from_vec(flat, (channels, 3), features.device())
+            }
+            _ => self.points(&self.logits(&self.volume(features, projections)?)?),
+        }
     }
 
     /// (dim³, 3) world positions of the grid points.
@@ -118,4 +150,52 @@ pub fn random_rotation(rng: &mut impl Rng, device: &Device) -> Result<Tensor> {
         .map(|(r, c)| m[(r, c)] as f32)
         .collect();
     Tensor::from_vec(values, (3, 3), device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::v2v::{V2vConfig, random_v2v};
+    use rand::SeedableRng;
+
+    #[test]
+    fn the_cpu_kernels_predict_what_candle_predicts() -> Result<()> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let device = Device::Cpu;
+        let mut config = V2vConfig::lite_global(12);
+        config.in_channels = 6;
+        let stage = GlobalStage::new(
+            random_v2v(&config, &mut rng)?,
+            [0.0, 0.0, 5.0],
+            8,
+            0.5,
+            &device,
+        )?;
+        // Two views of 3 channels looking down +z at the grid.
+        let features = Tensor::rand(0f32, 1.0, (2, 3, 12, 16), &device)?;
+        let projections = Tensor::new(
+            &[
+                [
+                    [4f32, 0.0, 8.0, 0.0],
+                    [0.0, 4.0, 6.0, 0.0],
+                    [0.0, 0.0, 1.0, 0.0],
+                ],
+                [
+                    [4.0, 0.0, 7.5, 1.0],
+                    [0.0, 4.0, 6.5, 0.0],
+                    [0.0, 0.0, 1.0, 0.5],
+                ],
+            ],
+            &device,
+        )?;
+        let candle = stage
+            .with_packed_net(false)?
+            .predict(&features, &projections)?;
+        let packed = stage
+            .with_packed_net(true)?
+            .predict(&features, &projections)?;
+        let error = (packed - &candle)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(error < 1e-4, "max difference {error} (grid spacing 0.5)");
+        Ok(())
+    }
 }

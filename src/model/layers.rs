@@ -53,6 +53,16 @@ impl Module for BatchNorm {
 pub struct Norm(Option<BatchNorm>);
 
 impl Norm {
+    /// No normalisation.
+    pub fn none() -> Norm {
+        Norm(None)
+    }
+
+    /// The folded per-channel (scale, shift), if there is a batch norm.
+    pub fn scale_shift(&self) -> Option<(&Tensor, &Tensor)> {
+        self.0.as_ref().map(|bn| (&bn.scale, &bn.shift))
+    }
+
     /// Loads a [`BatchNorm`] if `enabled`.
     pub fn new(
         enabled: bool,

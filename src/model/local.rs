@@ -10,6 +10,7 @@
 use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
 
 use super::config::{DenseColour, GridConfig};
+use super::kernels::{GroupContrast, ROW_PAD, ViewMaps};
 use super::sampler::{grid_offsets, sample_and_fuse_with, soft_argmax, soft_argmax_with_spread};
 use super::v2v::V2v;
 use crate::mesh::hierarchy::MeshHierarchy;
@@ -19,12 +20,12 @@ const VERTEX_CHUNK: usize = 256;
 
 /// Added to a grid's mean colour before dividing by it (RGB in 0…1), so a
 /// grid no view sees reads a constant, not a division by zero.
-const CONTRAST_EPSILON: f64 = 1e-2;
+pub(crate) const CONTRAST_EPSILON: f64 = 1e-2;
 
 /// Contrast is scaled by this: a 10 % brightness step reads 1, the
 /// magnitude of the other input channels (skin contrast is a few per cent:
 /// unscaled, its variance over views would be ~100× smaller than theirs).
-const CONTRAST_SCALE: f64 = 10.0;
+pub(crate) const CONTRAST_SCALE: f64 = 10.0;
 
 /// One level refined.
 #[derive(Debug, Clone)]
@@ -90,6 +91,19 @@ impl LocalStage {
                 DenseColour::Contrast => colour.channels(),
                 DenseColour::None | DenseColour::Raw => 0,
             },
+        })
+    }
+
+    /// The same stage with its network packed for the CPU inference kernels
+    /// ([`V2v::packed_for_cpu`]), or unpacked (`packed` false).
+    pub fn with_packed_net(&self, packed: bool) -> Result<LocalStage> {
+        Ok(LocalStage {
+            net: if packed {
+                self.net.packed_for_cpu()?
+            } else {
+                self.net.unpacked()
+            },
+            ..self.clone()
         })
     }
 
@@ -169,6 +183,40 @@ impl LocalStage {
         )
     }
 
+    /// The views' maps for the CPU kernels, when the network is packed for
+    /// them and the features are on the CPU.
+    fn cpu_maps(&self, features: &Tensor, projections: &Tensor) -> Result<Option<ViewMaps>> {
+        if self.net.packed_input_pad().is_none() || !features.device().is_cpu() {
+            return Ok(None);
+        }
+        Ok(Some(ViewMaps::new(features, projections)?))
+    }
+
+    /// Local V2V logits of `vertices` (n, 3) with UVs `uv` (n, 2) through
+    /// the CPU kernels: the same input as [`Self::volumes_with_uv`], sampled
+    /// straight into the packed network's volumes.
+    fn packed_logits(&self, maps: &ViewMaps, vertices: &Tensor, uv: &Tensor) -> Result<Tensor> {
+        let offsets = self.offsets.to_vec2::<f32>()?;
+        let points: Vec<[f32; 3]> = vertices
+            .to_vec2::<f32>()?
+            .iter()
+            .flat_map(|v| {
+                offsets
+                    .iter()
+                    .map(move |o| [v[0] + o[0], v[1] + o[1], v[2] + o[2]])
+            })
+            .collect();
+        let uv = uv.flatten_all()?.to_vec1::<f32>()?;
+        let contrast = (self.contrast_channels > 0).then_some(GroupContrast {
+            channels: self.contrast_channels,
+            epsilon: CONTRAST_EPSILON as f32,
+            scale: CONTRAST_SCALE as f32,
+        });
+        let pad = self.net.packed_input_pad().unwrap_or(ROW_PAD);
+        let volumes = maps.fuse_volumes(&points, [self.dim; 3], pad, contrast, &uv, 2)?;
+        self.net.forward_volumes(&volumes)
+    }
+
     /// Local V2V logits of input volumes: (n, C, d, d, d) → (n, 1, d, d, d).
     pub fn logits(&self, volumes: &Tensor) -> Result<Tensor> {
         self.net.forward(volumes)
@@ -184,14 +232,19 @@ impl LocalStage {
         level: usize,
     ) -> Result<Refinement> {
         let total = up.dim(0)?;
+        let maps = self.cpu_maps(features, projections)?;
         let mut refined = Vec::with_capacity(total.div_ceil(VERTEX_CHUNK));
         let (mut spread_sum, mut shift_sum) = (0f64, 0f64);
         for first in (0..total).step_by(VERTEX_CHUNK) {
             let n = VERTEX_CHUNK.min(total - first);
             let vertices = up.narrow(0, first, n)?;
             let uv = self.uvs[level].narrow(0, first, n)?;
-            let logits =
-                self.logits(&self.volumes_with_uv(features, projections, &vertices, &uv)?)?;
+            let logits = match &maps {
+                Some(maps) => self.packed_logits(maps, &vertices, &uv)?,
+                None => {
+                    self.logits(&self.volumes_with_uv(features, projections, &vertices, &uv)?)?
+                }
+            };
             let (flow, spread) = soft_argmax_with_spread(&logits, &self.offsets)?;
             let flow = flow.i((.., 0))?;
             let sum = |t: &Tensor| t.to_dtype(DType::F64)?.sum_all()?.to_scalar::<f64>();
@@ -214,7 +267,10 @@ impl LocalStage {
         vertices: &Tensor,
         uv: &Tensor,
     ) -> Result<Tensor> {
-        let logits = self.logits(&self.volumes_with_uv(features, projections, vertices, uv)?)?;
+        let logits = match self.cpu_maps(features, projections)? {
+            Some(maps) => self.packed_logits(&maps, vertices, uv)?,
+            None => self.logits(&self.volumes_with_uv(features, projections, vertices, uv)?)?,
+        };
         let flow = soft_argmax(&logits, &self.offsets)?.i((.., 0))?; // (n, 3)
         vertices + flow
     }

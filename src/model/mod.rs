@@ -2,13 +2,15 @@
 //! the global V2V stage and the local refinement stages, and the whole
 //! reconstruction of a frame set (`tofu`); the classical refinement around
 //! the networks (`refine`); every part's settings in `config`, stored in
-//! the bundle. One code path serves inference and training; nothing here
-//! assumes the CPU device.
+//! the bundle. One code path serves inference and training on any device;
+//! on the CPU, inference runs the V2V networks on packed weights with
+//! kernels of their own (`kernels`), held to that path by tests.
 
 pub mod bundle;
 pub mod config;
 pub mod feature_net;
 pub mod global;
+pub mod kernels;
 pub mod layers;
 pub mod local;
 pub mod preprocess;

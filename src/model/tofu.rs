@@ -68,6 +68,7 @@ impl Tofu {
             device,
         )?;
         tofu.shape_prior = bundle.shape_prior.clone();
+        tofu = tofu.with_packed_networks(device.is_cpu())?;
         tofu.surface_fit = match (&bundle.config.surface_fit, &bundle.surface_prior) {
             (Some(settings), Some(prior)) => Some(
                 FinestFit::new(*settings, prior.clone(), &bundle.hierarchy)
@@ -76,6 +77,17 @@ impl Tofu {
             _ => None,
         };
         Ok(tofu)
+    }
+
+    /// The model with its V2V networks on packed weights for the CPU
+    /// inference kernels (what [`Tofu::new`] builds on the CPU), or on
+    /// candle's path (`packed` false: training, comparisons).
+    pub fn with_packed_networks(self, packed: bool) -> Result<Tofu> {
+        Ok(Tofu {
+            global: self.global.with_packed_net(packed)?,
+            local: self.local.with_packed_net(packed)?,
+            ..self
+        })
     }
 
     /// Builds the networks from weights under reference names: the global

@@ -10,6 +10,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
+use super::kernels::{self, Epilogue, PackedConv, ROW_PAD, Volumes};
 use super::layers::Norm;
 use super::volume::{Conv3d, UpConv3d, max_pool_2};
 
@@ -196,6 +197,8 @@ pub struct V2v {
     mid: Res,
     back: (Res, Basic, Basic),
     output: Conv3d,
+    /// The same weights packed for the CPU inference kernels, once packed.
+    packed: Option<std::sync::Arc<PackedV2v>>,
 }
 
 impl V2v {
@@ -238,12 +241,60 @@ impl V2v {
                 Basic::new(w[0], w[0], 1, n, back_vb.pp("2"))?,
             ),
             output: Conv3d::new(w[0], config.out_channels, 1, vb.pp("output_layer"))?,
+            packed: None,
         })
+    }
+
+    /// The network with its weights packed for the CPU inference kernels
+    /// (`kernels.rs`), which its forward pass then uses for CPU inputs:
+    /// for inference only, as the packed weights do not follow training.
+    pub fn packed_for_cpu(&self) -> Result<V2v> {
+        Ok(V2v {
+            packed: Some(std::sync::Arc::new(PackedV2v::new(self)?)),
+            ..self.clone()
+        })
+    }
+
+    /// Row padding that [`V2v::forward_volumes`] needs of its input, if the
+    /// network is packed for the CPU kernels.
+    pub fn packed_input_pad(&self) -> Option<usize> {
+        self.packed.as_ref().map(|packed| packed.stem_pad)
+    }
+
+    /// The packed network on volumes built by the CPU kernels (rows padded
+    /// by [`V2v::packed_input_pad`]): (B, C_out, D, D, D) on the CPU.
+    pub fn forward_volumes(&self, input: &Volumes) -> Result<Tensor> {
+        match &self.packed {
+            Some(packed) => packed.forward_volumes(input),
+            None => candle_core::bail!("forward_volumes needs a network packed for the CPU"),
+        }
+    }
+
+    /// [`V2v::forward_volumes`] with the output left as channels-last
+    /// volumes (for [`Volumes::soft_argmax`]).
+    pub fn forward_to_volumes(&self, input: &Volumes) -> Result<Volumes> {
+        match &self.packed {
+            Some(packed) => packed.forward_to_volumes(input),
+            None => candle_core::bail!("forward_to_volumes needs a network packed for the CPU"),
+        }
+    }
+
+    /// The network without packed weights (candle's path everywhere).
+    pub fn unpacked(&self) -> V2v {
+        V2v {
+            packed: None,
+            ..self.clone()
+        }
     }
 }
 
 impl Module for V2v {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        if let Some(packed) = &self.packed
+            && xs.device().is_cpu()
+        {
+            return packed.forward(xs);
+        }
         let (f0, f1, f2, f3) = &self.front;
         let mut x = f3.forward(&f2.forward(&f1.forward(&f0.forward(xs)?)?)?)?;
         let mut skips = Vec::with_capacity(self.levels.len());
@@ -259,4 +310,154 @@ impl Module for V2v {
         self.output
             .forward(&b2.forward(&b1.forward(&b0.forward(&x)?)?)?)
     }
+}
+
+/// A residual block's convolutions, batch norm folded in.
+#[derive(Debug)]
+struct PackedRes {
+    conv1: PackedConv,
+    conv2: PackedConv,
+    skip: Option<PackedConv>,
+}
+
+impl PackedRes {
+    fn new(res: &Res) -> Result<PackedRes> {
+        Ok(PackedRes {
+            conv1: res.conv1.packed(&res.bn1)?,
+            conv2: res.conv2.packed(&res.bn2)?,
+            skip: match &res.skip {
+                Some((conv, bn)) => Some(conv.packed(bn)?),
+                None => None,
+            },
+        })
+    }
+
+    fn forward(&self, xs: &Volumes) -> Result<Volumes> {
+        let ys = self.conv1.forward(xs, Epilogue::Relu, ROW_PAD)?;
+        match &self.skip {
+            Some(skip) => {
+                let skip = skip.forward(xs, Epilogue::Linear, ROW_PAD)?;
+                self.conv2.forward(&ys, Epilogue::AddRelu(&skip), ROW_PAD)
+            }
+            None => self.conv2.forward(&ys, Epilogue::AddRelu(xs), ROW_PAD),
+        }
+    }
+}
+
+/// One pooling level packed.
+#[derive(Debug)]
+struct PackedLevel {
+    skip: PackedRes,
+    encoder: PackedRes,
+    decoder: PackedRes,
+    upsample: PackedConv,
+}
+
+/// [`V2v`] packed for the CPU inference kernels: the same layers in the
+/// same order as its candle forward pass.
+#[derive(Debug)]
+struct PackedV2v {
+    stem: PackedConv,
+    /// Row padding of the stem's input ((k − 1) / 2 of its kernel).
+    stem_pad: usize,
+    front: [PackedRes; 3],
+    levels: Vec<PackedLevel>,
+    mid: PackedRes,
+    back: (PackedRes, PackedConv, PackedConv),
+    output: PackedConv,
+}
+
+impl PackedV2v {
+    fn new(net: &V2v) -> Result<PackedV2v> {
+        let (f0, f1, f2, f3) = &net.front;
+        let (b0, b1, b2) = &net.back;
+        Ok(PackedV2v {
+            stem: f0.conv.packed(&f0.bn)?,
+            stem_pad: (f0.conv.kernel() - 1) / 2,
+            front: [
+                PackedRes::new(f1)?,
+                PackedRes::new(f2)?,
+                PackedRes::new(f3)?,
+            ],
+            levels: net
+                .levels
+                .iter()
+                .map(|level| {
+                    Ok(PackedLevel {
+                        skip: PackedRes::new(&level.skip)?,
+                        encoder: PackedRes::new(&level.encoder)?,
+                        decoder: PackedRes::new(&level.decoder)?,
+                        upsample: level.upsample.conv.packed(&level.upsample.bn)?,
+                    })
+                })
+                .collect::<Result<_>>()?,
+            mid: PackedRes::new(&net.mid)?,
+            back: (
+                PackedRes::new(b0)?,
+                b1.conv.packed(&b1.bn)?,
+                b2.conv.packed(&b2.bn)?,
+            ),
+            output: net.output.packed(&Norm::none())?,
+        })
+    }
+
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let input = Volumes::from_tensor(&xs.to_dtype(candle_core::DType::F32)?, self.stem_pad)?;
+        self.forward_volumes(&input)
+    }
+
+    fn forward_volumes(&self, input: &Volumes) -> Result<Tensor> {
+        self.forward_to_volumes(input)?
+            .to_tensor(&candle_core::Device::Cpu)
+    }
+
+    fn forward_to_volumes(&self, input: &Volumes) -> Result<Volumes> {
+        let mut x = self.stem.forward(input, Epilogue::Relu, ROW_PAD)?;
+        for res in &self.front {
+            x = res.forward(&x)?;
+        }
+        let mut skips = Vec::with_capacity(self.levels.len());
+        for level in &self.levels {
+            skips.push(level.skip.forward(&x)?);
+            x = level.encoder.forward(&kernels::max_pool_2(&x, ROW_PAD))?;
+        }
+        x = self.mid.forward(&x)?;
+        for (level, skip) in self.levels.iter().zip(skips).rev() {
+            let decoded = level.decoder.forward(&x)?;
+            x = level
+                .upsample
+                .forward(&decoded, Epilogue::ReluAdd(&skip), ROW_PAD)?;
+        }
+        x = self.back.0.forward(&x)?;
+        x = self.back.1.forward(&x, Epilogue::Relu, 0)?;
+        x = self.back.2.forward(&x, Epilogue::Relu, 0)?;
+        self.output.forward(&x, Epilogue::Linear, 0)
+    }
+}
+
+/// A V2V network of `config` with every weight random (batch-norm
+/// variances positive), for tests of the CPU kernels.
+#[cfg(test)]
+pub(crate) fn random_v2v(config: &V2vConfig, rng: &mut impl rand::RngCore) -> Result<V2v> {
+    use candle_nn::VarMap;
+    use rand::Rng;
+    let varmap = VarMap::new();
+    let device = candle_core::Device::Cpu;
+    let net = V2v::new(
+        config,
+        VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &device),
+    )?;
+    for (name, var) in varmap.data().lock().expect("variables").iter() {
+        let values: Vec<f32> = (0..var.elem_count())
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let values = Tensor::from_vec(values, var.dims(), &device)?;
+        let values = if name.ends_with("running_var") {
+            (values.abs()? + 0.5)?
+        } else {
+            values
+        };
+        var.set(&values)?;
+    }
+    Ok(net)
 }

@@ -10,8 +10,9 @@ use super::preprocess::unnormalized_rgb;
 
 /// One view of a set, read at world points.
 pub struct ViewImage {
-    /// RGB planes in 0…1, row-major (3, H, W).
-    rgb: Vec<f32>,
+    /// RGB in 0…1 per pixel, row-major (H, W): a bilinear read touches
+    /// two cache lines, not twelve as planes would.
+    rgb: Vec<[f32; 3]>,
     width: usize,
     height: usize,
     /// `K·[R|t]`, model world units, at the network input's scale.
@@ -39,7 +40,8 @@ impl ViewImage {
     }
 
     /// A view of RGB planes `rgb` (3, `height`, `width`) in 0…1 seen
-    /// through `projection`; `None` for a singular projection.
+    /// through `projection`; `None` for a singular projection or planes of
+    /// another size.
     pub fn new(
         rgb: Vec<f32>,
         width: usize,
@@ -48,6 +50,13 @@ impl ViewImage {
     ) -> Option<ViewImage> {
         let m: Matrix3<f32> = projection.fixed_columns::<3>(0).into_owned();
         let centre = Point3::from(-(m.try_inverse()? * projection.column(3)));
+        let plane = width * height;
+        if rgb.len() != 3 * plane {
+            return None;
+        }
+        let rgb = (0..plane)
+            .map(|i| [rgb[i], rgb[plane + i], rgb[2 * plane + i]])
+            .collect();
         Some(ViewImage {
             rgb,
             width,
@@ -82,11 +91,10 @@ impl ViewImage {
         let (x0, y0) = (x.floor() as usize, y.floor() as usize);
         let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
         let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-        let plane = self.width * self.height;
-        let at = |c: usize, xi: usize, yi: usize| self.rgb[c * plane + yi * self.width + xi];
-        Some(std::array::from_fn(|c| {
-            (at(c, x0, y0) * (1.0 - fx) + at(c, x1, y0) * fx) * (1.0 - fy)
-                + (at(c, x0, y1) * (1.0 - fx) + at(c, x1, y1) * fx) * fy
+        let at = |xi: usize, yi: usize| &self.rgb[yi * self.width + xi];
+        let (a, b, c, d) = (at(x0, y0), at(x1, y0), at(x0, y1), at(x1, y1));
+        Some(std::array::from_fn(|k| {
+            (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy
         }))
     }
 }

@@ -9,6 +9,9 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use super::kernels::PackedConv;
+use super::layers::Norm;
+
 /// Largest im2col buffer of one chunk, in elements (64 Mi floats = 256 MiB).
 const COLUMN_BUDGET: usize = 64 << 20;
 
@@ -37,6 +40,16 @@ impl Conv3d {
             bias: vb.get(out_channels, "bias")?,
             kernel,
         })
+    }
+
+    /// Kernel size per axis.
+    pub fn kernel(&self) -> usize {
+        self.kernel
+    }
+
+    /// The weights packed for the CPU inference kernels, `norm` folded in.
+    pub fn packed(&self, norm: &Norm) -> Result<PackedConv> {
+        PackedConv::conv(&self.weight, &self.bias, norm.scale_shift())
     }
 
     /// (k³·C, O): the kernel as a matrix, rows ordered (kd, kh, kw, channel).
@@ -415,6 +428,17 @@ impl UpConv3d {
             bias: vb.get(out_channels, "bias")?,
             out_channels,
         })
+    }
+}
+
+impl UpConv3d {
+    /// The weights packed for the CPU inference kernels, `norm` folded in.
+    pub fn packed(&self, norm: &Norm) -> Result<PackedConv> {
+        let in_channels = self.weight.dim(0)?;
+        let weight = self
+            .weight
+            .reshape((in_channels, self.out_channels, 2, 2, 2))?;
+        PackedConv::up(&weight, &self.bias, norm.scale_shift())
     }
 }
 

@@ -1,0 +1,213 @@
+//! CPU inference kernels of the networks: channels-last volumes
+//! ([`Volumes`]), the V2V layers on packed weights (`conv`), and volumetric
+//! sampling straight into those volumes (`sampling`). Candle's path
+//! (`volume.rs`, `sampler.rs`) stays the one for training and for other
+//! devices; the tests hold every kernel to it.
+
+use candle_core::{Device, Result, Tensor};
+use rayon::prelude::*;
+
+mod conv;
+mod sampling;
+
+pub use conv::{Epilogue, PackedConv, max_pool_2};
+pub use sampling::{GroupContrast, ViewMaps};
+
+/// Zero columns on each side of a row: enough for 3³ kernels (the 7³ stem
+/// of the reference gets an input of its own, see [`Volumes::from_tensor`]).
+pub const ROW_PAD: usize = 1;
+
+/// Channels-last volumes with `pad` zero voxels before and after every row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Volumes {
+    /// Volumes in the batch.
+    pub batch: usize,
+    /// (depth, height, width) of each volume, voxels.
+    pub dims: [usize; 3],
+    /// Channels per voxel.
+    pub channels: usize,
+    /// Zero voxels before and after every row.
+    pub pad: usize,
+    /// (batch, depth, height, width + 2·pad, channels).
+    pub data: Vec<f32>,
+}
+
+impl Volumes {
+    /// Zero volumes.
+    pub fn zeros(batch: usize, dims: [usize; 3], channels: usize, pad: usize) -> Volumes {
+        let [d, h, w] = dims;
+        Volumes {
+            batch,
+            dims,
+            channels,
+            pad,
+            data: vec![0.0; batch * d * h * (w + 2 * pad) * channels],
+        }
+    }
+
+    /// Voxels of one padded row.
+    pub(crate) fn row_len(&self) -> usize {
+        self.dims[2] + 2 * self.pad
+    }
+
+    /// Offset of voxel `x` (unpadded) of row `row`.
+    pub(crate) fn at(&self, row: usize, x: usize) -> usize {
+        (row * self.row_len() + self.pad + x) * self.channels
+    }
+
+    /// From a (B, C, D, H, W) tensor, rows padded by `pad`.
+    pub fn from_tensor(xs: &Tensor, pad: usize) -> Result<Volumes> {
+        let (batch, channels, d, h, w) = xs.dims5()?;
+        let data = xs
+            .permute((0, 2, 3, 4, 1))?
+            .pad_with_zeros(3, pad, pad)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        Ok(Volumes {
+            batch,
+            dims: [d, h, w],
+            channels,
+            pad,
+            data,
+        })
+    }
+
+    /// As a (B, C, D, H, W) tensor: a transposition, planes (batch item,
+    /// channel) in parallel blocks of 8 (that read the same cache lines).
+    pub fn to_tensor(&self, device: &Device) -> Result<Tensor> {
+        const PLANES: usize = 8;
+        let [d, h, w] = self.dims;
+        let voxels = d * h * w;
+        let c = self.channels;
+        let mut planes = vec![0f32; self.batch * c * voxels];
+        planes
+            .par_chunks_mut(PLANES * voxels)
+            .enumerate()
+            .for_each(|(block, out)| {
+                // Per plane of the block: where its voxel (0, 0) is read.
+                let sources: Vec<usize> = (block * PLANES..)
+                    .take(out.len() / voxels)
+                    .map(|plane| self.at(plane / c * d * h, 0) + plane % c)
+                    .collect();
+                let row_step = self.row_len() * c;
+                for (i, &source) in sources.iter().enumerate() {
+                    let plane = &mut out[i * voxels..][..voxels];
+                    for (row, values) in plane.chunks_exact_mut(w).enumerate() {
+                        let start = source + row * row_step;
+                        for (x, value) in values.iter_mut().enumerate() {
+                            *value = self.data[start + x * c];
+                        }
+                    }
+                }
+            });
+        Tensor::from_vec(planes, (self.batch, c, d, h, w), device)
+    }
+}
+
+impl Volumes {
+    /// Per volume and channel, the softmax of its values over the voxels and
+    /// the expectation of `positions` (one per voxel, x fastest) under it:
+    /// (batch · channels) points, channel fastest. Two passes over the
+    /// channels-last data (maxima, then exponentials), parallel over rows.
+    pub fn soft_argmax(&self, positions: &[[f32; 3]]) -> Result<Vec<[f32; 3]>> {
+        let [d, h, w] = self.dims;
+        if positions.len() != d * h * w {
+            candle_core::bail!(
+                "{} positions for volumes of {:?}",
+                positions.len(),
+                self.dims
+            );
+        }
+        let c = self.channels;
+        let rows_per_item = d * h;
+        let mut points = Vec::with_capacity(self.batch * c);
+        for b in 0..self.batch {
+            let rows = b * rows_per_item..(b + 1) * rows_per_item;
+            let row_values = |row: usize| &self.data[self.at(row, 0)..][..w * c];
+            let max = rows
+                .clone()
+                .into_par_iter()
+                .fold(
+                    || vec![f32::NEG_INFINITY; c],
+                    |mut max, row| {
+                        for voxel in row_values(row).chunks_exact(c) {
+                            for (m, &v) in max.iter_mut().zip(voxel) {
+                                *m = m.max(v);
+                            }
+                        }
+                        max
+                    },
+                )
+                .reduce(
+                    || vec![f32::NEG_INFINITY; c],
+                    |a, b| a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect(),
+                );
+            // Per channel: Σ e, Σ e·x, Σ e·y, Σ e·z.
+            let sums = rows
+                .into_par_iter()
+                .fold(
+                    || vec![0f64; 4 * c],
+                    |mut sums, row| {
+                        let first_voxel = (row % rows_per_item) * w;
+                        for (x, voxel) in row_values(row).chunks_exact(c).enumerate() {
+                            let [px, py, pz] = positions[first_voxel + x];
+                            for ((s, &v), &m) in sums.chunks_exact_mut(4).zip(voxel).zip(&max) {
+                                let e = f64::from((v - m).exp());
+                                s[0] += e;
+                                s[1] += e * f64::from(px);
+                                s[2] += e * f64::from(py);
+                                s[3] += e * f64::from(pz);
+                            }
+                        }
+                        sums
+                    },
+                )
+                .reduce(
+                    || vec![0f64; 4 * c],
+                    |a, b| a.iter().zip(&b).map(|(x, y)| x + y).collect(),
+                );
+            points.extend(sums.chunks_exact(4).map(|s| {
+                [
+                    (s[1] / s[0]) as f32,
+                    (s[2] / s[0]) as f32,
+                    (s[3] / s[0]) as f32,
+                ]
+            }));
+        }
+        Ok(points)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn soft_argmax_matches_the_candle_path() -> Result<()> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (batch, channels, dims) = (2, 19, [3, 4, 5]);
+        let voxels = 60;
+        let values: Vec<f32> = (0..batch * channels * voxels)
+            .map(|_| rng.random_range(-8.0..8.0))
+            .collect();
+        let logits = Tensor::from_vec(values, (batch, channels, 3, 4, 5), &Device::Cpu)?;
+        let positions: Vec<[f32; 3]> = (0..voxels)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-2.0..2.0)))
+            .collect();
+        let flat: Vec<f32> = positions.iter().flatten().copied().collect();
+        let expected = crate::model::sampler::soft_argmax(
+            &logits,
+            &Tensor::from_vec(flat, (voxels, 3), &Device::Cpu)?,
+        )?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+        let fast = Volumes::from_tensor(&logits, 1)?.soft_argmax(&positions)?;
+        assert_eq!(fast.len(), batch * channels);
+        assert_eq!(Volumes::from_tensor(&logits, 1)?.dims, dims);
+        for (a, b) in fast.into_iter().flatten().zip(expected) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
+        Ok(())
+    }
+}

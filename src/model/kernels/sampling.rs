@@ -1,0 +1,315 @@
+//! Volumetric sampling for inference, with the semantics of `sampler.rs`
+//! (projection `K·[R|t]`, `grid_sample(align_corners=False)` read
+//! positions, zero padding, [mean, population variance] over views) but
+//! channels-last feature maps, so that each bilinear tap reads one run of
+//! channels, and the fused features written straight into the V2V input
+//! volumes. Parallel over output rows; no tensor per step.
+
+use candle_core::{DType, Result, Tensor};
+use rayon::prelude::*;
+
+use super::Volumes;
+
+/// Every view's feature map channels-last, with its projection.
+#[derive(Debug, Clone)]
+pub struct ViewMaps {
+    height: usize,
+    width: usize,
+    channels: usize,
+    /// (V, H, W, F).
+    data: Vec<f32>,
+    /// Per view, `K·[R|t]` row-major (world units of the points).
+    projections: Vec<[f32; 12]>,
+}
+
+/// Colour channels read as contrast over each group of points (a vertex's
+/// local grid): divided by their mean over the group in that view, minus
+/// one, times `scale`.
+#[derive(Debug, Clone, Copy)]
+pub struct GroupContrast {
+    /// The trailing channels of the maps that are colour.
+    pub channels: usize,
+    /// Added to the mean before dividing.
+    pub epsilon: f32,
+    /// Factor after subtracting one.
+    pub scale: f32,
+}
+
+impl ViewMaps {
+    /// From (V, F, H, W) feature maps and (V, 3, 4) projections.
+    pub fn new(features: &Tensor, projections: &Tensor) -> Result<ViewMaps> {
+        let (views, channels, height, width) = features.dims4()?;
+        let data = features
+            .to_dtype(DType::F32)?
+            .permute((0, 2, 3, 1))?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let flat = projections
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        if flat.len() != views * 12 {
+            candle_core::bail!(
+                "{} projection values for {views} views (3×4 each)",
+                flat.len()
+            );
+        }
+        Ok(ViewMaps {
+            height,
+            width,
+            channels,
+            data,
+            projections: flat
+                .chunks_exact(12)
+                .map(|p| p.try_into().expect("12 values"))
+                .collect(),
+        })
+    }
+
+    /// Channels of a map (F); the fused features have 2F.
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+
+    fn views(&self) -> usize {
+        self.projections.len()
+    }
+
+    /// The bilinear taps of `point` in `view`: (offset of the pixel's
+    /// channels in `data`, weight) for the taps inside the map.
+    fn taps(&self, view: usize, point: [f32; 3]) -> impl Iterator<Item = (usize, f32)> + '_ {
+        let p = &self.projections[view];
+        let row = |r: usize| {
+            p[4 * r] * point[0] + p[4 * r + 1] * point[1] + p[4 * r + 2] * point[2] + p[4 * r + 3]
+        };
+        let depth = row(2);
+        let (u, v) = (row(0) / depth, row(1) / depth);
+        // gx = 2u/(W−1) − 1, then grid_sample's ((gx + 1)·W − 1)/2, as the
+        // candle path rounds it.
+        let read = |coordinate: f32, size: usize| {
+            let normalised = coordinate * (2.0 / (size as f64 - 1.0)) as f32 - 1.0;
+            ((normalised + 1.0) * size as f32 - 1.0) * 0.5
+        };
+        let (x, y) = (read(u, self.width), read(v, self.height));
+        let (x0, y0) = (x.floor(), y.floor());
+        let (fx, fy) = (x - x0, y - y0);
+        let (width, height) = (self.width as f32, self.height as f32);
+        let base = view * self.height * self.width;
+        [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)]
+            .into_iter()
+            .filter_map(move |(dx, dy)| {
+                let (xi, yi) = (x0 + dx, y0 + dy);
+                let inside = xi >= 0.0 && xi <= width - 1.0 && yi >= 0.0 && yi <= height - 1.0;
+                let weight =
+                    if dx == 0.0 { 1.0 - fx } else { fx } * if dy == 0.0 { 1.0 - fy } else { fy };
+                inside.then(|| {
+                    let pixel = base + yi as usize * self.width + xi as usize;
+                    (pixel * self.channels, weight)
+                })
+            })
+    }
+
+    /// One view's bilinear sample of every channel at `point` into `out`.
+    fn sample(&self, view: usize, point: [f32; 3], out: &mut [f32]) {
+        out.fill(0.0);
+        for (at, weight) in self.taps(view, point) {
+            for (o, &value) in out.iter_mut().zip(&self.data[at..at + self.channels]) {
+                *o += weight * value;
+            }
+        }
+    }
+
+    /// Fused features of `points` as V2V input volumes of `dims`, one
+    /// volume per group of dims' voxels (points ordered as the voxels, x
+    /// fastest), rows padded by `pad`: channels [mean (F), variance (F)]
+    /// over views, then each group's `extra` values (`extra_channels` per
+    /// group, constant over its voxels); `contrast` turns the trailing
+    /// colour channels into contrast over each group first.
+    pub fn fuse_volumes(
+        &self,
+        points: &[[f32; 3]],
+        dims: [usize; 3],
+        pad: usize,
+        contrast: Option<GroupContrast>,
+        extra: &[f32],
+        extra_channels: usize,
+    ) -> Result<Volumes> {
+        let voxels = dims.iter().product::<usize>();
+        let f = self.channels;
+        if voxels == 0 || !points.len().is_multiple_of(voxels) {
+            candle_core::bail!("{} points do not fill volumes of {dims:?}", points.len());
+        }
+        let groups = points.len() / voxels;
+        if extra.len() != groups * extra_channels {
+            candle_core::bail!(
+                "{} extra values for {groups} volumes of {extra_channels} channels",
+                extra.len()
+            );
+        }
+        if contrast.is_some_and(|c| c.channels > f) {
+            candle_core::bail!("contrast over more channels than the maps' {f}");
+        }
+        let means = match contrast {
+            Some(contrast) => self.group_means(points, voxels, contrast.channels),
+            None => Vec::new(),
+        };
+        let channels = 2 * f + extra_channels;
+        let mut volumes = Volumes::zeros(groups, dims, channels, pad);
+        let [d, h, w] = dims;
+        let row_len = volumes.row_len() * channels;
+        let views = self.views();
+        volumes
+            .data
+            .par_chunks_mut(row_len)
+            .enumerate()
+            .for_each_init(
+                || vec![0f32; 3 * f],
+                |buffers, (row, out)| {
+                    let (sample, rest) = buffers.split_at_mut(f);
+                    let (sum, sum_sq) = rest.split_at_mut(f);
+                    let group = row / (d * h);
+                    let first_point = row * w;
+                    for x in 0..w {
+                        sum.fill(0.0);
+                        sum_sq.fill(0.0);
+                        for view in 0..views {
+                            self.sample(view, points[first_point + x], sample);
+                            if let Some(contrast) = contrast {
+                                let mean = &means[(group * views + view) * contrast.channels..]
+                                    [..contrast.channels];
+                                for (s, m) in sample[f - contrast.channels..].iter_mut().zip(mean) {
+                                    *s = (*s / (m + contrast.epsilon) - 1.0) * contrast.scale;
+                                }
+                            }
+                            for ((s, q), &v) in
+                                sum.iter_mut().zip(sum_sq.iter_mut()).zip(sample.iter())
+                            {
+                                *s += v;
+                                *q += v * v;
+                            }
+                        }
+                        let voxel = &mut out[(pad + x) * channels..][..channels];
+                        let inverse = 1.0 / views as f32;
+                        for c in 0..f {
+                            let mean = sum[c] * inverse;
+                            voxel[c] = mean;
+                            voxel[f + c] = sum_sq[c] * inverse - mean * mean;
+                        }
+                        voxel[2 * f..]
+                            .copy_from_slice(&extra[group * extra_channels..][..extra_channels]);
+                    }
+                },
+            );
+        Ok(volumes)
+    }
+
+    /// Per group and view, the mean of the trailing `channels` samples over
+    /// the group's points: (groups, views, channels).
+    fn group_means(&self, points: &[[f32; 3]], voxels: usize, channels: usize) -> Vec<f32> {
+        let views = self.views();
+        let f = self.channels;
+        let mut means = vec![0f32; points.len() / voxels * views * channels];
+        means
+            .par_chunks_mut(views * channels)
+            .zip(points.par_chunks(voxels))
+            .for_each(|(group, points)| {
+                let mut sample = vec![0f32; f];
+                for (view, mean) in group.chunks_exact_mut(channels).enumerate() {
+                    for &point in points {
+                        self.sample(view, point, &mut sample);
+                        for (m, s) in mean.iter_mut().zip(&sample[f - channels..]) {
+                            *m += s;
+                        }
+                    }
+                    mean.iter_mut().for_each(|m| *m /= voxels as f32);
+                }
+            });
+        means
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::local::{CONTRAST_EPSILON, CONTRAST_SCALE, grid_contrast};
+    use crate::model::sampler::sample_and_fuse_with;
+    use candle_core::Device;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn fused_volumes_match_the_candle_sampler() -> Result<()> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let device = Device::Cpu;
+        let (views, channels, height, width) = (3, 5, 7, 9);
+        let values: Vec<f32> = (0..views * channels * height * width)
+            .map(|_| rng.random_range(0.0..1.0))
+            .collect();
+        let features = Tensor::from_vec(values, (views, channels, height, width), &device)?;
+        // Cameras 2 units down −z of the points, looking at them: most
+        // points land on the map, some off it (zero padding).
+        let projections: Vec<f32> = (0..views)
+            .flat_map(|v| {
+                let f = 3.0 + v as f32;
+                [f, 0.0, 4.0, 8.0, 0.0, f, 3.0, 6.0, 0.0, 0.0, 1.0, 2.0]
+            })
+            .collect();
+        let projections = Tensor::from_vec(projections, (views, 3, 4), &device)?;
+        let (groups, dims) = (4, [2, 2, 2]);
+        let points: Vec<[f32; 3]> = (0..groups * 8)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-1.5..1.5)))
+            .collect();
+        let extra: Vec<f32> = (0..groups * 2)
+            .map(|_| rng.random_range(0.0..1.0))
+            .collect();
+        let flat: Vec<f32> = points.iter().flatten().copied().collect();
+        let point_tensor = Tensor::from_vec(flat, (groups * 8, 3), &device)?;
+        let maps = ViewMaps::new(&features, &projections)?;
+        for contrast in [None, Some(2)] {
+            let expected =
+                sample_and_fuse_with(&features, &projections, &point_tensor, |samples| {
+                    let Some(colour) = contrast else {
+                        return Ok(samples);
+                    };
+                    let plain = channels - colour;
+                    Tensor::cat(
+                        &[
+                            samples.narrow(0, 0, plain)?,
+                            grid_contrast(&samples.narrow(0, plain, colour)?, groups)?,
+                        ],
+                        0,
+                    )
+                })?; // (N, 2F)
+            let fused = maps.fuse_volumes(
+                &points,
+                dims,
+                1,
+                contrast.map(|channels| GroupContrast {
+                    channels,
+                    epsilon: CONTRAST_EPSILON as f32,
+                    scale: CONTRAST_SCALE as f32,
+                }),
+                &extra,
+                2,
+            )?;
+            let fast = fused
+                .to_tensor(&device)? // (groups, 2F + 2, 2, 2, 2)
+                .reshape((groups, 2 * channels + 2, 8))?
+                .permute((0, 2, 1))?
+                .reshape((groups * 8, 2 * channels + 2))?;
+            let scale = expected.abs()?.max_all()?.to_scalar::<f32>()?;
+            let error = (fast.narrow(1, 0, 2 * channels)? - &expected)?
+                .abs()?
+                .max_all()?
+                .to_scalar::<f32>()?;
+            assert!(
+                error < 1e-5 * scale,
+                "contrast {contrast:?}: max error {error} of {scale}"
+            );
+            let uv = fast.narrow(1, 2 * channels, 2)?.to_vec2::<f32>()?;
+            for (i, row) in uv.iter().enumerate() {
+                assert_eq!(row.as_slice(), &extra[i / 8 * 2..][..2]);
+            }
+        }
+        Ok(())
+    }
+}
