@@ -73,6 +73,9 @@ impl PackedConv {
     /// eval-mode batch norm's per-channel `scale` and `shift` folded in.
     pub fn conv(weight: &Tensor, bias: &Tensor, norm: Option<(&Tensor, &Tensor)>) -> Result<Self> {
         let (out_channels, in_channels, k, _, _) = weight.dims5()?;
+        if k.is_multiple_of(2) {
+            candle_core::bail!("a \"same\" convolution needs an odd kernel, got {k}");
+        }
         // (O, C, taps) → (taps, C, O)
         let w = weight
             .reshape((out_channels, in_channels, k * k * k))?

@@ -10,6 +10,21 @@ use rayon::prelude::*;
 
 use super::Volumes;
 
+/// ⌊x⌋ of a finite `x` without a libm call (the baseline x86-64 target has
+/// no rounding instruction); other values come back unchanged.
+#[inline]
+fn floor(x: f32) -> f32 {
+    if x.abs() >= 8_388_608.0 || !x.is_finite() {
+        return x; // 2²³ and beyond: already integral (or not a number)
+    }
+    let truncated = x as i32 as f32;
+    if truncated > x {
+        truncated - 1.0
+    } else {
+        truncated
+    }
+}
+
 /// Every view's feature map channels-last, with its projection.
 #[derive(Debug, Clone)]
 pub struct ViewMaps {
@@ -91,12 +106,16 @@ impl ViewMaps {
             ((normalised + 1.0) * size as f32 - 1.0) * 0.5
         };
         let (x, y) = (read(u, self.width), read(v, self.height));
-        let (x0, y0) = (x.floor(), y.floor());
+        // A point the camera cannot image (at its centre, or read off any
+        // finite position) has no taps.
+        let imaged = x.is_finite() && y.is_finite();
+        let (x0, y0) = (floor(x), floor(y));
         let (fx, fy) = (x - x0, y - y0);
         let (width, height) = (self.width as f32, self.height as f32);
         let base = view * self.height * self.width;
         [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)]
             .into_iter()
+            .filter(move |_| imaged)
             .filter_map(move |(dx, dy)| {
                 let (xi, yi) = (x0 + dx, y0 + dy);
                 let inside = xi >= 0.0 && xi <= width - 1.0 && yi >= 0.0 && yi <= height - 1.0;
@@ -109,11 +128,13 @@ impl ViewMaps {
             })
     }
 
-    /// One view's bilinear sample of every channel at `point` into `out`.
-    fn sample(&self, view: usize, point: [f32; 3], out: &mut [f32]) {
+    /// One view's bilinear sample at `point` of the channels from `first`
+    /// on, into `out` (one value per channel).
+    fn sample(&self, view: usize, point: [f32; 3], first: usize, out: &mut [f32]) {
         out.fill(0.0);
         for (at, weight) in self.taps(view, point) {
-            for (o, &value) in out.iter_mut().zip(&self.data[at..at + self.channels]) {
+            let pixel = &self.data[at + first..at + self.channels];
+            for (o, &value) in out.iter_mut().zip(pixel) {
                 *o += weight * value;
             }
         }
@@ -173,7 +194,7 @@ impl ViewMaps {
                         sum.fill(0.0);
                         sum_sq.fill(0.0);
                         for view in 0..views {
-                            self.sample(view, points[first_point + x], sample);
+                            self.sample(view, points[first_point + x], 0, sample);
                             if let Some(contrast) = contrast {
                                 let mean = &means[(group * views + view) * contrast.channels..]
                                     [..contrast.channels];
@@ -213,11 +234,12 @@ impl ViewMaps {
             .par_chunks_mut(views * channels)
             .zip(points.par_chunks(voxels))
             .for_each(|(group, points)| {
-                let mut sample = vec![0f32; f];
+                // Only the colour channels: the means need nothing else.
+                let mut sample = vec![0f32; channels];
                 for (view, mean) in group.chunks_exact_mut(channels).enumerate() {
                     for &point in points {
-                        self.sample(view, point, &mut sample);
-                        for (m, s) in mean.iter_mut().zip(&sample[f - channels..]) {
+                        self.sample(view, point, f - channels, &mut sample);
+                        for (m, s) in mean.iter_mut().zip(&sample) {
                             *m += s;
                         }
                     }
@@ -235,6 +257,17 @@ mod tests {
     use crate::model::sampler::sample_and_fuse_with;
     use candle_core::Device;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn floor_is_the_standard_floor() {
+        for x in [
+            -2.5f32, -1.0, -0.3, -0.0, 0.0, 0.7, 1.0, 3.999, 1e7, -1e7, 1e9,
+        ] {
+            assert_eq!(floor(x), x.floor(), "{x}");
+        }
+        assert!(floor(f32::NAN).is_nan());
+        assert_eq!(floor(f32::INFINITY), f32::INFINITY);
+    }
 
     #[test]
     fn fused_volumes_match_the_candle_sampler() -> Result<()> {
