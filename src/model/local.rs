@@ -98,11 +98,7 @@ impl LocalStage {
     /// ([`V2v::packed_for_cpu`]), or unpacked (`packed` false).
     pub fn with_packed_net(&self, packed: bool) -> Result<LocalStage> {
         Ok(LocalStage {
-            net: if packed {
-                self.net.packed_for_cpu()?
-            } else {
-                self.net.unpacked()
-            },
+            net: self.net.with_packing(packed)?,
             ..self.clone()
         })
     }

@@ -279,12 +279,16 @@ impl V2v {
         }
     }
 
-    /// The network without packed weights (candle's path everywhere).
-    pub fn unpacked(&self) -> V2v {
-        V2v {
+    /// The network packed for the CPU kernels ([`V2v::packed_for_cpu`]) or
+    /// not (`packed` false: candle's path everywhere).
+    pub fn with_packing(&self, packed: bool) -> Result<V2v> {
+        if packed {
+            return self.packed_for_cpu();
+        }
+        Ok(V2v {
             packed: None,
             ..self.clone()
-        }
+        })
     }
 }
 
