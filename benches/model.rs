@@ -19,100 +19,66 @@
 //!
 //! `cargo bench --bench model` (`-- lite`: the lite model only,
 //! `-- reference`: the reference architecture only, `-- kernels`: the
-//! kernels only)
+//! kernels only; `-- --device cuda` runs the model stages on a GPU in a
+//! build with `--features cuda`, docs/gpu.md; `tofu bench-model` runs the
+//! same stages where there is no build tree).
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
+use tofu_rig::eval::speed::{Work, blank_set, reference_set, stage_times};
+use tofu_rig::model::device::ComputeDevice;
 use tofu_rig::model::tofu::Tofu;
-use tofu_rig::reference::parity::ParityFixture;
 
-fn timed<T>(
-    what: &str,
-    gmac: f64,
-    f: impl FnOnce() -> candle_core::Result<T>,
-) -> candle_core::Result<T> {
+/// The repository.
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Runs `f` on the CPU and prints its time.
+fn timed<T>(what: &str, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
     let started = Instant::now();
     let out = f()?;
-    let seconds = started.elapsed().as_secs_f64();
-    if gmac > 0.0 {
-        println!("{what}: {seconds:.3} s ({:.1} GMAC/s)", gmac / seconds);
-    } else {
-        println!("{what}: {seconds:.3} s");
-    }
+    println!("{what}: {:.3} s", started.elapsed().as_secs_f64());
     Ok(out)
 }
 
-/// GMAC of an architecture's stages.
-struct Work {
-    /// 2 when each stage has its own feature net.
-    feature_nets: usize,
-    feature_net_per_view: f64,
-    global_v2v: f64,
-    local_per_vertex: f64,
-}
-
-/// Times every stage of one reconstruction, as `Tofu::reconstruct` runs them.
+/// Prints every stage of one reconstruction (`tofu_rig::eval::speed`).
 fn stages(
     label: &str,
     model: &Tofu,
     inputs: &Tensor,
     projections: &Tensor,
     work: &Work,
-) -> candle_core::Result<()> {
-    let views = inputs.dim(0)?;
-    let started = Instant::now();
-    let (features, dense_features) = timed(
-        &format!(
-            "{label}: {} feature net(s), {views} views",
-            work.feature_nets
-        ),
-        work.feature_net_per_view * (views * work.feature_nets) as f64,
-        || model.features(inputs),
-    )?;
-    let global = model.global();
-    let mut points = timed(
-        &format!("{label}: global stage (sampling, V2V, soft-argmax), one grid"),
-        work.global_v2v,
-        || global.predict(&features, projections),
-    )?;
-    for level in (1..model.levels() - 1).rev() {
-        let up = model.upsampler().upsample(&points, level)?;
-        let n = up.dim(0)?;
-        points = timed(
-            &format!("{label}: local stage, level {level}, {n} vertices"),
-            work.local_per_vertex * n as f64,
-            || {
-                model
-                    .local()
-                    .refine(&dense_features, projections, &up, level)
-                    .map(|refinement| refinement.points)
-            },
-        )?;
+) -> anyhow::Result<()> {
+    for time in stage_times(model, inputs, projections, work)? {
+        println!("{label}: {time}");
     }
-    timed(&format!("{label}: final upsampling"), 0.0, || {
-        model.upsampler().upsample(&points, 0)
-    })?;
-    println!(
-        "{label}: one frame set, all stages: {:.3} s",
-        started.elapsed().as_secs_f64()
-    );
     Ok(())
 }
 
 fn main() -> anyhow::Result<()> {
-    let device = Device::Cpu;
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let device = match args.iter().position(|a| a == "--device") {
+        Some(i) => args
+            .get(i + 1)
+            .map(String::as_str)
+            .unwrap_or_default()
+            .parse::<ComputeDevice>()?
+            .open()?,
+        None => Device::Cpu,
+    };
     println!(
-        "model benchmark: {} threads (candle CPU)",
+        "model benchmark: {device:?}, {} CPU threads",
         candle_core::utils::get_num_threads()
     );
-    let only: Vec<String> = std::env::args()
-        .skip(1)
+    let only: Vec<&String> = args
+        .iter()
         .filter(|a| ["lite", "reference", "kernels"].contains(&a.as_str()))
         .collect();
-    let runs = |name: &str| only.is_empty() || only.iter().any(|a| a == name);
-    if runs("kernels") {
+    let runs = |name: &str| only.is_empty() || only.iter().any(|a| *a == name);
+    if runs("kernels") && device.is_cpu() {
         kernels::run()?;
     }
     if runs("reference") {
@@ -124,77 +90,50 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The reference architecture on 15 views.
+/// The reference architecture on 15 views, on the packed kernels and on
+/// candle's path.
 fn reference(device: &Device) -> anyhow::Result<()> {
-    let dir =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures/tofu-reference-parity");
-    let fixture = ParityFixture::open(&dir, device)?;
-    let bundle = fixture.bundle()?;
-    let model = Tofu::new(&bundle, device)?;
-    let candle_path = Tofu::new(&bundle, device)?.with_packed_networks(false)?;
-    let (inputs, projections) = (fixture.inputs()?, fixture.projections()?);
-    let repeat = |t: &Tensor| -> candle_core::Result<Tensor> {
-        let views = t.dim(0)?;
-        let picks: Vec<u32> = (0..15).map(|i| (i % views) as u32).collect();
-        t.index_select(&Tensor::new(picks.as_slice(), device)?, 0)
-    };
-    let work = Work {
-        feature_nets: 2,
-        feature_net_per_view: 14.22,
-        global_v2v: 15.98,
-        local_per_vertex: 0.24933,
-    };
-    let (inputs, projections) = (repeat(&inputs)?, repeat(&projections)?);
-    stages("reference", &model, &inputs, &projections, &work)?;
-    stages(
-        "reference, candle path",
-        &candle_path,
-        &inputs,
-        &projections,
-        &work,
-    )?;
+    let fixture = root().join("../shared/fixtures/tofu-reference-parity");
+    let (model, inputs, projections) = reference_set(&fixture, device)?;
+    stages("reference", &model, &inputs, &projections, &Work::REFERENCE)?;
+    if device.is_cpu() {
+        let candle_path = model.with_packed_networks(false)?;
+        stages(
+            "reference, candle path",
+            &candle_path,
+            &inputs,
+            &projections,
+            &Work::REFERENCE,
+        )?;
+    }
     Ok(())
 }
 
 /// The lite model's stages on one 8-view frame set (image content does not
-/// change the work).
+/// change the work), then its sweep and fit.
 fn lite(device: &Device) -> anyhow::Result<()> {
     use tofu_rig::model::bundle::ModelBundle;
-    use tofu_rig::model::preprocess::network_views;
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let root = root();
     let bundle = ModelBundle::load(&root.join("models/tofu-lite.safetensors"), device)?;
     let rig = tofu_rig::rig::Rig::load(&root.join("rig-config/synthetic-8cam.toml"))?;
-    let images: Vec<image::RgbImage> = rig
-        .cameras
-        .iter()
-        .map(|c| image::RgbImage::new(c.resolution.width, c.resolution.height))
-        .collect();
-    let image_refs: Vec<_> = images.iter().collect();
-    let cameras: Vec<_> = rig.cameras.iter().collect();
     let model = Tofu::new(&bundle, device)?;
-    let (inputs, projections) = timed("lite: decode-free input preparation, 8 views", 0.0, || {
-        network_views(
-            &image_refs,
-            &cameras,
-            &bundle.config,
-            &rig.capture_volume.centre_in_world(),
-            device,
-        )
-    })?;
-    let work = Work {
-        feature_nets: 1,
-        feature_net_per_view: 0.069,
-        global_v2v: 1.03,
-        local_per_vertex: 0.0017,
-    };
-    stages("lite", &model, &inputs, &projections, &work)?;
-    let candle_path = Tofu::new(&bundle, device)?.with_packed_networks(false)?;
+    let started = Instant::now();
+    let (inputs, projections) = blank_set(&bundle, &rig, device)?;
+    println!(
+        "lite: decode-free input preparation, 8 views: {:.3} s",
+        started.elapsed().as_secs_f64()
+    );
+    stages("lite", &model, &inputs, &projections, &Work::LITE)?;
+    if !device.is_cpu() {
+        return Ok(()); // the sweep and fit run on the CPU: measured there
+    }
+    let candle_path = model.with_packed_networks(false)?;
     stages(
         "lite, candle path",
         &candle_path,
         &inputs,
         &projections,
-        &work,
+        &Work::LITE,
     )?;
     finest_steps(&bundle, &rig, device)
 }
@@ -213,9 +152,8 @@ fn finest_steps(
         println!("lite: no surface sweep in the bundle");
         return Ok(());
     };
-    let face_model = tofu_rig::synth::FaceModel::load(
-        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/facemodel/ict-facekit"),
-    )?;
+    let face_model =
+        tofu_rig::synth::FaceModel::load(&root().join("../shared/facemodel/ict-facekit"))?;
     let source = tofu_rig::train::data::SampleSource::new(
         &face_model,
         rig,
@@ -239,7 +177,6 @@ fn finest_steps(
             "lite: surface sweep, {} rounds (rendered views)",
             sweep.rounds
         ),
-        0.0,
         || sweep.refine(&inputs, &projections, &finest, faces),
     )?;
     let (Some(settings), Some(prior)) = (bundle.config.surface_fit, &bundle.surface_prior) else {
@@ -250,7 +187,7 @@ fn finest_steps(
         FinestFit::new(settings, prior.clone(), &bundle.hierarchy).map_err(anyhow::Error::msg)?;
     let swept_points = tofu_rig::model::tensor_points(&swept)?;
     let depths = if fit.weighs_depths() {
-        timed("lite: sweep minimum depths (rendered views)", 0.0, || {
+        timed("lite: sweep minimum depths (rendered views)", || {
             sweep.minimum_depths(&inputs, &projections, &swept_points, faces)
         })?
     } else {
@@ -263,15 +200,12 @@ fn finest_steps(
             prior.variances.len(),
             settings.iterations
         ),
-        0.0,
         || fit.fit(&swept_points, &depths, model.upsampler(), device),
     )?;
     if let Some(resweep) = fit.resweep(&sweep) {
-        timed(
-            &format!("lite: resweep, {} rounds", resweep.rounds),
-            0.0,
-            || resweep.refine(&inputs, &projections, &fitted, faces),
-        )?;
+        timed(&format!("lite: resweep, {} rounds", resweep.rounds), || {
+            resweep.refine(&inputs, &projections, &fitted, faces)
+        })?;
     }
     Ok(())
 }

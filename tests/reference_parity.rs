@@ -5,7 +5,7 @@
 mod common;
 
 use anyhow::Result;
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 use tofu_rig::reference::parity::{ParityCheck, ParityFixture};
 
 /// Every check within its fixture tolerance (the message names output and scope).
@@ -96,10 +96,25 @@ fn reference_bundle_reconstructs_the_reference_meshes() -> Result<()> {
     let path = dir.path().join("reference.safetensors");
     fixture.bundle()?.save(&path)?;
     let bundle = ModelBundle::load(&path, &Device::Cpu)?;
-    let model = Tofu::new(&bundle, &Device::Cpu)?;
-    let levels = model
-        .reconstruct(&fixture.inputs()?, &fixture.projections()?)?
-        .levels;
+    // On the CPU's packed kernels, and on the device-generic path that
+    // candle's CUDA backend runs (tensor operations throughout; its one
+    // gather, the convolution columns, has its own parity test in
+    // `model::volume`).
+    for model in [
+        Tofu::new(&bundle, &Device::Cpu)?,
+        Tofu::new(&bundle, &Device::Cpu)?.with_packed_networks(false)?,
+    ] {
+        assert_reference_levels(
+            &fixture,
+            &model
+                .reconstruct(&fixture.inputs()?, &fixture.projections()?)?
+                .levels,
+        )?;
+    }
+    Ok(())
+}
+
+fn assert_reference_levels(fixture: &ParityFixture, levels: &[Tensor]) -> Result<()> {
     assert_eq!(levels.len(), 4);
     for (level, name) in [
         (3, "pts_global"),

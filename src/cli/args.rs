@@ -9,6 +9,7 @@ use clap::Args;
 use tofu_rig::export::{check_writable_file, write_atomically};
 use tofu_rig::model::bundle::ModelBundle;
 use tofu_rig::model::config::{TrackingOverrides, TrackingSettings};
+use tofu_rig::model::device::ComputeDevice;
 use tofu_rig::pipeline::sinks::{SinkSettings, TextureOutput};
 use tofu_rig::recording::{Recording, TimeRange};
 use tofu_rig::report::RunInfo;
@@ -176,6 +177,9 @@ pub struct ReconstructionArgs {
     pub no_surface_sweep: bool,
     #[command(flatten)]
     pub tracking: TrackingArgs,
+    /// Where the model runs: cpu, or cuda / cuda:N in a build with `--features cuda` (docs/gpu.md).
+    #[arg(long, default_value = "cpu")]
+    pub device: ComputeDevice,
 }
 
 impl ReconstructionArgs {

@@ -1,5 +1,5 @@
 //! Commands that measure a model on the synthetic capture rig: `eval`,
-//! `eval-temporal` and `eval-texture`.
+//! `eval-temporal` and `eval-texture`; and its speed: `bench-model`.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -261,6 +261,89 @@ pub fn eval_texture(args: EvalTextureArgs) -> anyhow::Result<()> {
             .contact_sheet
             .save(path)
             .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct BenchModelArgs {
+    /// The lite model: the bundle of --model on blank views of --rig's cameras.
+    #[arg(long)]
+    lite: bool,
+    /// The reference architecture: recipe weights and hierarchy of the --fixture folder on 15 views.
+    #[arg(long)]
+    reference: bool,
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Rig whose cameras give the lite model's views.
+    #[arg(long, default_value = super::args::DEFAULT_RIG)]
+    rig: PathBuf,
+    /// Reference-parity fixture folder.
+    #[arg(long, default_value = "../shared/fixtures/tofu-reference-parity")]
+    fixture: PathBuf,
+    /// Where the networks run: cpu, or cuda / cuda:N in a build with `--features cuda`.
+    #[arg(long, default_value = "cpu")]
+    device: tofu_rig::model::device::ComputeDevice,
+    /// Timed runs (the median per stage is printed); a GPU runs one more first, untimed (kernel compilation, allocator).
+    #[arg(long, default_value_t = 1)]
+    repeats: usize,
+}
+
+/// Per-stage time of the lite model and/or the reference architecture.
+pub fn bench_model(args: BenchModelArgs) -> anyhow::Result<()> {
+    use tofu_rig::eval::speed::{Work, blank_set, reference_set};
+    let device = args.device.open()?;
+    println!(
+        "device {}, {} CPU threads",
+        args.device,
+        candle_core::utils::get_num_threads()
+    );
+    let both = !args.lite && !args.reference;
+    if args.lite || both {
+        let bundle = tofu_rig::model::bundle::ModelBundle::load(&args.model.model, &device)?;
+        let rig = tofu_rig::rig::Rig::load(&args.rig)?;
+        let model = tofu_rig::model::tofu::Tofu::new(&bundle, &device)?;
+        let (inputs, projections) = blank_set(&bundle, &rig, &device)?;
+        print_stage_medians("lite", &model, &inputs, &projections, &Work::LITE, &args)?;
+    }
+    if args.reference || both {
+        let (model, inputs, projections) = reference_set(&args.fixture, &device)
+            .with_context(|| format!("fixture {}", args.fixture.display()))?;
+        print_stage_medians(
+            "reference",
+            &model,
+            &inputs,
+            &projections,
+            &Work::REFERENCE,
+            &args,
+        )?;
+    }
+    Ok(())
+}
+
+fn print_stage_medians(
+    label: &str,
+    model: &tofu_rig::model::tofu::Tofu,
+    inputs: &candle_core::Tensor,
+    projections: &candle_core::Tensor,
+    work: &tofu_rig::eval::speed::Work,
+    args: &BenchModelArgs,
+) -> anyhow::Result<()> {
+    use tofu_rig::eval::speed::stage_times;
+    if !inputs.device().is_cpu() {
+        stage_times(model, inputs, projections, work)?;
+    }
+    let runs = (0..args.repeats.max(1))
+        .map(|_| stage_times(model, inputs, projections, work))
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    for (i, stage) in runs[0].iter().enumerate() {
+        let mut seconds: Vec<f64> = runs.iter().map(|run| run[i].seconds).collect();
+        seconds.sort_by(f64::total_cmp);
+        let median = tofu_rig::eval::speed::StageTime {
+            seconds: seconds[seconds.len() / 2],
+            ..stage.clone()
+        };
+        println!("{label}: {median}");
     }
     Ok(())
 }

@@ -60,6 +60,8 @@ pub enum Command {
     EvalTemporal(evaluate::EvalTemporalArgs),
     /// Bake textures on the held-out synthetic set and score them against the ground-truth albedo.
     EvalTexture(evaluate::EvalTextureArgs),
+    /// Time the networks of one frame set stage by stage (lite model, reference architecture) on the CPU or a GPU.
+    BenchModel(evaluate::BenchModelArgs),
     /// Check this port against a reference-parity fixture folder; non-zero exit if any output is over its tolerance.
     Parity(reference::ParityArgs),
     /// Convert the reference implementation's released checkpoints and resampling pickle into a model bundle.
@@ -84,6 +86,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Configure(args) => tune::configure(args),
         Command::EvalTemporal(args) => evaluate::eval_temporal(args),
         Command::EvalTexture(args) => evaluate::eval_texture(args),
+        Command::BenchModel(args) => evaluate::bench_model(args),
         Command::Parity(args) => reference::parity(args),
         Command::ConvertReference(args) => reference::convert_reference(args),
     }

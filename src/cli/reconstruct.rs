@@ -151,6 +151,7 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         queue: args.queue,
         sinks: args.sinks.settings(true)?,
         tracking,
+        device: args.reconstruction.device,
     };
     let expected = recording.image_counts().into_iter().max().unwrap_or(0);
     let expected = args.max_sets.map_or(expected, |m| m.min(expected));
@@ -221,7 +222,10 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
     print_left_out(&s.views_left_out);
     print_clocks(rig, &s.sync);
     print_skipped_and_unreadable(&s.skipped, &s.unreadable_messages);
-    println!("{:.2} frame sets/s over {:.1} s", s.fps, s.seconds);
+    println!(
+        "{:.2} frame sets/s over {:.1} s (model on {})",
+        s.fps, s.seconds, s.device
+    );
     print_tracking(s.tracking);
     print_latencies(&s.latency);
     if let Some(m) = s.median_v2v_mm {
@@ -263,6 +267,7 @@ pub fn live(args: LiveArgs) -> anyhow::Result<()> {
         tracking,
         record: args.record.clone(),
         sample_every,
+        device: args.reconstruction.device,
         ..LiveSettings::default()
     };
     eprintln!(

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::bail;
 use clap::Args;
 use tofu_rig::model::bundle::ModelBundle;
+use tofu_rig::model::device::ComputeDevice;
 
 #[derive(Args)]
 pub struct ParityArgs {
@@ -15,6 +16,9 @@ pub struct ParityArgs {
     /// (e.g. from `tofu convert-reference`) instead of the fixture's recipe.
     #[arg(long)]
     bundle: Option<PathBuf>,
+    /// Where the port runs: cpu, or cuda / cuda:N in a build with `--features cuda`.
+    #[arg(long, default_value = "cpu")]
+    device: ComputeDevice,
 }
 
 #[derive(Args)]
@@ -81,7 +85,8 @@ pub fn convert_reference(args: ConvertReferenceArgs) -> anyhow::Result<()> {
 pub fn parity(args: ParityArgs) -> anyhow::Result<()> {
     use tofu_rig::reference::parity::ParityFixture;
 
-    let device = candle_core::Device::Cpu;
+    let device = args.device.open()?;
+    println!("device: {}", args.device);
     let mut fixture = ParityFixture::open(&args.dir, &device)?;
     if let Some(path) = &args.bundle {
         fixture = fixture.with_bundle(ModelBundle::load(path, &device)?);

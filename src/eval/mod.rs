@@ -9,9 +9,12 @@
 //!   and its two-ring (the topologies match, so the nearest surface point
 //!   lies there unless the prediction folds far over itself);
 //! - landmarks: v2v of the face model's 68 landmark vertices.
+//!
+//! Speed has its own module (`speed`): per-stage time of the networks.
 
 pub mod plot;
 pub mod recording;
+pub mod speed;
 pub mod temporal;
 pub mod texture;
 pub mod truth_file;

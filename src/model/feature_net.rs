@@ -7,6 +7,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use super::kernels::{Epilogue, PackedConv, ROW_PAD, Volumes, max_pool_3x3_2};
 use super::layers::{Conv2d, Norm};
 
 /// Trunk shape: blocks per stage and their widths.
@@ -142,7 +143,107 @@ pub struct FeatureNet {
     score_16s: Conv2d,
     score_32s: Conv2d,
     pad_to_multiple: usize,
+    /// The same weights packed for the CPU inference kernels, once packed.
+    packed: Option<std::sync::Arc<PackedFeatureNet>>,
 }
+
+/// A basic block's convolutions, batch norm folded in.
+#[derive(Debug)]
+struct PackedBlock {
+    conv1: PackedConv,
+    conv2: PackedConv,
+    downsample: Option<PackedConv>,
+}
+
+/// The trunk and score heads on packed weights (`model::kernels`): images
+/// channels-last, bias, batch norm, ReLU and the residual fused into each
+/// convolution's write.
+#[derive(Debug)]
+struct PackedFeatureNet {
+    conv1: PackedConv,
+    layers: [Vec<PackedBlock>; 4],
+    scores: [PackedConv; 3],
+}
+
+impl PackedFeatureNet {
+    fn new(net: &FeatureNet) -> Result<PackedFeatureNet> {
+        let block = |b: &BasicBlock| -> Result<PackedBlock> {
+            Ok(PackedBlock {
+                conv1: b.conv1.packed(&b.bn1)?,
+                conv2: b.conv2.packed(&b.bn2)?,
+                downsample: match &b.downsample {
+                    Some((conv, bn)) => Some(conv.packed(bn)?),
+                    None => None,
+                },
+            })
+        };
+        let mut layers: [Vec<PackedBlock>; 4] = Default::default();
+        for (packed, layer) in layers.iter_mut().zip(&net.layers) {
+            *packed = layer.iter().map(block).collect::<Result<_>>()?;
+        }
+        Ok(PackedFeatureNet {
+            conv1: net.conv1.packed(&net.bn1)?,
+            layers,
+            scores: [
+                net.score_8s.packed(&Norm::none())?,
+                net.score_16s.packed(&Norm::none())?,
+                net.score_32s.packed(&Norm::none())?,
+            ],
+        })
+    }
+
+    /// (B, 3, H, W) on the CPU → (B, out, H, W), the input zero-extended
+    /// at the bottom and right to multiples of `multiple` as on candle's
+    /// path (and the output cropped back).
+    fn forward(&self, xs: &Tensor, multiple: usize) -> Result<Tensor> {
+        let (_, _, height, width) = xs.dims4()?;
+        let padded = [
+            1,
+            height.next_multiple_of(multiple),
+            width.next_multiple_of(multiple),
+        ];
+        let input = Volumes::from_tensor_extended(&xs.unsqueeze(2)?, STEM_PAD, padded)?;
+        let [s8, s16, s32] = self.scores(&input, xs.device())?;
+        let up = |t: &Tensor, like: &Tensor| -> Result<Tensor> {
+            let (_, _, h, w) = like.dims4()?;
+            resize_aligned_on_cpu(t, (h, w), (h, w))
+        };
+        let s16 = (s16.clone() + up(&s32, &s16)?)?;
+        let s8 = (s8.clone() + up(&s16, &s8)?)?;
+        resize_aligned_on_cpu(&s8, (padded[1], padded[2]), (height, width))
+    }
+
+    /// The score heads' maps of `input` (images as depth-1 volumes) at 1/8,
+    /// 1/16 and 1/32 of its size, (B, out, h, w) each.
+    fn scores(&self, input: &Volumes, device: &candle_core::Device) -> Result<[Tensor; 3]> {
+        let stem = self.conv1.forward(&input, Epilogue::Relu, ROW_PAD)?;
+        let mut x = max_pool_3x3_2(&stem, ROW_PAD)?;
+        let mut outputs = Vec::with_capacity(3);
+        for (stage, layer) in self.layers.iter().enumerate() {
+            for block in layer {
+                let y = block.conv1.forward(&x, Epilogue::Relu, ROW_PAD)?;
+                x = match &block.downsample {
+                    Some(downsample) => {
+                        let skip = downsample.forward(&x, Epilogue::Linear, ROW_PAD)?;
+                        block.conv2.forward(&y, Epilogue::AddRelu(&skip), ROW_PAD)?
+                    }
+                    None => block.conv2.forward(&y, Epilogue::AddRelu(&x), ROW_PAD)?,
+                };
+            }
+            if stage >= 1 {
+                let score = self.scores[stage - 1].forward(&x, Epilogue::Linear, 0)?;
+                outputs.push(score.to_tensor(device)?.squeeze(2)?);
+            }
+        }
+        let [s8, s16, s32]: [Tensor; 3] = outputs
+            .try_into()
+            .map_err(|_| candle_core::Error::Msg("three score heads".into()))?;
+        Ok([s8, s16, s32])
+    }
+}
+
+/// Zero columns beside each input row: the 7×7 stem pads by 3.
+const STEM_PAD: usize = 3;
 
 impl FeatureNet {
     /// Loads from checkpoint names under `vb` (reference: `feature_net.model`).
@@ -182,7 +283,38 @@ impl FeatureNet {
             score_16s: Conv2d::new(config.widths[2], out, 1, 1, 0, true, vb.pp("score_16s"))?,
             score_32s: Conv2d::new(config.widths[3], out, 1, 1, 0, true, vb.pp("score_32s"))?,
             pad_to_multiple: config.pad_to_multiple.max(1),
+            packed: None,
         })
+    }
+
+    /// The network on weights packed for the CPU inference kernels, which
+    /// its forward pass then uses for CPU inputs (inference only: the
+    /// packed weights do not follow training), or on candle's path
+    /// (`packed` false).
+    pub fn with_packing(&self, packed: bool) -> Result<FeatureNet> {
+        Ok(FeatureNet {
+            packed: if packed {
+                Some(std::sync::Arc::new(PackedFeatureNet::new(self)?))
+            } else {
+                None
+            },
+            ..self.clone()
+        })
+    }
+
+    /// The score heads' maps at 1/8, 1/16 and 1/32 of the input's size.
+    fn scores(&self, xs: &Tensor) -> Result<[Tensor; 3]> {
+        let stem = self.bn1.forward(&self.conv1.forward(xs)?)?.relu()?;
+        let pooled = max_pool_3x3_stride_2(&stem)?;
+        let x1 = self.stage(0, &pooled)?;
+        let x2 = self.stage(1, &x1)?;
+        let x3 = self.stage(2, &x2)?;
+        let x4 = self.stage(3, &x3)?;
+        Ok([
+            self.score_8s.forward(&x2)?,
+            self.score_16s.forward(&x3)?,
+            self.score_32s.forward(&x4)?,
+        ])
     }
 
     fn stage(&self, index: usize, xs: &Tensor) -> Result<Tensor> {
@@ -195,6 +327,11 @@ impl FeatureNet {
 impl Module for FeatureNet {
     /// (B, 3, H, W) → (B, out_channels, H, W).
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        if let Some(packed) = &self.packed
+            && xs.device().is_cpu()
+        {
+            return packed.forward(xs, self.pad_to_multiple);
+        }
         let (_, _, height, width) = xs.dims4()?;
         let m = self.pad_to_multiple;
         if m > 1 && (height % m != 0 || width % m != 0) {
@@ -207,15 +344,7 @@ impl Module for FeatureNet {
                 .narrow(3, 0, width)?
                 .contiguous();
         }
-        let stem = self.bn1.forward(&self.conv1.forward(xs)?)?.relu()?;
-        let pooled = max_pool_3x3_stride_2(&stem)?;
-        let x1 = self.stage(0, &pooled)?;
-        let x2 = self.stage(1, &x1)?;
-        let x3 = self.stage(2, &x2)?;
-        let x4 = self.stage(3, &x3)?;
-        let s8 = self.score_8s.forward(&x2)?;
-        let s16 = self.score_16s.forward(&x3)?;
-        let s32 = self.score_32s.forward(&x4)?;
+        let [s8, s16, s32] = self.scores(xs)?;
         let up = |t: &Tensor, like: &Tensor| -> Result<Tensor> {
             let (_, _, h, w) = like.dims4()?;
             upsample_bilinear_aligned(t, h, w)
@@ -230,7 +359,7 @@ impl Module for FeatureNet {
 /// padding equals PyTorch's −∞ padding): the maximum of nine shifted copies,
 /// then every second row and column. Differentiable (candle's pooling
 /// backward needs kernel = stride).
-fn max_pool_3x3_stride_2(xs: &Tensor) -> Result<Tensor> {
+pub(crate) fn max_pool_3x3_stride_2(xs: &Tensor) -> Result<Tensor> {
     let (batch, channels, height, width) = xs.dims4()?;
     let padded = xs.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
     let mut pooled: Option<Tensor> = None;
@@ -278,26 +407,126 @@ fn interpolation_matrix(
     device: &candle_core::Device,
 ) -> Result<Tensor> {
     let mut weights = vec![0f32; output * input];
-    let scale = if output > 1 {
-        (input as f32 - 1.0) / (output as f32 - 1.0)
-    } else {
-        0.0
-    };
-    for o in 0..output {
-        let source = o as f32 * scale;
-        let i0 = (source.floor() as usize).min(input - 1);
-        let i1 = (i0 + 1).min(input - 1);
-        let f = source - i0 as f32;
+    for (o, (i0, i1, f)) in aligned_taps(input, output).into_iter().enumerate() {
         weights[o * input + i0] += 1.0 - f;
         weights[o * input + i1] += f;
     }
     Tensor::from_vec(weights, (output, input), device)
 }
 
+/// Per output index of a corner-aligned resize from `input` to `output`
+/// samples: the two input indices it reads and the second one's weight
+/// (source positions in f32, as PyTorch forms them).
+fn aligned_taps(input: usize, output: usize) -> Vec<(usize, usize, f32)> {
+    let scale = if output > 1 {
+        (input as f32 - 1.0) / (output as f32 - 1.0)
+    } else {
+        0.0
+    };
+    (0..output)
+        .map(|o| {
+            let source = o as f32 * scale;
+            let i0 = (source.floor() as usize).min(input - 1);
+            (i0, (i0 + 1).min(input - 1), source - i0 as f32)
+        })
+        .collect()
+}
+
+/// [`upsample_bilinear_aligned`] to `size` (height, width) for inference on
+/// the CPU, keeping only its top-left `kept` part: each plane read at four
+/// taps per output pixel, planes in parallel (the two matrix products and
+/// their transposes cost as much as the packed trunk).
+fn resize_aligned_on_cpu(
+    xs: &Tensor,
+    size: (usize, usize),
+    (height, width): (usize, usize),
+) -> Result<Tensor> {
+    use rayon::prelude::*;
+    let (batch, channels, h, w) = xs.dims4()?;
+    let data = xs.flatten_all()?.to_vec1::<f32>()?;
+    let mut rows = aligned_taps(h, size.0);
+    let mut columns = aligned_taps(w, size.1);
+    rows.truncate(height);
+    columns.truncate(width);
+    let mut out = vec![0f32; batch * channels * height * width];
+    out.par_chunks_mut(height * width)
+        .zip(data.par_chunks(h * w))
+        .for_each(|(plane, source)| {
+            for (line, &(y0, y1, fy)) in plane.chunks_exact_mut(width).zip(&rows) {
+                let (r0, r1) = (&source[y0 * w..][..w], &source[y1 * w..][..w]);
+                for (value, &(x0, x1, fx)) in line.iter_mut().zip(&columns) {
+                    let top = r0[x0] * (1.0 - fx) + r0[x1] * fx;
+                    let bottom = r1[x0] * (1.0 - fx) + r1[x1] * fx;
+                    *value = top * (1.0 - fy) + bottom * fy;
+                }
+            }
+        });
+    Tensor::from_vec(out, (batch, channels, height, width), xs.device())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::{Device, Tensor};
+
+    /// A feature net of `config` with random weights (running variances
+    /// positive), scaled so that activations stay of order one.
+    fn random_net(config: &FeatureNetConfig, rng: &mut impl rand::Rng) -> Result<FeatureNet> {
+        let varmap = candle_nn::VarMap::new();
+        let device = Device::Cpu;
+        let vb = VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &device);
+        let net = FeatureNet::new(config, vb.pp("feature_net.model"))?;
+        for (name, var) in varmap.data().lock().expect("variables").iter() {
+            let fan_in = var.dims().iter().skip(1).product::<usize>().max(1) as f32;
+            let scale = if var.dims().len() == 4 {
+                (3.0 / fan_in).sqrt()
+            } else {
+                0.5
+            };
+            let values: Vec<f32> = (0..var.elem_count())
+                .map(|_| rng.random_range(-scale..scale))
+                .collect();
+            let values = Tensor::from_vec(values, var.dims(), &device)?;
+            let values = if name.ends_with("running_var") || name.ends_with("bn1.weight") {
+                (values.abs()? + 0.5)?
+            } else {
+                values
+            };
+            var.set(&values)?;
+        }
+        Ok(net)
+    }
+
+    #[test]
+    fn the_packed_feature_net_matches_candle() -> Result<()> {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let with_norm = FeatureNetConfig {
+            blocks: [1, 2, 1, 1],
+            widths: [8, 16, 24, 16],
+            out_channels: 8,
+            stem_width: 8,
+            batch_norm: true,
+            pad_to_multiple: 1,
+        };
+        for config in [FeatureNetConfig::lite(), with_norm] {
+            let net = random_net(&config, &mut rng)?;
+            let packed = net.with_packing(true)?;
+            for (h, w) in [(37, 50), (64, 96), (9, 7)] {
+                let xs = Tensor::randn(0f32, 1.0, (2, 3, h, w), &Device::Cpu)?;
+                let theirs = net.forward(&xs)?;
+                let ours = packed.forward(&xs)?;
+                assert_eq!(ours.dims(), theirs.dims());
+                let scale = theirs.abs()?.max_all()?.to_scalar::<f32>()?;
+                let diff = (ours - &theirs)?.abs()?.max_all()?.to_scalar::<f32>()?;
+                assert!(
+                    diff <= 1e-5 * scale.max(1.0),
+                    "{config:?} on {h}×{w}: max |Δ| {diff} of {scale}"
+                );
+            }
+        }
+        Ok(())
+    }
 
     #[test]
     fn pooling_and_resizing_match_candle_where_candle_has_them() {

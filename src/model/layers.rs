@@ -122,6 +122,19 @@ impl Conv2d {
     }
 }
 
+impl Conv2d {
+    /// The weights packed for the CPU inference kernels, `norm` folded in.
+    pub fn packed(&self, norm: &Norm) -> Result<crate::model::kernels::PackedConv> {
+        crate::model::kernels::PackedConv::conv2d(
+            &self.weight,
+            self.bias.as_ref(),
+            norm.scale_shift(),
+            self.stride,
+            self.padding,
+        )
+    }
+}
+
 impl Module for Conv2d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let ys = xs.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;

@@ -2,12 +2,14 @@
 //! the global V2V stage and the local refinement stages, and the whole
 //! reconstruction of a frame set (`tofu`); the classical refinement around
 //! the networks (`refine`); every part's settings in `config`, stored in
-//! the bundle. One code path serves inference and training on any device;
-//! on the CPU, inference runs the V2V networks on packed weights with
-//! kernels of their own (`kernels`), held to that path by tests.
+//! the bundle. One code path serves inference and training on any device
+//! (`device`: the CPU or candle's CUDA backend); on the CPU, inference runs
+//! the V2V networks on packed weights with kernels of their own
+//! (`kernels`), held to that path by tests.
 
 pub mod bundle;
 pub mod config;
+pub mod device;
 pub mod feature_net;
 pub mod global;
 pub mod kernels;

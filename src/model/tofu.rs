@@ -79,11 +79,16 @@ impl Tofu {
         Ok(tofu)
     }
 
-    /// The model with its V2V networks on packed weights for the CPU
-    /// inference kernels (what [`Tofu::new`] builds on the CPU), or on
+    /// The model with its feature and V2V networks on packed weights for the
+    /// CPU inference kernels (what [`Tofu::new`] builds on the CPU), or on
     /// candle's path (`packed` false: training, comparisons).
     pub fn with_packed_networks(self, packed: bool) -> Result<Tofu> {
         Ok(Tofu {
+            global_features: self.global_features.with_packing(packed)?,
+            dense_features: match &self.dense_features {
+                Some(net) => Some(net.with_packing(packed)?),
+                None => None,
+            },
             global: self.global.with_packed_net(packed)?,
             local: self.local.with_packed_net(packed)?,
             ..self

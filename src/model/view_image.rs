@@ -78,7 +78,24 @@ impl ViewImage {
     /// the camera. Pixel positions are read as the local stage reads them
     /// (grid_sample, `align_corners` false, of corner-aligned coordinates).
     pub fn colour(&self, p: &Point3<f32>) -> Option<[f32; 3]> {
-        let h = self.projection * Vector4::new(p.x, p.y, p.z, 1.0);
+        self.colour_at(&self.project(p))
+    }
+
+    /// `p` in homogeneous image coordinates (`K·[R|t]·[p; 1]`).
+    pub fn project(&self, p: &Point3<f32>) -> Vector3<f32> {
+        self.projection * Vector4::new(p.x, p.y, p.z, 1.0)
+    }
+
+    /// How homogeneous image coordinates change per unit of world
+    /// direction `d` (the projection is affine in the point).
+    pub fn project_direction(&self, d: &Vector3<f32>) -> Vector3<f32> {
+        self.projection.fixed_columns::<3>(0) * d
+    }
+
+    /// [`ViewImage::colour`] of a point already projected ([`ViewImage::project`]):
+    /// a sweep steps many points along a line in one view at the cost of an
+    /// addition each.
+    pub fn colour_at(&self, h: &Vector3<f32>) -> Option<[f32; 3]> {
         if h.z <= 0.0 {
             return None;
         }
@@ -88,7 +105,8 @@ impl ViewImage {
         if !(0.0..=w - 1.0).contains(&x) || !(0.0..=hgt - 1.0).contains(&y) {
             return None;
         }
-        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        // Both are ≥ 0 here: truncation is the floor, without a libm call.
+        let (x0, y0) = (x as usize, y as usize);
         let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
         let (fx, fy) = (x - x0 as f32, y - y0 as f32);
         let at = |xi: usize, yi: usize| &self.rgb[yi * self.width + xi];

@@ -34,6 +34,7 @@ use super::truth::{GroundTruthJoin, JoinedSet};
 use crate::frame::{Frame, ImageData};
 use crate::model::bundle::ModelBundle;
 use crate::model::config::TrackingSettings;
+use crate::model::device::ComputeDevice;
 use crate::recording::{ChunkCompression, ImageFormat};
 use crate::rig::Rig;
 use crate::sync::{SkippedSet, SyncConfig, SyncEvent, SyncReport, Synchronizer};
@@ -108,6 +109,8 @@ pub struct DriveSettings {
     pub capture_first: bool,
     /// Told of every frame and set (a live session's control server).
     pub observer: Option<Arc<SessionState>>,
+    /// Where the model runs.
+    pub device: ComputeDevice,
 }
 
 /// Counters and memory at one moment of a run.
@@ -209,8 +212,10 @@ pub fn drive<S: FrameSource>(
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<Driven<S::End>> {
     let preparation = Preparation::new(rig, bundle, settings.sinks.keep());
-    let mut reconstructor = Reconstructor::new(bundle, &preparation.rig, settings.tracking)?
-        .keep_stages(settings.sinks.meshes.is_some());
+    let device = settings.device.open()?;
+    let mut reconstructor =
+        Reconstructor::new(bundle, &preparation.rig, settings.tracking, &device)?
+            .keep_stages(settings.sinks.meshes.is_some());
     let mut sinks = Sinks::open(&settings.sinks, &preparation.rig, bundle)?;
     let notes = sinks.notes();
     let queue = settings.queue.max(1);

@@ -24,6 +24,7 @@ use super::record::{Received, StopReason, StopWhen, receive_frames, record_queue
 use super::sinks::SinkSettings;
 use crate::model::bundle::ModelBundle;
 use crate::model::config::TrackingSettings;
+use crate::model::device::ComputeDevice;
 use crate::rig::Rig;
 use crate::sync::{SyncConfig, SyncReport};
 use crate::temporal::TemporalFilter;
@@ -54,6 +55,8 @@ pub struct LiveSettings {
     pub sample_every: Duration,
     /// Session control over HTTP (status, takes, metrics).
     pub control: Option<ControlSettings>,
+    /// Where the model runs.
+    pub device: ComputeDevice,
 }
 
 impl Default for LiveSettings {
@@ -68,6 +71,7 @@ impl Default for LiveSettings {
             record_queue: None,
             sample_every: Duration::from_secs(10),
             control: None,
+            device: ComputeDevice::Cpu,
         }
     }
 }
@@ -204,6 +208,7 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
         }),
         sample_every: settings.sample_every,
         observer: None,
+        device: settings.device,
     };
     let mut source = RigSource::open(rig, &settings.transport, &settings.stop)?;
     let control = match &settings.control {

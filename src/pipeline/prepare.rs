@@ -41,6 +41,14 @@ pub struct Prepared {
 }
 
 impl Prepared {
+    /// Moves the network inputs to `device` (one copy of all views; nothing
+    /// when they are there already).
+    pub fn upload(&mut self, device: &Device) -> candle_core::Result<()> {
+        self.inputs = self.inputs.to_device(device)?;
+        self.projections = self.projections.to_device(device)?;
+        Ok(())
+    }
+
     /// Keeps only the views at `keep` (indices into `cameras`, ascending).
     pub fn keep_views(&mut self, keep: &[usize]) -> candle_core::Result<()> {
         let rows = Tensor::new(

@@ -48,6 +48,8 @@ pub struct StageMesh {
 /// meshes, one after the other.
 pub struct Reconstructor {
     tofu: Tofu,
+    /// Where the model runs; each set's inputs are uploaded there once.
+    device: Device,
     tracker: Option<Tracker>,
     metres_per_unit: f32,
     /// Rig camera names, for the views left out.
@@ -59,15 +61,17 @@ pub struct Reconstructor {
 }
 
 impl Reconstructor {
-    /// The model of `bundle` placed on `rig` (its pinhole cameras),
-    /// tracking when `tracking` says how.
+    /// The model of `bundle` on `device`, placed on `rig` (its pinhole
+    /// cameras), tracking when `tracking` says how.
     pub fn new(
         bundle: &ModelBundle,
         rig: &Rig,
         tracking: Option<TrackingSettings>,
+        device: &Device,
     ) -> Result<Reconstructor> {
         Ok(Reconstructor {
-            tofu: Tofu::for_rig(bundle, rig, &Device::Cpu)?,
+            tofu: Tofu::for_rig(bundle, rig, device)?,
+            device: device.clone(),
             tracker: tracking.map(Tracker::new),
             metres_per_unit: bundle.config.metres_per_unit as f32,
             camera_names: rig.cameras.iter().map(|c| c.name.clone()).collect(),
@@ -90,6 +94,9 @@ impl Reconstructor {
             reference_ns: prepared.reference_ns,
             reason,
         };
+        prepared
+            .upload(&self.device)
+            .map_err(|e| fail(&prepared, SetFailure::NetworkInput(e.to_string())))?;
         let (mut reconstruction, mut mode) = self
             .run(&prepared)
             .map_err(|e| fail(&prepared, SetFailure::Reconstruction(e.to_string())))?;

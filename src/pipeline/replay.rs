@@ -16,6 +16,7 @@ use super::interrupt;
 use super::sinks::SinkSettings;
 use crate::model::bundle::ModelBundle;
 use crate::model::config::TrackingSettings;
+use crate::model::device::ComputeDevice;
 use crate::recording::{RecordedMessage, Recording, TimeRange, Truncation};
 use crate::sync::{SyncConfig, SyncReport};
 use crate::tracking::TrackingCounts;
@@ -35,6 +36,8 @@ pub struct ReplaySettings {
     pub sinks: SinkSettings,
     /// Track from the previous set when possible (`crate::tracking`).
     pub tracking: Option<TrackingSettings>,
+    /// Where the model runs.
+    pub device: ComputeDevice,
 }
 
 /// Everything a replay did, machine-readable.
@@ -74,6 +77,8 @@ pub struct ReplaySummary {
     pub seconds: f64,
     /// Reconstructed sets per second of wall time.
     pub fps: f64,
+    /// Where the model ran.
+    pub device: ComputeDevice,
     /// Per-stage latencies.
     #[serde(flatten)]
     pub latency: StageLatencies,
@@ -156,6 +161,7 @@ pub fn replay(
         record: None,
         sample_every: Duration::from_secs(10),
         observer: None,
+        device: settings.device,
     };
     let mut source = RecordingSource::new(recording, settings.range);
     let driven = drive(
@@ -181,6 +187,7 @@ pub fn replay(
         recording_notes: recording.notes().to_vec(),
         seconds: driven.seconds,
         fps: totals.reconstructed as f64 / driven.seconds.max(1e-9),
+        device: settings.device,
         latency: totals.latencies(),
         tracking: totals.tracking,
         median_v2v_mm: totals.median_v2v_mm(),

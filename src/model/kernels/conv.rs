@@ -1,7 +1,7 @@
-//! The V2V layers on packed weights. Volumes have zero columns on both
-//! sides of every row, so that a k³ "same" convolution reads its
-//! x-neighbours without bounds checks; rows above and below the volume are
-//! skipped, not read. Every output voxel's channels accumulate in registers
+//! The V2V layers, and the feature net's 2-D layers (images as volumes of
+//! depth 1), on packed weights. Volumes have zero columns on both sides of
+//! every row, so that a convolution reads its x-neighbours without bounds
+//! checks; rows above and below the volume are skipped, not read. Every output voxel's channels accumulate in registers
 //! over taps and input channels (a direct convolution, tiles of voxels × 8
 //! or 16 output channels, AVX2 + FMA where the CPU has them), and bias,
 //! residual and ReLU are applied as the tile is written. Weights are packed
@@ -44,19 +44,31 @@ impl Epilogue<'_> {
     }
 }
 
-/// A k³ stride-1 "same" convolution (or the 2×2×2 stride-2 transposed one,
-/// as 8 interleaved 1³ convolutions) packed for [`Volumes`]: weights
-/// (tap, input channel, output channel padded to the output block).
+/// A k³ stride-1 "same" convolution, the 2×2×2 stride-2 transposed one (as
+/// 8 interleaved 1³ convolutions) or a k×k 2-D convolution with a stride
+/// and zero padding, packed for [`Volumes`]: weights (tap, input channel,
+/// output channel padded to the output block).
 #[derive(Debug, Clone)]
 pub struct PackedConv {
-    /// 2 for the up-convolution.
     kernel: usize,
+    shape: Shape,
     in_channels: usize,
     out_channels: usize,
     /// Output channels padded to a multiple of the block.
     padded_out: usize,
     weights: Vec<f32>,
     bias: Vec<f32>,
+}
+
+/// Which convolution a [`PackedConv`] is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Shape {
+    /// k³, stride 1, "same".
+    Cube,
+    /// 2×2×2 transposed, stride 2.
+    Up,
+    /// k×k over (height, width) of depth-1 volumes.
+    Planar { stride: usize, padding: usize },
 }
 
 /// Output channels in a register block: 16 where they divide, else 8.
@@ -82,7 +94,39 @@ impl PackedConv {
             .permute((2, 1, 0))?
             .flatten_all()?
             .to_vec1::<f32>()?;
-        Self::pack(k, in_channels, out_channels, w, bias, norm)
+        Self::pack(k, Shape::Cube, in_channels, out_channels, w, bias, norm)
+    }
+
+    /// From a k×k 2-D convolution's weight (O, C, k, k) and bias (O, none
+    /// for zero) with `stride` and zero `padding`, batch norm folded in;
+    /// for images as volumes of depth 1.
+    pub fn conv2d(
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        norm: Option<(&Tensor, &Tensor)>,
+        stride: usize,
+        padding: usize,
+    ) -> Result<Self> {
+        let (out_channels, in_channels, k, _) = weight.dims4()?;
+        if stride == 0 || padding >= k {
+            candle_core::bail!("a {k}×{k} convolution with stride {stride} and padding {padding}");
+        }
+        let w = weight
+            .reshape((out_channels, in_channels, k * k))?
+            .permute((2, 1, 0))?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let zero = Tensor::zeros(out_channels, candle_core::DType::F32, weight.device())?;
+        let shape = Shape::Planar { stride, padding };
+        Self::pack(
+            k,
+            shape,
+            in_channels,
+            out_channels,
+            w,
+            bias.unwrap_or(&zero),
+            norm,
+        )
     }
 
     /// From a 2×2×2 stride-2 transposed convolution's weight (C, O, 2, 2, 2)
@@ -95,11 +139,12 @@ impl PackedConv {
             .permute((2, 0, 1))?
             .flatten_all()?
             .to_vec1::<f32>()?;
-        Self::pack(2, in_channels, out_channels, w, bias, norm)
+        Self::pack(2, Shape::Up, in_channels, out_channels, w, bias, norm)
     }
 
     fn pack(
         kernel: usize,
+        shape: Shape,
         in_channels: usize,
         out_channels: usize,
         w: Vec<f32>,
@@ -128,6 +173,7 @@ impl PackedConv {
         }
         Ok(PackedConv {
             kernel,
+            shape,
             in_channels,
             out_channels,
             padded_out,
@@ -142,7 +188,29 @@ impl PackedConv {
     }
 
     fn is_up(&self) -> bool {
-        self.kernel == 2
+        self.shape == Shape::Up
+    }
+
+    /// (depth, height, width) of the output for input dimensions `dims`.
+    fn output_dims(&self, dims: [usize; 3]) -> [usize; 3] {
+        match self.shape {
+            Shape::Cube => dims,
+            Shape::Up => dims.map(|n| 2 * n),
+            Shape::Planar { stride, padding } => {
+                let out = |n: usize| (n + 2 * padding).saturating_sub(self.kernel) / stride + 1;
+                [1, out(dims[1]), out(dims[2])]
+            }
+        }
+    }
+
+    /// Zero columns each row of the input needs.
+    fn input_pad(&self) -> usize {
+        match self.shape {
+            Shape::Cube => (self.kernel - 1) / 2,
+            Shape::Up => 0,
+            // Reads run from column −padding to width − 1 + padding.
+            Shape::Planar { padding, .. } => padding,
+        }
     }
 
     /// Multiply-adds of one application to `input` (taps inside the volume).
@@ -151,6 +219,24 @@ impl PackedConv {
         let per_voxel = (self.in_channels * self.out_channels) as u64;
         if self.is_up() {
             return voxels * 8 * per_voxel;
+        }
+        if let Shape::Planar { stride, padding } = self.shape {
+            let [_, out_h, out_w] = self.output_dims(input.dims);
+            let inside = |outputs: usize, n: usize| -> u64 {
+                (0..outputs)
+                    .map(|o| {
+                        (0..self.kernel)
+                            .filter(|&t| {
+                                (o * stride + t).checked_sub(padding).is_some_and(|s| s < n)
+                            })
+                            .count() as u64
+                    })
+                    .sum()
+            };
+            return input.batch as u64
+                * inside(out_h, input.dims[1])
+                * inside(out_w, input.dims[2])
+                * per_voxel;
         }
         let pad = (self.kernel - 1) / 2;
         let taps_inside = |n: usize| -> u64 {
@@ -167,22 +253,19 @@ impl PackedConv {
     }
 
     fn check_input(&self, input: &Volumes) -> Result<()> {
-        let pad = if self.is_up() {
-            0
-        } else {
-            (self.kernel - 1) / 2
-        };
-        if input.channels != self.in_channels || input.pad < pad {
+        let pad = self.input_pad();
+        let planar = matches!(self.shape, Shape::Planar { .. });
+        if input.channels != self.in_channels || input.pad < pad || (planar && input.dims[0] != 1) {
             candle_core::bail!(
-                "a {}³ {} of {} channels got {} channels with rows padded by {} (needs {pad})",
-                self.kernel,
-                if self.is_up() {
-                    "up-convolution"
-                } else {
-                    "convolution"
+                "a {} of {} channels got {} channels in {:?} with rows padded by {} (needs {pad})",
+                match self.shape {
+                    Shape::Cube => format!("{}³ convolution", self.kernel),
+                    Shape::Up => "up-convolution".into(),
+                    Shape::Planar { .. } => format!("{0}×{0} 2-D convolution", self.kernel),
                 },
                 self.in_channels,
                 input.channels,
+                input.dims,
                 input.pad,
             );
         }
@@ -191,7 +274,7 @@ impl PackedConv {
 
     /// The layer applied to `input`, written with rows padded by `out_pad`:
     /// a "same" convolution keeps the dimensions, an up-convolution doubles
-    /// them.
+    /// them, a 2-D one strides over height and width.
     pub fn forward(&self, input: &Volumes, epilogue: Epilogue, out_pad: usize) -> Result<Volumes> {
         self.forward_using(input, epilogue, out_pad, fma_available())
     }
@@ -207,12 +290,11 @@ impl PackedConv {
     ) -> Result<Volumes> {
         let fma = simd && fma_available();
         self.check_input(input)?;
-        let scale = if self.is_up() { 2 } else { 1 };
-        let dims = input.dims.map(|n| n * scale);
+        let dims = self.output_dims(input.dims);
         epilogue.check(dims, self.out_channels, out_pad, input.batch)?;
         let mut output = Volumes::zeros(input.batch, dims, self.out_channels, out_pad);
         let row_len = output.row_len() * self.out_channels;
-        let width = input.dims[2];
+        let width = input.dims[2].max(dims[2]);
         let layout = (output.dims, output.pad);
         output
             .data
@@ -220,12 +302,24 @@ impl PackedConv {
             .enumerate()
             .for_each_init(
                 || (Vec::new(), vec![0f32; 2 * width * self.padded_out]),
-                |(taps, scratch), (row, out)| {
-                    if self.is_up() {
-                        self.up_row(input, row, layout, taps, scratch, out, &epilogue, fma);
-                    } else {
-                        self.conv_row(input, row, out_pad, taps, scratch, out, &epilogue, fma);
+                |(taps, scratch), (row, out)| match self.shape {
+                    Shape::Up => {
+                        self.up_row(input, row, layout, taps, scratch, out, &epilogue, fma)
                     }
+                    Shape::Cube => {
+                        self.conv_row(input, row, out_pad, taps, scratch, out, &epilogue, fma)
+                    }
+                    Shape::Planar { stride, padding } => self.planar_row(
+                        input,
+                        row,
+                        layout,
+                        (stride, padding),
+                        taps,
+                        scratch,
+                        out,
+                        &epilogue,
+                        fma,
+                    ),
                 },
             );
         Ok(output)
@@ -267,7 +361,49 @@ impl PackedConv {
             }
         }
         let scratch = &mut scratch[..w * self.padded_out];
-        self.accumulate(&input.data, cin, taps, w, scratch, fma);
+        self.accumulate(&input.data, cin, cin, taps, w, scratch, fma);
+        let residual_row = row * (w + 2 * out_pad) * self.out_channels;
+        for x in 0..w {
+            let at = (out_pad + x) * self.out_channels;
+            let sums = &scratch[x * self.padded_out..];
+            self.write(sums, &mut out[at..], epilogue, residual_row + at);
+        }
+    }
+
+    /// One output row `row` of a 2-D convolution of depth-1 volumes: output
+    /// pixel (y, x) reads input pixels (y·stride + i − padding, x·stride +
+    /// j − padding), zero outside.
+    #[allow(clippy::too_many_arguments)]
+    fn planar_row(
+        &self,
+        input: &Volumes,
+        row: usize,
+        (dims, out_pad): ([usize; 3], usize),
+        (stride, padding): (usize, usize),
+        taps: &mut Vec<(usize, usize)>,
+        scratch: &mut [f32],
+        out: &mut [f32],
+        epilogue: &Epilogue,
+        fma: bool,
+    ) {
+        let [_, h_in, _] = input.dims;
+        let [_, h, w] = dims;
+        let (k, cin) = (self.kernel, input.channels);
+        let (b, y) = (row / h, row % h);
+        taps.clear();
+        for i in 0..k {
+            let Some(ys) = (y * stride + i).checked_sub(padding).filter(|&s| s < h_in) else {
+                continue;
+            };
+            // Output pixel 0 reads input column j − padding (in the zero pad
+            // when negative).
+            let first = input.at(b * h_in + ys, 0) - padding * cin;
+            for j in 0..k {
+                taps.push((first + j * cin, (i * k + j) * cin * self.padded_out));
+            }
+        }
+        let scratch = &mut scratch[..w * self.padded_out];
+        self.accumulate(&input.data, cin, stride * cin, taps, w, scratch, fma);
         let residual_row = row * (w + 2 * out_pad) * self.out_channels;
         for x in 0..w {
             let at = (out_pad + x) * self.out_channels;
@@ -331,7 +467,7 @@ impl PackedConv {
             taps.clear();
             taps.push((source, tap * cin * self.padded_out));
             let part = &mut scratch[kx * win * self.padded_out..][..win * self.padded_out];
-            self.accumulate(&input.data, cin, taps, win, part, fma);
+            self.accumulate(&input.data, cin, cin, taps, win, part, fma);
         }
         for x in 0..w {
             let sums = &scratch[((x % 2) * win + x / 2) * self.padded_out..];
@@ -341,12 +477,15 @@ impl PackedConv {
     }
 
     /// scratch[x, o] = Σ over taps (input offset of voxel 0, weight offset)
-    /// and input channels c of input[offset + x·cin + c] · weight[c, o], for
-    /// `count` consecutive voxels.
+    /// and input channels c of input[offset + x·step + c] · weight[c, o],
+    /// for `count` voxels `step` values apart (`cin`, or a stride's
+    /// multiple of it).
+    #[allow(clippy::too_many_arguments)]
     fn accumulate(
         &self,
         input: &[f32],
         cin: usize,
+        step: usize,
         taps: &[(usize, usize)],
         count: usize,
         scratch: &mut [f32],
@@ -355,6 +494,7 @@ impl PackedConv {
         let job = Accumulation {
             input,
             cin,
+            step,
             taps,
             count,
             weights: &self.weights,
@@ -388,6 +528,8 @@ fn fma_available() -> bool {
 struct Accumulation<'a> {
     input: &'a [f32],
     cin: usize,
+    /// Values from one voxel of the row to the next one read.
+    step: usize,
     taps: &'a [(usize, usize)],
     count: usize,
     weights: &'a [f32],
@@ -435,21 +577,21 @@ impl Accumulation<'_> {
         scratch: &mut [f32],
     ) {
         use std::arch::x86_64::*;
-        let cin = self.cin;
+        let (cin, step) = (self.cin, self.step);
         let stride = self.padded_out;
         let mut acc = [[_mm256_setzero_ps(); NB]; TX];
         for &(source, weight) in self.taps {
-            let voxels = &self.input[source + x0 * cin..][..TX * cin];
+            let voxels = &self.input[source + x0 * step..][..(TX - 1) * step + cin];
             let weights = &self.weights[weight + block..][..(cin - 1) * stride + 8 * NB];
             for c in 0..cin {
                 // SAFETY: `weights` holds 8·NB values from c·stride on and
-                // `voxels` TX·cin values (both sliced above).
+                // `voxels` the TX voxels' cin values (both sliced above).
                 unsafe {
                     let w: [__m256; NB] = std::array::from_fn(|j| {
                         _mm256_loadu_ps(weights.as_ptr().add(c * stride + 8 * j))
                     });
                     for (t, sums) in acc.iter_mut().enumerate() {
-                        let v = _mm256_set1_ps(*voxels.get_unchecked(t * cin + c));
+                        let v = _mm256_set1_ps(*voxels.get_unchecked(t * step + c));
                         for (sum, w) in sums.iter_mut().zip(w) {
                             *sum = _mm256_fmadd_ps(v, w, *sum);
                         }
@@ -473,7 +615,7 @@ impl Accumulation<'_> {
             let sums = &mut scratch[x * stride..][..stride];
             sums.fill(0.0);
             for &(source, weight) in self.taps {
-                let voxel = &self.input[source + x * self.cin..][..self.cin];
+                let voxel = &self.input[source + x * self.step..][..self.cin];
                 for (c, &v) in voxel.iter().enumerate() {
                     let w = &self.weights[weight + c * stride..][..stride];
                     for (sum, &w) in sums.iter_mut().zip(w) {
@@ -515,11 +657,63 @@ pub fn max_pool_2(input: &Volumes, out_pad: usize) -> Volumes {
     output
 }
 
+/// 3×3 max pooling with stride 2 and zero padding 1 of depth-1 volumes
+/// (the feature net's stem; rows of the input padded by at least 1), rows
+/// padded by `out_pad`.
+pub fn max_pool_3x3_2(input: &Volumes, out_pad: usize) -> Result<Volumes> {
+    let [depth, h_in, w_in] = input.dims;
+    if depth != 1 || input.pad == 0 {
+        candle_core::bail!(
+            "3×3 pooling needs depth-1 volumes with padded rows, got {:?} padded by {}",
+            input.dims,
+            input.pad
+        );
+    }
+    let dims = [1, (h_in + 1) / 2, (w_in + 1) / 2];
+    let [_, h, w] = dims;
+    let c = input.channels;
+    let mut output = Volumes::zeros(input.batch, dims, c, out_pad);
+    let row_len = output.row_len() * c;
+    output
+        .data
+        .par_chunks_mut(row_len)
+        .enumerate()
+        .for_each(|(row, out)| {
+            let (b, y) = (row / h, row % h);
+            let rows: Vec<usize> = (0..3)
+                .filter_map(|i| (2 * y + i).checked_sub(1).filter(|&s| s < h_in))
+                .map(|s| b * h_in + s)
+                .collect();
+            // A row in the zero padding counts as zeros.
+            let floor = if rows.len() < 3 {
+                0.0
+            } else {
+                f32::NEG_INFINITY
+            };
+            for x in 0..w {
+                let max = &mut out[(out_pad + x) * c..][..c];
+                max.fill(floor);
+                for &source in &rows {
+                    // Columns 2x − 1 … 2x + 1; −1 and w_in are zero padding.
+                    let first = input.at(source, 0) + 2 * x * c - c;
+                    for j in 0..3 {
+                        let tap = &input.data[first + j * c..][..c];
+                        for (m, &v) in max.iter_mut().zip(tap) {
+                            *m = m.max(v);
+                        }
+                    }
+                }
+            }
+        });
+    Ok(output)
+}
+
 #[cfg(test)]
 mod tests {
     //! Every kernel against candle's path (`volume.rs`, `v2v.rs`) on random
-    //! shapes and weights: kernel sizes 1, 3, 7, odd and tiny volumes,
-    //! channel counts that fill 16-wide, 8-wide and partial output blocks.
+    //! shapes and weights: kernel sizes 1, 3, 7, odd and tiny volumes and
+    //! images, strides 1 and 2, channel counts that fill 16-wide, 8-wide and
+    //! partial output blocks.
     use super::*;
     use crate::model::kernels::ROW_PAD;
     use crate::model::layers::Norm;
@@ -553,6 +747,11 @@ mod tests {
     }
 
     fn norm(channels: usize, rng: &mut impl Rng) -> Result<Norm> {
+        norm_of(channels, 3, rng)
+    }
+
+    /// Batch norm over `spatial` dimensions with random statistics.
+    fn norm_of(channels: usize, spatial: usize, rng: &mut impl Rng) -> Result<Norm> {
         let positive = |rng: &mut _| -> Result<Tensor> { random(&[channels], rng)?.abs()? + 0.5 };
         let vb = builder(vec![
             ("weight", random(&[channels], rng)?),
@@ -560,7 +759,7 @@ mod tests {
             ("running_mean", random(&[channels], rng)?),
             ("running_var", positive(rng)?),
         ]);
-        Norm::new(true, channels, 3, vb)
+        Norm::new(true, channels, spatial, vb)
     }
 
     #[test]
@@ -616,6 +815,57 @@ mod tests {
                     );
                 }
             }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn planar_convolutions_and_pooling_match_candle() -> Result<()> {
+        use crate::model::layers::Conv2d;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let cases = [
+            // (batch, height, width, in, out, kernel, stride, padding, bias)
+            (2, 19, 26, 3, 8, 7, 2, 3, true),
+            (1, 9, 7, 8, 16, 3, 1, 1, false),
+            (3, 10, 13, 16, 24, 3, 2, 1, false),
+            (1, 5, 6, 16, 24, 1, 2, 0, false),
+            (2, 4, 5, 24, 8, 1, 1, 0, true),
+            (1, 1, 1, 8, 8, 3, 1, 1, false),
+        ];
+        for (batch, h, w, cin, cout, k, stride, padding, biased) in cases {
+            let mut tensors = vec![("weight", random(&[cout, cin, k, k], &mut rng)?)];
+            if biased {
+                tensors.push(("bias", random(&[cout], &mut rng)?));
+            }
+            let conv = Conv2d::new(cin, cout, k, stride, padding, biased, builder(tensors))?;
+            let bn = norm_of(cout, 2, &mut rng)?;
+            let xs = random(&[batch, cin, h, w], &mut rng)?;
+            let expected = bn.forward(&conv.forward(&xs)?)?.relu()?;
+            let input = Volumes::from_tensor(&xs.unsqueeze(2)?, padding.max(1))?;
+            for simd in [true, false] {
+                let fast = conv
+                    .packed(&bn)?
+                    .forward_using(&input, Epilogue::Relu, ROW_PAD, simd)?
+                    .to_tensor(&Device::Cpu)?
+                    .squeeze(2)?;
+                let error = relative_error(&fast, &expected)?;
+                assert!(
+                    error < 1e-5,
+                    "{k}×{k}/{stride} conv {cin}→{cout} on {batch}×{h}×{w}, simd {simd}: {error}"
+                );
+            }
+
+            // The stem's pooling follows a ReLU: zero padding as candle's path.
+            let activations = xs.relu()?;
+            let expected = crate::model::feature_net::max_pool_3x3_stride_2(&activations)?;
+            let pooled = max_pool_3x3_2(&Volumes::from_tensor(&activations.unsqueeze(2)?, 1)?, 0)?
+                .to_tensor(&Device::Cpu)?
+                .squeeze(2)?;
+            assert_eq!(
+                pooled.flatten_all()?.to_vec1::<f32>()?,
+                expected.flatten_all()?.to_vec1::<f32>()?,
+                "3×3/2 pooling on {batch}×{cin}×{h}×{w}"
+            );
         }
         Ok(())
     }

@@ -1,5 +1,6 @@
 //! CPU inference kernels of the networks: channels-last volumes
-//! ([`Volumes`]), the V2V layers on packed weights (`conv`), and volumetric
+//! ([`Volumes`]; an image is a volume of depth 1), the V2V and feature-net
+//! layers on packed weights (`conv`), and volumetric
 //! sampling straight into those volumes (`sampling`). Candle's path
 //! (`volume.rs`, `sampler.rs`) stays the one for training and for other
 //! devices; the tests hold every kernel to it.
@@ -10,7 +11,7 @@ use rayon::prelude::*;
 mod conv;
 mod sampling;
 
-pub use conv::{Epilogue, PackedConv, max_pool_2};
+pub use conv::{Epilogue, PackedConv, max_pool_2, max_pool_3x3_2};
 pub use sampling::{GroupContrast, ViewMaps};
 
 /// Zero columns on each side of a row: enough for 3³ kernels (the 7³ stem
@@ -57,19 +58,43 @@ impl Volumes {
 
     /// From a (B, C, D, H, W) tensor, rows padded by `pad`.
     pub fn from_tensor(xs: &Tensor, pad: usize) -> Result<Volumes> {
+        let (_, _, d, h, w) = xs.dims5()?;
+        Self::from_tensor_extended(xs, pad, [d, h, w])
+    }
+
+    /// [`Volumes::from_tensor`] of (B, C, D, H, W) extended with zeros after
+    /// the end of each axis to `dims`: a transposition, parallel over rows.
+    pub fn from_tensor_extended(xs: &Tensor, pad: usize, dims: [usize; 3]) -> Result<Volumes> {
         let (batch, channels, d, h, w) = xs.dims5()?;
-        let data = xs
-            .permute((0, 2, 3, 4, 1))?
-            .pad_with_zeros(3, pad, pad)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
-        Ok(Volumes {
-            batch,
-            dims: [d, h, w],
-            channels,
-            pad,
-            data,
-        })
+        if dims[0] < d || dims[1] < h || dims[2] < w {
+            candle_core::bail!("volumes of {:?} cannot hold {:?}", dims, [d, h, w]);
+        }
+        let source = xs.flatten_all()?.to_vec1::<f32>()?;
+        let mut volumes = Volumes::zeros(batch, dims, channels, pad);
+        let row_values = volumes.row_len() * channels;
+        let [dd, hh, _] = dims;
+        let plane = d * h * w;
+        volumes
+            .data
+            .par_chunks_mut(row_values)
+            .enumerate()
+            .for_each(|(row, out)| {
+                let (b, z, y) = (row / (dd * hh), (row / hh) % dd, row % hh);
+                if z >= d || y >= h {
+                    return; // the zero extension
+                }
+                let first = b * channels * plane + (z * h + y) * w;
+                for (x, voxel) in out[pad * channels..]
+                    .chunks_exact_mut(channels)
+                    .take(w)
+                    .enumerate()
+                {
+                    for (c, value) in voxel.iter_mut().enumerate() {
+                        *value = source[first + c * plane + x];
+                    }
+                }
+            });
+        Ok(volumes)
     }
 
     /// As a (B, C, D, H, W) tensor: a transposition, planes (batch item,

@@ -139,10 +139,13 @@ impl SurfaceSweep {
         neighbours: &[Vec<u32>],
     ) -> Vec<Option<Vec<f32>>> {
         use rayon::prelude::*;
+        let probes = self.probe_steps();
         let costs: Vec<Option<Vec<f32>>> = points
             .par_iter()
             .zip(normals.par_iter())
-            .map(|(p, n)| self.costs(views, p, n))
+            .map_init(Profiles::default, |scratch, (p, n)| {
+                self.costs(views, p, n, &probes, scratch)
+            })
             .collect();
         pooled(costs, neighbours, self.pooling_passes)
     }
@@ -154,46 +157,79 @@ impl SurfaceSweep {
         (-steps..=steps).map(|j| j as f32 * step).collect()
     }
 
+    /// Every probe of a vertex's profile as (offset along the normal, and
+    /// along the two tangents in patch spacings), offset-major, patch
+    /// point-minor.
+    fn probe_steps(&self) -> Vec<[f32; 3]> {
+        self.offsets()
+            .into_iter()
+            .flat_map(|t| {
+                (-1..=1).flat_map(move |a| (-1..=1).map(move |b| [t, a as f32, b as f32]))
+            })
+            .collect()
+    }
+
     /// Per offset along `normal`, how much the facing views' contrast
     /// disagrees over the patch there, divided by its mean over the
     /// offsets; `None` where fewer than two views see the whole profile.
+    /// `probes` from [`SurfaceSweep::probe_steps`]; `scratch` is reused
+    /// from vertex to vertex.
     fn costs(
         &self,
         views: &[ViewImage],
         point: &Point3<f32>,
         normal: &Vector3<f32>,
+        probes: &[[f32; 3]],
+        scratch: &mut Profiles,
     ) -> Option<Vec<f32>> {
-        let offsets = self.offsets();
         let (t1, t2) = tangents(normal);
-        let patch: Vec<Vector3<f32>> = (-1..=1)
-            .flat_map(|a| (-1..=1).map(move |b| (a as f32, b as f32)))
-            .map(|(a, b)| (t1 * a + t2 * b) * self.patch_spacing)
-            .collect();
-        // Per facing view, its colour at every patch point of every offset
-        // (offset-major).
-        let probes: Vec<Point3<f32>> = offsets
-            .iter()
-            .flat_map(|t| patch.iter().map(move |d| point + normal * *t + d))
-            .collect();
-        let profiles: Vec<Vec<[f32; 3]>> = views
+        let (t1, t2) = (t1 * self.patch_spacing, t2 * self.patch_spacing);
+        // Per facing view, its colour at every probe (offset-major).
+        let samples = &mut scratch.samples;
+        samples.clear();
+        let mut seen = 0;
+        for view in views
             .iter()
             .filter(|view| view.faces(point, normal, self.min_facing))
-            .filter_map(|view| {
-                probes
-                    .iter()
-                    .map(|p| view.colour(p))
-                    .collect::<Option<Vec<_>>>()
-            })
-            .collect();
-        if profiles.len() < 2 {
+        {
+            let at = view.project(point);
+            let (along, across1, across2) = (
+                view.project_direction(normal),
+                view.project_direction(&t1),
+                view.project_direction(&t2),
+            );
+            let start = samples.len();
+            let whole = probes.iter().all(|[t, a, b]| {
+                match view.colour_at(&(at + along * *t + across1 * *a + across2 * *b)) {
+                    Some(rgb) => {
+                        samples.push(rgb);
+                        true
+                    }
+                    None => false,
+                }
+            });
+            if whole {
+                contrast_in_place(&mut samples[start..]);
+                seen += 1;
+            } else {
+                samples.truncate(start);
+            }
+        }
+        if seen < 2 {
             return None;
         }
-        let contrasts: Vec<Vec<[f32; 3]>> = profiles.iter().map(|p| contrast(p)).collect();
-        let costs: Vec<f32> = (0..offsets.len())
+        let n = probes.len();
+        let patch = n / (2 * self.steps_per_side + 1);
+        let across_views = |k: usize, c: usize| {
+            let values = samples[k..].iter().step_by(n).map(move |s| s[c]);
+            let mean = values.clone().sum::<f32>() / seen as f32;
+            values.map(|v| (v - mean) * (v - mean)).sum::<f32>() / seen as f32
+        };
+        let costs: Vec<f32> = (0..n / patch)
             .map(|j| {
-                (j * patch.len()..(j + 1) * patch.len())
+                (j * patch..(j + 1) * patch)
                     .flat_map(|k| (0..3).map(move |c| (k, c)))
-                    .map(|(k, c)| variance(contrasts.iter().map(|p| p[k][c])))
+                    .map(|(k, c)| across_views(k, c))
                     .sum()
             })
             .collect();
@@ -264,20 +300,20 @@ fn tangents(normal: &Vector3<f32>) -> (Vector3<f32>, Vector3<f32>) {
     (t1, normal.cross(&t1))
 }
 
-/// Each channel divided by its mean along the profile, minus one.
-fn contrast(profile: &[[f32; 3]]) -> Vec<[f32; 3]> {
-    let n = profile.len() as f32;
-    let mean: [f32; 3] = std::array::from_fn(|c| profile.iter().map(|s| s[c]).sum::<f32>() / n);
-    profile
-        .iter()
-        .map(|s| std::array::from_fn(|c| s[c] / (mean[c] + 1e-3) - 1.0))
-        .collect()
+/// A vertex's samples, kept from vertex to vertex by one worker.
+#[derive(Default)]
+struct Profiles {
+    /// Per facing view that sees every probe, its contrast at each probe.
+    samples: Vec<[f32; 3]>,
 }
 
-fn variance(values: impl Iterator<Item = f32> + Clone) -> f32 {
-    let n = values.clone().count().max(1) as f32;
-    let mean = values.clone().sum::<f32>() / n;
-    values.map(|v| (v - mean) * (v - mean)).sum::<f32>() / n
+/// Each channel divided by its mean along the profile, minus one.
+fn contrast_in_place(profile: &mut [[f32; 3]]) {
+    let n = profile.len() as f32;
+    let mean: [f32; 3] = std::array::from_fn(|c| profile.iter().map(|s| s[c]).sum::<f32>() / n);
+    for s in profile {
+        *s = std::array::from_fn(|c| s[c] / (mean[c] + 1e-3) - 1.0);
+    }
 }
 
 /// Sub-step position of a discrete minimum at `best` from its neighbours'
@@ -351,8 +387,10 @@ mod tests {
 
     #[test]
     fn contrast_cancels_gain() {
-        let dim = contrast(&[[0.2, 0.4, 0.6], [0.4, 0.4, 0.3]]);
-        let bright = contrast(&[[0.26, 0.52, 0.78], [0.52, 0.52, 0.39]]);
+        let mut dim = [[0.2, 0.4, 0.6], [0.4, 0.4, 0.3]];
+        let mut bright = [[0.26, 0.52, 0.78], [0.52, 0.52, 0.39]];
+        contrast_in_place(&mut dim);
+        contrast_in_place(&mut bright);
         for (a, b) in dim.iter().zip(&bright) {
             for c in 0..3 {
                 assert!((a[c] - b[c]).abs() < 0.01, "{dim:?} {bright:?}");
