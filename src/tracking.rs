@@ -221,6 +221,7 @@ mod tests {
                 refined: vec![now],
                 finest_before_sweep: None,
                 finest_before_fit: None,
+                finest_before_detail: None,
             })
         };
         assert!(sure(confidence(0.27, 0.07, 0.21)));

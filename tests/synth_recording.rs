@@ -189,6 +189,7 @@ fn ground_truth_matches_the_model() -> Result<()> {
                     q.w as f32, q.x as f32, q.y as f32, q.z as f32,
                 )),
             ),
+            off_span: None,
         };
         let expected = model.evaluate(&params);
         let recorded = truth.vertices();

@@ -134,6 +134,7 @@ fn training_checkpoints_resume_and_the_bundle_evaluates() {
             view_counts: vec![4],
             seed: 1,
             conditions: Conditions::Studio,
+            off_span_m: 0.0,
         },
     )
     .expect("evaluation");

@@ -82,6 +82,44 @@ class FaceModel:
         return cm / 100.0
 
 
+def off_span_displacement(model, rms_m, rng):
+    """A head displacement (metres, model frame) that no identity, expression,
+    rigid motion or scale of the model explains over the face region: smooth
+    Gaussian bumps along the neutral skin's normals (face, head and neck),
+    their least-squares fit by all of those subtracted from the whole head,
+    scaled to `rms_m` root mean square over the face."""
+    skin = 11248  # face + head and neck: the model's first two vertex groups
+    neutral = model.neutral / 100.0
+    triangles = np.array([[c[0] for c in tri] for group in model.groups.values() for tri in group])
+    a, b, c = (neutral[triangles[:, k]] for k in range(3))
+    face_normals = np.cross(b - a, c - a)
+    normals = np.zeros_like(neutral)
+    for k in range(3):
+        np.add.at(normals, triangles[:, k], face_normals)
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    height = np.zeros(len(neutral))
+    for _ in range(16):
+        centre = neutral[rng.integers(FACE_VERTICES)]
+        radius = rng.uniform(0.012, 0.025)
+        amplitude = rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 1.0)
+        height[:skin] += amplitude * np.exp(-np.sum((neutral[:skin] - centre) ** 2, axis=1) / (2 * radius ** 2))
+    displacement = normals * height[:, None]
+    arm = neutral - neutral[:FACE_VERTICES].mean(axis=0)
+    columns = [*(model.identity / 100.0), *(model.expression / 100.0)]
+    for axis in np.eye(3):
+        columns.append(np.broadcast_to(axis, neutral.shape))
+        columns.append(np.cross(axis, arm))
+    columns.append(arm)
+    basis = np.stack([col.reshape(-1) for col in columns], axis=1).astype(np.float64)
+    rows = 3 * FACE_VERTICES
+    for _ in range(2):
+        flat = displacement.reshape(-1).astype(np.float64)
+        coefficients = np.linalg.lstsq(basis[:rows], flat[:rows], rcond=None)[0]
+        displacement = (flat - basis @ coefficients).reshape(neutral.shape)
+    rms = np.sqrt(np.mean(np.sum(displacement[:FACE_VERTICES] ** 2, axis=1)))
+    return (displacement * (rms_m / rms)).astype(np.float32)
+
+
 # --- what is sampled per recording ----------------------------------------
 
 def expression_track(model, frames, rng):
@@ -436,6 +474,8 @@ def main():
     parser.add_argument("--yaw-deg", type=float, default=60.0, help="cameras from -yaw to +yaw")
     parser.add_argument("--spp", type=int, default=32, help="samples per pixel")
     parser.add_argument("--identity-scale", type=float, default=0.8, help="identity ~ N(0, 1)·scale")
+    parser.add_argument("--off-span-mm", type=float, default=0.0,
+                        help="displace the face off the model's span by this RMS over the face, mm")
     parser.add_argument("--backdrop", choices=["random", *BACKDROPS], default="random")
     parser.add_argument("--jpeg-quality", type=int, nargs=2, default=[90, 97])
     parser.add_argument("--out", required=True, type=pathlib.Path)
@@ -447,6 +487,8 @@ def main():
     expressions = expression_track(model, args.frames, rng)
     poses = head_poses(args.frames, rng)
     cameras = rig(args.cameras, rng, args)
+    off_span = (off_span_displacement(model, args.off_span_mm / 1000.0, rng)
+                if args.off_span_mm > 0 else 0.0)
     start_ns = 1_766_000_000_000_000_000 + args.seed * 1_000_000_000
     frames = []
     with tempfile.TemporaryDirectory() as workdir:
@@ -454,7 +496,7 @@ def main():
         for k in range(args.frames):
             started = time.monotonic()
             R, t = poses[k]
-            world = model.vertices_m(identity, expressions[k]) @ R.T + t
+            world = (model.vertices_m(identity, expressions[k]) + off_span) @ R.T + t
             landmarks = world[model.landmarks]
             jpegs = {camera[0]: developed(renderer.render(world, camera),
                                           face_box(camera, landmarks, args.width, args.height), rng, args)

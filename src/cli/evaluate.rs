@@ -27,6 +27,11 @@ pub struct EvalArgs {
     /// fixed lighting) or randomised (as training's randomised samples).
     #[arg(long, default_value = "studio")]
     conditions: tofu_rig::train::data::Conditions,
+    /// Displace every held-out face off the face model's span by this much
+    /// (root mean square over the face, mm): smooth bumps no identity,
+    /// expression, rigid motion or scale of the model explains.
+    #[arg(long, default_value_t = 0.0)]
+    off_span_mm: f32,
     #[command(flatten)]
     report: ReportArgs,
     /// PNG of the cumulative level-0 v2v error curves (full face), one per view count.
@@ -67,6 +72,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         view_counts: args.views.clone(),
         seed: args.seed,
         conditions: args.conditions,
+        off_span_m: args.off_span_mm.max(0.0) / 1000.0,
     };
     let started = Instant::now();
     let evaluation = evaluate(&model, &rig, &bundle, &settings)?;

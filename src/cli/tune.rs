@@ -5,11 +5,11 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::bail;
+use anyhow::{Context, bail};
 use clap::Args;
 use tofu_rig::model::bundle::ModelBundle;
 use tofu_rig::model::config::DenseColour;
-use tofu_rig::model::config::DepthWeighting;
+use tofu_rig::model::config::{DepthWeighting, SurfaceDetail};
 use tofu_rig::report::RunInfo;
 use tofu_rig::rig::Rig;
 use tofu_rig::synth::FaceModel;
@@ -364,6 +364,22 @@ pub struct ConfigureArgs {
     /// Stop the passes once one moved the mesh by less than this (median), mm.
     #[arg(long, value_name = "MM")]
     surface_settled_mm: Option<f64>,
+    /// Rounds of the free-form detail after the last pass (the fitted
+    /// surface moved along its normals where the views are sure it lies off
+    /// the prior's span); 0 = none.
+    #[arg(long)]
+    surface_detail_rounds: Option<usize>,
+    /// The detail's smoothness: weight of an offset difference across a mesh
+    /// edge against a miss of a fully trusted sweep minimum.
+    #[arg(long, default_value_t = 4.0)]
+    surface_detail_smoothness: f32,
+    /// The detail's largest offset from the fitted surface, mm.
+    #[arg(long, value_name = "MM", default_value_t = 3.0)]
+    surface_detail_max_mm: f64,
+    /// The sweep minimum depths over which a vertex's minimum goes from not
+    /// counting to counting fully in the detail, ZERO:FULL.
+    #[arg(long, value_name = "ZERO:FULL", default_value = "0.5:0.8")]
+    surface_detail_depths: String,
 }
 
 fn parse_size(text: &str) -> Result<(u32, u32), String> {
@@ -393,9 +409,29 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
     if let Some(mm) = args.surface_settled_mm {
         config.surface_settled = (mm / 1000.0 / config.metres_per_unit) as f32;
     }
+    if let Some(rounds) = args.surface_detail_rounds {
+        config.surface_detail = match rounds {
+            0 => None,
+            rounds => Some(SurfaceDetail {
+                rounds,
+                smoothness: args.surface_detail_smoothness,
+                depth_weighting: DepthWeighting::parse_option(&args.surface_detail_depths)
+                    .map_err(|e| anyhow::anyhow!("--surface-detail-depths: {e}"))?
+                    .context("--surface-detail-depths: the detail needs ZERO:FULL")?,
+                max_offset: (args.surface_detail_max_mm / 1000.0 / config.metres_per_unit) as f32,
+            }),
+        };
+    }
     config
         .check()
         .map_err(|problem| anyhow::anyhow!("{}: {problem}", args.model.model.display()))?;
+    if let Some(detail) = &config.surface_detail {
+        detail
+            .check(config.surface_sweep.is_some())
+            .map_err(|problem| {
+                anyhow::anyhow!("{}: surface detail: {problem}", args.model.model.display())
+            })?;
+    }
     bundle.save(&args.out)?;
     let config = &bundle.config;
     let views = match config.view_scale {
@@ -405,11 +441,23 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
         ),
         None => format!("views resized by {}", config.input_scale),
     };
+    let mm = |units: f32| units as f64 * config.metres_per_unit * 1000.0;
+    let detail = match &config.surface_detail {
+        Some(d) => format!(
+            "; then {} round(s) of free-form detail (smoothness {}, at most {:.1} mm, minima counting from depth {} to {})",
+            d.rounds,
+            d.smoothness,
+            mm(d.max_offset),
+            d.depth_weighting.zero_at,
+            d.depth_weighting.full_at
+        ),
+        None => String::new(),
+    };
     println!(
-        "wrote {}: {views}; up to {} pass(es) of the surface sweep and fit, the last once one moves the mesh less than {:.2} mm",
+        "wrote {}: {views}; up to {} pass(es) of the surface sweep and fit, the last once one moves the mesh less than {:.2} mm{detail}",
         args.out.display(),
         config.surface_passes,
-        config.surface_settled as f64 * config.metres_per_unit * 1000.0
+        mm(config.surface_settled)
     );
     Ok(())
 }

@@ -135,6 +135,9 @@ pub struct EvalSettings {
     /// Capture conditions of the held-out sets (studio: the conditions the
     /// reports compare over time; randomised: shifted rigs and lighting).
     pub conditions: Conditions,
+    /// Faces displaced off the face model's span by this root mean square
+    /// over the face, metres (0: the model's own faces).
+    pub off_span_m: f32,
 }
 
 /// Evaluates `bundle` on the held-out synthetic set rendered on `rig`.
@@ -148,7 +151,8 @@ pub fn evaluate(
     let config = &bundle.config;
     let tofu = Tofu::for_rig(bundle, rig, &device)?;
     let source = SampleSource::new(model, rig, 1..=EVAL_SUBJECTS, config.metres_per_unit)
-        .under(settings.conditions);
+        .under(settings.conditions)
+        .off_span(settings.off_span_m);
     let mm_per_unit = config.metres_per_unit * 1000.0;
     let hierarchy = &bundle.hierarchy;
     let template_ids: Vec<&Vec<u32>> = hierarchy
@@ -174,9 +178,9 @@ pub fn evaluate(
         // The same for refined levels before their refinement (upsampled only).
         let mut unrefined = vec![[Vec::new(), Vec::new()]; hierarchy.levels.len()];
         let mut s2m = [Vec::new(), Vec::new()];
-        // Level 0 before the surface sweep and before the surface fit:
-        // [stage][v2v, s2m][region].
-        let mut before_stage = vec![[[Vec::new(), Vec::new()], [Vec::new(), Vec::new()]]; 2];
+        // Level 0 before the surface sweep, the surface fit and the
+        // surface detail: [stage][v2v, s2m][region].
+        let mut before_stage = vec![[[Vec::new(), Vec::new()], [Vec::new(), Vec::new()]]; 3];
         let mut landmarks = Vec::new();
         for _ in 0..settings.frames {
             let sample = source.sample(views, &mut rng);
@@ -193,6 +197,7 @@ pub fn evaluate(
             let stages = [
                 &reconstruction.finest_before_sweep,
                 &reconstruction.finest_before_fit,
+                &reconstruction.finest_before_detail,
             ];
             for (stage, before) in stages.into_iter().enumerate() {
                 let Some(before) = before else { continue };
@@ -243,7 +248,10 @@ pub fn evaluate(
                 region,
                 stats: Stats::of(std::mem::take(&mut s2m[r])),
             });
-            for (stage, name) in ["surface sweep", "surface fit"].iter().enumerate() {
+            for (stage, name) in ["surface sweep", "surface fit", "surface detail"]
+                .iter()
+                .enumerate()
+            {
                 for (m, metric) in ["level 0 v2v", "level 0 s2m"].iter().enumerate() {
                     let values = &mut before_stage[stage][m][r];
                     if !values.is_empty() {
@@ -399,13 +407,21 @@ pub fn report(
 ) -> String {
     let frame_sets = settings.frames * settings.view_counts.len();
     format!(
-        "# Evaluation of {}\n\nCommand: `{}`\n\nHeld-out synthetic set: {} frame sets per view count, rig {}, subjects 1–{} (training uses seeds ≥ {}), pose seed {}. {} frame sets reconstructed in {:.1} s ({:.2} s each, CPU).\n\n{}{}",
+        "# Evaluation of {}\n\nCommand: `{}`\n\nHeld-out synthetic set: {} frame sets per view count, rig {}, subjects 1–{} (training uses seeds ≥ {}){}, pose seed {}. {} frame sets reconstructed in {:.1} s ({:.2} s each, CPU).\n\n{}{}",
         run.model,
         run.command,
         settings.frames,
         run.rig,
         EVAL_SUBJECTS,
         crate::train::data::TRAINING_SEED_BASE,
+        if settings.off_span_m > 0.0 {
+            format!(
+                ", every face displaced off the face model's span by {:.1} mm RMS",
+                settings.off_span_m * 1000.0
+            )
+        } else {
+            String::new()
+        },
         settings.seed,
         frame_sets,
         run.seconds,

@@ -201,6 +201,11 @@ impl ModelBundle {
             fit.check()
                 .map_err(|e| fail(format!("`{CONFIG_KEY}` surface_fit: {e}")))?;
         }
+        if let Some(detail) = &config.surface_detail {
+            detail
+                .check(config.surface_sweep.is_some())
+                .map_err(|e| fail(format!("`{CONFIG_KEY}` surface_detail: {e}")))?;
+        }
         let all = candle_core::safetensors::load_buffer(bytes, device)
             .map_err(|e| fail(e.to_string()))?;
         for (name, tensor) in &all {

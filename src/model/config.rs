@@ -75,6 +75,11 @@ pub struct ModelConfig {
     /// (median over its vertices, model world units); 0 = every pass runs.
     #[serde(default)]
     pub surface_settled: f32,
+    /// Free-form detail after the last pass: the fitted surface moved along
+    /// its normals where the views are sure it lies off the prior's span;
+    /// `None` in bundles that predate it (the output stays in the span).
+    #[serde(default)]
+    pub surface_detail: Option<SurfaceDetail>,
     /// Every view resampled to one image scale at the capture volume before
     /// the feature net, instead of resized by `input_scale`; `None` in
     /// bundles that predate it.
@@ -219,6 +224,7 @@ impl ModelConfig {
             surface_fit: None,
             surface_passes: 1,
             surface_settled: 0.0,
+            surface_detail: None,
             view_scale: None,
         }
     }
@@ -252,6 +258,7 @@ impl ModelConfig {
             surface_fit: None,
             surface_passes: 1,
             surface_settled: 0.0,
+            surface_detail: None,
             view_scale: None,
         }
     }
@@ -356,6 +363,23 @@ pub struct SurfaceSweep {
     /// A view counts for a vertex where the cosine between the normal and
     /// the direction to the camera is at least this.
     pub min_facing: f32,
+}
+
+/// Free-form detail over the fitted finest surface (model world units):
+/// per round, every vertex's sweep minimum along the fitted normal,
+/// trusted by its depth, the offsets as smooth as `smoothness` asks.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SurfaceDetail {
+    /// Rounds of measuring the minima and solving for the offsets.
+    pub rounds: usize,
+    /// Weight of a unit difference of offset across one mesh edge against
+    /// a unit miss of a fully trusted minimum: larger is smoother.
+    pub smoothness: f32,
+    /// How much a vertex's minimum counts by its depth.
+    pub depth_weighting: DepthWeighting,
+    /// Largest offset from the fitted surface: detail the prior misses,
+    /// not another surface.
+    pub max_offset: f32,
 }
 
 /// How the finest surface is fitted. Distances in model units.

@@ -11,8 +11,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::bundle::ModelBundle;
-use super::config::SurfaceSweep;
-use super::config::{DenseColour, ModelConfig};
+use super::config::{DenseColour, ModelConfig, SurfaceDetail, SurfaceSweep};
 use super::feature_net::FeatureNet;
 use super::global::{GlobalStage, random_rotation};
 use super::local::LocalStage;
@@ -51,6 +50,9 @@ pub struct Tofu {
     /// A pass that moved the finest level less than this (median, world
     /// units) is the last.
     surface_settled: f32,
+    /// Moves the fitted finest level off the prior's span where the views
+    /// are sure, when configured.
+    surface_detail: Option<SurfaceDetail>,
     /// Triangles of the finest level (for its normals).
     finest_faces: Vec<[u32; 3]>,
 }
@@ -158,6 +160,7 @@ impl Tofu {
             surface_fit: None,
             surface_passes: config.surface_passes.max(1),
             surface_settled: config.surface_settled,
+            surface_detail: config.surface_detail,
             finest_faces: hierarchy.levels[0].faces.clone(),
         })
     }
@@ -190,6 +193,7 @@ impl Tofu {
 
     /// Per-view features of both stages (the same net's when shared).
     pub fn features(&self, inputs: &Tensor) -> Result<(Tensor, Tensor)> {
+        let _span = tracing::debug_span!("feature_nets").entered();
         let global = self.global_features.forward(inputs)?;
         let dense = match &self.dense_features {
             Some(net) => net.forward(inputs)?,
@@ -200,6 +204,7 @@ impl Tofu {
 
     /// Per-view features of the local stage alone.
     fn dense_features(&self, inputs: &Tensor) -> Result<Tensor> {
+        let _span = tracing::debug_span!("feature_nets").entered();
         let net = self
             .dense_features
             .as_ref()
@@ -263,6 +268,8 @@ impl Tofu {
     /// averaged over its grids ([`ModelConfig::global_rotations`]), then the
     /// shape prior fitted to them if the bundle has one.
     fn coarsest_points(&self, features: &Tensor, projections: &Tensor) -> Result<Tensor> {
+        let grids = 1 + self.global_rotations.len();
+        let _span = tracing::debug_span!("global_stage", grids).entered();
         let mut sum = self.global.predict(features, projections)?;
         for rotation in &self.global_rotations {
             sum = (sum
@@ -334,6 +341,13 @@ impl Tofu {
                 break;
             }
         }
+        if let (Some(detail), Some(sweep)) = (&self.surface_detail, &self.surface_sweep) {
+            let fitted = reconstruction.levels[0].clone();
+            reconstruction.levels[0] = tracing::debug_span!("surface_detail").in_scope(|| {
+                detail.refine(sweep, inputs, projections, &fitted, &self.finest_faces)
+            })?;
+            reconstruction.finest_before_detail = Some(fitted);
+        }
         reconstruction.finest_before_sweep = Some(unswept);
         Ok(())
     }
@@ -349,16 +363,20 @@ impl Tofu {
             return Ok(());
         };
         let start = reconstruction.levels[0].clone();
-        let swept = sweep.refine(inputs, projections, &start, &self.finest_faces)?;
+        let swept = tracing::debug_span!("surface_sweep")
+            .in_scope(|| sweep.refine(inputs, projections, &start, &self.finest_faces))?;
         reconstruction.levels[0] = match &self.surface_fit {
             Some(fit) => {
                 let swept_points = super::tensor_points(&swept)?;
                 let depths = if fit.weighs_depths() {
+                    let _span = tracing::debug_span!("minimum_depths").entered();
                     sweep.minimum_depths(inputs, projections, &swept_points, &self.finest_faces)?
                 } else {
                     Vec::new()
                 };
-                let fitted = fit.fit(&swept_points, &depths, &self.upsampler, swept.device())?;
+                let fitted = tracing::debug_span!("surface_fit").in_scope(|| {
+                    fit.fit(&swept_points, &depths, &self.upsampler, swept.device())
+                })?;
                 reconstruction.finest_before_fit = Some(swept);
                 match fit.resweep(sweep) {
                     Some(resweep) => {
@@ -393,9 +411,11 @@ impl Tofu {
                 current = self.upsampler.upsample(&current, l)?;
             }
             if refined.len() < refined_levels {
+                let _span = tracing::debug_span!("local_stage", level = l).entered();
                 let refinement = self
                     .local
                     .refine(dense_features, projections, &current, l)?;
+                let _span = tracing::debug_span!("view_disagreement").entered();
                 refined.push(LevelConfidence {
                     level: l,
                     spread: refinement.spread,
@@ -421,6 +441,7 @@ impl Tofu {
             refined,
             finest_before_sweep: None,
             finest_before_fit: None,
+            finest_before_detail: None,
         })
     }
 }
@@ -461,6 +482,9 @@ pub struct Reconstruction {
     /// The finest level as swept, before the surface fit replaced it
     /// (`None` without a fit).
     pub finest_before_fit: Option<Tensor>,
+    /// The finest level as fitted, before the free-form detail moved it
+    /// (`None` without the detail).
+    pub finest_before_detail: Option<Tensor>,
 }
 
 /// How sure the local stage was on one level (means over its vertices,

@@ -210,8 +210,9 @@ impl Reconstructor {
 
     /// The finest level after each stage but the last, metres: the coarsest
     /// level upsampled to the finest unrefined (`global stage`), the
-    /// finest before the sweep (`local stages`) and before the fit
-    /// (`surface sweep`), those the model ran.
+    /// finest before the sweep (`local stages`), before the fit
+    /// (`surface sweep`) and before the detail (`surface fit`), those the
+    /// model ran.
     fn stage_meshes(&self, reconstruction: &Reconstruction) -> Result<Vec<StageMesh>> {
         let coarsest = reconstruction.levels.len() - 1;
         let mut global = reconstruction.levels[coarsest].clone();
@@ -222,6 +223,7 @@ impl Reconstructor {
             ("global stage", Some(&global)),
             ("local stages", reconstruction.finest_before_sweep.as_ref()),
             ("surface sweep", reconstruction.finest_before_fit.as_ref()),
+            ("surface fit", reconstruction.finest_before_detail.as_ref()),
         ];
         stages
             .into_iter()

@@ -11,6 +11,7 @@
 
 use std::ops::Range;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use half::f16;
 use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
@@ -88,6 +89,10 @@ pub struct FaceParams {
     pub gaze_rad: [f32; 2],
     /// Head frame (the model's: y up, face along +z, metres) → world.
     pub world_from_head: Isometry3<f32>,
+    /// A displacement of every head vertex (metres, head frame) added to
+    /// the model's shapes: a face off the model's span
+    /// ([`super::off_span`]); `None` for the model's own faces.
+    pub off_span: Option<Arc<[Vector3<f32>]>>,
 }
 
 impl FaceParams {
@@ -98,6 +103,7 @@ impl FaceParams {
             expression: vec![0.0; EXPRESSION_COUNT],
             gaze_rad: [0.0; 2],
             world_from_head: Isometry3::identity(),
+            off_span: None,
         }
     }
 }
@@ -281,6 +287,11 @@ impl FaceModel {
                 for (v, d) in vertices.iter_mut().zip(delta) {
                     *v += d * weight;
                 }
+            }
+        }
+        if let Some(off_span) = &params.off_span {
+            for (v, d) in vertices.iter_mut().zip(off_span.iter()) {
+                *v += d;
             }
         }
         vertices

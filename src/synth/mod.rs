@@ -5,12 +5,15 @@ pub mod appearance;
 pub mod conditions;
 pub mod face_model;
 pub mod faults;
+pub mod off_span;
 pub mod record;
 pub mod render;
 pub mod sample;
 pub mod sequence;
 
-use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use std::sync::Arc;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -28,6 +31,9 @@ pub struct Subject {
     pub identity: Vec<f32>,
     /// Albedo and eye colour.
     pub appearance: Appearance,
+    /// Where the subject's face leaves the model's span
+    /// ([`off_span::off_span_displacement`]); `None` inside it.
+    pub off_span: Option<Arc<[Vector3<f32>]>>,
 }
 
 impl Subject {
@@ -44,9 +50,25 @@ impl Subject {
         Subject {
             identity,
             appearance,
+            off_span: None,
+        }
+    }
+
+    /// This subject (of `seed`) with its face displaced off the model's
+    /// span by `rms_m` (root mean square over the face region); the same
+    /// seed gives the same displacement.
+    pub fn off_span(self, model: &FaceModel, seed: u64, rms_m: f32) -> Subject {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ OFF_SPAN_SEED);
+        let displacement = off_span::off_span_displacement(model, rms_m, &mut rng);
+        Subject {
+            off_span: Some(displacement.into()),
+            ..self
         }
     }
 }
+
+/// Mixed into a subject's seed for its off-span displacement.
+const OFF_SPAN_SEED: u64 = 0x0ff5_9a11;
 
 /// A random face pose of `subject` for one still frame: sampled expression,
 /// gaze, and a small head rotation (±15° yaw, ±10° pitch, ±5° roll) and shift
@@ -65,6 +87,7 @@ pub fn sample_still(model: &FaceModel, subject: &Subject, rng: &mut impl Rng) ->
             Translation3::new(shift(), shift(), shift()),
             UnitQuaternion::from_euler_angles(pitch, yaw, roll),
         ),
+        off_span: subject.off_span.clone(),
     }
 }
 

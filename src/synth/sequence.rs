@@ -57,6 +57,7 @@ pub fn performance(
                 expression,
                 gaze_rad: gaze_at(&saccades, t),
                 world_from_head: head.at(t),
+                off_span: subject.off_span.clone(),
             }
         })
         .collect()

@@ -78,6 +78,7 @@ impl std::str::FromStr for Conditions {
 pub struct SampleSource<'a> {
     model: &'a FaceModel,
     rig: &'a Rig,
+    seeds: Vec<u64>,
     subjects: Vec<Subject>,
     metres_per_unit: f64,
     conditions: Conditions,
@@ -91,16 +92,32 @@ impl<'a> SampleSource<'a> {
         seeds: impl IntoIterator<Item = u64>,
         metres_per_unit: f64,
     ) -> SampleSource<'a> {
+        let seeds: Vec<u64> = seeds.into_iter().collect();
         SampleSource {
             model,
             rig,
             subjects: seeds
-                .into_iter()
-                .map(|seed| Subject::sample(model, seed))
+                .iter()
+                .map(|&seed| Subject::sample(model, seed))
                 .collect(),
+            seeds,
             metres_per_unit,
             conditions: Conditions::Studio,
         }
+    }
+
+    /// The same source with every subject's face displaced off the face
+    /// model's span by `rms_m` ([`Subject::off_span`]; 0 leaves them in it).
+    pub fn off_span(mut self, rms_m: f32) -> SampleSource<'a> {
+        if rms_m > 0.0 {
+            let model = self.model;
+            self.subjects = std::mem::take(&mut self.subjects)
+                .into_iter()
+                .zip(&self.seeds)
+                .map(|(subject, &seed)| subject.off_span(model, seed, rms_m))
+                .collect();
+        }
+        self
     }
 
     /// The same source rendering under `conditions`.

@@ -1,8 +1,10 @@
 //! Classical refinement around the networks: the coarsest level's shape
 //! prior, the finest level's photometric surface sweep along the normals,
-//! and the surface fit of a finer level's prior to the swept surface.
+//! the surface fit of a finer level's prior to the swept surface, and the
+//! free-form detail that follows the views off the fit's span.
 
 pub mod shape_prior;
+pub mod surface_detail;
 pub mod surface_fit;
 pub mod surface_sweep;
 

@@ -50,7 +50,7 @@ impl DepthWeighting {
         })
     }
 
-    fn check(&self) -> std::result::Result<(), RefineSettingsError> {
+    pub(super) fn check(&self) -> std::result::Result<(), RefineSettingsError> {
         if !(0.0..1.0).contains(&self.zero_at)
             || !(self.zero_at < self.full_at && self.full_at <= 1.0)
         {

@@ -130,6 +130,23 @@ impl SurfaceSweep {
             .collect())
     }
 
+    /// Per vertex of `points` (with `normals`; one-rings `neighbours`), the
+    /// offset of its pooled cost minimum along its normal and that
+    /// minimum's [`minimum_depth`]; `None` where fewer than two views see
+    /// it.
+    pub(super) fn minima(
+        &self,
+        views: &[ViewImage],
+        points: &[Point3<f32>],
+        normals: &[Vector3<f32>],
+        neighbours: &[Vec<u32>],
+    ) -> Vec<Option<(f32, f32)>> {
+        self.pooled_costs(views, points, normals, neighbours)
+            .iter()
+            .map(|c| c.as_deref().map(|c| (self.minimum(c), minimum_depth(c))))
+            .collect()
+    }
+
     /// Every vertex's cost profile along its normal, pooled.
     fn pooled_costs(
         &self,
@@ -331,7 +348,7 @@ fn parabola_vertex(costs: &[f32], best: usize) -> f32 {
 }
 
 /// Per vertex, the vertices it shares a triangle with.
-fn neighbours(vertex_count: usize, faces: &[[u32; 3]]) -> Vec<Vec<u32>> {
+pub(super) fn neighbours(vertex_count: usize, faces: &[[u32; 3]]) -> Vec<Vec<u32>> {
     let mut neighbours = vec![Vec::new(); vertex_count];
     for face in faces {
         for (i, &v) in face.iter().enumerate() {

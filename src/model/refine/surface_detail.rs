@@ -1,0 +1,260 @@
+//! Free-form detail over the fitted finest surface. The fit keeps the
+//! surface in its prior's span, a face the training faces can make; no real
+//! face is one, so where the views are sure the skin lies off the fitted
+//! surface, the surface follows them. Per round: every vertex's sweep
+//! minimum along the fitted surface's normal and how deep it is; then the
+//! offsets that meet those minima, each trusted by its depth, as smooth as
+//! the settings ask over the mesh's edges (a membrane), held to the fitted
+//! surface where nothing is sure. Vertices move along the fitted normals
+//! only: where they sit on the skin stays the fit's.
+
+use candle_core::{Result, Tensor};
+use nalgebra::{Point3, Vector3};
+
+use super::RefineSettingsError;
+use super::surface_sweep::neighbours;
+use crate::mesh::vertex_normals;
+use crate::model::config::{SurfaceDetail, SurfaceSweep};
+use crate::model::tensor_points;
+use crate::model::view_image::ViewImage;
+
+/// Pull of every offset towards the fitted surface, against a fully
+/// trusted minimum: keeps vertices that no view is sure of, and patches of
+/// them, on the fit.
+const ANCHOR: f64 = 1e-3;
+/// Conjugate-gradient iterations at most, and the relative residual that
+/// ends them.
+const SOLVER_ITERATIONS: usize = 300;
+const SOLVER_TOLERANCE: f64 = 1e-5;
+
+impl SurfaceDetail {
+    /// Settings the detail can run with on a bundle (`has_sweep`: whether
+    /// it has the surface sweep whose minima it follows).
+    pub fn check(&self, has_sweep: bool) -> std::result::Result<(), RefineSettingsError> {
+        let out_of_range = |setting, value: f32, expected| RefineSettingsError::OutOfRange {
+            setting,
+            value: f64::from(value),
+            expected,
+        };
+        if !has_sweep {
+            return Err(out_of_range(
+                "surface_sweep",
+                0.0,
+                "configured (the detail follows its minima)",
+            ));
+        }
+        if self.rounds == 0 {
+            return Err(out_of_range("rounds", 0.0, "at least 1"));
+        }
+        if !(self.smoothness.is_finite() && self.smoothness >= 0.0) {
+            return Err(out_of_range(
+                "smoothness",
+                self.smoothness,
+                "a non-negative weight",
+            ));
+        }
+        if !(self.max_offset.is_finite() && self.max_offset > 0.0) {
+            return Err(out_of_range(
+                "max_offset",
+                self.max_offset,
+                "a positive length",
+            ));
+        }
+        self.depth_weighting.check()
+    }
+
+    /// The finest level `fitted` (N, 3; mesh `faces`) moved along its
+    /// normals onto where `sweep` finds the views of `inputs` (V, 3, H, W)
+    /// and `projections` (V, 3, 4) agree, where they are sure.
+    pub fn refine(
+        &self,
+        sweep: &SurfaceSweep,
+        inputs: &Tensor,
+        projections: &Tensor,
+        fitted: &Tensor,
+        faces: &[[u32; 3]],
+    ) -> Result<Tensor> {
+        let views = ViewImage::all(inputs, projections)?;
+        let base = tensor_points(fitted)?;
+        let normals = vertex_normals(&base, faces);
+        let ring = neighbours(base.len(), faces);
+        let mut offsets = vec![0f32; base.len()];
+        for _ in 0..self.rounds {
+            let current = displaced(&base, &normals, &offsets);
+            let (targets, weights): (Vec<f32>, Vec<f32>) = sweep
+                .minima(&views, &current, &normals, &ring)
+                .iter()
+                .zip(&offsets)
+                .map(|(minimum, offset)| match minimum {
+                    Some((step, depth)) => {
+                        (offset + step, self.depth_weighting.weight(Some(*depth)))
+                    }
+                    None => (0.0, 0.0),
+                })
+                .unzip();
+            offsets = smooth_offsets(&targets, &weights, &ring, self.smoothness)
+                .into_iter()
+                .map(|d| d.clamp(-self.max_offset, self.max_offset))
+                .collect();
+        }
+        let moved = displaced(&base, &normals, &offsets);
+        let flat: Vec<f32> = moved.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
+        Tensor::from_vec(flat, (moved.len(), 3), fitted.device())
+    }
+}
+
+/// `points` moved by `offsets` along `normals`.
+fn displaced(
+    points: &[Point3<f32>],
+    normals: &[Vector3<f32>],
+    offsets: &[f32],
+) -> Vec<Point3<f32>> {
+    points
+        .iter()
+        .zip(normals)
+        .zip(offsets)
+        .map(|((p, n), d)| p + n * *d)
+        .collect()
+}
+
+/// The offsets x minimising Σᵢ wᵢ (xᵢ − tᵢ)² + λ Σ over edges (xᵢ − xⱼ)²
+/// + ε Σᵢ xᵢ² (`targets` t, `weights` w, one-rings `ring`, `smoothness` λ,
+/// [`ANCHOR`] ε): the symmetric positive definite system
+/// (W + εI + λL) x = W t, L the graph Laplacian, by Jacobi-preconditioned
+/// conjugate gradients.
+fn smooth_offsets(
+    targets: &[f32],
+    weights: &[f32],
+    ring: &[Vec<u32>],
+    smoothness: f32,
+) -> Vec<f32> {
+    let n = targets.len();
+    let lambda = f64::from(smoothness);
+    let diagonal: Vec<f64> = (0..n)
+        .map(|i| f64::from(weights[i]) + ANCHOR + lambda * ring[i].len() as f64)
+        .collect();
+    let apply = |x: &[f64], out: &mut [f64]| {
+        for i in 0..n {
+            let neighbours: f64 = ring[i].iter().map(|&j| x[j as usize]).sum();
+            out[i] = diagonal[i] * x[i] - lambda * neighbours;
+        }
+    };
+    let rhs: Vec<f64> = (0..n)
+        .map(|i| f64::from(weights[i]) * f64::from(targets[i]))
+        .collect();
+    let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+    let mut x = vec![0f64; n];
+    let mut residual = rhs.clone();
+    let mut preconditioned: Vec<f64> = residual.iter().zip(&diagonal).map(|(r, d)| r / d).collect();
+    let mut direction = preconditioned.clone();
+    let mut product = vec![0f64; n];
+    let mut rho = dot(&residual, &preconditioned);
+    let stop = SOLVER_TOLERANCE * dot(&rhs, &rhs).sqrt();
+    for _ in 0..SOLVER_ITERATIONS {
+        if dot(&residual, &residual).sqrt() <= stop {
+            break;
+        }
+        apply(&direction, &mut product);
+        let curvature = dot(&direction, &product);
+        if curvature <= 0.0 {
+            break;
+        }
+        let step = rho / curvature;
+        for i in 0..n {
+            x[i] += step * direction[i];
+            residual[i] -= step * product[i];
+            preconditioned[i] = residual[i] / diagonal[i];
+        }
+        let next = dot(&residual, &preconditioned);
+        let beta = next / rho;
+        rho = next;
+        for i in 0..n {
+            direction[i] = preconditioned[i] + beta * direction[i];
+        }
+    }
+    x.into_iter().map(|v| v as f32).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::config::DepthWeighting;
+
+    /// A strip of `n` vertices, each joined to the next.
+    fn chain(n: usize) -> Vec<Vec<u32>> {
+        (0..n)
+            .map(|i| {
+                [i.checked_sub(1), (i + 1 < n).then_some(i + 1)]
+                    .into_iter()
+                    .flatten()
+                    .map(|j| j as u32)
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn trusted_minima_are_met_and_the_rest_filled_in_smoothly() {
+        let ring = chain(5);
+        // Ends sure at 1 and 3, the middle unsure.
+        let targets = [1.0, 0.0, 0.0, 0.0, 3.0];
+        let weights = [1.0, 0.0, 0.0, 0.0, 1.0];
+        let stiff = smooth_offsets(&targets, &weights, &ring, 0.05);
+        assert!(
+            (stiff[0] - 1.0).abs() < 0.05 && (stiff[4] - 3.0).abs() < 0.05,
+            "{stiff:?}"
+        );
+        // Between them a membrane: a straight line.
+        for (i, x) in stiff.iter().enumerate() {
+            assert!((x - (1.0 + 0.5 * i as f32)).abs() < 0.1, "{stiff:?}");
+        }
+        // Without any trust the surface stays where it was.
+        let none = smooth_offsets(&targets, &[0.0; 5], &ring, 1.0);
+        assert!(none.iter().all(|x| x.abs() < 1e-6), "{none:?}");
+        // Smoothness averages a lone outlier away.
+        let spike = smooth_offsets(&[0.0, 0.0, 2.0, 0.0, 0.0], &[1.0; 5], &ring, 4.0);
+        assert!(spike[2] < 1.0 && spike[2] > 0.0, "{spike:?}");
+    }
+
+    #[test]
+    fn settings_are_checked() {
+        let detail = SurfaceDetail {
+            rounds: 2,
+            smoothness: 4.0,
+            depth_weighting: DepthWeighting {
+                zero_at: 0.5,
+                full_at: 0.8,
+            },
+            max_offset: 0.3,
+        };
+        assert!(detail.check(true).is_ok());
+        assert!(
+            detail.check(false).is_err(),
+            "nothing to follow without a sweep"
+        );
+        assert!(
+            SurfaceDetail {
+                rounds: 0,
+                ..detail
+            }
+            .check(true)
+            .is_err()
+        );
+        assert!(
+            SurfaceDetail {
+                max_offset: f32::NAN,
+                ..detail
+            }
+            .check(true)
+            .is_err()
+        );
+        assert!(
+            SurfaceDetail {
+                smoothness: -1.0,
+                ..detail
+            }
+            .check(true)
+            .is_err()
+        );
+    }
+}
