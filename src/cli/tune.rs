@@ -364,19 +364,22 @@ pub struct ConfigureArgs {
     /// Stop the passes once one moved the mesh by less than this (median), mm.
     #[arg(long, value_name = "MM")]
     surface_settled_mm: Option<f64>,
-    /// Rounds of the free-form detail after the last pass (the fitted
-    /// surface moved along its normals where the views are sure it lies off
-    /// the prior's span); 0 = none.
+    /// Free-form detail after the last pass: the fitted surface moved along
+    /// its normals towards the swept surface where the sweep was sure (off
+    /// the prior's span), with the settings below.
+    #[arg(long, conflicts_with = "no_surface_detail")]
+    surface_detail: bool,
+    /// No free-form detail: the output stays in the prior's span.
     #[arg(long)]
-    surface_detail_rounds: Option<usize>,
+    no_surface_detail: bool,
     /// The detail's smoothness: weight of an offset difference across a mesh
-    /// edge against a miss of a fully trusted sweep minimum.
+    /// edge against a miss of a fully trusted swept point.
     #[arg(long, default_value_t = 4.0)]
     surface_detail_smoothness: f32,
     /// The detail's largest offset from the fitted surface, mm.
     #[arg(long, value_name = "MM", default_value_t = 3.0)]
     surface_detail_max_mm: f64,
-    /// The sweep minimum depths over which a vertex's minimum goes from not
+    /// The sweep minimum depths over which a swept point goes from not
     /// counting to counting fully in the detail, ZERO:FULL.
     #[arg(long, value_name = "ZERO:FULL", default_value = "0.5:0.8")]
     surface_detail_depths: String,
@@ -409,18 +412,17 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
     if let Some(mm) = args.surface_settled_mm {
         config.surface_settled = (mm / 1000.0 / config.metres_per_unit) as f32;
     }
-    if let Some(rounds) = args.surface_detail_rounds {
-        config.surface_detail = match rounds {
-            0 => None,
-            rounds => Some(SurfaceDetail {
-                rounds,
-                smoothness: args.surface_detail_smoothness,
-                depth_weighting: DepthWeighting::parse_option(&args.surface_detail_depths)
-                    .map_err(|e| anyhow::anyhow!("--surface-detail-depths: {e}"))?
-                    .context("--surface-detail-depths: the detail needs ZERO:FULL")?,
-                max_offset: (args.surface_detail_max_mm / 1000.0 / config.metres_per_unit) as f32,
-            }),
-        };
+    if args.surface_detail {
+        config.surface_detail = Some(SurfaceDetail {
+            smoothness: args.surface_detail_smoothness,
+            depth_weighting: DepthWeighting::parse_option(&args.surface_detail_depths)
+                .map_err(|e| anyhow::anyhow!("--surface-detail-depths: {e}"))?
+                .context("--surface-detail-depths: the detail needs ZERO:FULL")?,
+            max_offset: (args.surface_detail_max_mm / 1000.0 / config.metres_per_unit) as f32,
+        });
+    }
+    if args.no_surface_detail {
+        config.surface_detail = None;
     }
     config
         .check()
@@ -444,8 +446,7 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
     let mm = |units: f32| units as f64 * config.metres_per_unit * 1000.0;
     let detail = match &config.surface_detail {
         Some(d) => format!(
-            "; then {} round(s) of free-form detail (smoothness {}, at most {:.1} mm, minima counting from depth {} to {})",
-            d.rounds,
+            "; then free-form detail (smoothness {}, at most {:.1} mm, swept points counting from depth {} to {})",
             d.smoothness,
             mm(d.max_offset),
             d.depth_weighting.zero_at,

@@ -366,16 +366,15 @@ pub struct SurfaceSweep {
 }
 
 /// Free-form detail over the fitted finest surface (model world units):
-/// per round, every vertex's sweep minimum along the fitted normal,
-/// trusted by its depth, the offsets as smooth as `smoothness` asks.
+/// every vertex moved along the fitted normal towards the last pass's swept
+/// surface, trusted by the depth of the sweep's minima there, the offsets
+/// as smooth as `smoothness` asks.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SurfaceDetail {
-    /// Rounds of measuring the minima and solving for the offsets.
-    pub rounds: usize,
     /// Weight of a unit difference of offset across one mesh edge against
-    /// a unit miss of a fully trusted minimum: larger is smoother.
+    /// a unit miss of a fully trusted distance: larger is smoother.
     pub smoothness: f32,
-    /// How much a vertex's minimum counts by its depth.
+    /// How much the swept surface counts by the depth of its minima.
     pub depth_weighting: DepthWeighting,
     /// Largest offset from the fitted surface: detail the prior misses,
     /// not another surface.

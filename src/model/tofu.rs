@@ -7,6 +7,7 @@
 
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
+use nalgebra::Point3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -332,62 +333,67 @@ impl Tofu {
             return Ok(());
         }
         let unswept = reconstruction.levels[0].clone();
+        let mut last_sweep = None;
         for pass in 0..self.surface_passes {
             let start = reconstruction.levels[0].clone();
-            self.sweep_and_fit(inputs, projections, reconstruction)?;
+            last_sweep = self.sweep_and_fit(inputs, projections, reconstruction)?;
             let moved = median_distance(&start, &reconstruction.levels[0])?;
             tracing::debug!(pass, moved, "surface pass");
             if moved < self.surface_settled {
                 break;
             }
         }
-        if let (Some(detail), Some(sweep)) = (&self.surface_detail, &self.surface_sweep) {
+        if let (Some(detail), Some((swept, depths))) = (&self.surface_detail, last_sweep) {
             let fitted = reconstruction.levels[0].clone();
-            reconstruction.levels[0] = tracing::debug_span!("surface_detail").in_scope(|| {
-                detail.refine(sweep, inputs, projections, &fitted, &self.finest_faces)
-            })?;
+            let _span = tracing::debug_span!("surface_detail").entered();
+            let moved = detail.follow(
+                &super::tensor_points(&fitted)?,
+                &swept,
+                &depths,
+                &self.finest_faces,
+            );
+            let flat: Vec<f32> = moved.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
+            reconstruction.levels[0] = Tensor::from_vec(flat, (moved.len(), 3), fitted.device())?;
             reconstruction.finest_before_detail = Some(fitted);
         }
         reconstruction.finest_before_sweep = Some(unswept);
         Ok(())
     }
 
-    /// One pass of the sweep, the fit and its resweep over the finest level.
+    /// One pass of the sweep, the fit and its resweep over the finest
+    /// level; the swept points and their minimum depths when a fit ran
+    /// with depth weighting (what the surface detail follows).
     fn sweep_and_fit(
         &self,
         inputs: &Tensor,
         projections: &Tensor,
         reconstruction: &mut Reconstruction,
-    ) -> Result<()> {
+    ) -> Result<Option<(Vec<Point3<f32>>, Vec<Option<f32>>)>> {
         let Some(sweep) = &self.surface_sweep else {
-            return Ok(());
+            return Ok(None);
         };
         let start = reconstruction.levels[0].clone();
         let swept = tracing::debug_span!("surface_sweep")
             .in_scope(|| sweep.refine(inputs, projections, &start, &self.finest_faces))?;
-        reconstruction.levels[0] = match &self.surface_fit {
-            Some(fit) => {
-                let swept_points = super::tensor_points(&swept)?;
-                let depths = if fit.weighs_depths() {
-                    let _span = tracing::debug_span!("minimum_depths").entered();
-                    sweep.minimum_depths(inputs, projections, &swept_points, &self.finest_faces)?
-                } else {
-                    Vec::new()
-                };
-                let fitted = tracing::debug_span!("surface_fit").in_scope(|| {
-                    fit.fit(&swept_points, &depths, &self.upsampler, swept.device())
-                })?;
-                reconstruction.finest_before_fit = Some(swept);
-                match fit.resweep(sweep) {
-                    Some(resweep) => {
-                        resweep.refine(inputs, projections, &fitted, &self.finest_faces)?
-                    }
-                    None => fitted,
-                }
-            }
-            None => swept,
+        let Some(fit) = &self.surface_fit else {
+            reconstruction.levels[0] = swept;
+            return Ok(None);
         };
-        Ok(())
+        let swept_points = super::tensor_points(&swept)?;
+        let depths = if fit.weighs_depths() || self.surface_detail.is_some() {
+            let _span = tracing::debug_span!("minimum_depths").entered();
+            sweep.minimum_depths(inputs, projections, &swept_points, &self.finest_faces)?
+        } else {
+            Vec::new()
+        };
+        let fitted = tracing::debug_span!("surface_fit")
+            .in_scope(|| fit.fit(&swept_points, &depths, &self.upsampler, swept.device()))?;
+        reconstruction.finest_before_fit = Some(swept);
+        reconstruction.levels[0] = match fit.resweep(sweep) {
+            Some(resweep) => resweep.refine(inputs, projections, &fitted, &self.finest_faces)?,
+            None => fitted,
+        };
+        Ok((!depths.is_empty()).then_some((swept_points, depths)))
     }
 
     /// From `points` of level `level`: refines them (unless `level` is the

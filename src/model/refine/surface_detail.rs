@@ -1,26 +1,25 @@
 //! Free-form detail over the fitted finest surface. The fit keeps the
 //! surface in its prior's span, a face the training faces can make; no real
-//! face is one, so where the views are sure the skin lies off the fitted
-//! surface, the surface follows them. Per round: every vertex's sweep
-//! minimum along the fitted surface's normal and how deep it is; then the
-//! offsets that meet those minima, each trusted by its depth, as smooth as
-//! the settings ask over the mesh's edges (a membrane), held to the fitted
-//! surface where nothing is sure. Vertices move along the fitted normals
-//! only: where they sit on the skin stays the fit's.
+//! face is one, so where the views were sure of the swept surface and it
+//! lies off the fitted one, the output follows the sweep. Per vertex of the
+//! fitted surface: how far along its normal the swept surface lies, trusted
+//! by the depth of the sweep's cost minima there; then the offsets that
+//! meet those distances, as smooth as the settings ask over the mesh's
+//! edges (a membrane), held to the fitted surface where nothing is sure.
+//! Vertices move along the fitted normals only: where they sit on the skin
+//! stays the fit's.
 
-use candle_core::{Result, Tensor};
 use nalgebra::{Point3, Vector3};
 
 use super::RefineSettingsError;
 use super::surface_sweep::neighbours;
+use crate::mesh::closest::NearSurface;
 use crate::mesh::vertex_normals;
-use crate::model::config::{SurfaceDetail, SurfaceSweep};
-use crate::model::tensor_points;
-use crate::model::view_image::ViewImage;
+use crate::model::config::SurfaceDetail;
 
 /// Pull of every offset towards the fitted surface, against a fully
-/// trusted minimum: keeps vertices that no view is sure of, and patches of
-/// them, on the fit.
+/// trusted distance: keeps vertices that no view is sure of, and patches
+/// of them, on the fit.
 const ANCHOR: f64 = 1e-3;
 /// Conjugate-gradient iterations at most, and the relative residual that
 /// ends them.
@@ -29,7 +28,7 @@ const SOLVER_TOLERANCE: f64 = 1e-5;
 
 impl SurfaceDetail {
     /// Settings the detail can run with on a bundle (`has_sweep`: whether
-    /// it has the surface sweep whose minima it follows).
+    /// it has the surface sweep whose surface it follows).
     pub fn check(&self, has_sweep: bool) -> std::result::Result<(), RefineSettingsError> {
         let out_of_range = |setting, value: f32, expected| RefineSettingsError::OutOfRange {
             setting,
@@ -40,11 +39,8 @@ impl SurfaceDetail {
             return Err(out_of_range(
                 "surface_sweep",
                 0.0,
-                "configured (the detail follows its minima)",
+                "configured (the detail follows the swept surface)",
             ));
-        }
-        if self.rounds == 0 {
-            return Err(out_of_range("rounds", 0.0, "at least 1"));
         }
         if !(self.smoothness.is_finite() && self.smoothness >= 0.0) {
             return Err(out_of_range(
@@ -63,43 +59,56 @@ impl SurfaceDetail {
         self.depth_weighting.check()
     }
 
-    /// The finest level `fitted` (N, 3; mesh `faces`) moved along its
-    /// normals onto where `sweep` finds the views of `inputs` (V, 3, H, W)
-    /// and `projections` (V, 3, 4) agree, where they are sure.
-    pub fn refine(
+    /// The finest level `fitted` (mesh `faces`) moved along its normals
+    /// towards the surface `swept` (the same mesh as the sweep left it)
+    /// where the sweep was sure: `depths` per swept vertex, the depth of
+    /// its cost minimum ([`super::surface_sweep::minimum_depth`]).
+    pub fn follow(
         &self,
-        sweep: &SurfaceSweep,
-        inputs: &Tensor,
-        projections: &Tensor,
-        fitted: &Tensor,
+        fitted: &[Point3<f32>],
+        swept: &[Point3<f32>],
+        depths: &[Option<f32>],
         faces: &[[u32; 3]],
-    ) -> Result<Tensor> {
-        let views = ViewImage::all(inputs, projections)?;
-        let base = tensor_points(fitted)?;
-        let normals = vertex_normals(&base, faces);
-        let ring = neighbours(base.len(), faces);
-        let mut offsets = vec![0f32; base.len()];
-        for _ in 0..self.rounds {
-            let current = displaced(&base, &normals, &offsets);
-            let (targets, weights): (Vec<f32>, Vec<f32>) = sweep
-                .minima(&views, &current, &normals, &ring)
-                .iter()
-                .zip(&offsets)
-                .map(|(minimum, offset)| match minimum {
-                    Some((step, depth)) => {
-                        (offset + step, self.depth_weighting.weight(Some(*depth)))
-                    }
-                    None => (0.0, 0.0),
-                })
-                .unzip();
-            offsets = smooth_offsets(&targets, &weights, &ring, self.smoothness)
-                .into_iter()
-                .map(|d| d.clamp(-self.max_offset, self.max_offset))
-                .collect();
-        }
-        let moved = displaced(&base, &normals, &offsets);
-        let flat: Vec<f32> = moved.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
-        Tensor::from_vec(flat, (moved.len(), 3), fitted.device())
+    ) -> Vec<Point3<f32>> {
+        let normals = vertex_normals(fitted, faces);
+        let surface = NearSurface::new(swept.len(), faces);
+        let (targets, weights): (Vec<f32>, Vec<f32>) = fitted
+            .iter()
+            .zip(&normals)
+            .enumerate()
+            .map(|(i, (p, n))| {
+                let Some((found, _)) = surface.closest_walking(p, i, swept) else {
+                    return (0.0, 0.0);
+                };
+                let gap = found.position - p;
+                let along = n.dot(&gap);
+                // A closest point beside the vertex rather than over it
+                // (the swept mesh's border, a fold) says nothing of it.
+                if (gap - n * along).norm() > self.max_offset {
+                    return (0.0, 0.0);
+                }
+                let trust: f32 = faces[found.face]
+                    .iter()
+                    .zip(found.weights)
+                    .map(|(&c, w)| {
+                        w * self
+                            .depth_weighting
+                            .weight(depths.get(c as usize).copied().flatten())
+                    })
+                    .sum();
+                (along, trust)
+            })
+            .unzip();
+        let offsets: Vec<f32> = smooth_offsets(
+            &targets,
+            &weights,
+            &neighbours(fitted.len(), faces),
+            self.smoothness,
+        )
+        .into_iter()
+        .map(|d| d.clamp(-self.max_offset, self.max_offset))
+        .collect();
+        displaced(fitted, &normals, &offsets)
     }
 }
 
@@ -219,7 +228,6 @@ mod tests {
     #[test]
     fn settings_are_checked() {
         let detail = SurfaceDetail {
-            rounds: 2,
             smoothness: 4.0,
             depth_weighting: DepthWeighting {
                 zero_at: 0.5,

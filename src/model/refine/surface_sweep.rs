@@ -130,23 +130,6 @@ impl SurfaceSweep {
             .collect())
     }
 
-    /// Per vertex of `points` (with `normals`; one-rings `neighbours`), the
-    /// offset of its pooled cost minimum along its normal and that
-    /// minimum's [`minimum_depth`]; `None` where fewer than two views see
-    /// it.
-    pub(super) fn minima(
-        &self,
-        views: &[ViewImage],
-        points: &[Point3<f32>],
-        normals: &[Vector3<f32>],
-        neighbours: &[Vec<u32>],
-    ) -> Vec<Option<(f32, f32)>> {
-        self.pooled_costs(views, points, normals, neighbours)
-            .iter()
-            .map(|c| c.as_deref().map(|c| (self.minimum(c), minimum_depth(c))))
-            .collect()
-    }
-
     /// Every vertex's cost profile along its normal, pooled.
     fn pooled_costs(
         &self,
