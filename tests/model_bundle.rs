@@ -256,7 +256,7 @@ fn bundles_without_grid_rotations_or_a_sweep_use_one_grid_and_no_sweep() -> Resu
 #[test]
 fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
     use nalgebra::Point3;
-    use tofu_rig::model::config::{DepthWeighting, SurfaceFit};
+    use tofu_rig::model::config::{DepthWeighting, SurfaceDetail, SurfaceFit};
     use tofu_rig::model::refine::shape_prior::ShapePrior;
     let dir = tempfile::tempdir()?;
     // The shipped hierarchy: its levels are nested (template indices).
@@ -353,6 +353,21 @@ fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
     });
     let error = refused(&backwards, "backwards.safetensors")?;
     assert!(error.contains("depth_weighting"), "{error}");
+
+    let mut unbounded = bundle.clone();
+    unbounded.config.surface_detail = Some(SurfaceDetail {
+        smoothness: 1.0,
+        depth_weighting: DepthWeighting {
+            zero_at: 0.5,
+            full_at: 0.8,
+        },
+        max_offset: f32::INFINITY,
+    });
+    let error = refused(&unbounded, "unbounded.safetensors")?;
+    assert!(
+        error.contains("surface_detail") && error.contains("max_offset"),
+        "{error}"
+    );
     Ok(())
 }
 

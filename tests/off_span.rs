@@ -1,5 +1,5 @@
 //! Faces off the face model's span on the synthetic rig: the shipped
-//! networks, sweep and fit, with and without the free-form detail, on one
+//! bundle with and without its free-form detail, on one
 //! held-out subject displaced by smooth bumps that no shape of the model
 //! explains. The fit alone stays in the span; the detail follows the swept
 //! surface off it.
@@ -11,16 +11,10 @@ use nalgebra::Point3;
 use rand::SeedableRng;
 use tofu_rig::mesh::closest::NearSurface;
 use tofu_rig::model::bundle::ModelBundle;
-use tofu_rig::model::config::{DepthWeighting, SurfaceDetail};
 use tofu_rig::model::tensor_points;
 use tofu_rig::model::tofu::Tofu;
 use tofu_rig::rig::Rig;
 use tofu_rig::train::data::SampleSource;
-
-fn median(mut values: Vec<f64>) -> f64 {
-    values.sort_by(f64::total_cmp);
-    values[values.len() / 2]
-}
 
 #[test]
 fn the_detail_follows_a_face_off_the_span() {
@@ -49,7 +43,7 @@ fn the_detail_follows_a_face_off_the_span() {
             .reconstruct(&inputs, &projections)
             .expect("reconstruct");
         let output = tensor_points(&reconstruction.levels[0]).expect("points");
-        let s2m = median(
+        let s2m = common::median(
             truth
                 .iter()
                 .enumerate()
@@ -59,21 +53,16 @@ fn the_detail_follows_a_face_off_the_span() {
         (s2m, reconstruction)
     };
 
-    assert!(
-        bundle.config.surface_detail.is_none(),
-        "the fit alone first"
-    );
+    let shipped_detail = bundle
+        .config
+        .surface_detail
+        .expect("the shipped bundle has the detail");
+    bundle.config.surface_detail = None;
     let (in_span, plain) = s2m_mm(&Tofu::for_rig(&bundle, &rig, &device).expect("tofu"));
     assert!(plain.finest_before_detail.is_none());
 
-    bundle.config.surface_detail = Some(SurfaceDetail {
-        smoothness: 1.0,
-        depth_weighting: DepthWeighting {
-            zero_at: 0.5,
-            full_at: 0.8,
-        },
-        max_offset: 3.0 / mm,
-    });
+    bundle.config.surface_detail = Some(shipped_detail);
+    let max_offset_mm = f64::from(shipped_detail.max_offset * mm);
     let (detailed, with_detail) = s2m_mm(&Tofu::for_rig(&bundle, &rig, &device).expect("tofu"));
     let fitted = with_detail
         .finest_before_detail
@@ -89,7 +78,7 @@ fn the_detail_follows_a_face_off_the_span() {
         "s2m {in_span:.3} mm with the fit alone, {detailed:.3} mm with the detail (moved ≤ {moved:.2} mm)"
     );
     assert!(
-        moved > 0.5 && moved <= 3.0 + 1e-3,
+        moved > 0.5 && moved <= max_offset_mm + 1e-3,
         "the detail moves vertices, at most its largest offset: {moved:.2} mm"
     );
     assert!(

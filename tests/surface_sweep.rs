@@ -16,11 +16,6 @@ use tofu_rig::model::tensor_points;
 use tofu_rig::rig::Rig;
 use tofu_rig::train::data::SampleSource;
 
-fn median(mut values: Vec<f64>) -> f64 {
-    values.sort_by(f64::total_cmp);
-    values[values.len() / 2]
-}
-
 #[test]
 fn the_sweep_brings_vertices_pushed_off_the_surface_back() {
     let device = Device::Cpu;
@@ -68,7 +63,7 @@ fn the_sweep_brings_vertices_pushed_off_the_surface_back() {
     let surface = NearSurface::new(level0.vertex_count, &level0.faces);
     let s2m_mm = |points: &Tensor| {
         let predicted = tensor_points(points).expect("points");
-        median(
+        common::median(
             truth
                 .iter()
                 .enumerate()

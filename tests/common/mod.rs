@@ -8,6 +8,12 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use tofu_rig::rig::Rig;
 
+/// The median of `values` (the upper one of an even count).
+pub fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
 /// The repository root.
 pub fn repo_root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
