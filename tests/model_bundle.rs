@@ -354,16 +354,16 @@ fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
     let error = refused(&backwards, "backwards.safetensors")?;
     assert!(error.contains("depth_weighting"), "{error}");
 
-    let mut unbounded = bundle.clone();
-    unbounded.config.surface_detail = Some(SurfaceDetail {
+    let mut backwards_offset = bundle.clone();
+    backwards_offset.config.surface_detail = Some(SurfaceDetail {
         smoothness: 1.0,
         depth_weighting: DepthWeighting {
             zero_at: 0.5,
             full_at: 0.8,
         },
-        max_offset: f32::INFINITY,
+        max_offset: -1.0,
     });
-    let error = refused(&unbounded, "unbounded.safetensors")?;
+    let error = refused(&backwards_offset, "negative-offset.safetensors")?;
     assert!(
         error.contains("surface_detail") && error.contains("max_offset"),
         "{error}"

@@ -29,6 +29,15 @@ fn yes() -> bool {
     true
 }
 
+/// Points as the rows of an (N, 3) tensor on `device`.
+pub fn points_tensor(
+    points: &[nalgebra::Point3<f32>],
+    device: &candle_core::Device,
+) -> candle_core::Result<candle_core::Tensor> {
+    let flat: Vec<f32> = points.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
+    candle_core::Tensor::from_vec(flat, (points.len(), 3), device)
+}
+
 /// The rows of an (N, 3) tensor as points.
 pub fn tensor_points(
     points: &candle_core::Tensor,

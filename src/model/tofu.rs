@@ -352,8 +352,7 @@ impl Tofu {
                 &depths,
                 &self.finest_faces,
             );
-            let flat: Vec<f32> = moved.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
-            reconstruction.levels[0] = Tensor::from_vec(flat, (moved.len(), 3), fitted.device())?;
+            reconstruction.levels[0] = super::points_tensor(&moved, fitted.device())?;
             reconstruction.finest_before_detail = Some(fitted);
         }
         reconstruction.finest_before_sweep = Some(unswept);
@@ -361,8 +360,8 @@ impl Tofu {
     }
 
     /// One pass of the sweep, the fit and its resweep over the finest
-    /// level; the swept points and their minimum depths when a fit ran
-    /// with depth weighting (what the surface detail follows).
+    /// level; the swept points and their minimum depths when a fit ran and
+    /// read them (its depth weighting, or the surface detail, needs them).
     fn sweep_and_fit(
         &self,
         inputs: &Tensor,

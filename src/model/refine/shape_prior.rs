@@ -129,8 +129,7 @@ impl ShapePrior {
             );
         }
         let fitted = self.fit(&crate::model::tensor_points(points)?);
-        let flat: Vec<f32> = fitted.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
-        Tensor::from_vec(flat, (fitted.len(), 3), points.device())
+        crate::model::points_tensor(&fitted, points.device())
     }
 
     /// The bundle tensors, names without the `shape_prior.` prefix.

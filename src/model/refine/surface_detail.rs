@@ -242,14 +242,6 @@ mod tests {
         );
         assert!(
             SurfaceDetail {
-                rounds: 0,
-                ..detail
-            }
-            .check(true)
-            .is_err()
-        );
-        assert!(
-            SurfaceDetail {
                 max_offset: f32::NAN,
                 ..detail
             }

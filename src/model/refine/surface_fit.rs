@@ -170,8 +170,7 @@ impl FinestFit {
             None => vec![1.0; points.len()],
         };
         let fitted = self.fit_level(&points, &vertices, &weights);
-        let flat: Vec<f32> = fitted.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
-        let mut level = Tensor::from_vec(flat, (fitted.len(), 3), device)?;
+        let mut level = crate::model::points_tensor(&fitted, device)?;
         for l in (0..self.settings.level).rev() {
             level = upsampler.upsample(&level, l)?;
         }

@@ -65,8 +65,7 @@ impl SurfaceSweep {
         let Some(moved) = self.rounds(inputs, projections, points, faces)?.last() else {
             return Ok(points.clone());
         };
-        let flat: Vec<f32> = moved.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
-        Tensor::from_vec(flat, (moved.len(), 3), points.device())
+        crate::model::points_tensor(&moved, points.device())
     }
 
     /// [`SurfaceSweep::refine`] one round at a time: `rounds()` yields the
