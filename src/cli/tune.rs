@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use clap::Args;
+use tofu_rig::export::write_atomically;
 use tofu_rig::model::bundle::ModelBundle;
 use tofu_rig::model::config::DenseColour;
 use tofu_rig::model::config::{DepthWeighting, SurfaceDetail};
@@ -73,7 +74,7 @@ impl SearchArgs {
         };
         let started = Instant::now();
         let searched = search(&inputs)?;
-        searched.bundle.save(&self.out)?;
+        write_atomically(&self.out, |path| Ok(searched.bundle.save(path)?))?;
         let run = run_info(&self.model, &self.synthetic, started);
         self.report.publish(&(searched.report)(&run))
     }
@@ -434,7 +435,7 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
                 anyhow::anyhow!("{}: surface detail: {problem}", args.model.model.display())
             })?;
     }
-    bundle.save(&args.out)?;
+    write_atomically(&args.out, |path| Ok(bundle.save(path)?))?;
     let config = &bundle.config;
     let views = match config.view_scale {
         Some(v) => format!(

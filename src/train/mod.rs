@@ -27,6 +27,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+use crate::export::write_atomically;
 use crate::mesh::hierarchy::MeshHierarchy;
 use crate::mesh::simplify::build_hierarchy;
 use crate::model::bundle::ModelBundle;
@@ -584,7 +585,8 @@ fn with_noise(points: &Tensor, sigma: f64, rng: &mut impl Rng) -> Result<Tensor>
 }
 
 /// Writes weights, optimiser state, run state and the bundle (weights
-/// renamed to reference names).
+/// renamed to reference names), each file whole or not at all: a run
+/// stopped while it checkpoints resumes from the checkpoint before.
 #[allow(clippy::too_many_arguments)]
 fn save(
     varmap: &VarMap,
@@ -596,13 +598,14 @@ fn save(
     hierarchy: &MeshHierarchy,
     bundle_path: &Path,
 ) -> Result<()> {
-    varmap.save(&files.weights)?;
-    optimiser.save(&files.optimiser)?;
+    write_atomically(&files.weights, |path| Ok(varmap.save(path)?))?;
+    write_atomically(&files.optimiser, |path| optimiser.save(path))?;
     let state = TrainState {
         step,
         settings: settings.clone(),
     };
-    std::fs::write(&files.state, serde_json::to_string_pretty(&state)?)?;
+    let state = serde_json::to_string_pretty(&state)?;
+    write_atomically(&files.state, |path| Ok(std::fs::write(path, &state)?))?;
     let mut global = HashMap::new();
     let mut dense = HashMap::new();
     for (name, var) in varmap.data().lock().expect("variable map lock").iter() {
@@ -613,16 +616,15 @@ fn save(
             dense.insert(key.to_string(), tensor);
         }
     }
-    ModelBundle {
+    let bundle = ModelBundle {
         config: config.clone(),
         global,
         dense,
         hierarchy: hierarchy.clone(),
         shape_prior: None,
         surface_prior: None,
-    }
-    .save(bundle_path)?;
-    Ok(())
+    };
+    write_atomically(bundle_path, |path| Ok(bundle.save(path)?))
 }
 
 #[cfg(test)]
