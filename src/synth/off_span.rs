@@ -75,8 +75,9 @@ fn normal_bumps(model: &FaceModel, rng: &mut impl Rng) -> Vec<Vector3<f32>> {
 struct SpanBasis {
     /// (3 · head vertices, columns), f64.
     whole_head: DMatrix<f64>,
-    /// The face rows of `whole_head`.
-    face: DMatrix<f64>,
+    /// Face-row displacement → the basis coefficients of its
+    /// least-squares fit: (FᵀF)⁺ Fᵀ, F the face rows of `whole_head`.
+    fit: DMatrix<f64>,
 }
 
 impl SpanBasis {
@@ -108,8 +109,19 @@ impl SpanBasis {
             rows.column_mut(shapes.len() + 6)
                 .copy_from(&arm.cast::<f64>());
         }
-        let face = whole_head.rows(0, 3 * FACE_VERTICES.end).into_owned();
-        SpanBasis { whole_head, face }
+        let face = whole_head.rows(0, 3 * FACE_VERTICES.end);
+        let transposed = face.transpose();
+        let gram = &transposed * face;
+        let tolerance = 1e-12 * gram.diagonal().max();
+        // Shapes that repeat one another leave the Gram matrix singular: the
+        // pseudo-inverse fits with the rest.
+        let inverse = gram
+            .pseudo_inverse(tolerance)
+            .unwrap_or_else(|_| DMatrix::zeros(columns, columns));
+        SpanBasis {
+            fit: inverse * transposed,
+            whole_head,
+        }
     }
 
     /// `displacement` minus its least-squares fit by the basis over the
@@ -121,14 +133,7 @@ impl SpanBasis {
                 .iter()
                 .flat_map(|d| [d.x as f64, d.y as f64, d.z as f64]),
         );
-        let transposed = self.face.transpose();
-        let gram = &transposed * &self.face;
-        let projected = &transposed * &face_rows;
-        let tolerance = 1e-12 * gram.diagonal().max();
-        let Ok(coefficients) = gram.svd(true, true).solve(&projected, tolerance) else {
-            return displacement.to_vec();
-        };
-        let explained = &self.whole_head * coefficients;
+        let explained = &self.whole_head * (&self.fit * face_rows);
         displacement
             .iter()
             .enumerate()

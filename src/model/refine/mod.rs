@@ -21,6 +21,9 @@ pub enum RefineSettingsError {
         /// What it must be.
         expected: &'static str,
     },
+    /// The surface detail follows the sweep's surface; there is no sweep.
+    #[error("surface_detail needs the surface sweep it follows (surface_sweep is not configured)")]
+    DetailWithoutSweep,
     /// The depth weighting's ramp runs backwards or leaves 0…1.
     #[error("depth_weighting needs 0 ≤ zero_at < full_at ≤ 1, not {zero_at} and {full_at}")]
     DepthRamp {
@@ -53,4 +56,19 @@ pub enum RefineSettingsError {
         /// The level.
         level: usize,
     },
+}
+
+impl RefineSettingsError {
+    /// `setting` at `value` is not `expected`.
+    pub fn out_of_range(
+        setting: &'static str,
+        value: impl Into<f64>,
+        expected: &'static str,
+    ) -> RefineSettingsError {
+        RefineSettingsError::OutOfRange {
+            setting,
+            value: value.into(),
+            expected,
+        }
+    }
 }

@@ -30,17 +30,9 @@ impl SurfaceDetail {
     /// Settings the detail can run with on a bundle (`has_sweep`: whether
     /// it has the surface sweep whose surface it follows).
     pub fn check(&self, has_sweep: bool) -> std::result::Result<(), RefineSettingsError> {
-        let out_of_range = |setting, value: f32, expected| RefineSettingsError::OutOfRange {
-            setting,
-            value: f64::from(value),
-            expected,
-        };
+        let out_of_range = RefineSettingsError::out_of_range;
         if !has_sweep {
-            return Err(out_of_range(
-                "surface_sweep",
-                0.0,
-                "configured (the detail follows the swept surface)",
-            ));
+            return Err(RefineSettingsError::DetailWithoutSweep);
         }
         if !(self.smoothness.is_finite() && self.smoothness >= 0.0) {
             return Err(out_of_range(

@@ -66,11 +66,7 @@ impl DepthWeighting {
 impl SurfaceFit {
     /// Why these settings cannot run, if they cannot.
     pub fn check(&self) -> std::result::Result<(), RefineSettingsError> {
-        let out_of_range = |setting, value: f64, expected| RefineSettingsError::OutOfRange {
-            setting,
-            value,
-            expected,
-        };
+        let out_of_range = RefineSettingsError::out_of_range;
         if self.iterations == 0 {
             return Err(out_of_range("iterations", 0.0, "at least 1"));
         }

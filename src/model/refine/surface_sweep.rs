@@ -24,11 +24,7 @@ impl SurfaceSweep {
     /// Settings a sweep can run with: a positive finite range, a finite
     /// patch spacing, a facing cosine in −1…1, at least one offset per side.
     pub fn check(&self) -> std::result::Result<(), RefineSettingsError> {
-        let out_of_range = |setting, value: f32, expected| RefineSettingsError::OutOfRange {
-            setting,
-            value: f64::from(value),
-            expected,
-        };
+        let out_of_range = RefineSettingsError::out_of_range;
         if !(self.half_range.is_finite() && self.half_range > 0.0) {
             return Err(out_of_range(
                 "half_range",
