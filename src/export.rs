@@ -8,8 +8,10 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use nalgebra::Point3;
+
+use crate::files::write_atomically;
 
 /// The topology every export shares.
 #[derive(Debug, Clone)]
@@ -18,52 +20,6 @@ pub struct ExportTopology {
     pub triangles: Vec<[u32; 3]>,
     /// One (u, v) per vertex (v up).
     pub uvs: Vec<[f32; 2]>,
-}
-
-/// Writes `path` through a temporary file beside it, renamed over `path`
-/// only once `write` succeeded: a full disk or a crash leaves the previous
-/// file (or none), never half of one. `write` is given the temporary path.
-pub fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let name = path
-        .file_name()
-        .with_context(|| format!("{}: not a file path", path.display()))?;
-    let temporary = path.with_file_name(format!(".{}.partial", name.to_string_lossy()));
-    let written = write(&temporary).and_then(|()| {
-        std::fs::rename(&temporary, path)
-            .with_context(|| format!("renaming {} to {}", temporary.display(), path.display()))
-    });
-    if written.is_err() {
-        let _ = std::fs::remove_file(&temporary);
-    }
-    written.with_context(|| format!("writing {}", path.display()))
-}
-
-/// Fails with the reason when files cannot be created in `dir` (checked by
-/// creating and removing one): before the first frame set, not after it.
-pub fn check_writable_dir(dir: &Path) -> Result<()> {
-    let probe = dir.join(format!(".tofu-probe-{}", std::process::id()));
-    File::create(&probe).with_context(|| format!("{}: cannot write files here", dir.display()))?;
-    let _ = std::fs::remove_file(&probe);
-    Ok(())
-}
-
-/// The folder a file at `path` goes to, checked writable.
-pub fn check_writable_file(path: &Path) -> Result<()> {
-    if path.is_dir() {
-        anyhow::bail!("{}: is a folder, not a file", path.display());
-    }
-    let dir = match path.parent() {
-        Some(dir) if !dir.as_os_str().is_empty() => dir,
-        _ => Path::new("."),
-    };
-    if !dir.is_dir() {
-        anyhow::bail!(
-            "{}: the folder {} does not exist",
-            path.display(),
-            dir.display()
-        );
-    }
-    check_writable_dir(dir)
 }
 
 /// Writes `frame_<index>.obj` into `dir`; returns its path.

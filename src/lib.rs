@@ -25,6 +25,7 @@
 pub mod colour;
 pub mod eval;
 pub mod export;
+pub mod files;
 pub mod frame;
 pub mod mesh;
 pub mod model;

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Args;
-use tofu_rig::export::{check_writable_file, write_atomically};
+use tofu_rig::files::{check_writable_file, write_atomically};
 use tofu_rig::model::bundle::ModelBundle;
 use tofu_rig::model::config::{TrackingOverrides, TrackingSettings};
 use tofu_rig::model::device::ComputeDevice;

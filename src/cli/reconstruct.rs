@@ -586,7 +586,7 @@ pub fn record_live(args: LiveRecordArgs) -> anyhow::Result<()> {
     use tofu_rig::pipeline::record::{LiveRecordOptions, record_live};
 
     let rig = Rig::load(&args.rig)?;
-    tofu_rig::export::check_writable_file(&args.output)?;
+    tofu_rig::files::check_writable_file(&args.output)?;
     let options = LiveRecordOptions {
         image_format: image_format(&args.format, args.quality),
         stop: args.stop.stop_when()?,

@@ -77,7 +77,7 @@ pub fn convert_reference(args: ConvertReferenceArgs) -> anyhow::Result<()> {
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;
     }
-    tofu_rig::export::write_atomically(&args.out, |path| Ok(conversion.bundle.save(path)?))?;
+    conversion.bundle.save(&args.out)?;
     println!("wrote {}", args.out.display());
     Ok(())
 }

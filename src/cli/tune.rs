@@ -7,7 +7,6 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use clap::Args;
-use tofu_rig::export::write_atomically;
 use tofu_rig::model::bundle::ModelBundle;
 use tofu_rig::model::config::DenseColour;
 use tofu_rig::model::config::{DepthWeighting, SurfaceDetail};
@@ -74,7 +73,7 @@ impl SearchArgs {
         };
         let started = Instant::now();
         let searched = search(&inputs)?;
-        write_atomically(&self.out, |path| Ok(searched.bundle.save(path)?))?;
+        searched.bundle.save(&self.out)?;
         let run = run_info(&self.model, &self.synthetic, started);
         self.report.publish(&(searched.report)(&run))
     }
@@ -435,7 +434,7 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
                 anyhow::anyhow!("{}: surface detail: {problem}", args.model.model.display())
             })?;
     }
-    write_atomically(&args.out, |path| Ok(bundle.save(path)?))?;
+    bundle.save(&args.out)?;
     let config = &bundle.config;
     let views = match config.view_scale {
         Some(v) => format!(

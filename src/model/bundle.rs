@@ -15,6 +15,7 @@ use candle_core::{DType, Device, Tensor};
 use super::config::{ModelConfig, TrackingOverrides, TrackingSettings, TrackingSettingsError};
 use super::refine::shape_prior::ShapePrior;
 use super::refine::surface_fit::FinestFit;
+use crate::files::write_atomically;
 use crate::mesh::hierarchy::MeshHierarchy;
 
 /// Metadata key of the configuration.
@@ -74,7 +75,8 @@ impl ModelBundle {
             .with_overrides(overrides, self.refinable_levels())
     }
 
-    /// Writes the bundle.
+    /// Writes the bundle whole or not at all (the previous file stays until
+    /// the new one is complete).
     pub fn save(&self, path: &Path) -> Result<(), BundleError> {
         let fail = |problem: String| BundleError {
             path: path.display().to_string(),
@@ -153,12 +155,13 @@ impl ModelBundle {
         }
         let config = serde_json::to_string(&self.config).map_err(|e| fail(e.to_string()))?;
         let metadata = HashMap::from([(CONFIG_KEY.to_string(), config)]);
-        safetensors::serialize_to_file(
+        let bytes = safetensors::serialize(
             tensors.iter().map(|(k, v)| (k.clone(), TensorView(v))),
             Some(metadata),
-            path,
         )
-        .map_err(|e| fail(e.to_string()))
+        .map_err(|e| fail(e.to_string()))?;
+        write_atomically(path, |temporary| Ok(std::fs::write(temporary, &bytes)?))
+            .map_err(|e| fail(format!("cannot write: {}", e.root_cause())))
     }
 
     /// Reads a bundle; every problem names the tensor or field.

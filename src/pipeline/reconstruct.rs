@@ -1,7 +1,7 @@
 //! Reconstruct: the model (and the tracker when tracking) turning prepared
-//! sets into meshes in metres, one after the other. A view that disagrees
-//! with the others on the reconstructed surface is left out and the set
-//! reconstructed again without it.
+//! sets into meshes in metres, one after the other. The view that disagrees
+//! most with the others on the reconstructed surface is left out and the
+//! set reconstructed again without it, until none disagrees.
 
 use std::time::Instant;
 
@@ -100,11 +100,11 @@ impl Reconstructor {
         let (mut reconstruction, mut mode) = self
             .run(&prepared)
             .map_err(|e| fail(&prepared, SetFailure::Reconstruction(e.to_string())))?;
-        let disagreeing = self
-            .disagreeing_views(&prepared, &reconstruction)
-            .map_err(|e| fail(&prepared, SetFailure::Reconstruction(e.to_string())))?;
-        if !disagreeing.is_empty() {
-            self.leave_out(&mut prepared, disagreeing)
+        while let Some(worst) = self
+            .most_disagreeing_view(&prepared, &reconstruction)
+            .map_err(|e| fail(&prepared, SetFailure::Reconstruction(e.to_string())))?
+        {
+            self.leave_out(&mut prepared, worst)
                 .map_err(|reason| fail(&prepared, reason))?;
             reconstruction = self
                 .tofu
@@ -152,49 +152,47 @@ impl Reconstructor {
         })
     }
 
-    /// The views of `prepared` (indices into its views) that disagree with
-    /// the others on the finest level of `reconstruction`, with the reason.
-    fn disagreeing_views(
+    /// The view of `prepared` (index into its views) that disagrees most
+    /// with the others on the finest level of `reconstruction`, with the
+    /// reason. Left out one at a time, each followed by a reconstruction
+    /// and a new check, a damaged view does not take its good neighbours
+    /// with it; the check needs four views, so the rounds end.
+    fn most_disagreeing_view(
         &self,
         prepared: &Prepared,
         reconstruction: &Reconstruction,
-    ) -> Result<Vec<(usize, String)>> {
+    ) -> Result<Option<(usize, String)>> {
         let _span = tracing::debug_span!("view_agreement").entered();
         let finest = tensor_points(&reconstruction.levels[0])?;
         if !finest
             .iter()
             .all(|p| p.coords.iter().all(|c| c.is_finite()))
         {
-            return Ok(Vec::new());
+            return Ok(None);
         }
         let views = ViewImage::all(&prepared.inputs, &prepared.projections)?;
         let agreement = ViewAgreement::of(&views, &finest, self.tofu.finest_faces());
         tracing::debug!(set = prepared.index, shares = ?agreement.disagreeing_share, "view agreement");
-        Ok(agreement.disagreeing())
+        Ok(agreement.most_disagreeing())
     }
 
-    /// `prepared` without the `disagreeing` views (their reasons added to
-    /// its views left out); too few views left fails the set.
+    /// `prepared` without the `disagreeing` view (its reason added to its
+    /// views left out); too few views left fails the set.
     fn leave_out(
         &self,
         prepared: &mut Prepared,
-        disagreeing: Vec<(usize, String)>,
+        (disagreeing, why): (usize, String),
     ) -> Result<(), SetFailure> {
-        let reasons: Vec<String> = disagreeing
-            .iter()
-            .map(|(v, why)| {
-                format!(
-                    "camera `{}`: {why}",
-                    self.camera_names[prepared.cameras[*v]]
-                )
-            })
-            .collect();
+        let reason = format!(
+            "camera `{}`: {why}",
+            self.camera_names[prepared.cameras[disagreeing]]
+        );
         let keep: Vec<usize> = (0..prepared.cameras.len())
-            .filter(|v| disagreeing.iter().all(|(d, _)| d != v))
+            .filter(|&v| v != disagreeing)
             .collect();
         if keep.len() < self.min_views {
             let mut problems = prepared.left_out.clone();
-            problems.extend(reasons);
+            problems.push(reason);
             return Err(SetFailure::TooFewViews {
                 usable: keep.len(),
                 needed: self.min_views,
@@ -204,7 +202,7 @@ impl Reconstructor {
         prepared
             .keep_views(&keep)
             .map_err(|e| SetFailure::NetworkInput(e.to_string()))?;
-        prepared.left_out.extend(reasons);
+        prepared.left_out.push(reason);
         Ok(())
     }
 

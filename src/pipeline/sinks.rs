@@ -10,10 +10,8 @@ use nalgebra::Point3;
 use super::accounting::{FailedSet, SinkTotals};
 use super::prepare::Keep;
 use super::reconstruct::{Reconstructed, StageMesh};
-use crate::export::{
-    ExportTopology, UsdPointCache, check_writable_dir, check_writable_file, write_atomically,
-    write_obj_frame,
-};
+use crate::export::{ExportTopology, UsdPointCache, write_obj_frame};
+use crate::files::{check_writable_dir, check_writable_file, write_atomically};
 use crate::mesh::vertex_normals;
 use crate::model::bundle::ModelBundle;
 use crate::rig::Rig;

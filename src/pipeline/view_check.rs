@@ -208,6 +208,16 @@ impl ViewAgreement {
             })
             .collect()
     }
+
+    /// The view that disagrees most, with the reason. One damaged view bends
+    /// the surface it was reconstructed on, so a good neighbour can disagree
+    /// with that surface too: only the worst is sure to be wrong.
+    pub fn most_disagreeing(&self) -> Option<(usize, String)> {
+        let share = |v: usize| self.disagreeing_share[v].unwrap_or(0.0);
+        self.disagreeing()
+            .into_iter()
+            .max_by(|(a, _), (b, _)| share(*a).total_cmp(&share(*b)))
+    }
 }
 
 /// Why a disagreeing view is left out: the rule, not the set's figures, so
@@ -501,6 +511,31 @@ mod tests {
             "{}",
             disagreeing[0].1
         );
+    }
+
+    #[test]
+    fn of_several_disagreeing_views_the_worst_is_named_first() {
+        let agreement = ViewAgreement {
+            disagreeing_share: vec![
+                Some(0.01),
+                Some(0.12),
+                Some(0.02),
+                Some(0.3),
+                None,
+                Some(0.015),
+            ],
+        };
+        let disagreeing: Vec<usize> = agreement
+            .disagreeing()
+            .into_iter()
+            .map(|(v, _)| v)
+            .collect();
+        assert_eq!(disagreeing, [1, 3]);
+        assert_eq!(agreement.most_disagreeing().map(|(v, _)| v), Some(3));
+        let agreeing = ViewAgreement {
+            disagreeing_share: vec![Some(0.01), Some(0.02), Some(0.015), Some(0.02)],
+        };
+        assert_eq!(agreeing.most_disagreeing(), None);
     }
 
     #[test]

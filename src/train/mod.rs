@@ -27,7 +27,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::export::write_atomically;
+use crate::files::write_atomically;
 use crate::mesh::hierarchy::MeshHierarchy;
 use crate::mesh::simplify::build_hierarchy;
 use crate::model::bundle::ModelBundle;
@@ -624,7 +624,7 @@ fn save(
         shape_prior: None,
         surface_prior: None,
     };
-    write_atomically(bundle_path, |path| Ok(bundle.save(path)?))
+    Ok(bundle.save(bundle_path)?)
 }
 
 #[cfg(test)]
