@@ -232,8 +232,21 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
         frame.v2v.median_mm > 0.1 && frame.v2v.median_mm < 30.0,
         "{frame:?}"
     );
+    // Its first frame's true inner lip centres are 1.9 mm apart (numpy on
+    // the truth file); the jaw landmarks are scored and summarised.
+    let opening = frame
+        .mouth_opening_mm
+        .expect("the finest level has the lip landmarks");
+    assert!((opening - 1.9).abs() < 0.1, "{frame:?}");
+    let jaw = frame.jaw_landmarks_mm.expect("jaw landmarks");
+    assert!(jaw > 0.0 && jaw < 30.0, "{frame:?}");
+    assert_eq!(scored.widest_mouth().map(|f| f.index), Some(frame.index));
     let text = report(&[own, scored.clone()], "tofu eval", "shipped", 1.0, "");
     assert!(text.contains("| pathtraced-2001.mcap | 8 |"), "{text}");
+    assert!(
+        text.contains(&format!("{jaw:.2} mm (set {}, open 1.9 mm)", frame.index)),
+        "{text}"
+    );
     assert!(text.contains("jaw/chin"), "{text}");
 
     let picture = landmark_overlay(&outside, &scored, 0, model, &bundle).expect("overlay");

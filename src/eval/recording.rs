@@ -35,7 +35,19 @@ pub struct FrameScore {
     pub s2m: Stats,
     /// Median v2v per region ([`FACE_REGIONS`]), mm.
     pub region_v2v_mm: Vec<f64>,
+    /// How far the true mouth is open (inner lip centres, landmarks 62 and
+    /// 66), mm; `None` where the finest level lacks them.
+    pub mouth_opening_mm: Option<f64>,
+    /// Median distance of the output's lower jaw-line landmarks (4–12, the
+    /// chin at 8) from the true ones, mm.
+    pub jaw_landmarks_mm: Option<f64>,
 }
+
+/// The lower jaw line and chin (68-point landmarks 4–12): where a wide
+/// open jaw shows whether the output followed it.
+const JAW_LANDMARKS: std::ops::RangeInclusive<usize> = 4..=12;
+/// The inner lip centres, upper and lower (landmarks 62, 66).
+const INNER_LIP_CENTRES: (usize, usize) = (62, 66);
 
 /// One region's figures over every frame.
 #[derive(Debug, Clone)]
@@ -140,6 +152,7 @@ pub fn evaluate_recording(
         );
     }
     let regions = face_regions(model, ids);
+    let landmarks = landmark_rows(model, ids);
     let surface = NearSurface::new(level0.vertex_count, &level0.faces);
     let score = |vertices: &[Point3<f32>], truth: &[Point3<f32>]| {
         let mut scored = Scored::new();
@@ -172,6 +185,8 @@ pub fn evaluate_recording(
                 .iter()
                 .map(|(v2v, _)| Stats::of(v2v.clone()).median_mm)
                 .collect(),
+            mouth_opening_mm: mouth_opening_mm(&landmarks, truth),
+            jaw_landmarks_mm: jaw_landmarks_mm(&landmarks, &mesh.vertices, truth),
         });
         all.extend(frame);
     }
@@ -209,6 +224,40 @@ pub fn evaluate_recording(
         summary,
         meshes,
     })
+}
+
+/// The true mouth opening, mm (see [`FrameScore::mouth_opening_mm`]).
+fn mouth_opening_mm(landmarks: &[Option<usize>], truth: &[Point3<f32>]) -> Option<f64> {
+    let (upper, lower) = INNER_LIP_CENTRES;
+    let (upper, lower) = (
+        landmarks.get(upper).copied()??,
+        landmarks.get(lower).copied()??,
+    );
+    Some((truth[upper] - truth[lower]).norm() as f64 * 1e3)
+}
+
+/// The median distance of the output's jaw landmarks from the true ones, mm.
+fn jaw_landmarks_mm(
+    landmarks: &[Option<usize>],
+    vertices: &[Point3<f32>],
+    truth: &[Point3<f32>],
+) -> Option<f64> {
+    let distances: Vec<f64> = JAW_LANDMARKS
+        .filter_map(|l| landmarks.get(l).copied().flatten())
+        .map(|r| (vertices[r] - truth[r]).norm() as f64 * 1e3)
+        .collect();
+    (!distances.is_empty()).then(|| Stats::of(distances).median_mm)
+}
+
+impl RecordingScore {
+    /// The scored frame whose true mouth is open widest.
+    pub fn widest_mouth(&self) -> Option<&FrameScore> {
+        self.frames
+            .iter()
+            .filter_map(|f| Some((f.mouth_opening_mm?, f)))
+            .max_by(|(a, _), (b, _)| a.total_cmp(b))
+            .map(|(_, f)| f)
+    }
 }
 
 /// Distances pooled over vertices (and frames), mm: all and per region.
@@ -269,7 +318,7 @@ pub fn report(
     pictures: &str,
 ) -> String {
     let mut out = format!(
-        "# Evaluation on recordings\n\nCommand: `{command}`\n\nModel: `{model}`. Every recording replayed as `tofu replay` replays it; every reconstructed set scored against its truth over the face region, world frame, no alignment (v2v: distance between corresponding vertices; s2m: from each true vertex to the output surface near its corresponding vertex and that vertex's two-ring). Medians and shares pool every vertex of every scored set; the per-set column is the median over sets of each set's median v2v, as `tofu replay` reports it. {seconds:.0} s in all.\n\n| recording | cameras | focal length | sets scored | median v2v | per-set median v2v | median s2m | s2m < 1 mm |\n|---|---|---|---|---|---|---|---|\n"
+        "# Evaluation on recordings\n\nCommand: `{command}`\n\nModel: `{model}`. Every recording replayed as `tofu replay` replays it; every reconstructed set scored against its truth over the face region, world frame, no alignment (v2v: distance between corresponding vertices; s2m: from each true vertex to the output surface near its corresponding vertex and that vertex's two-ring). Medians and shares pool every vertex of every scored set; the per-set column is the median over sets of each set's median v2v, as `tofu replay` reports it. {seconds:.0} s in all.\n\n| recording | cameras | focal length | sets scored | median v2v | per-set median v2v | median s2m | s2m < 1 mm | jaw landmarks, widest-open mouth |\n|---|---|---|---|---|---|---|---|---|\n"
     );
     for s in scores {
         let name = Path::new(&s.recording)
@@ -278,7 +327,7 @@ pub fn report(
         let per_set = Stats::of(s.frames.iter().map(|f| f.v2v.median_mm).collect());
         let _ = writeln!(
             out,
-            "| {name} | {} | {:.0} px ({:.0}–{:.0}) | {} | {:.2} mm | {:.2} mm | {:.2} mm | {:.0} % |",
+            "| {name} | {} | {:.0} px ({:.0}–{:.0}) | {} | {:.2} mm | {:.2} mm | {:.2} mm | {:.0} % | {} |",
             s.cameras,
             s.focal_px.0,
             s.focal_px.1,
@@ -287,10 +336,13 @@ pub fn report(
             s.v2v.median_mm,
             per_set.median_mm,
             s.s2m.median_mm,
-            s.s2m.under_1mm_percent
+            s.s2m.under_1mm_percent,
+            widest_mouth_cell(s)
         );
     }
-    out += &format!("\nRegions: {FACE_REGIONS_RULE}.\n\n{pictures}");
+    out += &format!(
+        "\nRegions: {FACE_REGIONS_RULE}. Jaw landmarks: the median distance of the output's lower jaw-line landmarks (4–12, the chin at 8) from the true ones in the set whose true mouth is open widest (inner lip centres 62–66 apart by the opening given).\n\n{pictures}"
+    );
     for s in scores {
         let _ = write!(
             out,
@@ -337,12 +389,26 @@ pub fn report(
             out += "\n";
         }
         out += "\n";
-        out += &region_table_header(&["set", "views", "median v2v", "median s2m", "s2m < 1 mm"]);
+        out += &region_table_header(&[
+            "set",
+            "views",
+            "median v2v",
+            "median s2m",
+            "s2m < 1 mm",
+            "mouth open",
+            "jaw landmarks",
+        ]);
         for f in &s.frames {
             let _ = write!(
                 out,
-                "| {} | {} | {:.2} mm | {:.2} mm | {:.0} % |",
-                f.index, f.views, f.v2v.median_mm, f.s2m.median_mm, f.s2m.under_1mm_percent
+                "| {} | {} | {:.2} mm | {:.2} mm | {:.0} % | {} | {} |",
+                f.index,
+                f.views,
+                f.v2v.median_mm,
+                f.s2m.median_mm,
+                f.s2m.under_1mm_percent,
+                millimetres(f.mouth_opening_mm, 1),
+                millimetres(f.jaw_landmarks_mm, 2)
             );
             for m in &f.region_v2v_mm {
                 let _ = write!(out, " {m:.2} mm |");
@@ -352,6 +418,24 @@ pub fn report(
         out += "\n";
     }
     out
+}
+
+/// The summary cell of the jaw landmarks at the widest-open mouth.
+fn widest_mouth_cell(score: &RecordingScore) -> String {
+    match score.widest_mouth() {
+        Some(f) => format!(
+            "{} (set {}, open {})",
+            millimetres(f.jaw_landmarks_mm, 2),
+            f.index,
+            millimetres(f.mouth_opening_mm, 1)
+        ),
+        None => "—".into(),
+    }
+}
+
+/// `mm` with `decimals`, or a dash.
+fn millimetres(mm: Option<f64>, decimals: usize) -> String {
+    mm.map_or("—".into(), |mm| format!("{mm:.decimals$} mm"))
 }
 
 /// The header of a markdown table: `columns`, then one v2v column per
@@ -369,13 +453,13 @@ fn region_table_header(columns: &[&str]) -> String {
     )
 }
 
-/// Landmark rows of the output: the position of each of the face model's
-/// 68 landmark vertices among the finest level's template `ids`.
-fn landmark_rows(model: &FaceModel, ids: &[u32]) -> Vec<usize> {
+/// Landmark rows of the output: for each of the face model's 68 landmark
+/// vertices, its position among the finest level's template `ids`.
+fn landmark_rows(model: &FaceModel, ids: &[u32]) -> Vec<Option<usize>> {
     model
         .landmarks
         .iter()
-        .filter_map(|l| ids.iter().position(|t| t == l))
+        .map(|l| ids.iter().position(|t| t == l))
         .collect()
 }
 
@@ -403,7 +487,7 @@ pub fn landmark_overlay(
         .template_ids
         .as_deref()
         .context("the bundle's finest level has no template indices")?;
-    let rows = landmark_rows(model, ids);
+    let rows: Vec<usize> = landmark_rows(model, ids).into_iter().flatten().collect();
     let (mesh, truth) = &score.meshes[frame];
     let used = &mesh.cameras;
     let cameras: Vec<usize> = match used.len() {
