@@ -179,7 +179,8 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
         None,
     )
     .expect("sample");
-    let own = evaluate_recording(&sample, &bundle, model, None, Some(1)).expect("sample scored");
+    let own =
+        evaluate_recording(&sample, &bundle, model, None, Some(1), None).expect("sample scored");
     assert_eq!(own.frames.len(), 1);
     let replayed = own.summary.median_v2v_mm.expect("replay measured it");
     assert!(
@@ -212,7 +213,7 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
     let truth_path = shared.join("pathtraced-2001_gt.npz");
     let truth = TruthFile::read(&truth_path).expect("truth");
     assert!(
-        evaluate_recording(&outside, &bundle, model, None, Some(1))
+        evaluate_recording(&outside, &bundle, model, None, Some(1), None)
             .unwrap_err()
             .to_string()
             .contains("no reconstructed frame set has ground truth"),
@@ -224,6 +225,7 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
         model,
         Some((truth_path.as_path(), &truth)),
         Some(1),
+        None,
     )
     .expect("outside scored");
     let frame = &scored.frames[0];
@@ -248,6 +250,28 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
         "{text}"
     );
     assert!(text.contains("jaw/chin"), "{text}");
+
+    // Tracking as replay tracks: every set counted in one mode, and said.
+    let tracking = bundle
+        .tracking_settings(&Default::default())
+        .expect("the bundle's tracking settings");
+    let tracked = evaluate_recording(
+        &outside,
+        &bundle,
+        model,
+        Some((truth_path.as_path(), &truth)),
+        Some(2),
+        Some(tracking),
+    )
+    .expect("scored when tracking");
+    let counts = tracked.summary.tracking.expect("tracking counts");
+    assert_eq!(counts.first, 1);
+    assert_eq!(
+        counts.tracked + counts.cut + counts.keyframe + counts.low_confidence,
+        1
+    );
+    let text = report(&[tracked], "tofu eval --tracking", "shipped", 1.0, "");
+    assert!(text.contains("tracking: "), "{text}");
 
     let picture = landmark_overlay(&outside, &scored, 0, model, &bundle).expect("overlay");
     assert!(picture.width() > 200 && picture.height() > 100);
@@ -287,6 +311,7 @@ fn further_passes_of_the_sweep_and_fit_go_on_from_the_first() {
             model,
             Some((&truth_path, &truth)),
             Some(1),
+            None,
         )
         .expect("scored");
         v2v.push(score.v2v.median_mm);

@@ -4,7 +4,9 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use super::args::{ModelArgs, ReportArgs, SyntheticRigArgs, check_view_count, run_info};
+use super::args::{
+    ModelArgs, ReportArgs, SyntheticRigArgs, TrackingArgs, check_view_count, run_info,
+};
 use anyhow::{Context, bail};
 use clap::Args;
 
@@ -55,12 +57,20 @@ pub struct EvalArgs {
     /// The set drawn by --landmarks-picture [default: the one with the worst jaw/chin].
     #[arg(long)]
     landmarks_set: Option<u64>,
+    /// Tracking, with --recording (on the synthetic sequence: `tofu eval-temporal`).
+    #[command(flatten)]
+    tracking: TrackingArgs,
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     use tofu_rig::eval::{EvalSettings, evaluate, report, write_pictures};
     if !args.recording.is_empty() {
         return eval_recordings(args);
+    }
+    if args.tracking.tracking {
+        bail!(
+            "--tracking needs --recording: the held-out synthetic sets are single frames (`tofu eval-temporal` measures tracking on a synthetic sequence)"
+        );
     }
     let (rig, model) = args.synthetic.load()?;
     for &views in &args.views {
@@ -103,6 +113,7 @@ fn eval_recordings(args: EvalArgs) -> anyhow::Result<()> {
         args.synthetic.face_model.as_deref(),
     ))?;
     let bundle = args.model.load()?;
+    let tracking = args.tracking.settings(&bundle)?;
     let started = Instant::now();
     let mut scores = Vec::new();
     let mut recordings = Vec::new();
@@ -126,6 +137,7 @@ fn eval_recordings(args: EvalArgs) -> anyhow::Result<()> {
             &model,
             truth.as_ref().map(|(p, t)| (p.as_path(), t)),
             args.max_sets,
+            tracking,
         )?;
         scores.push(score);
         recordings.push(recording);

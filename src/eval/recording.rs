@@ -17,6 +17,8 @@ use super::{FACE_REGIONS, FACE_REGIONS_RULE, Stats, face_regions, plot::draw_lin
 use crate::frame::ImageData;
 use crate::mesh::closest::NearSurface;
 use crate::model::bundle::ModelBundle;
+use crate::model::config::TrackingSettings;
+use crate::pipeline::accounting::Latency;
 use crate::pipeline::replay::{ReplaySettings, ReplaySummary, replay};
 use crate::pipeline::sinks::{OutputMesh, SinkSettings, match_truth};
 use crate::recording::{RecordedMessage, Recording, TimeRange};
@@ -102,19 +104,22 @@ pub struct RecordingScore {
     pub meshes: Vec<(OutputMesh, Vec<Point3<f32>>)>,
 }
 
-/// Replays `recording` with `bundle` (at most `max_sets` sets) and scores
-/// every set against its truth: the recording's own, else `truth_file`'s
-/// frame at the set's exposure (within half a frame period).
+/// Replays `recording` with `bundle` (at most `max_sets` sets, tracking
+/// when `tracking` says how) and scores every set against its truth: the
+/// recording's own, else `truth_file`'s frame at the set's exposure (within
+/// half a frame period).
 pub fn evaluate_recording(
     recording: &Recording,
     bundle: &ModelBundle,
     model: &FaceModel,
     truth_file: Option<(&Path, &TruthFile)>,
     max_sets: Option<u64>,
+    tracking: Option<TrackingSettings>,
 ) -> Result<RecordingScore> {
     let (sender, receiver) = crossbeam_channel::unbounded();
     let settings = ReplaySettings {
         max_sets,
+        tracking,
         sinks: SinkSettings {
             meshes: Some(sender),
             ..SinkSettings::default()
@@ -346,7 +351,7 @@ pub fn report(
     for s in scores {
         let _ = write!(
             out,
-            "## {}\n\nTruth: `{}`. Sets: {} emitted, {} reconstructed, {} failed; views left out: {}.\n\n| region | vertices | median v2v | mean v2v | median s2m | s2m < 1 mm |\n|---|---|---|---|---|---|\n",
+            "## {}\n\nTruth: `{}`. Sets: {} emitted, {} reconstructed, {} failed; views left out: {}.\n\n",
             s.recording,
             s.truth_source,
             s.summary.sets_emitted,
@@ -363,6 +368,8 @@ pub fn report(
                     .join("; ")
             }
         );
+        out += &model_time(&s.summary);
+        out += "| region | vertices | median v2v | mean v2v | median s2m | s2m < 1 mm |\n|---|---|---|---|---|---|\n";
         for r in &s.regions {
             let _ = writeln!(
                 out,
@@ -418,6 +425,29 @@ pub fn report(
         out += "\n";
     }
     out
+}
+
+/// How long the model took per set, and how each set ran when tracking;
+/// ends with the blank line before the next table.
+fn model_time(summary: &ReplaySummary) -> String {
+    let p50 = |l: Option<Latency>| l.map_or("—".into(), |l| format!("{:.0} ms", l.p50_ms));
+    let latency = &summary.latency;
+    let mut text = format!("Model time per set: p50 {}", p50(latency.reconstruct));
+    if let Some(c) = summary.tracking {
+        let _ = write!(
+            text,
+            " (tracked {}, whole network {}); tracking: {} sets tracked, whole network for {} (first {}, after a cut {}, keyframes {}, unsure when tracked {})",
+            p50(latency.reconstruct_tracked),
+            p50(latency.reconstruct_full),
+            c.tracked,
+            c.first + c.cut + c.keyframe + c.low_confidence,
+            c.first,
+            c.cut,
+            c.keyframe,
+            c.low_confidence
+        );
+    }
+    text + ".\n\n"
 }
 
 /// The summary cell of the jaw landmarks at the widest-open mouth.
