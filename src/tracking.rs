@@ -7,9 +7,11 @@
 //! reconstructed again in full.
 //! Unsure, measured against the last full frame on the first refined level:
 //! the local stage's soft-argmax spread grew by more than `max_spread_ratio`,
-//! its vertices moved more than `max_shift_ratio` times as far (a tracked
-//! start lies nearer the surface than the global stage's, so it should move
-//! less; moving as far means it started beyond the grid's reach), or how
+//! its vertices moved more than `max_shift_ratio` times as far as the least
+//! the local stage moved them since (and at) the last full frame (a tracked
+//! start lies no farther from the surface than the global stage's, so it
+//! should move them no farther; much farther means it started beyond the
+//! grid's reach: the face jumped), or how
 //! much the views disagree at the refined points changed by more than
 //! `max_disagreement_change` either way (a mesh left behind by a jump sits
 //! on background, where views often agree *more*). `docs/temporal.md` has
@@ -81,6 +83,9 @@ pub struct Tracker {
     previous: Option<Tensor>,
     /// Confidence of the first refined level at the last full frame.
     full: Option<LevelConfidence>,
+    /// The least shift of the first refined level since (and at) the last
+    /// full frame, model units.
+    least_shift: Option<f32>,
     tracked_since_full: u32,
     last_capture_s: Option<f64>,
     counts: TrackingCounts,
@@ -93,6 +98,7 @@ impl Tracker {
             settings,
             previous: None,
             full: None,
+            least_shift: None,
             tracked_since_full: 0,
             last_capture_s: None,
             counts: TrackingCounts::default(),
@@ -122,8 +128,13 @@ impl Tracker {
                 FullReason::Keyframe
             }
             Some(previous) => {
-                let tracked =
-                    tofu.track(inputs, projections, previous, self.settings.refined_levels)?;
+                let tracked = tofu.track(
+                    inputs,
+                    projections,
+                    previous,
+                    self.settings.refined_levels,
+                    self.settings.surface_passes,
+                )?;
                 if let Some(c) = tracked.refined.first() {
                     tracing::debug!(
                         capture_s,
@@ -134,6 +145,9 @@ impl Tracker {
                     );
                 }
                 if self.confident(&tracked) {
+                    if let (Some(least), Some(now)) = (self.least_shift, tracked.refined.first()) {
+                        self.least_shift = Some(least.min(now.shift));
+                    }
                     self.previous = Some(tracked.levels[0].clone());
                     self.tracked_since_full += 1;
                     self.counts.count(FrameMode::Tracked);
@@ -154,9 +168,7 @@ impl Tracker {
                 "whole network"
             );
         }
-        self.full = full.refined.first().copied();
-        self.previous = Some(full.levels[0].clone());
-        self.tracked_since_full = 0;
+        self.set_full(&full);
         self.counts.count(mode);
         Ok((full, mode))
     }
@@ -174,10 +186,16 @@ impl Tracker {
             self.counts.tracked -= 1;
             self.counts.count(mode);
         }
+        self.set_full(full);
+        mode
+    }
+
+    /// Tracking goes on from the full reconstruction `full`.
+    fn set_full(&mut self, full: &Reconstruction) {
         self.full = full.refined.first().copied();
+        self.least_shift = self.full.map(|c| c.shift);
         self.previous = Some(full.levels[0].clone());
         self.tracked_since_full = 0;
-        mode
     }
 
     /// Whether a tracked result is as sure as the last full one.
@@ -186,8 +204,9 @@ impl Tracker {
             return false;
         };
         let change = (now.disagreement / full.disagreement.max(f32::MIN_POSITIVE) - 1.0).abs();
+        let least_shift = self.least_shift.unwrap_or(full.shift);
         now.spread <= full.spread * self.settings.max_spread_ratio
-            && now.shift <= full.shift * self.settings.max_shift_ratio
+            && now.shift <= least_shift * self.settings.max_shift_ratio
             && change <= self.settings.max_disagreement_change
     }
 
@@ -212,9 +231,11 @@ mod tests {
 
     #[test]
     fn unsure_when_spread_shift_or_disagreement_leave_their_bounds() {
-        // The last full set: spread 0.26, shift 0.15, disagreement 0.21.
+        // The last full set: spread 0.26, shift 0.15, disagreement 0.21;
+        // the least shift since, 0.1.
         let mut tracker = Tracker::new(TrackingSettings::default());
         tracker.full = Some(confidence(0.26, 0.15, 0.21));
+        tracker.least_shift = Some(0.1);
         let sure = |now| {
             tracker.confident(&Reconstruction {
                 levels: Vec::new(),
@@ -225,10 +246,11 @@ mod tests {
             })
         };
         assert!(sure(confidence(0.27, 0.07, 0.21)));
+        assert!(sure(confidence(0.27, 0.14, 0.21)), "1.4× the least shift");
         assert!(!sure(confidence(0.33, 0.07, 0.21)), "spread 1.27×");
         assert!(
-            !sure(confidence(0.27, 0.19, 0.21)),
-            "moved farther than the full set"
+            !sure(confidence(0.27, 0.16, 0.21)),
+            "moved 1.6× as far as the least since the full set"
         );
         assert!(!sure(confidence(0.27, 0.07, 0.18)), "disagreement −14 %");
         assert!(!sure(confidence(0.27, 0.07, 0.24)), "disagreement +14 %");

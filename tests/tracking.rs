@@ -151,7 +151,7 @@ fn a_tracked_frame_starts_from_the_previous_mesh_and_keeps_every_level() -> Resu
     let full = scene.tofu.reconstruct(&inputs, &projections)?;
     let tracked = scene
         .tofu
-        .track(&inputs, &projections, &full.levels[0], 1)?;
+        .track(&inputs, &projections, &full.levels[0], 1, 0)?;
     let hierarchy = &scene.bundle.hierarchy;
     assert_eq!(tracked.levels.len(), hierarchy.levels.len());
     for (level, points) in tracked.levels.iter().enumerate() {

@@ -219,6 +219,9 @@ pub struct TrackingArgs {
     /// A gap in capture time longer than this (s) is a cut: the whole network runs.
     #[arg(long, requires = "tracking")]
     pub max_gap_s: Option<f64>,
+    /// Most passes of the surface sweep and fit of a tracked set (0: the model's own).
+    #[arg(long, requires = "tracking")]
+    pub tracking_passes: Option<usize>,
 }
 
 impl TrackingArgs {
@@ -234,6 +237,7 @@ impl TrackingArgs {
             max_shift_ratio: self.max_shift_ratio,
             max_disagreement_change: self.max_disagreement_change,
             max_gap_s: self.max_gap_s,
+            surface_passes: self.tracking_passes,
         };
         Ok(Some(bundle.tracking_settings(&overrides)?))
     }

@@ -15,7 +15,9 @@ use tofu_rig::rig::Rig;
 use tofu_rig::synth::FaceModel;
 use tofu_rig::train::validation::ValidationSet;
 
-use super::args::{ModelArgs, ReportArgs, SyntheticRigArgs, ValidationArgs, run_info};
+use super::args::{
+    ModelArgs, ReportArgs, SyntheticRigArgs, TrackingArgs, ValidationArgs, run_info,
+};
 
 /// What every search reads and writes.
 #[derive(Args)]
@@ -383,6 +385,10 @@ pub struct ConfigureArgs {
     /// counting to counting fully in the detail, ZERO:FULL.
     #[arg(long, value_name = "ZERO:FULL", default_value = "0.5:0.8")]
     surface_detail_depths: String,
+    /// With --tracking: the tracking settings given with it become the
+    /// bundle's own (what `--tracking` uses unless told otherwise).
+    #[command(flatten)]
+    tracking: TrackingArgs,
 }
 
 fn parse_size(text: &str) -> Result<(u32, u32), String> {
@@ -424,6 +430,10 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
     if args.no_surface_detail {
         config.surface_detail = None;
     }
+    if let Some(tracking) = args.tracking.settings(&bundle)? {
+        bundle.config.tracking = tracking;
+    }
+    let config = &mut bundle.config;
     config
         .check()
         .map_err(|problem| anyhow::anyhow!("{}: {problem}", args.model.model.display()))?;
@@ -455,10 +465,11 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
         None => String::new(),
     };
     println!(
-        "wrote {}: {views}; up to {} pass(es) of the surface sweep and fit, the last once one moves the mesh less than {:.2} mm{detail}",
+        "wrote {}: {views}; up to {} pass(es) of the surface sweep and fit, the last once one moves the mesh less than {:.2} mm{detail}; tracking {:?}",
         args.out.display(),
         config.surface_passes,
-        mm(config.surface_settled)
+        mm(config.surface_settled),
+        config.tracking
     );
     Ok(())
 }

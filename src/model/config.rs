@@ -436,13 +436,20 @@ pub struct TrackingSettings {
     /// this factor.
     pub max_spread_ratio: f32,
     /// Fall back when the tracked refinement moved the vertices farther
-    /// than the last full frame's by this factor.
+    /// than the last full frame's by this factor. A start beyond the local
+    /// grid's reach moves them several times as far; on images unlike the
+    /// training renders a local stage moves them about as far from any
+    /// start, so a factor near 1 is noise there (`docs/temporal.md`).
     pub max_shift_ratio: f32,
     /// Fall back when the views' disagreement at the tracked points differs
     /// from the last full frame's by more than this share, either way.
     pub max_disagreement_change: f32,
     /// A gap in capture time longer than this is a cut, s.
     pub max_gap_s: f64,
+    /// Most passes of the surface sweep and fit of a tracked set (it starts
+    /// from the last set's finished surface); 0: the model's own
+    /// [`ModelConfig::surface_passes`].
+    pub surface_passes: usize,
 }
 
 impl Default for TrackingSettings {
@@ -454,9 +461,10 @@ impl Default for TrackingSettings {
             refined_levels: 1,
             keyframe_every: 10,
             max_spread_ratio: 1.2,
-            max_shift_ratio: 1.0,
+            max_shift_ratio: 1.5,
             max_disagreement_change: 0.1,
             max_gap_s: 0.1,
+            surface_passes: 0,
         }
     }
 }
@@ -476,6 +484,8 @@ pub struct TrackingOverrides {
     pub max_disagreement_change: Option<f32>,
     /// [`TrackingSettings::max_gap_s`].
     pub max_gap_s: Option<f64>,
+    /// [`TrackingSettings::surface_passes`].
+    pub surface_passes: Option<usize>,
 }
 
 /// Why tracking settings cannot be used with a model.
@@ -543,6 +553,7 @@ impl TrackingSettings {
                 self.max_disagreement_change,
             )?,
             max_gap_s: positive("max_gap_s", overrides.max_gap_s, self.max_gap_s)?,
+            surface_passes: overrides.surface_passes.unwrap_or(self.surface_passes),
         })
     }
 }

@@ -261,7 +261,12 @@ impl Tofu {
         let mut reconstruction =
             self.descend(&dense_features, projections, up, below, usize::MAX)?;
         reconstruction.levels.push(coarsest);
-        self.finish_finest(inputs, projections, &mut reconstruction)?;
+        self.finish_finest(
+            inputs,
+            projections,
+            &mut reconstruction,
+            self.surface_passes,
+        )?;
         Ok(reconstruction)
     }
 
@@ -290,6 +295,8 @@ impl Tofu {
     /// `previous` (N₀, 3): the coarsest refined level is read off them and
     /// refined where the face is now, and the `refined_levels` levels from
     /// there down are refined, the rest only upsampled; no global stage.
+    /// At most `surface_passes` passes of the sweep and fit (0: the
+    /// model's own count).
     /// The coarsest level is read off the refined one. Needs nested levels
     /// ([`MeshHierarchy::restriction`]).
     pub fn track(
@@ -298,6 +305,7 @@ impl Tofu {
         projections: &Tensor,
         previous: &Tensor,
         refined_levels: usize,
+        surface_passes: usize,
     ) -> Result<Reconstruction> {
         let tracking = self.tracking.as_ref().ok_or_else(|| {
             candle_core::Error::Msg(
@@ -316,25 +324,30 @@ impl Tofu {
         let refined = &reconstruction.levels[self.levels - 2];
         let coarsest = refined.index_select(&tracking.coarsest_from_refined, 0)?;
         reconstruction.levels.push(coarsest);
-        self.finish_finest(inputs, projections, &mut reconstruction)?;
+        let passes = match surface_passes {
+            0 => self.surface_passes,
+            passes => passes.min(self.surface_passes),
+        };
+        self.finish_finest(inputs, projections, &mut reconstruction, passes)?;
         Ok(reconstruction)
     }
 
     /// The configured surface sweep, then the surface fit and its resweep,
-    /// of the finest level, in place, as many passes as configured; the
+    /// of the finest level, in place, at most `passes` passes; the
     /// meshes before the first pass's sweep and the last pass's fit are kept.
     fn finish_finest(
         &self,
         inputs: &Tensor,
         projections: &Tensor,
         reconstruction: &mut Reconstruction,
+        passes: usize,
     ) -> Result<()> {
         if self.surface_sweep.is_none() {
             return Ok(());
         }
         let unswept = reconstruction.levels[0].clone();
         let mut last_sweep = None;
-        for pass in 0..self.surface_passes {
+        for pass in 0..passes {
             let start = reconstruction.levels[0].clone();
             last_sweep = self.sweep_and_fit(inputs, projections, reconstruction)?;
             let moved = median_distance(&start, &reconstruction.levels[0])?;
