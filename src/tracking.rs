@@ -62,6 +62,23 @@ pub struct TrackingCounts {
     pub low_confidence: u64,
 }
 
+impl std::fmt::Display for TrackingCounts {
+    /// `N sets tracked; whole network for M (first …, after a cut …,
+    /// keyframes …, unsure when tracked …)`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} sets tracked; whole network for {} (first {}, after a cut {}, keyframes {}, unsure when tracked {})",
+            self.tracked,
+            self.first + self.cut + self.keyframe + self.low_confidence,
+            self.first,
+            self.cut,
+            self.keyframe,
+            self.low_confidence
+        )
+    }
+}
+
 impl TrackingCounts {
     /// Counts one set reconstructed in `mode`.
     pub fn count(&mut self, mode: FrameMode) {

@@ -490,16 +490,8 @@ fn print_left_out(left_out: &[LeftOutViews]) {
 }
 
 fn print_tracking(counts: Option<TrackingCounts>) {
-    if let Some(c) = counts {
-        println!(
-            "tracking: {} sets tracked; whole network for {} (first {}, after a cut {}, keyframes {}, unsure when tracked {})",
-            c.tracked,
-            c.first + c.cut + c.keyframe + c.low_confidence,
-            c.first,
-            c.cut,
-            c.keyframe,
-            c.low_confidence
-        );
+    if let Some(counts) = counts {
+        println!("tracking: {counts}");
     }
 }
 

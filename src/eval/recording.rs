@@ -433,18 +433,12 @@ fn model_time(summary: &ReplaySummary) -> String {
     let p50 = |l: Option<Latency>| l.map_or("—".into(), |l| format!("{:.0} ms", l.p50_ms));
     let latency = &summary.latency;
     let mut text = format!("Model time per set: p50 {}", p50(latency.reconstruct));
-    if let Some(c) = summary.tracking {
+    if let Some(counts) = summary.tracking {
         let _ = write!(
             text,
-            " (tracked {}, whole network {}); tracking: {} sets tracked, whole network for {} (first {}, after a cut {}, keyframes {}, unsure when tracked {})",
+            " (tracked {}, whole network {}); tracking: {counts}",
             p50(latency.reconstruct_tracked),
             p50(latency.reconstruct_full),
-            c.tracked,
-            c.first + c.cut + c.keyframe + c.low_confidence,
-            c.first,
-            c.cut,
-            c.keyframe,
-            c.low_confidence
         );
     }
     text + ".\n\n"

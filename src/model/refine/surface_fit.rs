@@ -209,8 +209,9 @@ impl FinestFit {
         state.place(&self.surface, points);
         let mut damping = INITIAL_DAMPING;
         let trim_from = self.settings.iterations / 2;
-        let mut iteration = 0;
+        let (mut iteration, mut steps) = (0, 0);
         while iteration < self.settings.iterations {
+            steps += 1;
             let trimming = iteration >= trim_from;
             if iteration == trim_from {
                 // The cost changes; so does how far a step can be trusted.
@@ -246,6 +247,7 @@ impl FinestFit {
                 iteration = iteration.max(trim_from);
             }
         }
+        tracing::debug!(steps, "surface fit");
         state.world
     }
 
