@@ -13,7 +13,7 @@
 //! `noise_variance` is the swept surface's error variance along the normal.
 
 use candle_core::{Device, Result, Tensor};
-use nalgebra::{DMatrix, DVector, Matrix3, Point3, UnitQuaternion};
+use nalgebra::{DMatrix, DVector, Point3, UnitQuaternion, Vector3};
 
 use super::RefineSettingsError;
 use super::shape_prior::ShapePrior;
@@ -196,7 +196,7 @@ impl FinestFit {
         weights: &[f32],
     ) -> Vec<Point3<f32>> {
         let k = self.prior.variances.len();
-        let basis = self.prior.basis.map(f64::from);
+        let basis = VertexBasis::of_prior(&self.prior);
         let start_points: Vec<_> = vertices.iter().map(|&v| self.prior.mean[v]).collect();
         let mut state = FitState {
             pose: rigid_pose(&start_points, points),
@@ -210,6 +210,8 @@ impl FinestFit {
         let mut damping = INITIAL_DAMPING;
         let trim_from = self.settings.iterations / 2;
         let (mut iteration, mut steps) = (0, 0);
+        // Candidates tried, accepted or not (each is a closest-point search).
+        let mut tries = 0;
         while iteration < self.settings.iterations {
             steps += 1;
             let trimming = iteration >= trim_from;
@@ -229,6 +231,7 @@ impl FinestFit {
                     damping *= 10.0;
                     continue;
                 };
+                tries += 1;
                 let candidate = self.stepped(&state, &basis, &step, points);
                 if self.cost(&candidate, points, weights, trimming) < cost {
                     state = candidate;
@@ -247,7 +250,7 @@ impl FinestFit {
                 iteration = iteration.max(trim_from);
             }
         }
-        tracing::debug!(steps, "surface fit");
+        tracing::debug!(steps, tries, "surface fit");
         state.world
     }
 
@@ -285,7 +288,7 @@ impl FinestFit {
     fn normal_equations(
         &self,
         state: &FitState,
-        basis: &DMatrix<f64>,
+        basis: &VertexBasis,
         points: &[Point3<f32>],
         weights: &[f32],
         trimming: bool,
@@ -298,20 +301,10 @@ impl FinestFit {
             .cast::<f64>()
             .to_rotation_matrix()
             .into_inner();
-        // Per vertex, d(posed vertex)/d(rotation, translation, coefficients).
-        let mut vertex_rows = DMatrix::<f64>::zeros(3 * state.shape.len(), 6 + k);
-        for (v, p) in state.shape.iter().enumerate() {
-            let mut rows = vertex_rows.rows_mut(3 * v, 3);
-            let rotated = rotation * p.coords.cast::<f64>();
-            rows.fixed_view_mut::<3, 3>(0, 0)
-                .copy_from(&(-rotated.cross_matrix()));
-            rows.fixed_view_mut::<3, 3>(0, 3)
-                .copy_from(&Matrix3::identity());
-            rows.columns_mut(6, k)
-                .copy_from(&(rotation * basis.rows(3 * v, 3)));
-        }
-        // One weighted row per point along its normal (zero when left out).
-        let mut jacobian = DMatrix::<f64>::zeros(n, 6 + k);
+        // One weighted row per point along its normal (zero when left out),
+        // stored as a column: d(off-surface distance)/d(rotation,
+        // translation, coefficients), its corners' derivatives interpolated.
+        let mut rows = DMatrix::<f64>::zeros(6 + k, n);
         let mut residual = DVector::<f64>::zeros(n);
         let faces = self.surface.faces();
         for (j, (p, found)) in points.iter().zip(&state.matches).enumerate() {
@@ -331,18 +324,33 @@ impl FinestFit {
                 continue;
             }
             let weight = trust.sqrt() / normal_sigma;
-            let mut row = jacobian.row_mut(j);
-            for (corner, w) in faces[found.face].iter().zip(found.weights) {
-                let corner_rows = vertex_rows.rows(3 * *corner as usize, 3);
-                row += normal.transpose() * corner_rows * (w as f64 * weight);
+            // A coefficient moves a corner by the basis in the head frame,
+            // the normal reads it there.
+            let head_normal = rotation.transpose() * normal;
+            let mut row = rows.column_mut(j);
+            let (mut turn, mut shift) = (Vector3::<f64>::zeros(), 0.0);
+            for (&corner, w) in faces[found.face].iter().zip(found.weights) {
+                let w = w as f64 * weight;
+                let rotated = rotation * state.shape[corner as usize].coords.cast::<f64>();
+                turn += rotated.cross(&normal) * w;
+                shift += w;
+                let block = basis.of(corner as usize);
+                let (x, rest) = block.split_at(k);
+                let (y, z) = rest.split_at(k);
+                let (nx, ny, nz) = (head_normal.x * w, head_normal.y * w, head_normal.z * w);
+                for (c, out) in row.rows_mut(6, k).iter_mut().enumerate() {
+                    *out += nx * x[c] + ny * y[c] + nz * z[c];
+                }
             }
+            row.fixed_rows_mut::<3>(0).copy_from(&turn);
+            row.fixed_rows_mut::<3>(3).copy_from(&(normal * shift));
             residual[j] = off_surface * weight;
         }
-        // A transposed copy so the products run as blocked matrix products
+        // A transposed copy so the product runs as a blocked matrix product
         // (`tr_mul` is column dot products, several times slower here).
-        let transposed = jacobian.transpose();
-        let mut system = &transposed * &jacobian;
-        let mut rhs = &transposed * &residual;
+        let jacobian = rows.transpose();
+        let mut system = &rows * &jacobian;
+        let mut rhs = &rows * &residual;
         for c in 0..k {
             let precision = 1.0 / (self.prior.variances[c] as f64).max(1e-12);
             system[(6 + c, 6 + c)] += precision;
@@ -356,7 +364,7 @@ impl FinestFit {
     fn stepped(
         &self,
         state: &FitState,
-        basis: &DMatrix<f64>,
+        basis: &VertexBasis,
         step: &DVector<f64>,
         points: &[Point3<f32>],
     ) -> FitState {
@@ -366,13 +374,12 @@ impl FinestFit {
         pose.rotation = turn.cast::<f32>() * pose.rotation;
         pose.translation += step.fixed_rows::<3>(3).into_owned().cast::<f32>();
         let coefficients = &state.coefficients + step.rows(6, k);
-        let offsets = basis * &coefficients;
         let shape = self
             .prior
             .mean
             .iter()
             .enumerate()
-            .map(|(i, m)| m + offsets.fixed_rows::<3>(3 * i).into_owned().cast::<f32>())
+            .map(|(v, m)| m + basis.offset(v, coefficients.as_slice()).cast::<f32>())
             .collect();
         let mut next = FitState {
             pose,
@@ -402,6 +409,44 @@ impl FinestFit {
 const INITIAL_DAMPING: f64 = 1e-3;
 const MIN_DAMPING: f64 = 1e-9;
 const MAX_DAMPING: f64 = 1e6;
+
+/// A prior's basis (3N × K) in f64, vertex by vertex: each vertex's x, y
+/// and z rows next to each other, so one vertex's derivatives are one
+/// contiguous read.
+struct VertexBasis {
+    components: usize,
+    values: Vec<f64>,
+}
+
+impl VertexBasis {
+    fn of_prior(prior: &ShapePrior) -> VertexBasis {
+        let (rows, components) = prior.basis.shape();
+        let mut values = Vec::with_capacity(rows * components);
+        for r in 0..rows {
+            values.extend(prior.basis.row(r).iter().map(|&b| f64::from(b)));
+        }
+        VertexBasis { components, values }
+    }
+
+    /// Vertex `v`'s x, y and z rows, one after the other.
+    fn of(&self, v: usize) -> &[f64] {
+        let size = 3 * self.components;
+        &self.values[v * size..(v + 1) * size]
+    }
+
+    /// How far `coefficients` move vertex `v`.
+    fn offset(&self, v: usize, coefficients: &[f64]) -> Vector3<f64> {
+        let (x, rest) = self.of(v).split_at(self.components);
+        let (y, z) = rest.split_at(self.components);
+        let dot = |row: &[f64]| {
+            row.iter()
+                .zip(coefficients)
+                .map(|(b, c)| b * c)
+                .sum::<f64>()
+        };
+        Vector3::new(dot(x), dot(y), dot(z))
+    }
+}
 
 /// One iterate of [`FinestFit::fit_level`].
 #[derive(Clone)]
