@@ -14,6 +14,7 @@
 
 use candle_core::{Device, Result, Tensor};
 use nalgebra::{DMatrix, DVector, Point3, UnitQuaternion, Vector3};
+use rayon::prelude::*;
 
 use super::RefineSettingsError;
 use super::shape_prior::ShapePrior;
@@ -307,49 +308,63 @@ impl FinestFit {
         let mut rows = DMatrix::<f64>::zeros(6 + k, n);
         let mut residual = DVector::<f64>::zeros(n);
         let faces = self.surface.faces();
-        for (j, (p, found)) in points.iter().zip(&state.matches).enumerate() {
-            let Some(found) = found else { continue };
-            let normal = self
-                .surface
-                .face_normal(found.face, &state.world)
-                .cast::<f64>();
-            let off_surface = normal.dot(&(p - found.position).cast::<f64>());
-            let trust = weights[j] as f64
-                * robust_weight(
-                    off_surface.abs() / normal_sigma,
-                    self.settings.outlier_sigmas,
-                    trimming,
-                );
-            if trust == 0.0 {
-                continue;
-            }
-            let weight = trust.sqrt() / normal_sigma;
-            // A coefficient moves a corner by the basis in the head frame,
-            // the normal reads it there.
-            let head_normal = rotation.transpose() * normal;
-            let mut row = rows.column_mut(j);
-            let (mut turn, mut shift) = (Vector3::<f64>::zeros(), 0.0);
-            for (&corner, w) in faces[found.face].iter().zip(found.weights) {
-                let w = w as f64 * weight;
-                let rotated = rotation * state.shape[corner as usize].coords.cast::<f64>();
-                turn += rotated.cross(&normal) * w;
-                shift += w;
-                let block = basis.of(corner as usize);
-                let (x, rest) = block.split_at(k);
-                let (y, z) = rest.split_at(k);
-                let (nx, ny, nz) = (head_normal.x * w, head_normal.y * w, head_normal.z * w);
-                for (c, out) in row.rows_mut(6, k).iter_mut().enumerate() {
-                    *out += nx * x[c] + ny * y[c] + nz * z[c];
+        let inputs = points.par_iter().zip(&state.matches).zip(weights);
+        rows.as_mut_slice()
+            .par_chunks_mut(6 + k)
+            .zip(residual.as_mut_slice().par_iter_mut())
+            .zip(inputs)
+            .for_each(|((row, residual), ((p, found), &weight))| {
+                let Some(found) = found else { return };
+                let normal = self
+                    .surface
+                    .face_normal(found.face, &state.world)
+                    .cast::<f64>();
+                let off_surface = normal.dot(&(p - found.position).cast::<f64>());
+                let trust = weight as f64
+                    * robust_weight(
+                        off_surface.abs() / normal_sigma,
+                        self.settings.outlier_sigmas,
+                        trimming,
+                    );
+                if trust == 0.0 {
+                    return;
                 }
-            }
-            row.fixed_rows_mut::<3>(0).copy_from(&turn);
-            row.fixed_rows_mut::<3>(3).copy_from(&(normal * shift));
-            residual[j] = off_surface * weight;
-        }
+                let weight = trust.sqrt() / normal_sigma;
+                // A coefficient moves a corner by the basis in the head
+                // frame, the normal reads it there.
+                let head_normal = rotation.transpose() * normal;
+                let (pose_part, coefficient_part) = row.split_at_mut(6);
+                let (mut turn, mut shift) = (Vector3::<f64>::zeros(), 0.0);
+                for (&corner, w) in faces[found.face].iter().zip(found.weights) {
+                    let w = w as f64 * weight;
+                    let rotated = rotation * state.shape[corner as usize].coords.cast::<f64>();
+                    turn += rotated.cross(&normal) * w;
+                    shift += w;
+                    let block = basis.of(corner as usize);
+                    let (x, rest) = block.split_at(k);
+                    let (y, z) = rest.split_at(k);
+                    let (nx, ny, nz) = (head_normal.x * w, head_normal.y * w, head_normal.z * w);
+                    for (c, out) in coefficient_part.iter_mut().enumerate() {
+                        *out += nx * x[c] + ny * y[c] + nz * z[c];
+                    }
+                }
+                pose_part[..3].copy_from_slice(turn.as_slice());
+                pose_part[3..].copy_from_slice((normal * shift).as_slice());
+                *residual = off_surface * weight;
+            });
         // A transposed copy so the product runs as a blocked matrix product
         // (`tr_mul` is column dot products, several times slower here).
+        // The two halves of JᵀJ's columns on two threads (each entry
+        // summed as one product sums it).
         let jacobian = rows.transpose();
-        let mut system = &rows * &jacobian;
+        let half = (6 + k) / 2;
+        let (left, right) = rayon::join(
+            || &rows * jacobian.columns(0, half),
+            || &rows * jacobian.columns(half, 6 + k - half),
+        );
+        let mut system = DMatrix::<f64>::zeros(6 + k, 6 + k);
+        system.columns_mut(0, half).copy_from(&left);
+        system.columns_mut(half, 6 + k - half).copy_from(&right);
         let mut rhs = &rows * &residual;
         for c in 0..k {
             let precision = 1.0 / (self.prior.variances[c] as f64).max(1e-12);
@@ -377,7 +392,7 @@ impl FinestFit {
         let shape = self
             .prior
             .mean
-            .iter()
+            .par_iter()
             .enumerate()
             .map(|(v, m)| m + basis.offset(v, coefficients.as_slice()).cast::<f32>())
             .collect();
@@ -466,7 +481,6 @@ struct FitState {
 impl FitState {
     /// Poses the shape and matches every point to it.
     fn place(&mut self, surface: &NearSurface, points: &[Point3<f32>]) {
-        use rayon::prelude::*;
         self.world = self.shape.iter().map(|p| self.pose.apply(p)).collect();
         let world = &self.world;
         self.matches = points
