@@ -354,8 +354,7 @@ impl FinestFit {
             });
         // A transposed copy so the product runs as a blocked matrix product
         // (`tr_mul` is column dot products, several times slower here).
-        // The two halves of JᵀJ's columns on two threads (each entry
-        // summed as one product sums it).
+        // The two halves of JᵀJ's columns on two threads.
         let jacobian = rows.transpose();
         let half = (6 + k) / 2;
         let (left, right) = rayon::join(
