@@ -19,6 +19,20 @@ pub struct NearSurface {
     rings: Vec<Vec<u32>>,
 }
 
+/// Each triangle's bounding sphere (centre, radius) at one set of positions.
+#[derive(Debug, Clone)]
+pub struct TriangleBounds(Vec<(Point3<f32>, f32)>);
+
+impl TriangleBounds {
+    /// Whether every point of triangle `face` is farther from `p` than
+    /// `squared` (a squared distance).
+    fn beyond(&self, face: usize, p: &Point3<f32>, squared: f32) -> bool {
+        let (centre, radius) = self.0[face];
+        let gap = (p - centre).norm() - radius;
+        gap > 0.0 && gap * gap > squared
+    }
+}
+
 /// A point on a triangle of the mesh.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SurfacePoint {
@@ -85,24 +99,61 @@ impl NearSurface {
         vertex: usize,
         positions: &[Point3<f32>],
     ) -> Option<SurfacePoint> {
-        self.rings[vertex]
-            .iter()
-            .map(|&f| {
-                let t = self.faces[f as usize].map(|v| positions[v as usize]);
-                let weights = closest_barycentric(p, &t);
-                let q =
-                    t[0].coords * weights[0] + t[1].coords * weights[1] + t[2].coords * weights[2];
-                SurfacePoint {
-                    face: f as usize,
-                    weights,
-                    position: Point3::from(q),
-                }
-            })
-            .min_by(|a, b| {
-                (a.position - p)
-                    .norm_squared()
-                    .total_cmp(&(b.position - p).norm_squared())
-            })
+        self.closest_in_ring(p, vertex, positions, None)
+    }
+
+    /// [`NearSurface::closest_near`], skipping the triangles whose bounding
+    /// sphere (`bounds`, of the same `positions`) lies farther than the
+    /// best point so far: the same point, fewer triangle tests.
+    fn closest_in_ring(
+        &self,
+        p: &Point3<f32>,
+        vertex: usize,
+        positions: &[Point3<f32>],
+        bounds: Option<&TriangleBounds>,
+    ) -> Option<SurfacePoint> {
+        let mut best: Option<(SurfacePoint, f32)> = None;
+        for &f in &self.rings[vertex] {
+            if let (Some(bounds), Some((_, nearest))) = (bounds, &best)
+                && bounds.beyond(f as usize, p, *nearest)
+            {
+                continue;
+            }
+            let t = self.faces[f as usize].map(|v| positions[v as usize]);
+            let weights = closest_barycentric(p, &t);
+            let q = t[0].coords * weights[0] + t[1].coords * weights[1] + t[2].coords * weights[2];
+            let found = SurfacePoint {
+                face: f as usize,
+                weights,
+                position: Point3::from(q),
+            };
+            let distance = (found.position - p).norm_squared();
+            // The first of equally close triangles, as `min_by` keeps it.
+            if best
+                .as_ref()
+                .is_none_or(|(_, nearest)| distance.total_cmp(nearest).is_lt())
+            {
+                best = Some((found, distance));
+            }
+        }
+        best.map(|(found, _)| found)
+    }
+
+    /// Every triangle's bounding sphere at `positions`, for
+    /// [`NearSurface::closest_walking_bounded`].
+    pub fn bounds(&self, positions: &[Point3<f32>]) -> TriangleBounds {
+        TriangleBounds(
+            self.faces
+                .iter()
+                .map(|face| {
+                    let t = face.map(|v| positions[v as usize]);
+                    let centre = Point3::from((t[0].coords + t[1].coords + t[2].coords) / 3.0);
+                    let radius = t.iter().map(|c| (c - centre).norm()).fold(0.0f32, f32::max);
+                    // Rounding must never make a sphere smaller than its triangle.
+                    (centre, radius * (1.0 + 1e-5) + 1e-7)
+                })
+                .collect(),
+        )
     }
 
     /// The closest point to `p`, found by walking from `vertex`: the
@@ -113,17 +164,40 @@ impl NearSurface {
     pub fn closest_walking(
         &self,
         p: &Point3<f32>,
-        mut vertex: usize,
+        vertex: usize,
         positions: &[Point3<f32>],
     ) -> Option<(SurfacePoint, usize)> {
-        let mut found = self.closest_near(p, vertex, positions)?;
+        self.walk(p, vertex, positions, None)
+    }
+
+    /// [`NearSurface::closest_walking`] with the triangles' bounding
+    /// spheres at `positions` ([`NearSurface::bounds`]): the same point,
+    /// for many points on one mesh.
+    pub fn closest_walking_bounded(
+        &self,
+        p: &Point3<f32>,
+        vertex: usize,
+        positions: &[Point3<f32>],
+        bounds: &TriangleBounds,
+    ) -> Option<(SurfacePoint, usize)> {
+        self.walk(p, vertex, positions, Some(bounds))
+    }
+
+    fn walk(
+        &self,
+        p: &Point3<f32>,
+        mut vertex: usize,
+        positions: &[Point3<f32>],
+        bounds: Option<&TriangleBounds>,
+    ) -> Option<(SurfacePoint, usize)> {
+        let mut found = self.closest_in_ring(p, vertex, positions, bounds)?;
         for _ in 0..MAX_WALK_STEPS {
             let corner = found.nearest_corner(&self.faces);
             if corner == vertex {
                 break;
             }
             vertex = corner;
-            found = self.closest_near(p, vertex, positions)?;
+            found = self.closest_in_ring(p, vertex, positions, bounds)?;
         }
         Some((found, vertex))
     }
@@ -180,5 +254,30 @@ mod tests {
         assert!((surface.distance(&p, corner, &positions) - 0.5).abs() < 1e-5);
         let normal = surface.face_normal(walked.face, &positions);
         assert!((normal - Vector3::z()).norm() < 1e-6);
+    }
+
+    #[test]
+    fn bounding_spheres_skip_triangles_without_changing_the_point_found() {
+        // A bumpy grid, points scattered above and below it, every search
+        // started from a vertex a few rings off.
+        let (flat, faces) = grid(15);
+        let positions: Vec<Point3<f32>> = flat
+            .iter()
+            .map(|p| Point3::new(p.x, p.y, (0.7 * p.x).sin() * (0.4 * p.y).cos()))
+            .collect();
+        let surface = NearSurface::new(positions.len(), &faces);
+        let bounds = surface.bounds(&positions);
+        for i in 0..400u32 {
+            let hash = i.wrapping_mul(2_654_435_761);
+            let p = Point3::new(
+                (hash % 1400) as f32 / 100.0,
+                ((hash >> 11) % 1400) as f32 / 100.0,
+                ((hash >> 22) % 300) as f32 / 100.0 - 1.5,
+            );
+            let start = (hash % positions.len() as u32) as usize;
+            let plain = surface.closest_walking(&p, start, &positions);
+            let bounded = surface.closest_walking_bounded(&p, start, &positions, &bounds);
+            assert_eq!(plain, bounded, "point {p:?} from vertex {start}");
+        }
     }
 }

@@ -482,12 +482,13 @@ impl FitState {
     fn place(&mut self, surface: &NearSurface, points: &[Point3<f32>]) {
         self.world = self.shape.iter().map(|p| self.pose.apply(p)).collect();
         let world = &self.world;
+        let bounds = surface.bounds(world);
         self.matches = points
             .par_iter()
             .zip(self.near.par_iter_mut())
             .map(|(p, near)| {
                 surface
-                    .closest_walking(p, *near, world)
+                    .closest_walking_bounded(p, *near, world, &bounds)
                     .map(|(found, start)| {
                         *near = start;
                         found
