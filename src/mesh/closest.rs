@@ -128,7 +128,7 @@ impl NearSurface {
                 position: Point3::from(q),
             };
             let distance = (found.position - p).norm_squared();
-            // The first of equally close triangles, as `min_by` keeps it.
+            // Of equally close triangles the first in ring order wins.
             if best
                 .as_ref()
                 .is_none_or(|(_, nearest)| distance.total_cmp(nearest).is_lt())
