@@ -99,19 +99,40 @@ impl GlobalStage {
 
     /// The coarsest points from per-view features (V, F, H, W): (C, 3), world units.
     pub fn predict(&self, features: &Tensor, projections: &Tensor) -> Result<Tensor> {
-        match self.net.packed_input_pad() {
+        let maps = self.cpu_maps(features, projections)?;
+        self.predict_with(features, projections, maps.as_ref())
+    }
+
+    /// The views' maps this stage's CPU kernels sample (`None` on candle's
+    /// path), to build once for every grid of a set ([`Self::predict_with`]).
+    pub fn cpu_maps(&self, features: &Tensor, projections: &Tensor) -> Result<Option<ViewMaps>> {
+        ViewMaps::for_packed(self.net.packed_input_pad(), features, projections)
+    }
+
+    /// [`Self::predict`] with the maps of [`Self::cpu_maps`] of the same
+    /// `features` and `projections` already built.
+    pub fn predict_with(
+        &self,
+        features: &Tensor,
+        projections: &Tensor,
+        maps: Option<&ViewMaps>,
+    ) -> Result<Tensor> {
+        match (self.net.packed_input_pad(), maps) {
             // The CPU kernels: sampled straight into the packed network's
             // volume, its logits soft-argmaxed where they lie.
-            Some(pad) if features.device().is_cpu() => {
+            (Some(pad), Some(maps)) => {
                 let grid: Vec<[f32; 3]> = self
                     .grid
                     .to_vec2::<f32>()?
                     .into_iter()
                     .map(|p| [p[0], p[1], p[2]])
                     .collect();
-                let maps = ViewMaps::new(features, projections)?;
-                let volume = maps.fuse_volumes(&grid, [self.dim; 3], pad, None, &[], 0)?;
-                let points = self.net.forward_to_volumes(&volume)?.soft_argmax(&grid)?;
+                let volume = tracing::debug_span!("global_sampling")
+                    .in_scope(|| maps.fuse_volumes(&grid, [self.dim; 3], pad, None, &[], 0))?;
+                let logits = tracing::debug_span!("global_v2v")
+                    .in_scope(|| self.net.forward_to_volumes(&volume))?;
+                let points = tracing::debug_span!("global_soft_argmax")
+                    .in_scope(|| logits.soft_argmax(&grid))?;
                 let flat: Vec<f32> = points.into_iter().flatten().collect();
                 let channels = flat.len() / 3;
                 Tensor::from_vec(flat, (channels, 3), features.device())

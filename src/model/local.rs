@@ -179,13 +179,10 @@ impl LocalStage {
         )
     }
 
-    /// The views' maps for the CPU kernels, when the network is packed for
-    /// them and the features are on the CPU.
-    fn cpu_maps(&self, features: &Tensor, projections: &Tensor) -> Result<Option<ViewMaps>> {
-        if self.net.packed_input_pad().is_none() || !features.device().is_cpu() {
-            return Ok(None);
-        }
-        Ok(Some(ViewMaps::new(features, projections)?))
+    /// The views' maps this stage's CPU kernels sample (`None` on candle's
+    /// path), to build once for every level of a set ([`Self::refine_with`]).
+    pub fn cpu_maps(&self, features: &Tensor, projections: &Tensor) -> Result<Option<ViewMaps>> {
+        ViewMaps::for_packed(self.net.packed_input_pad(), features, projections)
     }
 
     /// Local V2V logits of `vertices` (n, 3) with UVs `uv` (n, 2) through
@@ -227,15 +224,28 @@ impl LocalStage {
         up: &Tensor,
         level: usize,
     ) -> Result<Refinement> {
-        let total = up.dim(0)?;
         let maps = self.cpu_maps(features, projections)?;
+        self.refine_with(features, projections, maps.as_ref(), up, level)
+    }
+
+    /// [`Self::refine`] with the maps of [`Self::cpu_maps`] of the same
+    /// `features` and `projections` already built.
+    pub fn refine_with(
+        &self,
+        features: &Tensor,
+        projections: &Tensor,
+        maps: Option<&ViewMaps>,
+        up: &Tensor,
+        level: usize,
+    ) -> Result<Refinement> {
+        let total = up.dim(0)?;
         let mut refined = Vec::with_capacity(total.div_ceil(VERTEX_CHUNK));
         let (mut spread_sum, mut shift_sum) = (0f64, 0f64);
         for first in (0..total).step_by(VERTEX_CHUNK) {
             let n = VERTEX_CHUNK.min(total - first);
             let vertices = up.narrow(0, first, n)?;
             let uv = self.uvs[level].narrow(0, first, n)?;
-            let logits = match &maps {
+            let logits = match maps {
                 Some(maps) => self.packed_logits(maps, &vertices, &uv)?,
                 None => {
                     self.logits(&self.volumes_with_uv(features, projections, &vertices, &uv)?)?

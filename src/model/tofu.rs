@@ -276,17 +276,24 @@ impl Tofu {
     fn coarsest_points(&self, features: &Tensor, projections: &Tensor) -> Result<Tensor> {
         let grids = 1 + self.global_rotations.len();
         let _span = tracing::debug_span!("global_stage", grids).entered();
-        let mut sum = self.global.predict(features, projections)?;
+        let maps = self.global.cpu_maps(features, projections)?;
+        let mut sum = self
+            .global
+            .predict_with(features, projections, maps.as_ref())?;
         for rotation in &self.global_rotations {
             sum = (sum
-                + self
-                    .global
-                    .rotated(rotation)?
-                    .predict(features, projections)?)?;
+                + self.global.rotated(rotation)?.predict_with(
+                    features,
+                    projections,
+                    maps.as_ref(),
+                )?)?;
         }
         let mean = (sum / (1 + self.global_rotations.len()) as f64)?;
         match &self.shape_prior {
-            Some(prior) => prior.fit_tensor(&mean),
+            Some(prior) => {
+                let _span = tracing::debug_span!("shape_prior").entered();
+                prior.fit_tensor(&mean)
+            }
             None => Ok(mean),
         }
     }
@@ -424,15 +431,23 @@ impl Tofu {
         let mut levels = Vec::with_capacity(level + 1);
         let mut refined = Vec::new();
         let mut current = points;
+        let maps = match refined_levels.min(level) {
+            0 => None,
+            _ => self.local.cpu_maps(dense_features, projections)?,
+        };
         for l in (1..=level).rev() {
             if l != level {
                 current = self.upsampler.upsample(&current, l)?;
             }
             if refined.len() < refined_levels {
                 let _span = tracing::debug_span!("local_stage", level = l).entered();
-                let refinement = self
-                    .local
-                    .refine(dense_features, projections, &current, l)?;
+                let refinement = self.local.refine_with(
+                    dense_features,
+                    projections,
+                    maps.as_ref(),
+                    &current,
+                    l,
+                )?;
                 let _span = tracing::debug_span!("view_disagreement").entered();
                 refined.push(LevelConfidence {
                     level: l,

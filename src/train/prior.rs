@@ -157,12 +157,19 @@ pub fn select_shape_prior(
         let set = set?;
         let (sample, projections) = (&set.sample, &set.projections);
         let (features, _) = tofu.features(&set.inputs)?;
-        let mut runs = vec![tensor_points(
-            &tofu.global().predict(&features, projections)?,
-        )?];
+        let maps = tofu.global().cpu_maps(&features, projections)?;
+        let mut runs = vec![tensor_points(&tofu.global().predict_with(
+            &features,
+            projections,
+            maps.as_ref(),
+        )?)?];
         for rotation in &rotations {
             let rotated = tofu.global().rotated(rotation)?;
-            runs.push(tensor_points(&rotated.predict(&features, projections)?)?);
+            runs.push(tensor_points(&rotated.predict_with(
+                &features,
+                projections,
+                maps.as_ref(),
+            )?)?);
         }
         let truth: Vec<Point3<f32>> = ids
             .iter()

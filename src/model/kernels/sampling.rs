@@ -81,6 +81,22 @@ impl ViewMaps {
         })
     }
 
+    /// The maps a network packed for the CPU kernels samples
+    /// (`packed_input_pad` of [`crate::model::v2v::V2v`] is `Some`), or
+    /// `None` when it runs on candle's path (unpacked, or features not on
+    /// the CPU). Built once per frame set: every grid and level of that
+    /// set reads the same maps.
+    pub fn for_packed(
+        packed_input_pad: Option<usize>,
+        features: &Tensor,
+        projections: &Tensor,
+    ) -> Result<Option<ViewMaps>> {
+        if packed_input_pad.is_none() || !features.device().is_cpu() {
+            return Ok(None);
+        }
+        ViewMaps::new(features, projections).map(Some)
+    }
+
     /// Channels of a map (F); the fused features have 2F.
     pub fn channels(&self) -> usize {
         self.channels
