@@ -18,6 +18,7 @@
 //! the CPU) and on candle's path.
 //!
 //! `cargo bench --bench model` (`-- lite`: the lite model only,
+//! `-- finest`: its sweep and fit only, each the fastest of 5 runs,
 //! `-- reference`: the reference architecture only, `-- kernels`: the
 //! kernels only; `-- --device cuda` runs the model stages on a GPU in a
 //! build with `--features cuda`, docs/gpu.md; `tofu bench-model` runs the
@@ -36,13 +37,32 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// Runs `f` on the CPU and prints its time.
-fn timed<T>(what: &str, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
-    let started = Instant::now();
-    let out = f()?;
-    println!("{what}: {:.3} s", started.elapsed().as_secs_f64());
-    Ok(out)
+/// Runs `f` on the CPU `runs` times and prints the fastest and slowest
+/// (this VM's timings drift by ±20 % between runs; the fastest is the
+/// work, the spread the noise).
+fn timed<T>(
+    what: &str,
+    runs: usize,
+    f: impl Fn() -> candle_core::Result<T>,
+) -> candle_core::Result<T> {
+    let mut times = Vec::with_capacity(runs);
+    let mut out = None;
+    for _ in 0..runs.max(1) {
+        let started = Instant::now();
+        out = Some(f()?);
+        times.push(started.elapsed().as_secs_f64());
+    }
+    let fastest = times.iter().copied().fold(f64::INFINITY, f64::min);
+    let slowest = times.iter().copied().fold(0.0, f64::max);
+    match times.len() {
+        1 => println!("{what}: {fastest:.3} s"),
+        n => println!("{what}: {fastest:.3} s (fastest of {n}; slowest {slowest:.3} s)"),
+    }
+    Ok(out.expect("at least one run"))
 }
+
+/// Runs of each classical step of [`finest_steps`].
+const FINEST_RUNS: usize = 5;
 
 /// Prints every stage of one reconstruction (`tofu_rig::eval::speed`).
 fn stages(
@@ -75,7 +95,7 @@ fn main() -> anyhow::Result<()> {
     );
     let only: Vec<&String> = args
         .iter()
-        .filter(|a| ["lite", "reference", "kernels"].contains(&a.as_str()))
+        .filter(|a| ["lite", "finest", "reference", "kernels"].contains(&a.as_str()))
         .collect();
     let runs = |name: &str| only.is_empty() || only.iter().any(|a| *a == name);
     if runs("kernels") && device.is_cpu() {
@@ -86,6 +106,13 @@ fn main() -> anyhow::Result<()> {
     }
     if runs("lite") {
         lite(&device)?;
+    } else if runs("finest") && device.is_cpu() {
+        let bundle = tofu_rig::model::bundle::ModelBundle::load(
+            &root().join("models/tofu-lite.safetensors"),
+            &device,
+        )?;
+        let rig = tofu_rig::rig::Rig::load(&root().join("rig-config/synthetic-8cam.toml"))?;
+        finest_steps(&bundle, &rig, &device)?;
     }
     Ok(())
 }
@@ -177,6 +204,7 @@ fn finest_steps(
             "lite: surface sweep, {} rounds (rendered views)",
             sweep.rounds
         ),
+        FINEST_RUNS,
         || sweep.refine(&inputs, &projections, &finest, faces),
     )?;
     let (Some(settings), Some(prior)) = (bundle.config.surface_fit, &bundle.surface_prior) else {
@@ -187,9 +215,11 @@ fn finest_steps(
         FinestFit::new(settings, prior.clone(), &bundle.hierarchy).map_err(anyhow::Error::msg)?;
     let swept_points = tofu_rig::model::tensor_points(&swept)?;
     let depths = if fit.weighs_depths() {
-        timed("lite: sweep minimum depths (rendered views)", || {
-            sweep.minimum_depths(&inputs, &projections, &swept_points, faces)
-        })?
+        timed(
+            "lite: sweep minimum depths (rendered views)",
+            FINEST_RUNS,
+            || sweep.minimum_depths(&inputs, &projections, &swept_points, faces),
+        )?
     } else {
         Vec::new()
     };
@@ -200,12 +230,15 @@ fn finest_steps(
             prior.variances.len(),
             settings.iterations
         ),
+        FINEST_RUNS,
         || fit.fit(&swept_points, &depths, model.upsampler(), device),
     )?;
     if let Some(resweep) = fit.resweep(&sweep) {
-        timed(&format!("lite: resweep, {} rounds", resweep.rounds), || {
-            resweep.refine(&inputs, &projections, &fitted, faces)
-        })?;
+        timed(
+            &format!("lite: resweep, {} rounds", resweep.rounds),
+            FINEST_RUNS,
+            || resweep.refine(&inputs, &projections, &fitted, faces),
+        )?;
     }
     Ok(())
 }

@@ -15,6 +15,10 @@ pub struct ViewImage {
     rgb: Vec<[f32; 3]>,
     width: usize,
     height: usize,
+    /// W / (W − 1) and H / (H − 1): corner-aligned pixel positions to
+    /// `align_corners` false ones.
+    scale_x: f32,
+    scale_y: f32,
     /// `K·[R|t]`, model world units, at the network input's scale.
     projection: Matrix3x4<f32>,
     /// Camera centre, world.
@@ -61,6 +65,8 @@ impl ViewImage {
             rgb,
             width,
             height,
+            scale_x: width as f32 / (width as f32 - 1.0),
+            scale_y: height as f32 / (height as f32 - 1.0),
             projection,
             centre,
         })
@@ -100,8 +106,10 @@ impl ViewImage {
             return None;
         }
         let (w, hgt) = (self.width as f32, self.height as f32);
-        let x = h.x / h.z * w / (w - 1.0) - 0.5;
-        let y = h.y / h.z * hgt / (hgt - 1.0) - 0.5;
+        // One division per read: a sweep reads hundreds per vertex.
+        let depth = 1.0 / h.z;
+        let x = h.x * depth * self.scale_x - 0.5;
+        let y = h.y * depth * self.scale_y - 0.5;
         if !(0.0..=w - 1.0).contains(&x) || !(0.0..=hgt - 1.0).contains(&y) {
             return None;
         }
@@ -114,5 +122,46 @@ impl ViewImage {
         Some(std::array::from_fn(|k| {
             (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 3 × 2 view whose projection is `[I | 0]`: a point (X, Y, 1) is read
+    /// at pixel ((X·w/(w − 1)) − 0.5, (Y·h/(h − 1)) − 0.5).
+    fn view() -> ViewImage {
+        let (w, h) = (3usize, 2usize);
+        let planes: Vec<f32> = (0..3 * w * h).map(|i| i as f32 / 20.0).collect();
+        ViewImage::new(planes, w, h, Matrix3x4::identity()).expect("a regular view")
+    }
+
+    fn at_pixel(x: f32, y: f32) -> Point3<f32> {
+        let (w, h) = (3.0f32, 2.0f32);
+        Point3::new((x + 0.5) * (w - 1.0) / w, (y + 0.5) * (h - 1.0) / h, 1.0)
+    }
+
+    #[test]
+    fn bilinear_reads_blend_the_four_pixels_and_stop_at_the_edges() {
+        let view = view();
+        let red = |x: usize, y: usize| (y * 3 + x) as f32 / 20.0;
+        let mid = view.colour(&at_pixel(0.25, 0.5)).unwrap();
+        let expected = (red(0, 0) * 0.75 + red(1, 0) * 0.25) * 0.5
+            + (red(0, 1) * 0.75 + red(1, 1) * 0.25) * 0.5;
+        assert!((mid[0] - expected).abs() < 1e-5, "{mid:?} vs {expected}");
+        // The last pixel exactly, and the green plane behind it.
+        let corner = view.colour(&at_pixel(2.0, 1.0)).unwrap();
+        assert!((corner[0] - red(2, 1)).abs() < 1e-5, "{corner:?}");
+        assert!((corner[1] - (6.0 + 5.0) / 20.0).abs() < 1e-5, "{corner:?}");
+        assert!(
+            view.colour(&at_pixel(2.1, 0.0)).is_none(),
+            "beyond the right edge"
+        );
+        assert!(view.colour(&at_pixel(0.0, -0.1)).is_none(), "above the top");
+        assert!(
+            view.colour(&Point3::new(0.5, 0.5, -1.0)).is_none(),
+            "behind the camera"
+        );
     }
 }
