@@ -1,7 +1,8 @@
 //! CPU inference kernels of the networks: channels-last volumes
 //! ([`Volumes`]; an image is a volume of depth 1), the V2V and feature-net
-//! layers on packed weights (`conv`), and volumetric
-//! sampling straight into those volumes (`sampling`). Candle's path
+//! layers on packed weights (`conv`), volumetric sampling straight into
+//! those volumes (`sampling`), and the soft-argmax's exponentials
+//! (`softmax`). Candle's path
 //! (`volume.rs`, `sampler.rs`) stays the one for training and for other
 //! devices; the tests hold every kernel to it.
 
@@ -10,9 +11,11 @@ use rayon::prelude::*;
 
 mod conv;
 mod sampling;
+mod softmax;
 
 pub use conv::{Epilogue, PackedConv, max_pool_2, max_pool_3x3_2};
 pub use sampling::{GroupContrast, ViewMaps};
+use softmax::ChannelSums;
 
 /// Zero columns on each side of a row: enough for 3³ kernels (the 7³ stem
 /// of the reference gets an input of its own, see [`Volumes::from_tensor`]).
@@ -171,31 +174,20 @@ impl Volumes {
             let sums = rows
                 .into_par_iter()
                 .fold(
-                    || vec![0f64; 4 * c],
+                    || ChannelSums::new(c),
                     |mut sums, row| {
                         let first_voxel = (row % rows_per_item) * w;
-                        for (x, voxel) in row_values(row).chunks_exact(c).enumerate() {
-                            let [px, py, pz] = positions[first_voxel + x];
-                            for ((s, &v), &m) in sums.chunks_exact_mut(4).zip(voxel).zip(&max) {
-                                let e = f64::from((v - m).exp());
-                                s[0] += e;
-                                s[1] += e * f64::from(px);
-                                s[2] += e * f64::from(py);
-                                s[3] += e * f64::from(pz);
-                            }
-                        }
+                        sums.add_row(row_values(row), &positions[first_voxel..][..w], &max);
                         sums
                     },
                 )
-                .reduce(
-                    || vec![0f64; 4 * c],
-                    |a, b| a.iter().zip(&b).map(|(x, y)| x + y).collect(),
-                );
-            points.extend(sums.chunks_exact(4).map(|s| {
+                .reduce(|| ChannelSums::new(c), |a, b| a.merged(&b));
+            let [s, sx, sy, sz] = &sums.totals;
+            points.extend((0..c).map(|j| {
                 [
-                    (s[1] / s[0]) as f32,
-                    (s[2] / s[0]) as f32,
-                    (s[3] / s[0]) as f32,
+                    (sx[j] / s[j]) as f32,
+                    (sy[j] / s[j]) as f32,
+                    (sz[j] / s[j]) as f32,
                 ]
             }));
         }

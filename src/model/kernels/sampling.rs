@@ -25,6 +25,35 @@ fn floor(x: f32) -> f32 {
     }
 }
 
+/// (V, F, H·W) planes as (V, H·W, F): each pixel's channels one run.
+/// Parallel over blocks of pixels of each view; a block reads a stretch of
+/// every plane of its view.
+fn channels_last(planes: &[f32], channels: usize, pixels: usize) -> Vec<f32> {
+    const BLOCK: usize = 256;
+    let mut data = vec![0f32; planes.len()];
+    if channels == 0 || pixels == 0 {
+        return data;
+    }
+    let view_len = channels * pixels;
+    data.par_chunks_mut(view_len)
+        .zip(planes.par_chunks(view_len))
+        .for_each(|(view_out, view_planes)| {
+            view_out
+                .par_chunks_mut(BLOCK * channels)
+                .enumerate()
+                .for_each(|(block, out)| {
+                    let first = block * BLOCK;
+                    for (c, plane) in view_planes.chunks_exact(pixels).enumerate() {
+                        let stretch = &plane[first..][..out.len() / channels];
+                        for (pixel, &value) in out.chunks_exact_mut(channels).zip(stretch) {
+                            pixel[c] = value;
+                        }
+                    }
+                });
+        });
+    data
+}
+
 /// Every view's feature map channels-last, with its projection.
 #[derive(Debug, Clone)]
 pub struct ViewMaps {
@@ -54,11 +83,11 @@ impl ViewMaps {
     /// From (V, F, H, W) feature maps and (V, 3, 4) projections.
     pub fn new(features: &Tensor, projections: &Tensor) -> Result<ViewMaps> {
         let (views, channels, height, width) = features.dims4()?;
-        let data = features
+        let planes = features
             .to_dtype(DType::F32)?
-            .permute((0, 2, 3, 1))?
             .flatten_all()?
             .to_vec1::<f32>()?;
+        let data = channels_last(&planes, channels, height * width);
         let flat = projections
             .to_dtype(DType::F32)?
             .flatten_all()?
@@ -273,6 +302,26 @@ mod tests {
     use crate::model::sampler::sample_and_fuse_with;
     use candle_core::Device;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn channels_last_is_the_permuted_tensor() -> Result<()> {
+        // Pixels per view not a multiple of the block, one view, one channel.
+        for (views, channels, height, width) in [(3, 5, 17, 23), (1, 1, 2, 3), (2, 11, 16, 16)] {
+            let n = views * channels * height * width;
+            let values: Vec<f32> = (0..n).map(|i| i as f32).collect();
+            let planes = Tensor::from_vec(
+                values.clone(),
+                (views, channels, height, width),
+                &Device::Cpu,
+            )?;
+            let expected = planes
+                .permute((0, 2, 3, 1))?
+                .flatten_all()?
+                .to_vec1::<f32>()?;
+            assert_eq!(channels_last(&values, channels, height * width), expected);
+        }
+        Ok(())
+    }
 
     #[test]
     fn floor_is_the_standard_floor() {
