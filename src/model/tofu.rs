@@ -22,6 +22,7 @@ use super::refine::surface_fit::FinestFit;
 use super::sampler::view_disagreement;
 use super::upsample::Upsampler;
 use super::v2v::V2v;
+use super::view_image::ViewImage;
 use crate::mesh::hierarchy::MeshHierarchy;
 use crate::rig::Rig;
 
@@ -276,7 +277,8 @@ impl Tofu {
     fn coarsest_points(&self, features: &Tensor, projections: &Tensor) -> Result<Tensor> {
         let grids = 1 + self.global_rotations.len();
         let _span = tracing::debug_span!("global_stage", grids).entered();
-        let maps = self.global.cpu_maps(features, projections)?;
+        let maps = tracing::debug_span!("view_maps")
+            .in_scope(|| self.global.cpu_maps(features, projections))?;
         let mut sum = self
             .global
             .predict_with(features, projections, maps.as_ref())?;
@@ -352,11 +354,13 @@ impl Tofu {
         if self.surface_sweep.is_none() {
             return Ok(());
         }
+        let views =
+            tracing::debug_span!("view_images").in_scope(|| ViewImage::all(inputs, projections))?;
         let unswept = reconstruction.levels[0].clone();
         let mut last_sweep = None;
         for pass in 0..passes {
             let start = reconstruction.levels[0].clone();
-            last_sweep = self.sweep_and_fit(inputs, projections, reconstruction)?;
+            last_sweep = self.sweep_and_fit(&views, reconstruction)?;
             let moved = median_distance(&start, &reconstruction.levels[0])?;
             tracing::debug!(pass, moved, "surface pass");
             if moved < self.surface_settled {
@@ -384,8 +388,7 @@ impl Tofu {
     /// read them (its depth weighting, or the surface detail, needs them).
     fn sweep_and_fit(
         &self,
-        inputs: &Tensor,
-        projections: &Tensor,
+        views: &[ViewImage],
         reconstruction: &mut Reconstruction,
     ) -> Result<Option<(Vec<Point3<f32>>, Vec<Option<f32>>)>> {
         let Some(sweep) = &self.surface_sweep else {
@@ -393,7 +396,7 @@ impl Tofu {
         };
         let start = reconstruction.levels[0].clone();
         let swept = tracing::debug_span!("surface_sweep")
-            .in_scope(|| sweep.refine(inputs, projections, &start, &self.finest_faces))?;
+            .in_scope(|| sweep.refine_in(views, &start, &self.finest_faces))?;
         let Some(fit) = &self.surface_fit else {
             reconstruction.levels[0] = swept;
             return Ok(None);
@@ -401,7 +404,7 @@ impl Tofu {
         let swept_points = super::tensor_points(&swept)?;
         let depths = if fit.weighs_depths() || self.surface_detail.is_some() {
             let _span = tracing::debug_span!("minimum_depths").entered();
-            sweep.minimum_depths(inputs, projections, &swept_points, &self.finest_faces)?
+            sweep.minimum_depths_in(views, &swept_points, &self.finest_faces)
         } else {
             Vec::new()
         };
@@ -409,7 +412,7 @@ impl Tofu {
             .in_scope(|| fit.fit(&swept_points, &depths, &self.upsampler, swept.device()))?;
         reconstruction.finest_before_fit = Some(swept);
         reconstruction.levels[0] = match fit.resweep(sweep) {
-            Some(resweep) => resweep.refine(inputs, projections, &fitted, &self.finest_faces)?,
+            Some(resweep) => resweep.refine_in(views, &fitted, &self.finest_faces)?,
             None => fitted,
         };
         Ok((!depths.is_empty()).then_some((swept_points, depths)))
@@ -433,7 +436,8 @@ impl Tofu {
         let mut current = points;
         let maps = match refined_levels.min(level) {
             0 => None,
-            _ => self.local.cpu_maps(dense_features, projections)?,
+            _ => tracing::debug_span!("view_maps")
+                .in_scope(|| self.local.cpu_maps(dense_features, projections))?,
         };
         for l in (1..=level).rev() {
             if l != level {

@@ -58,10 +58,22 @@ impl SurfaceSweep {
         points: &Tensor,
         faces: &[[u32; 3]],
     ) -> Result<Tensor> {
-        let Some(moved) = self.rounds(inputs, projections, points, faces)?.last() else {
-            return Ok(points.clone());
-        };
-        crate::model::points_tensor(&moved, points.device())
+        self.refine_in(&ViewImage::all(inputs, projections)?, points, faces)
+    }
+
+    /// [`SurfaceSweep::refine`] in views already read ([`ViewImage::all`]:
+    /// a frame set's passes share them).
+    pub fn refine_in(
+        &self,
+        views: &[ViewImage],
+        points: &Tensor,
+        faces: &[[u32; 3]],
+    ) -> Result<Tensor> {
+        let start = crate::model::tensor_points(points)?;
+        match self.rounds_in(views, start, faces).last() {
+            Some(moved) => crate::model::points_tensor(&moved, points.device()),
+            None => Ok(points.clone()),
+        }
     }
 
     /// [`SurfaceSweep::refine`] one round at a time: `rounds()` yields the
@@ -74,12 +86,22 @@ impl SurfaceSweep {
         faces: &'a [[u32; 3]],
     ) -> Result<impl Iterator<Item = Vec<Point3<f32>>> + 'a> {
         let views = ViewImage::all(inputs, projections)?;
-        let mut current = crate::model::tensor_points(points)?;
-        let neighbours = neighbours(current.len(), faces);
-        Ok((0..self.rounds).map(move |_| {
-            current = self.round(&views, &current, faces, &neighbours);
+        Ok(self.rounds_in(views, crate::model::tensor_points(points)?, faces))
+    }
+
+    /// The rounds from `start` in `views` (owned or borrowed).
+    fn rounds_in<'a, V: std::borrow::Borrow<[ViewImage]> + 'a>(
+        &'a self,
+        views: V,
+        start: Vec<Point3<f32>>,
+        faces: &'a [[u32; 3]],
+    ) -> impl Iterator<Item = Vec<Point3<f32>>> + 'a {
+        let neighbours = neighbours(start.len(), faces);
+        let mut current = start;
+        (0..self.rounds).map(move |_| {
+            current = self.round(views.borrow(), &current, faces, &neighbours);
             current.clone()
-        }))
+        })
     }
 
     /// One sweep over every vertex, the offsets smoothed and applied.
@@ -115,14 +137,22 @@ impl SurfaceSweep {
         points: &[Point3<f32>],
         faces: &[[u32; 3]],
     ) -> Result<Vec<Option<f32>>> {
-        let views = ViewImage::all(inputs, projections)?;
+        Ok(self.minimum_depths_in(&ViewImage::all(inputs, projections)?, points, faces))
+    }
+
+    /// [`SurfaceSweep::minimum_depths`] in views already read.
+    pub fn minimum_depths_in(
+        &self,
+        views: &[ViewImage],
+        points: &[Point3<f32>],
+        faces: &[[u32; 3]],
+    ) -> Vec<Option<f32>> {
         let normals = vertex_normals(points, faces);
         let neighbours = neighbours(points.len(), faces);
-        Ok(self
-            .pooled_costs(&views, points, &normals, &neighbours)
+        self.pooled_costs(views, points, &normals, &neighbours)
             .iter()
             .map(|c| c.as_deref().map(minimum_depth))
-            .collect())
+            .collect()
     }
 
     /// Every vertex's cost profile along its normal, pooled.
