@@ -1,10 +1,11 @@
 """How much of a replay's error is pose and size: every set's output mesh
 (`tofu replay REC.mcap --out DIR`: DIR/frame_NNNNNN.obj, metres, world)
-against the recording's true face (/ground_truth/face), as it is, rigidly
-aligned (Kabsch) and aligned with a scale (Umeyama), medians over the face
-region's vertices.
+against the recording's true face (/ground_truth/face, or `verts` of a
+truth file in the layout of ../shared/recordings/pathtraced), as it is,
+rigidly aligned (Kabsch) and aligned with a scale (Umeyama), medians over
+the face region's vertices.
 
-    python tools/align_to_truth.py REC.mcap DIR
+    python tools/align_to_truth.py REC.mcap DIR [TRUTH.npz]
 
 Needs numpy, mcap and mcap-protobuf-support (tools/requirements-pathtrace.txt).
 """
@@ -43,7 +44,9 @@ def aligned(source, target, with_scale):
 
 def main():
     recording, folder = sys.argv[1], sys.argv[2]
-    for k, truth in enumerate(true_faces(recording)):
+    truths = np.load(sys.argv[3])["verts"] if len(sys.argv) > 3 else true_faces(recording)
+    for k, truth in enumerate(truths):
+        truth = truth.astype(np.float64)
         output = obj_vertices(f"{folder}/frame_{k:06d}.obj")[: len(truth)]
         mm = lambda p: 1000 * np.median(np.linalg.norm(p - truth, axis=1))
         offset = 1000 * (truth - output).mean(0)
