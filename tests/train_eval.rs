@@ -179,8 +179,8 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
         None,
     )
     .expect("sample");
-    let own =
-        evaluate_recording(&sample, &bundle, model, None, Some(1), None).expect("sample scored");
+    let own = evaluate_recording(&sample, &bundle, model, None, Some(1), None, false)
+        .expect("sample scored");
     assert_eq!(own.frames.len(), 1);
     let replayed = own.summary.median_v2v_mm.expect("replay measured it");
     assert!(
@@ -213,7 +213,7 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
     let truth_path = shared.join("pathtraced-2001_gt.npz");
     let truth = TruthFile::read(&truth_path).expect("truth");
     assert!(
-        evaluate_recording(&outside, &bundle, model, None, Some(1), None)
+        evaluate_recording(&outside, &bundle, model, None, Some(1), None, false)
             .unwrap_err()
             .to_string()
             .contains("no reconstructed frame set has ground truth"),
@@ -226,6 +226,7 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
         Some((truth_path.as_path(), &truth)),
         Some(1),
         None,
+        false,
     )
     .expect("outside scored");
     let frame = &scored.frames[0];
@@ -262,6 +263,7 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
         Some((truth_path.as_path(), &truth)),
         Some(2),
         Some(tracking),
+        false,
     )
     .expect("scored when tracking");
     let counts = tracked.summary.tracking.expect("tracking counts");
@@ -312,6 +314,7 @@ fn further_passes_of_the_sweep_and_fit_go_on_from_the_first() {
             Some((&truth_path, &truth)),
             Some(1),
             None,
+            false,
         )
         .expect("scored");
         v2v.push(score.v2v.median_mm);
@@ -320,5 +323,89 @@ fn further_passes_of_the_sweep_and_fit_go_on_from_the_first() {
     assert!(
         v2v[2] < 0.9 * v2v[0],
         "v2v with one and three passes: {v2v:?}"
+    );
+}
+
+/// Started at the true mesh, the surface steps are measured on their own:
+/// the global and local rows stay the networks' (millimetres off), the
+/// sweep starts where the truth is, and a recording without its own truth
+/// cannot be started from it.
+#[test]
+fn the_surface_steps_can_start_at_the_true_mesh() {
+    use tofu_rig::eval::recording::{evaluate_recording, report};
+    use tofu_rig::recording::Recording;
+    let model = common::face_model();
+    let mut bundle = ModelBundle::load(
+        &common::repo_root().join("models/tofu-lite.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .expect("shipped model");
+    bundle.config.surface_passes = 1;
+    let sample = Recording::open(
+        &common::repo_root().join("recordings/sample-8cam.mcap"),
+        None,
+    )
+    .expect("sample");
+    let score = |start_at_truth| {
+        evaluate_recording(&sample, &bundle, model, None, Some(1), None, start_at_truth)
+            .expect("scored")
+    };
+    let (networks, truth) = (score(false), score(true));
+    let stage = |s: &tofu_rig::eval::recording::RecordingScore, name: &str| {
+        s.stages
+            .iter()
+            .find(|st| st.stage == name)
+            .unwrap_or_else(|| panic!("no {name} row"))
+            .v2v
+            .median_mm
+    };
+    assert_eq!(
+        stage(&networks, "local stages"),
+        stage(&truth, "local stages"),
+        "the networks' own row is kept"
+    );
+    assert!(stage(&truth, "local stages") > 1.0);
+    assert!(
+        stage(&truth, "surface sweep") < stage(&networks, "surface sweep"),
+        "from the truth the sweep lands nearer: {} against {} mm",
+        stage(&truth, "surface sweep"),
+        stage(&networks, "surface sweep")
+    );
+    let text = report(&[truth], "tofu eval --start-at-truth", "shipped", 1.0, "");
+    assert!(text.contains("Started at the truth"), "{text}");
+
+    let tracking = bundle
+        .tracking_settings(&Default::default())
+        .expect("the bundle's tracking settings");
+    let refused = tofu_rig::pipeline::reconstruct::Reconstructor::new(
+        &bundle,
+        sample.rig(),
+        Some(tracking),
+        &candle_core::Device::Cpu,
+    )
+    .expect("reconstructor")
+    .start_at_truth(&bundle);
+    assert!(
+        refused.is_err_and(|e| e.to_string().contains("cannot track")),
+        "a tracking replay cannot start every set at the truth"
+    );
+
+    let shared = common::repo_root().join("../shared/recordings/pathtraced");
+    let outside = Recording::open(&shared.join("pathtraced-2001.mcap"), None).expect("outside");
+    let truth_path = shared.join("pathtraced-2001_gt.npz");
+    let truth = tofu_rig::eval::truth_file::TruthFile::read(&truth_path).expect("truth");
+    let error = evaluate_recording(
+        &outside,
+        &bundle,
+        model,
+        Some((&truth_path, &truth)),
+        Some(1),
+        None,
+        true,
+    )
+    .expect_err("no truth of its own to start from");
+    assert!(
+        error.to_string().contains("own /ground_truth/face"),
+        "{error}"
     );
 }

@@ -60,12 +60,20 @@ pub struct EvalArgs {
     /// Tracking, with --recording (on the synthetic sequence: `tofu eval-temporal`).
     #[command(flatten)]
     tracking: TrackingArgs,
+    /// With --recording: start the surface sweep, fit and detail of every set at its true mesh (the recording's /ground_truth/face) instead of the networks' result, to measure what those steps do on their own.
+    #[arg(long, conflicts_with = "tracking")]
+    start_at_truth: bool,
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     use tofu_rig::eval::{EvalSettings, evaluate, report, write_pictures};
     if !args.recording.is_empty() {
         return eval_recordings(args);
+    }
+    if args.start_at_truth {
+        bail!(
+            "--start-at-truth needs --recording: the held-out synthetic sets start from the networks"
+        );
     }
     if args.tracking.tracking {
         bail!(
@@ -138,6 +146,7 @@ fn eval_recordings(args: EvalArgs) -> anyhow::Result<()> {
             truth.as_ref().map(|(p, t)| (p.as_path(), t)),
             args.max_sets,
             tracking,
+            args.start_at_truth,
         )?;
         scores.push(score);
         recordings.push(recording);

@@ -102,12 +102,15 @@ pub struct RecordingScore {
     pub summary: ReplaySummary,
     /// The scored meshes, in order (for pictures).
     pub meshes: Vec<(OutputMesh, Vec<Point3<f32>>)>,
+    /// The sweep, fit and detail started at the true meshes.
+    pub started_at_truth: bool,
 }
 
 /// Replays `recording` with `bundle` (at most `max_sets` sets, tracking
-/// when `tracking` says how) and scores every set against its truth: the
-/// recording's own, else `truth_file`'s frame at the set's exposure (within
-/// half a frame period).
+/// when `tracking` says how, the sweep, fit and detail started at the
+/// recording's true meshes when `start_at_truth`) and scores every set
+/// against its truth: the recording's own, else `truth_file`'s frame at the
+/// set's exposure (within half a frame period).
 pub fn evaluate_recording(
     recording: &Recording,
     bundle: &ModelBundle,
@@ -115,11 +118,20 @@ pub fn evaluate_recording(
     truth_file: Option<(&Path, &TruthFile)>,
     max_sets: Option<u64>,
     tracking: Option<TrackingSettings>,
+    start_at_truth: bool,
 ) -> Result<RecordingScore> {
+    if let (true, Some((file, _))) = (start_at_truth, truth_file) {
+        bail!(
+            "{}: a start at the truth starts from the recording's own /ground_truth/face, and this one is scored against {}",
+            recording.path(),
+            file.display()
+        );
+    }
     let (sender, receiver) = crossbeam_channel::unbounded();
     let settings = ReplaySettings {
         max_sets,
         tracking,
+        start_at_truth,
         sinks: SinkSettings {
             meshes: Some(sender),
             ..SinkSettings::default()
@@ -228,6 +240,7 @@ pub fn evaluate_recording(
         frames,
         summary,
         meshes,
+        started_at_truth: start_at_truth,
     })
 }
 
@@ -368,6 +381,9 @@ pub fn report(
                     .join("; ")
             }
         );
+        if s.started_at_truth {
+            out += "Started at the truth: the surface sweep, fit and detail of every set ran from its true finest mesh, not from the networks' (whose own results are the global and local rows below).\n\n";
+        }
         out += &model_time(&s.summary);
         out += "| region | vertices | median v2v | mean v2v | median s2m | s2m < 1 mm |\n|---|---|---|---|---|---|\n";
         for r in &s.regions {

@@ -254,6 +254,28 @@ impl Tofu {
     /// `projections` (V, 3, 4) `K·[R|t]` in model world units. Returns the
     /// points of every level (index = level, 0 finest), model world units.
     pub fn reconstruct(&self, inputs: &Tensor, projections: &Tensor) -> Result<Reconstruction> {
+        self.reconstruct_starting(inputs, projections, None)
+    }
+
+    /// [`Tofu::reconstruct`] with the sweep, fit and detail started from
+    /// `finest` (N₀, 3) instead of the networks' finest level: an
+    /// evaluation that starts them at the true mesh measures what they do
+    /// on their own. The networks' levels are computed and kept as usual.
+    pub fn reconstruct_from_finest(
+        &self,
+        inputs: &Tensor,
+        projections: &Tensor,
+        finest: &Tensor,
+    ) -> Result<Reconstruction> {
+        self.reconstruct_starting(inputs, projections, Some(finest))
+    }
+
+    fn reconstruct_starting(
+        &self,
+        inputs: &Tensor,
+        projections: &Tensor,
+        finest: Option<&Tensor>,
+    ) -> Result<Reconstruction> {
         let (features, dense_features) = self.features(inputs)?;
         let coarsest = self.coarsest_points(&features, projections)?;
         let coarsest_level = self.levels - 1;
@@ -262,12 +284,30 @@ impl Tofu {
         let mut reconstruction =
             self.descend(&dense_features, projections, up, below, usize::MAX)?;
         reconstruction.levels.push(coarsest);
+        let networks = match finest {
+            Some(finest) if finest.dims() != reconstruction.levels[0].dims() => {
+                return Err(candle_core::Error::Msg(format!(
+                    "a finest level of shape {:?} cannot start the surface steps of one of {:?}",
+                    finest.dims(),
+                    reconstruction.levels[0].dims()
+                )));
+            }
+            Some(finest) => Some(std::mem::replace(
+                &mut reconstruction.levels[0],
+                finest.clone(),
+            )),
+            None => None,
+        };
         self.finish_finest(
             inputs,
             projections,
             &mut reconstruction,
             self.surface_passes,
         )?;
+        if let Some(networks) = networks {
+            // The networks' own finest level, not the start it was replaced by.
+            reconstruction.finest_before_sweep = Some(networks);
+        }
         Ok(reconstruction)
     }
 

@@ -111,6 +111,9 @@ pub struct DriveSettings {
     pub observer: Option<Arc<SessionState>>,
     /// Where the model runs.
     pub device: ComputeDevice,
+    /// Start the sweep, fit and detail at each set's true mesh
+    /// ([`Reconstructor::start_at_truth`]; evaluation).
+    pub start_at_truth: bool,
 }
 
 /// Counters and memory at one moment of a run.
@@ -216,6 +219,9 @@ pub fn drive<S: FrameSource>(
     let mut reconstructor =
         Reconstructor::new(bundle, &preparation.rig, settings.tracking, &device)?
             .keep_stages(settings.sinks.meshes.is_some());
+    if settings.start_at_truth {
+        reconstructor = reconstructor.start_at_truth(bundle)?;
+    }
     let mut sinks = Sinks::open(&settings.sinks, &preparation.rig, bundle)?;
     let notes = sinks.notes();
     let queue = settings.queue.max(1);

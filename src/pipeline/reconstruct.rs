@@ -5,18 +5,19 @@
 
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use candle_core::Device;
 use nalgebra::Point3;
 
 use super::accounting::{FailedSet, SetFailure};
 use super::prepare::Prepared;
+use super::sinks::match_truth;
 use super::view_check::ViewAgreement;
 use crate::model::bundle::ModelBundle;
 use crate::model::config::TrackingSettings;
-use crate::model::tensor_points;
 use crate::model::tofu::{Reconstruction, Tofu};
 use crate::model::view_image::ViewImage;
+use crate::model::{points_tensor, tensor_points};
 use crate::rig::Rig;
 use crate::tracking::{FrameMode, Tracker};
 
@@ -58,6 +59,9 @@ pub struct Reconstructor {
     min_views: usize,
     /// Keep the finest level after each stage (for evaluation).
     keep_stages: bool,
+    /// Start the sweep, fit and detail at each set's true finest mesh
+    /// (template rows of the finest level), for evaluation.
+    truth_start: Option<Vec<u32>>,
 }
 
 impl Reconstructor {
@@ -77,7 +81,25 @@ impl Reconstructor {
             camera_names: rig.cameras.iter().map(|c| c.name.clone()).collect(),
             min_views: rig.min_views.max(2),
             keep_stages: false,
+            truth_start: None,
         })
+    }
+
+    /// Start the sweep, fit and detail of every set at its true finest
+    /// mesh (evaluation: what they do on their own, from the answer); a
+    /// set without ground truth fails. Needs the finest level's template
+    /// indices (`bundle`'s hierarchy) and no tracking.
+    pub fn start_at_truth(mut self, bundle: &ModelBundle) -> Result<Reconstructor> {
+        if self.tracker.is_some() {
+            anyhow::bail!(
+                "a start at the true mesh replaces the networks' start of every set: it cannot track"
+            );
+        }
+        let ids = bundle.hierarchy.levels[0].template_ids.clone().context(
+            "the bundle's finest level has no template indices: the true mesh cannot start it",
+        )?;
+        self.truth_start = Some(ids);
+        Ok(self)
     }
 
     /// Also hand on the finest level as each stage left it.
@@ -107,8 +129,7 @@ impl Reconstructor {
             self.leave_out(&mut prepared, worst)
                 .map_err(|reason| fail(&prepared, reason))?;
             reconstruction = self
-                .tofu
-                .reconstruct(&prepared.inputs, &prepared.projections)
+                .full(&prepared)
                 .map_err(|e| fail(&prepared, SetFailure::Reconstruction(e.to_string())))?;
             if let (Some(tracker), Some(was)) = (self.tracker.as_mut(), mode) {
                 mode = Some(tracker.replace_last(&reconstruction, was));
@@ -148,8 +169,29 @@ impl Reconstructor {
                 let (r, mode) = tracker.reconstruct(&self.tofu, inputs, projections, capture_s)?;
                 (r, Some(mode))
             }
-            None => (self.tofu.reconstruct(inputs, projections)?, None),
+            None => (self.full(prepared)?, None),
         })
+    }
+
+    /// The model's full reconstruction of a set (no tracking), from its
+    /// true mesh when [`Reconstructor::start_at_truth`] says so.
+    fn full(&self, prepared: &Prepared) -> Result<Reconstruction> {
+        let (inputs, projections) = (&prepared.inputs, &prepared.projections);
+        let Some(ids) = &self.truth_start else {
+            return Ok(self.tofu.reconstruct(inputs, projections)?);
+        };
+        let truth = prepared
+            .ground_truth
+            .as_deref()
+            .and_then(|truth| match_truth(truth, Some(ids), ids.len()))
+            .context(
+                "no ground truth for the finest level in this set: the true mesh cannot start it",
+            )?;
+        let start: Vec<Point3<f32>> = truth.iter().map(|p| p / self.metres_per_unit).collect();
+        let start = points_tensor(&start, inputs.device())?;
+        Ok(self
+            .tofu
+            .reconstruct_from_finest(inputs, projections, &start)?)
     }
 
     /// The view of `prepared` (index into its views) that disagrees most

@@ -38,6 +38,9 @@ pub struct ReplaySettings {
     pub tracking: Option<TrackingSettings>,
     /// Where the model runs.
     pub device: ComputeDevice,
+    /// Start the sweep, fit and detail at each set's true mesh (the
+    /// recording's `/ground_truth/face`): evaluation of those steps alone.
+    pub start_at_truth: bool,
 }
 
 /// Everything a replay did, machine-readable.
@@ -162,6 +165,7 @@ pub fn replay(
         sample_every: Duration::from_secs(10),
         observer: None,
         device: settings.device,
+        start_at_truth: settings.start_at_truth,
     };
     let mut source = RecordingSource::new(recording, settings.range);
     let driven = drive(
