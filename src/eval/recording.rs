@@ -20,7 +20,8 @@ use crate::model::bundle::ModelBundle;
 use crate::model::config::TrackingSettings;
 use crate::pipeline::accounting::Latency;
 use crate::pipeline::replay::{ReplaySettings, ReplaySummary, replay};
-use crate::pipeline::sinks::{OutputMesh, SinkSettings, match_truth};
+use crate::pipeline::sinks::{OutputMesh, SinkSettings};
+use crate::pipeline::truth::match_truth;
 use crate::recording::{RecordedMessage, Recording, TimeRange};
 use crate::synth::FaceModel;
 

@@ -11,7 +11,7 @@ use nalgebra::Point3;
 
 use super::accounting::{FailedSet, SetFailure};
 use super::prepare::Prepared;
-use super::sinks::match_truth;
+use super::truth::match_truth;
 use super::view_check::ViewAgreement;
 use crate::model::bundle::ModelBundle;
 use crate::model::config::TrackingSettings;

@@ -10,6 +10,7 @@ use nalgebra::Point3;
 use super::accounting::{FailedSet, SinkTotals};
 use super::prepare::Keep;
 use super::reconstruct::{Reconstructed, StageMesh};
+use super::truth::match_truth;
 use crate::export::{ExportTopology, UsdPointCache, write_obj_frame};
 use crate::files::{check_writable_dir, check_writable_file, write_atomically};
 use crate::mesh::vertex_normals;
@@ -403,23 +404,6 @@ fn write_texture(
         write_atomically(&exr, |temporary| Ok(baked.write_geometry_exr(temporary)?))?;
     }
     Ok(albedo)
-}
-
-/// Ground truth per predicted vertex: through the level's template indices
-/// when it has them, else directly when the counts agree.
-pub(crate) fn match_truth(
-    truth: &[Point3<f32>],
-    template_ids: Option<&[u32]>,
-    vertices: usize,
-) -> Option<Vec<Point3<f32>>> {
-    match template_ids {
-        Some(ids) if ids.len() == vertices => ids
-            .iter()
-            .map(|&i| truth.get(i as usize).copied())
-            .collect(),
-        None if truth.len() == vertices => Some(truth.to_vec()),
-        _ => None,
-    }
 }
 
 fn median_distance_mm(a: &[Point3<f32>], b: &[Point3<f32>]) -> f64 {

@@ -101,6 +101,23 @@ impl<T> GroundTruthJoin<T> {
     }
 }
 
+/// Ground truth per predicted vertex: through the level's template indices
+/// when it has them, else directly when the counts agree.
+pub(crate) fn match_truth(
+    truth: &[Point3<f32>],
+    template_ids: Option<&[u32]>,
+    vertices: usize,
+) -> Option<Vec<Point3<f32>>> {
+    match template_ids {
+        Some(ids) if ids.len() == vertices => ids
+            .iter()
+            .map(|&i| truth.get(i as usize).copied())
+            .collect(),
+        None if truth.len() == vertices => Some(truth.to_vec()),
+        _ => None,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
