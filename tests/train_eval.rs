@@ -409,3 +409,31 @@ fn the_surface_steps_can_start_at_the_true_mesh() {
         "{error}"
     );
 }
+
+/// The surface fit keeps a wide-open jaw open: started at the true mesh of
+/// a path-traced set whose mouth is open 32 mm, the output's jaw line stays
+/// within a few millimetres of the truth (from the prior's mean, the fit
+/// pulled it 11 mm closed).
+#[test]
+fn the_fit_does_not_pull_a_wide_jaw_closed() {
+    use tofu_rig::eval::recording::evaluate_recording;
+    use tofu_rig::recording::Recording;
+    let model = common::face_model();
+    let bundle = ModelBundle::load(
+        &common::repo_root().join("models/tofu-lite.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .expect("shipped model");
+    let recording = Recording::open(
+        &common::repo_root().join("recordings/validation/pt-3102.mcap"),
+        None,
+    )
+    .expect("validation recording");
+    let score =
+        evaluate_recording(&recording, &bundle, model, None, Some(3), None, true).expect("scored");
+    let widest = score.widest_mouth().expect("a set with the mouth measured");
+    let opening = widest.mouth_opening_mm.expect("opening");
+    let jaw = widest.jaw_landmarks_mm.expect("jaw landmarks");
+    assert!(opening > 30.0, "set {} open {opening} mm", widest.index);
+    assert!(jaw < 4.0, "jaw landmarks {jaw} mm off at {opening} mm open");
+}

@@ -15,7 +15,7 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor};
 use nalgebra::{DMatrix, DVector, Point3, SymmetricEigen};
 
-use crate::mesh::rigid::rigid_pose;
+use crate::mesh::rigid::{Pose, rigid_pose};
 
 /// Rigid-pose and shape iterations of one fit.
 const FIT_ITERATIONS: usize = 8;
@@ -91,14 +91,23 @@ impl ShapePrior {
     /// coefficients of the points brought into the head frame. `points` are
     /// the prior's N points (a caller's invariant: bundles are checked).
     pub fn fit(&self, points: &[Point3<f32>]) -> Vec<Point3<f32>> {
+        let (pose, coefficients) = self.fit_pose(points);
+        self.shape(&coefficients)
+            .iter()
+            .map(|p| pose.apply(p))
+            .collect()
+    }
+
+    /// The pose and coefficients of [`ShapePrior::fit`].
+    pub fn fit_pose(&self, points: &[Point3<f32>]) -> (Pose, DVector<f32>) {
         assert_eq!(
             points.len(),
             self.point_count(),
             "shape prior fit: point count"
         );
         let shrink = self.variances.map(|v| v / (v + self.noise_variance));
-        let mut shape = self.mean.clone();
-        let mut pose = rigid_pose(&shape, points);
+        let mut coefficients = DVector::zeros(self.variances.len());
+        let mut pose = rigid_pose(&self.mean, points);
         for _ in 0..FIT_ITERATIONS {
             let residual = DVector::from_iterator(
                 3 * points.len(),
@@ -107,16 +116,20 @@ impl ShapePrior {
                     [d.x, d.y, d.z]
                 }),
             );
-            let offsets = &self.basis * self.basis.tr_mul(&residual).component_mul(&shrink);
-            shape = self
-                .mean
-                .iter()
-                .enumerate()
-                .map(|(i, m)| m + offsets.fixed_rows::<3>(3 * i))
-                .collect();
-            pose = rigid_pose(&shape, points);
+            coefficients = self.basis.tr_mul(&residual).component_mul(&shrink);
+            pose = rigid_pose(&self.shape(&coefficients), points);
         }
-        shape.iter().map(|p| pose.apply(p)).collect()
+        (pose, coefficients)
+    }
+
+    /// The shape at `coefficients`, head frame.
+    pub fn shape(&self, coefficients: &DVector<f32>) -> Vec<Point3<f32>> {
+        let offsets = &self.basis * coefficients;
+        self.mean
+            .iter()
+            .enumerate()
+            .map(|(i, m)| m + offsets.fixed_rows::<3>(3 * i))
+            .collect()
     }
 
     /// [`ShapePrior::fit`] of a (N, 3) tensor.

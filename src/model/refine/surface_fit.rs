@@ -186,7 +186,7 @@ impl FinestFit {
     /// (posterior mean).
     ///
     /// Levenberg–Marquardt on the rigid pose (rotation about the head
-    /// origin) and the coefficients from the rigid pose of the mean: the
+    /// origin) and the coefficients from [`FinestFit::start`]: the
     /// matches move with the mesh, so a plain Gauss–Newton step can
     /// overshoot along the directions the surface hardly fixes; a step is
     /// taken only where it lowers the cost.
@@ -196,17 +196,8 @@ impl FinestFit {
         vertices: &[usize],
         weights: &[f32],
     ) -> Vec<Point3<f32>> {
-        let k = self.prior.variances.len();
         let basis = VertexBasis::of_prior(&self.prior);
-        let start_points: Vec<_> = vertices.iter().map(|&v| self.prior.mean[v]).collect();
-        let mut state = FitState {
-            pose: rigid_pose(&start_points, points),
-            coefficients: DVector::zeros(k),
-            shape: self.prior.mean.clone(),
-            world: Vec::new(),
-            near: vertices.to_vec(),
-            matches: Vec::new(),
-        };
+        let mut state = self.start(points, vertices);
         state.place(&self.surface, points);
         let mut damping = INITIAL_DAMPING;
         let trim_from = self.settings.iterations / 2;
@@ -253,6 +244,35 @@ impl FinestFit {
         }
         tracing::debug!(steps, tries, "surface fit");
         state.world
+    }
+
+    /// Where [`FinestFit::fit_level`] starts. Where every prior vertex has
+    /// its point (`vertices` = 0…N), from the prior fitted to them as
+    /// corresponding vertices ([`ShapePrior::fit_pose`]): the closest-point
+    /// matches then start near the face the points show. From the mean, a
+    /// wide-open jaw's points lie centimetres off the mean's closed one,
+    /// are matched to the wrong parts or left out as outliers, and the fit
+    /// pulls the jaw closed. Otherwise from the rigid pose of the mean.
+    fn start(&self, points: &[Point3<f32>], vertices: &[usize]) -> FitState {
+        let in_order = vertices.len() == self.prior.point_count()
+            && vertices.iter().enumerate().all(|(i, &v)| i == v);
+        let (pose, coefficients) = if in_order {
+            self.prior.fit_pose(points)
+        } else {
+            let start_points: Vec<_> = vertices.iter().map(|&v| self.prior.mean[v]).collect();
+            (
+                rigid_pose(&start_points, points),
+                DVector::zeros(self.prior.variances.len()),
+            )
+        };
+        FitState {
+            pose,
+            shape: self.prior.shape(&coefficients),
+            coefficients: coefficients.cast::<f64>(),
+            world: Vec::new(),
+            near: vertices.to_vec(),
+            matches: Vec::new(),
+        }
     }
 
     /// The cost `fit_level` lowers at `state`.
