@@ -153,22 +153,39 @@ fn training_checkpoints_resume_and_the_bundle_evaluates() {
     assert_eq!(evaluation.per_vertex[0].1.len(), vertices);
 }
 
-/// The shipped model without its surface refinement (faster; the scoring is
-/// what is tested).
-fn shipped_without_refinement() -> ModelBundle {
+/// The shipped model.
+fn shipped() -> ModelBundle {
     ModelBundle::load(
         &common::repo_root().join("models/tofu-lite.safetensors"),
         &candle_core::Device::Cpu,
     )
     .expect("shipped model")
-    .without_surface_refinement()
+}
+
+/// The shipped model without its surface refinement (faster; the scoring is
+/// what is tested).
+fn shipped_without_refinement() -> ModelBundle {
+    shipped().without_surface_refinement()
+}
+
+/// The outside recording of ../shared, its truth file's path and truth.
+fn pathtraced_2001() -> (
+    tofu_rig::recording::Recording,
+    std::path::PathBuf,
+    tofu_rig::eval::truth_file::TruthFile,
+) {
+    let shared = common::repo_root().join("../shared/recordings/pathtraced");
+    let outside = tofu_rig::recording::Recording::open(&shared.join("pathtraced-2001.mcap"), None)
+        .expect("outside");
+    let truth_path = shared.join("pathtraced-2001_gt.npz");
+    let truth = tofu_rig::eval::truth_file::TruthFile::read(&truth_path).expect("truth");
+    (outside, truth_path, truth)
 }
 
 #[test]
 fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
     use tofu_rig::eval::FACE_REGIONS;
     use tofu_rig::eval::recording::{evaluate_recording, landmark_overlay, report};
-    use tofu_rig::eval::truth_file::TruthFile;
     use tofu_rig::recording::Recording;
     let model = common::face_model();
     let bundle = shipped_without_refinement();
@@ -208,10 +225,7 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
     );
 
     // The outside recording's truth is beside it; s2m is never above v2v.
-    let shared = common::repo_root().join("../shared/recordings/pathtraced");
-    let outside = Recording::open(&shared.join("pathtraced-2001.mcap"), None).expect("outside");
-    let truth_path = shared.join("pathtraced-2001_gt.npz");
-    let truth = TruthFile::read(&truth_path).expect("truth");
+    let (outside, truth_path, truth) = pathtraced_2001();
     assert!(
         evaluate_recording(&outside, &bundle, model, None, Some(1), None, false)
             .unwrap_err()
@@ -291,18 +305,9 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
 #[test]
 fn further_passes_of_the_sweep_and_fit_go_on_from_the_first() {
     use tofu_rig::eval::recording::evaluate_recording;
-    use tofu_rig::eval::truth_file::TruthFile;
-    use tofu_rig::recording::Recording;
     let model = common::face_model();
-    let shared = common::repo_root().join("../shared/recordings/pathtraced");
-    let outside = Recording::open(&shared.join("pathtraced-2001.mcap"), None).expect("outside");
-    let truth_path = shared.join("pathtraced-2001_gt.npz");
-    let truth = TruthFile::read(&truth_path).expect("truth");
-    let mut bundle = ModelBundle::load(
-        &common::repo_root().join("models/tofu-lite.safetensors"),
-        &candle_core::Device::Cpu,
-    )
-    .expect("shipped model");
+    let (outside, truth_path, truth) = pathtraced_2001();
+    let mut bundle = shipped();
     let mut v2v = Vec::new();
     bundle.config.surface_settled = 0.0;
     for passes in [1, 2, 3] {
@@ -335,11 +340,7 @@ fn the_surface_steps_can_start_at_the_true_mesh() {
     use tofu_rig::eval::recording::{evaluate_recording, report};
     use tofu_rig::recording::Recording;
     let model = common::face_model();
-    let mut bundle = ModelBundle::load(
-        &common::repo_root().join("models/tofu-lite.safetensors"),
-        &candle_core::Device::Cpu,
-    )
-    .expect("shipped model");
+    let mut bundle = shipped();
     bundle.config.surface_passes = 1;
     let sample = Recording::open(
         &common::repo_root().join("recordings/sample-8cam.mcap"),
@@ -390,10 +391,7 @@ fn the_surface_steps_can_start_at_the_true_mesh() {
         "a tracking replay cannot start every set at the truth"
     );
 
-    let shared = common::repo_root().join("../shared/recordings/pathtraced");
-    let outside = Recording::open(&shared.join("pathtraced-2001.mcap"), None).expect("outside");
-    let truth_path = shared.join("pathtraced-2001_gt.npz");
-    let truth = tofu_rig::eval::truth_file::TruthFile::read(&truth_path).expect("truth");
+    let (outside, truth_path, truth) = pathtraced_2001();
     let error = evaluate_recording(
         &outside,
         &bundle,
@@ -419,11 +417,7 @@ fn the_fit_does_not_pull_a_wide_jaw_closed() {
     use tofu_rig::eval::recording::evaluate_recording;
     use tofu_rig::recording::Recording;
     let model = common::face_model();
-    let bundle = ModelBundle::load(
-        &common::repo_root().join("models/tofu-lite.safetensors"),
-        &candle_core::Device::Cpu,
-    )
-    .expect("shipped model");
+    let bundle = shipped();
     let recording = Recording::open(
         &common::repo_root().join("recordings/validation/pt-3102.mcap"),
         None,
