@@ -168,6 +168,12 @@ fn shipped_without_refinement() -> ModelBundle {
     shipped().without_surface_refinement()
 }
 
+/// A recording of this repository.
+fn recording(path: &str) -> tofu_rig::recording::Recording {
+    tofu_rig::recording::Recording::open(&common::repo_root().join(path), None)
+        .unwrap_or_else(|e| panic!("{path}: {e}"))
+}
+
 /// The outside recording of ../shared, its truth file's path and truth.
 fn pathtraced_2001() -> (
     tofu_rig::recording::Recording,
@@ -186,16 +192,11 @@ fn pathtraced_2001() -> (
 fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
     use tofu_rig::eval::FACE_REGIONS;
     use tofu_rig::eval::recording::{evaluate_recording, landmark_overlay, report};
-    use tofu_rig::recording::Recording;
     let model = common::face_model();
     let bundle = shipped_without_refinement();
 
     // The sample carries its truth: the scores agree with replay's own.
-    let sample = Recording::open(
-        &common::repo_root().join("recordings/sample-8cam.mcap"),
-        None,
-    )
-    .expect("sample");
+    let sample = recording("recordings/sample-8cam.mcap");
     let own = evaluate_recording(&sample, &bundle, model, None, Some(1), None, false)
         .expect("sample scored");
     assert_eq!(own.frames.len(), 1);
@@ -338,15 +339,10 @@ fn further_passes_of_the_sweep_and_fit_go_on_from_the_first() {
 #[test]
 fn the_surface_steps_can_start_at_the_true_mesh() {
     use tofu_rig::eval::recording::{evaluate_recording, report};
-    use tofu_rig::recording::Recording;
     let model = common::face_model();
     let mut bundle = shipped();
     bundle.config.surface_passes = 1;
-    let sample = Recording::open(
-        &common::repo_root().join("recordings/sample-8cam.mcap"),
-        None,
-    )
-    .expect("sample");
+    let sample = recording("recordings/sample-8cam.mcap");
     let score = |start_at_truth| {
         evaluate_recording(&sample, &bundle, model, None, Some(1), None, start_at_truth)
             .expect("scored")
@@ -415,14 +411,9 @@ fn the_surface_steps_can_start_at_the_true_mesh() {
 #[test]
 fn the_fit_does_not_pull_a_wide_jaw_closed() {
     use tofu_rig::eval::recording::evaluate_recording;
-    use tofu_rig::recording::Recording;
     let model = common::face_model();
     let bundle = shipped();
-    let recording = Recording::open(
-        &common::repo_root().join("recordings/validation/pt-3102.mcap"),
-        None,
-    )
-    .expect("validation recording");
+    let recording = recording("recordings/validation/pt-3102.mcap");
     let score =
         evaluate_recording(&recording, &bundle, model, None, Some(3), None, true).expect("scored");
     let widest = score.widest_mouth().expect("a set with the mouth measured");
