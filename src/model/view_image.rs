@@ -10,9 +10,10 @@ use super::preprocess::unnormalized_rgb;
 
 /// One view of a set, read at world points.
 pub struct ViewImage {
-    /// RGB in 0…1 per pixel, row-major (H, W): a bilinear read touches
-    /// two cache lines, not twelve as planes would.
-    rgb: Vec<[f32; 3]>,
+    /// RGB in 0…1 per pixel and a zero, row-major (H, W): a bilinear read
+    /// touches two cache lines, not twelve as planes would, and blends a
+    /// pixel's channels in one vector operation.
+    rgb: Vec<[f32; 4]>,
     width: usize,
     height: usize,
     /// W / (W − 1) and H / (H − 1): corner-aligned pixel positions to
@@ -59,7 +60,7 @@ impl ViewImage {
             return None;
         }
         let rgb = (0..plane)
-            .map(|i| [rgb[i], rgb[plane + i], rgb[2 * plane + i]])
+            .map(|i| [rgb[i], rgb[plane + i], rgb[2 * plane + i], 0.0])
             .collect();
         Some(ViewImage {
             rgb,
@@ -102,26 +103,74 @@ impl ViewImage {
     /// a sweep steps many points along a line in one view at the cost of an
     /// addition each.
     pub fn colour_at(&self, h: &Vector3<f32>) -> Option<[f32; 3]> {
-        if h.z <= 0.0 {
-            return None;
+        let (x, y) = self.pixel(h.x, h.y, h.z);
+        self.inside(h.z, x, y).then(|| self.bilinear(x, y))
+    }
+
+    /// The colours of the points `at + Σᵢ steps[k][i]·directions[i]`
+    /// (homogeneous image coordinates, as [`ViewImage::project`] and
+    /// [`ViewImage::project_direction`] give them), one [`ViewImage::colour_at`]
+    /// each, appended to `out` in the order of `steps`; `false`, and `out`
+    /// as it was, where any point is outside the image or behind the camera.
+    /// A sweep reads a whole profile this way: positions first (a loop that
+    /// vectorises), then the reads, without a branch per point.
+    pub fn colours_on_lattice(
+        &self,
+        at: &Vector3<f32>,
+        directions: &[Vector3<f32>; 3],
+        steps: &[[f32; 3]],
+        positions: &mut Vec<[f32; 2]>,
+        out: &mut Vec<[f32; 3]>,
+    ) -> bool {
+        let [d0, d1, d2] = directions;
+        positions.clear();
+        let mut inside = true;
+        for &[s0, s1, s2] in steps {
+            // The sum in the order `at + d0·s0 + d1·s1 + d2·s2` of vectors
+            // takes: the same bits as the point read on its own.
+            let hx = at.x + d0.x * s0 + d1.x * s1 + d2.x * s2;
+            let hy = at.y + d0.y * s0 + d1.y * s1 + d2.y * s2;
+            let hz = at.z + d0.z * s0 + d1.z * s1 + d2.z * s2;
+            let (x, y) = self.pixel(hx, hy, hz);
+            inside &= self.inside(hz, x, y);
+            positions.push([x, y]);
         }
-        let (w, hgt) = (self.width as f32, self.height as f32);
+        if inside {
+            out.extend(positions.iter().map(|&[x, y]| self.bilinear(x, y)));
+        }
+        inside
+    }
+
+    /// Pixel position (x, y) of homogeneous image coordinates, as the local
+    /// stage's grid_sample (`align_corners` false) reads corner-aligned ones.
+    fn pixel(&self, hx: f32, hy: f32, hz: f32) -> (f32, f32) {
         // One division per read: a sweep reads hundreds per vertex.
-        let depth = 1.0 / h.z;
-        let x = h.x * depth * self.scale_x - 0.5;
-        let y = h.y * depth * self.scale_y - 0.5;
-        if !(0.0..=w - 1.0).contains(&x) || !(0.0..=hgt - 1.0).contains(&y) {
-            return None;
-        }
+        let depth = 1.0 / hz;
+        (
+            hx * depth * self.scale_x - 0.5,
+            hy * depth * self.scale_y - 0.5,
+        )
+    }
+
+    /// Whether a pixel position of depth `hz` can be read: in front of the
+    /// camera, within the image (false for NaN).
+    fn inside(&self, hz: f32, x: f32, y: f32) -> bool {
+        let (w, h) = (self.width as f32, self.height as f32);
+        (hz > 0.0) & (x >= 0.0) & (x <= w - 1.0) & (y >= 0.0) & (y <= h - 1.0)
+    }
+
+    /// Bilinear RGB at a pixel position that [`ViewImage::inside`] accepts.
+    fn bilinear(&self, x: f32, y: f32) -> [f32; 3] {
         // Both are ≥ 0 here: truncation is the floor, without a libm call.
         let (x0, y0) = (x as usize, y as usize);
         let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
         let (fx, fy) = (x - x0 as f32, y - y0 as f32);
         let at = |xi: usize, yi: usize| &self.rgb[yi * self.width + xi];
         let (a, b, c, d) = (at(x0, y0), at(x1, y0), at(x0, y1), at(x1, y1));
-        Some(std::array::from_fn(|k| {
+        let blend: [f32; 4] = std::array::from_fn(|k| {
             (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy
-        }))
+        });
+        [blend[0], blend[1], blend[2]]
     }
 }
 
@@ -163,5 +212,29 @@ mod tests {
             view.colour(&Point3::new(0.5, 0.5, -1.0)).is_none(),
             "behind the camera"
         );
+    }
+
+    #[test]
+    fn a_lattice_reads_as_its_points_one_by_one_or_not_at_all() {
+        let view = view();
+        let at = view.project(&at_pixel(0.6, 0.4));
+        let directions = [
+            Vector3::new(0.05, 0.02, 0.01),
+            Vector3::new(0.1, 0.0, 0.0),
+            Vector3::new(0.0, 0.1, 0.0),
+        ];
+        let steps: Vec<[f32; 3]> = (-2..=2)
+            .flat_map(|t| [[t as f32, 1.0, 0.0], [t as f32, 0.0, -1.0]])
+            .collect();
+        let (mut positions, mut out) = (Vec::new(), vec![[9.0f32; 3]]);
+        assert!(view.colours_on_lattice(&at, &directions, &steps, &mut positions, &mut out));
+        assert_eq!(out.len(), 1 + steps.len(), "appended after what was there");
+        for (s, read) in steps.iter().zip(&out[1..]) {
+            let h = at + directions[0] * s[0] + directions[1] * s[1] + directions[2] * s[2];
+            assert_eq!(Some(*read), view.colour_at(&h), "step {s:?}");
+        }
+        let far = [directions[0] * 40.0, directions[1], directions[2]];
+        assert!(!view.colours_on_lattice(&at, &far, &steps, &mut positions, &mut out));
+        assert_eq!(out.len(), 1 + steps.len(), "nothing appended");
     }
 }

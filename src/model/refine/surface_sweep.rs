@@ -210,34 +210,28 @@ impl SurfaceSweep {
         let (t1, t2) = tangents(normal);
         let (t1, t2) = (t1 * self.patch_spacing, t2 * self.patch_spacing);
         // Per facing view, its colour at every probe (offset-major).
-        let samples = &mut scratch.samples;
+        let Profiles { samples, positions } = scratch;
         samples.clear();
         let mut seen = 0;
         for view in views
             .iter()
             .filter(|view| view.faces(point, normal, self.min_facing))
         {
-            let at = view.project(point);
-            let (along, across1, across2) = (
+            let directions = [
                 view.project_direction(normal),
                 view.project_direction(&t1),
                 view.project_direction(&t2),
-            );
+            ];
             let start = samples.len();
-            let whole = probes.iter().all(|[t, a, b]| {
-                match view.colour_at(&(at + along * *t + across1 * *a + across2 * *b)) {
-                    Some(rgb) => {
-                        samples.push(rgb);
-                        true
-                    }
-                    None => false,
-                }
-            });
-            if whole {
+            if view.colours_on_lattice(
+                &view.project(point),
+                &directions,
+                probes,
+                positions,
+                samples,
+            ) {
                 contrast_in_place(&mut samples[start..]);
                 seen += 1;
-            } else {
-                samples.truncate(start);
             }
         }
         if seen < 2 {
@@ -245,17 +239,30 @@ impl SurfaceSweep {
         }
         let n = probes.len();
         let patch = n / (2 * self.steps_per_side + 1);
+        let views_seen = seen as f32;
+        // The variance over the views of channel `c` at probe `k`.
         let across_views = |k: usize, c: usize| {
-            let values = samples[k..].iter().step_by(n).map(move |s| s[c]);
-            let mean = values.clone().sum::<f32>() / seen as f32;
-            values.map(|v| (v - mean) * (v - mean)).sum::<f32>() / seen as f32
+            let mut sum = 0.0f32;
+            for v in 0..seen {
+                sum += samples[v * n + k][c];
+            }
+            let mean = sum / views_seen;
+            let mut squares = 0.0f32;
+            for v in 0..seen {
+                let d = samples[v * n + k][c] - mean;
+                squares += d * d;
+            }
+            squares / views_seen
         };
         let costs: Vec<f32> = (0..n / patch)
             .map(|j| {
-                (j * patch..(j + 1) * patch)
-                    .flat_map(|k| (0..3).map(move |c| (k, c)))
-                    .map(|(k, c)| across_views(k, c))
-                    .sum()
+                let mut cost = 0.0f32;
+                for k in j * patch..(j + 1) * patch {
+                    for c in 0..3 {
+                        cost += across_views(k, c);
+                    }
+                }
+                cost
             })
             .collect();
         let mean = costs.iter().sum::<f32>() / costs.len() as f32;
@@ -280,19 +287,20 @@ fn pooled(
     neighbours: &[Vec<u32>],
     passes: usize,
 ) -> Vec<Option<Vec<f32>>> {
+    use rayon::prelude::*;
     let mut current = costs;
     for _ in 0..passes {
         current = (0..current.len())
+            .into_par_iter()
             .map(|i| {
-                std::iter::once(i)
+                let mut around = std::iter::once(i)
                     .chain(neighbours[i].iter().map(|&u| u as usize))
-                    .filter_map(|j| current[j].as_ref())
-                    .fold(None, |sum: Option<Vec<f32>>, c| {
-                        Some(match sum {
-                            Some(s) => s.iter().zip(c).map(|(a, b)| a + b).collect(),
-                            None => c.clone(),
-                        })
-                    })
+                    .filter_map(|j| current[j].as_deref());
+                let mut sum = around.next()?.to_vec();
+                for c in around {
+                    sum.iter_mut().zip(c).for_each(|(s, c)| *s += c);
+                }
+                Some(sum)
             })
             .collect();
     }
@@ -330,6 +338,8 @@ fn tangents(normal: &Vector3<f32>) -> (Vector3<f32>, Vector3<f32>) {
 struct Profiles {
     /// Per facing view that sees every probe, its contrast at each probe.
     samples: Vec<[f32; 3]>,
+    /// One view's pixel positions of the probes.
+    positions: Vec<[f32; 2]>,
 }
 
 /// Each channel divided by its mean along the profile, minus one.
