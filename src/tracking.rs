@@ -145,13 +145,7 @@ impl Tracker {
                 FullReason::Keyframe
             }
             Some(previous) => {
-                let tracked = tofu.track(
-                    inputs,
-                    projections,
-                    previous,
-                    self.settings.refined_levels,
-                    self.settings.surface_passes,
-                )?;
+                let tracked = tofu.track(inputs, projections, previous, &self.settings)?;
                 if let Some(c) = tracked.refined.first() {
                     tracing::debug!(
                         capture_s,

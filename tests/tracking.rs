@@ -149,9 +149,12 @@ fn a_tracked_frame_starts_from_the_previous_mesh_and_keeps_every_level() -> Resu
     .remove(0);
     let (inputs, projections) = scene.views(&params, 0)?;
     let full = scene.tofu.reconstruct(&inputs, &projections)?;
-    let tracked = scene
-        .tofu
-        .track(&inputs, &projections, &full.levels[0], 1, 0)?;
+    let tracked = scene.tofu.track(
+        &inputs,
+        &projections,
+        &full.levels[0],
+        &TrackingSettings::default(),
+    )?;
     let hierarchy = &scene.bundle.hierarchy;
     assert_eq!(tracked.levels.len(), hierarchy.levels.len());
     for (level, points) in tracked.levels.iter().enumerate() {
@@ -185,5 +188,12 @@ fn a_tracked_frame_starts_from_the_previous_mesh_and_keeps_every_level() -> Resu
     {
         assert_eq!(*p, refined_points[coarse_rows[i] as usize]);
     }
+    // The surface steps start from the previous finished surface carried
+    // along; the networks' own finest level, upsampled from the refined
+    // ones, is kept as the finest level before the sweep.
+    let networks = scene.tofu.upsampler().upsample(&tracked.levels[1], 0)?;
+    let kept = tracked.finest_before_sweep.as_ref().expect("a sweep ran");
+    assert_eq!(points(kept)?, points(&networks)?);
+    assert_ne!(points(&tracked.levels[0])?, points(&networks)?);
     Ok(())
 }

@@ -222,6 +222,9 @@ pub struct TrackingArgs {
     /// Most passes of the surface sweep and fit of a tracked set (0: the model's own).
     #[arg(long, requires = "tracking")]
     pub tracking_passes: Option<usize>,
+    /// Rounds of each surface sweep of a tracked set (0: the model's own).
+    #[arg(long, requires = "tracking")]
+    pub tracking_rounds: Option<usize>,
 }
 
 impl TrackingArgs {
@@ -238,6 +241,7 @@ impl TrackingArgs {
             max_disagreement_change: self.max_disagreement_change,
             max_gap_s: self.max_gap_s,
             surface_passes: self.tracking_passes,
+            sweep_rounds: self.tracking_rounds,
         };
         Ok(Some(bundle.tracking_settings(&overrides)?))
     }

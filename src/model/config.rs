@@ -446,10 +446,13 @@ pub struct TrackingSettings {
     pub max_disagreement_change: f32,
     /// A gap in capture time longer than this is a cut, s.
     pub max_gap_s: f64,
-    /// Most passes of the surface sweep and fit of a tracked set (it starts
-    /// from the last set's finished surface); 0: the model's own
-    /// [`ModelConfig::surface_passes`].
+    /// Most passes of the surface sweep and fit of a tracked set (they start
+    /// from the last set's finished surface, moved as the tracked level
+    /// moved); 0: the model's own [`ModelConfig::surface_passes`].
     pub surface_passes: usize,
+    /// Rounds of each surface sweep of a tracked set; 0: the model's own
+    /// [`SurfaceSweep::rounds`].
+    pub sweep_rounds: usize,
 }
 
 impl Default for TrackingSettings {
@@ -465,6 +468,7 @@ impl Default for TrackingSettings {
             max_disagreement_change: 0.1,
             max_gap_s: 0.1,
             surface_passes: 0,
+            sweep_rounds: 0,
         }
     }
 }
@@ -486,6 +490,8 @@ pub struct TrackingOverrides {
     pub max_gap_s: Option<f64>,
     /// [`TrackingSettings::surface_passes`].
     pub surface_passes: Option<usize>,
+    /// [`TrackingSettings::sweep_rounds`].
+    pub sweep_rounds: Option<usize>,
 }
 
 /// Why tracking settings cannot be used with a model.
@@ -554,6 +560,7 @@ impl TrackingSettings {
             )?,
             max_gap_s: positive("max_gap_s", overrides.max_gap_s, self.max_gap_s)?,
             surface_passes: overrides.surface_passes.unwrap_or(self.surface_passes),
+            sweep_rounds: overrides.sweep_rounds.unwrap_or(self.sweep_rounds),
         })
     }
 }

@@ -12,7 +12,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::bundle::ModelBundle;
-use super::config::{DenseColour, ModelConfig, SurfaceDetail, SurfaceSweep};
+use super::config::{DenseColour, ModelConfig, SurfaceDetail, SurfaceSweep, TrackingSettings};
 use super::feature_net::FeatureNet;
 use super::global::{GlobalStage, random_rotation};
 use super::local::LocalStage;
@@ -303,6 +303,7 @@ impl Tofu {
             projections,
             &mut reconstruction,
             self.surface_passes,
+            0,
         )?;
         if let Some(networks) = networks {
             // The networks' own finest level, not the start it was replaced by.
@@ -342,19 +343,19 @@ impl Tofu {
 
     /// Tracks one frame set from the previous frame's finest points
     /// `previous` (N₀, 3): the coarsest refined level is read off them and
-    /// refined where the face is now, and the `refined_levels` levels from
-    /// there down are refined, the rest only upsampled; no global stage.
-    /// At most `surface_passes` passes of the sweep and fit (0: the
-    /// model's own count).
-    /// The coarsest level is read off the refined one. Needs nested levels
-    /// ([`MeshHierarchy::restriction`]).
+    /// refined where the face is now, and the `settings.refined_levels`
+    /// levels from there down are refined, the rest only upsampled; no
+    /// global stage. The finest level's surface steps start from `previous`
+    /// moved as the refined level moved (the last set's finished surface,
+    /// carried along), with the tracked passes and sweep rounds of
+    /// `settings`. The coarsest level is read off the refined one. Needs
+    /// nested levels ([`MeshHierarchy::restriction`]).
     pub fn track(
         &self,
         inputs: &Tensor,
         projections: &Tensor,
         previous: &Tensor,
-        refined_levels: usize,
-        surface_passes: usize,
+        settings: &TrackingSettings,
     ) -> Result<Reconstruction> {
         let tracking = self.tracking.as_ref().ok_or_else(|| {
             candle_core::Error::Msg(
@@ -362,37 +363,74 @@ impl Tofu {
             )
         })?;
         let dense_features = self.dense_features(inputs)?;
+        let first = self.levels - 2;
         let start = previous.index_select(&tracking.from_finest, 0)?;
         let mut reconstruction = self.descend(
             &dense_features,
             projections,
-            start,
-            self.levels - 2,
-            refined_levels.max(1),
+            start.clone(),
+            first,
+            settings.refined_levels.max(1),
         )?;
-        let refined = &reconstruction.levels[self.levels - 2];
+        let refined = &reconstruction.levels[first];
         let coarsest = refined.index_select(&tracking.coarsest_from_refined, 0)?;
         reconstruction.levels.push(coarsest);
-        let passes = match surface_passes {
+        // The networks' finest level is only upsampled from the refined one:
+        // the surface steps would start over from the networks' accuracy.
+        // The last set's finished surface, moved as the refined level moved,
+        // starts them where they ended (`docs/temporal.md`).
+        let networks = match self.surface_sweep {
+            Some(_) => {
+                let motion =
+                    (&reconstruction.levels[0] - self.upsampled_to_finest(start, first)?)?;
+                Some(std::mem::replace(
+                    &mut reconstruction.levels[0],
+                    (previous + motion)?,
+                ))
+            }
+            None => None,
+        };
+        let passes = match settings.surface_passes {
             0 => self.surface_passes,
             passes => passes.min(self.surface_passes),
         };
-        self.finish_finest(inputs, projections, &mut reconstruction, passes)?;
+        self.finish_finest(
+            inputs,
+            projections,
+            &mut reconstruction,
+            passes,
+            settings.sweep_rounds,
+        )?;
+        if networks.is_some() {
+            reconstruction.finest_before_sweep = networks;
+        }
         Ok(reconstruction)
     }
 
+    /// Points of level `level` upsampled level by level to the finest.
+    fn upsampled_to_finest(&self, points: Tensor, level: usize) -> Result<Tensor> {
+        (0..level)
+            .rev()
+            .try_fold(points, |current, l| self.upsampler.upsample(&current, l))
+    }
+
     /// The configured surface sweep, then the surface fit and its resweep,
-    /// of the finest level, in place, at most `passes` passes; the
-    /// meshes before the first pass's sweep and the last pass's fit are kept.
+    /// of the finest level, in place, at most `passes` passes of sweeps of
+    /// `sweep_rounds` rounds (0: the sweep's own); the meshes before the
+    /// first pass's sweep and the last pass's fit are kept.
     fn finish_finest(
         &self,
         inputs: &Tensor,
         projections: &Tensor,
         reconstruction: &mut Reconstruction,
         passes: usize,
+        sweep_rounds: usize,
     ) -> Result<()> {
-        if self.surface_sweep.is_none() {
+        let Some(mut sweep) = self.surface_sweep else {
             return Ok(());
+        };
+        if sweep_rounds > 0 {
+            sweep.rounds = sweep_rounds;
         }
         let views =
             tracing::debug_span!("view_images").in_scope(|| ViewImage::all(inputs, projections))?;
@@ -400,7 +438,7 @@ impl Tofu {
         let mut last_sweep = None;
         for pass in 0..passes {
             let start = reconstruction.levels[0].clone();
-            last_sweep = self.sweep_and_fit(&views, reconstruction)?;
+            last_sweep = self.sweep_and_fit(&sweep, &views, reconstruction)?;
             let moved = median_distance(&start, &reconstruction.levels[0])?;
             tracing::debug!(pass, moved, "surface pass");
             if moved < self.surface_settled {
@@ -428,12 +466,10 @@ impl Tofu {
     /// read them (its depth weighting, or the surface detail, needs them).
     fn sweep_and_fit(
         &self,
+        sweep: &SurfaceSweep,
         views: &[ViewImage],
         reconstruction: &mut Reconstruction,
     ) -> Result<Option<(Vec<Point3<f32>>, Vec<Option<f32>>)>> {
-        let Some(sweep) = &self.surface_sweep else {
-            return Ok(None);
-        };
         let start = reconstruction.levels[0].clone();
         let swept = tracing::debug_span!("surface_sweep")
             .in_scope(|| sweep.refine_in(views, &start, &self.finest_faces))?;
