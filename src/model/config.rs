@@ -458,7 +458,9 @@ pub struct TrackingSettings {
 impl Default for TrackingSettings {
     /// One refined level and a keyframe every 10 sets: the fastest setting
     /// within 5 % of frame-by-frame v2v (aligned and in the world) in
-    /// `docs/eval-temporal.md`.
+    /// `docs/eval-temporal.md`; sweeps of 4 rounds from the carried surface,
+    /// within 4 % of frame by frame on the path-traced recordings at 1.8×
+    /// the speed (`docs/temporal.md`).
     fn default() -> Self {
         TrackingSettings {
             refined_levels: 1,
@@ -468,7 +470,7 @@ impl Default for TrackingSettings {
             max_disagreement_change: 0.1,
             max_gap_s: 0.1,
             surface_passes: 0,
-            sweep_rounds: 0,
+            sweep_rounds: 4,
         }
     }
 }
