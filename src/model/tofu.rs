@@ -381,8 +381,8 @@ impl Tofu {
         // starts them where they ended (`docs/temporal.md`).
         let networks = match self.surface_sweep {
             Some(_) => {
-                let motion =
-                    (&reconstruction.levels[0] - self.upsampled_to_finest(start, first)?)?;
+                let motion = (&reconstruction.levels[0]
+                    - self.upsampler.upsample_to_finest(&start, first)?)?;
                 Some(std::mem::replace(
                     &mut reconstruction.levels[0],
                     (previous + motion)?,
@@ -405,13 +405,6 @@ impl Tofu {
             reconstruction.finest_before_sweep = networks;
         }
         Ok(reconstruction)
-    }
-
-    /// Points of level `level` upsampled level by level to the finest.
-    fn upsampled_to_finest(&self, points: Tensor, level: usize) -> Result<Tensor> {
-        (0..level)
-            .rev()
-            .try_fold(points, |current, l| self.upsampler.upsample(&current, l))
     }
 
     /// The configured surface sweep, then the surface fit and its resweep,

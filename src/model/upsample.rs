@@ -73,6 +73,13 @@ impl Upsampler {
         let terms = stacked.index_select(cols, 0)?.broadcast_mul(values)?;
         Tensor::zeros((*fine, 3), DType::F32, coarse.device())?.index_add(rows, &terms, 0)
     }
+
+    /// Level `level` points upsampled level by level to the finest (level 0).
+    pub fn upsample_to_finest(&self, points: &Tensor, level: usize) -> Result<Tensor> {
+        (0..level)
+            .rev()
+            .try_fold(points.clone(), |current, l| self.upsample(&current, l))
+    }
 }
 
 /// Row-wise cross product of (N, 3) tensors.

@@ -255,10 +255,10 @@ impl Reconstructor {
     /// model ran.
     fn stage_meshes(&self, reconstruction: &Reconstruction) -> Result<Vec<StageMesh>> {
         let coarsest = reconstruction.levels.len() - 1;
-        let mut global = reconstruction.levels[coarsest].clone();
-        for level in (0..coarsest).rev() {
-            global = self.tofu.upsampler().upsample(&global, level)?;
-        }
+        let global = self
+            .tofu
+            .upsampler()
+            .upsample_to_finest(&reconstruction.levels[coarsest], coarsest)?;
         let stages = [
             ("global stage", Some(&global)),
             ("local stages", reconstruction.finest_before_sweep.as_ref()),

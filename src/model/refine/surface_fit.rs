@@ -167,11 +167,10 @@ impl FinestFit {
             None => vec![1.0; points.len()],
         };
         let fitted = self.fit_level(&points, &vertices, &weights);
-        let mut level = crate::model::points_tensor(&fitted, device)?;
-        for l in (0..self.settings.level).rev() {
-            level = upsampler.upsample(&level, l)?;
-        }
-        Ok(level)
+        upsampler.upsample_to_finest(
+            &crate::model::points_tensor(&fitted, device)?,
+            self.settings.level,
+        )
     }
 
     /// The prior's mesh (its level, world) closest to a surface observed at
