@@ -104,10 +104,13 @@ impl ViewImage {
     /// addition each.
     pub fn colour_at(&self, h: &Vector3<f32>) -> Option<[f32; 3]> {
         let (x, y) = self.pixel(h.x, h.y, h.z);
-        self.inside(h.z, x, y).then(|| self.bilinear(x, y))
+        self.inside(h.z, x, y).then(|| {
+            let [r, g, b, _] = self.bilinear(x, y);
+            [r, g, b]
+        })
     }
 
-    /// The colours of the points `at + Σᵢ steps[k][i]·directions[i]`
+    /// The colours (RGB and a zero) of the points `at + Σᵢ steps[k][i]·directions[i]`
     /// (homogeneous image coordinates, as [`ViewImage::project`] and
     /// [`ViewImage::project_direction`] give them), one [`ViewImage::colour_at`]
     /// each, appended to `out` in the order of `steps`; `false`, and `out`
@@ -120,12 +123,13 @@ impl ViewImage {
         directions: &[Vector3<f32>; 3],
         steps: &[[f32; 3]],
         positions: &mut Vec<[f32; 2]>,
-        out: &mut Vec<[f32; 3]>,
+        out: &mut Vec<[f32; 4]>,
     ) -> bool {
         let [d0, d1, d2] = directions;
         positions.clear();
+        positions.resize(steps.len(), [0.0; 2]);
         let mut inside = true;
-        for &[s0, s1, s2] in steps {
+        for (&[s0, s1, s2], position) in steps.iter().zip(positions.iter_mut()) {
             // The sum in the order `at + d0·s0 + d1·s1 + d2·s2` of vectors
             // takes: the same bits as the point read on its own.
             let hx = at.x + d0.x * s0 + d1.x * s1 + d2.x * s2;
@@ -133,16 +137,21 @@ impl ViewImage {
             let hz = at.z + d0.z * s0 + d1.z * s1 + d2.z * s2;
             let (x, y) = self.pixel(hx, hy, hz);
             inside &= self.inside(hz, x, y);
-            positions.push([x, y]);
+            *position = [x, y];
         }
         if inside {
-            out.extend(positions.iter().map(|&[x, y]| self.bilinear(x, y)));
+            let first = out.len();
+            out.resize(first + steps.len(), [0.0; 4]);
+            for (read, &[x, y]) in out[first..].iter_mut().zip(positions.iter()) {
+                *read = self.bilinear(x, y);
+            }
         }
         inside
     }
 
     /// Pixel position (x, y) of homogeneous image coordinates, as the local
     /// stage's grid_sample (`align_corners` false) reads corner-aligned ones.
+    #[inline(always)]
     fn pixel(&self, hx: f32, hy: f32, hz: f32) -> (f32, f32) {
         // One division per read: a sweep reads hundreds per vertex.
         let depth = 1.0 / hz;
@@ -154,23 +163,25 @@ impl ViewImage {
 
     /// Whether a pixel position of depth `hz` can be read: in front of the
     /// camera, within the image (false for NaN).
+    #[inline(always)]
     fn inside(&self, hz: f32, x: f32, y: f32) -> bool {
         let (w, h) = (self.width as f32, self.height as f32);
         (hz > 0.0) & (x >= 0.0) & (x <= w - 1.0) & (y >= 0.0) & (y <= h - 1.0)
     }
 
-    /// Bilinear RGB at a pixel position that [`ViewImage::inside`] accepts.
-    fn bilinear(&self, x: f32, y: f32) -> [f32; 3] {
+    /// Bilinear RGB and a zero at a pixel position that
+    /// [`ViewImage::inside`] accepts.
+    #[inline(always)]
+    fn bilinear(&self, x: f32, y: f32) -> [f32; 4] {
         // Both are ≥ 0 here: truncation is the floor, without a libm call.
         let (x0, y0) = (x as usize, y as usize);
         let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
         let (fx, fy) = (x - x0 as f32, y - y0 as f32);
         let at = |xi: usize, yi: usize| &self.rgb[yi * self.width + xi];
         let (a, b, c, d) = (at(x0, y0), at(x1, y0), at(x0, y1), at(x1, y1));
-        let blend: [f32; 4] = std::array::from_fn(|k| {
+        std::array::from_fn(|k| {
             (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy
-        });
-        [blend[0], blend[1], blend[2]]
+        })
     }
 }
 
@@ -226,12 +237,17 @@ mod tests {
         let steps: Vec<[f32; 3]> = (-2..=2)
             .flat_map(|t| [[t as f32, 1.0, 0.0], [t as f32, 0.0, -1.0]])
             .collect();
-        let (mut positions, mut out) = (Vec::new(), vec![[9.0f32; 3]]);
+        let (mut positions, mut out) = (Vec::new(), vec![[9.0f32; 4]]);
         assert!(view.colours_on_lattice(&at, &directions, &steps, &mut positions, &mut out));
         assert_eq!(out.len(), 1 + steps.len(), "appended after what was there");
         for (s, read) in steps.iter().zip(&out[1..]) {
             let h = at + directions[0] * s[0] + directions[1] * s[1] + directions[2] * s[2];
-            assert_eq!(Some(*read), view.colour_at(&h), "step {s:?}");
+            assert_eq!(
+                Some([read[0], read[1], read[2]]),
+                view.colour_at(&h),
+                "step {s:?}"
+            );
+            assert_eq!(read[3], 0.0);
         }
         let far = [directions[0] * 40.0, directions[1], directions[2]];
         assert!(!view.colours_on_lattice(&at, &far, &steps, &mut positions, &mut out));

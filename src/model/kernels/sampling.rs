@@ -64,6 +64,8 @@ pub struct ViewMaps {
     data: Vec<f32>,
     /// Per view, `K·[R|t]` row-major (world units of the points).
     projections: Vec<[f32; 12]>,
+    /// 2/(W − 1) and 2/(H − 1): pixel positions to grid_sample's −1…1.
+    read_scale: [f32; 2],
 }
 
 /// Colour channels read as contrast over each group of points (a vertex's
@@ -98,11 +100,13 @@ impl ViewMaps {
                 flat.len()
             );
         }
+        let scale = |size: usize| (2.0 / (size as f64 - 1.0)) as f32;
         Ok(ViewMaps {
             height,
             width,
             channels,
             data,
+            read_scale: [scale(width), scale(height)],
             projections: flat
                 .chunks_exact(12)
                 .map(|p| p.try_into().expect("12 values"))
@@ -135,9 +139,12 @@ impl ViewMaps {
         self.projections.len()
     }
 
-    /// The bilinear taps of `point` in `view`: (offset of the pixel's
-    /// channels in `data`, weight) for the taps inside the map.
-    fn taps(&self, view: usize, point: [f32; 3]) -> impl Iterator<Item = (usize, f32)> + '_ {
+    /// The four bilinear taps of `point` in `view`: (offset of the pixel's
+    /// channels in `data`, weight), weight 0 for a tap outside the map (and
+    /// for all four where the camera cannot image the point), so that a
+    /// read is four fixed runs without a branch per channel.
+    #[inline]
+    fn taps(&self, view: usize, point: [f32; 3]) -> [(usize, f32); 4] {
         let p = &self.projections[view];
         let row = |r: usize| {
             p[4 * r] * point[0] + p[4 * r + 1] * point[1] + p[4 * r + 2] * point[2] + p[4 * r + 3]
@@ -146,42 +153,48 @@ impl ViewMaps {
         let (u, v) = (row(0) / depth, row(1) / depth);
         // gx = 2u/(W−1) − 1, then grid_sample's ((gx + 1)·W − 1)/2, as the
         // candle path rounds it.
-        let read = |coordinate: f32, size: usize| {
-            let normalised = coordinate * (2.0 / (size as f64 - 1.0)) as f32 - 1.0;
+        let read = |coordinate: f32, scale: f32, size: usize| {
+            let normalised = coordinate * scale - 1.0;
             ((normalised + 1.0) * size as f32 - 1.0) * 0.5
         };
-        let (x, y) = (read(u, self.width), read(v, self.height));
+        let x = read(u, self.read_scale[0], self.width);
+        let y = read(v, self.read_scale[1], self.height);
+        let base = view * self.height * self.width;
+        let nowhere = [(base * self.channels, 0.0); 4];
         // A point the camera cannot image (at its centre, or read off any
         // finite position) has no taps.
-        let imaged = x.is_finite() && y.is_finite();
+        if !(x.is_finite() && y.is_finite()) {
+            return nowhere;
+        }
         let (x0, y0) = (floor(x), floor(y));
         let (fx, fy) = (x - x0, y - y0);
         let (width, height) = (self.width as f32, self.height as f32);
-        let base = view * self.height * self.width;
-        [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)]
-            .into_iter()
-            .filter(move |_| imaged)
-            .filter_map(move |(dx, dy)| {
-                let (xi, yi) = (x0 + dx, y0 + dy);
-                let inside = xi >= 0.0 && xi <= width - 1.0 && yi >= 0.0 && yi <= height - 1.0;
+        let mut taps = nowhere;
+        for (tap, (dx, dy)) in taps
+            .iter_mut()
+            .zip([(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)])
+        {
+            let (xi, yi) = (x0 + dx, y0 + dy);
+            if xi >= 0.0 && xi <= width - 1.0 && yi >= 0.0 && yi <= height - 1.0 {
                 let weight =
                     if dx == 0.0 { 1.0 - fx } else { fx } * if dy == 0.0 { 1.0 - fy } else { fy };
-                inside.then(|| {
-                    let pixel = base + yi as usize * self.width + xi as usize;
-                    (pixel * self.channels, weight)
-                })
-            })
+                let pixel = base + yi as usize * self.width + xi as usize;
+                *tap = (pixel * self.channels, weight);
+            }
+        }
+        taps
     }
 
     /// One view's bilinear sample at `point` of the channels from `first`
     /// on, into `out` (one value per channel).
+    #[inline]
     fn sample(&self, view: usize, point: [f32; 3], first: usize, out: &mut [f32]) {
-        out.fill(0.0);
-        for (at, weight) in self.taps(view, point) {
-            let pixel = &self.data[at + first..at + self.channels];
-            for (o, &value) in out.iter_mut().zip(pixel) {
-                *o += weight * value;
-            }
+        let [(a, wa), (b, wb), (c, wc), (d, wd)] = self.taps(view, point);
+        let len = out.len();
+        let run = |at: usize| &self.data[at + first..][..len];
+        let (pa, pb, pc, pd) = (run(a), run(b), run(c), run(d));
+        for i in 0..len {
+            out[i] = wa * pa[i] + wb * pb[i] + wc * pc[i] + wd * pd[i];
         }
     }
 

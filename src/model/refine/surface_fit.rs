@@ -471,13 +471,15 @@ impl VertexBasis {
     fn offset(&self, v: usize, coefficients: &[f64]) -> Vector3<f64> {
         let (x, rest) = self.of(v).split_at(self.components);
         let (y, z) = rest.split_at(self.components);
-        let dot = |row: &[f64]| {
-            row.iter()
-                .zip(coefficients)
-                .map(|(b, c)| b * c)
-                .sum::<f64>()
-        };
-        Vector3::new(dot(x), dot(y), dot(z))
+        // The three sums side by side (each in its own order, as `sum`
+        // adds from −0): three independent chains instead of one.
+        let mut sums = [-0.0f64; 3];
+        for (((bx, by), bz), c) in x.iter().zip(y).zip(z).zip(coefficients) {
+            sums[0] += bx * c;
+            sums[1] += by * c;
+            sums[2] += bz * c;
+        }
+        Vector3::from(sums)
     }
 }
 

@@ -210,7 +210,12 @@ impl SurfaceSweep {
         let (t1, t2) = tangents(normal);
         let (t1, t2) = (t1 * self.patch_spacing, t2 * self.patch_spacing);
         // Per facing view, its colour at every probe (offset-major).
-        let Profiles { samples, positions } = scratch;
+        let Profiles {
+            samples,
+            positions,
+            means,
+            variances,
+        } = scratch;
         samples.clear();
         let mut seen = 0;
         for view in views
@@ -239,27 +244,37 @@ impl SurfaceSweep {
         }
         let n = probes.len();
         let patch = n / (2 * self.steps_per_side + 1);
+        // The variance over the views of every probe's channels, the views
+        // read one after the other (contiguous runs that vectorise).
         let views_seen = seen as f32;
-        // The variance over the views of channel `c` at probe `k`.
-        let across_views = |k: usize, c: usize| {
-            let mut sum = 0.0f32;
-            for v in 0..seen {
-                sum += samples[v * n + k][c];
+        let by_view = || samples.chunks_exact(n).take(seen);
+        means.clear();
+        means.resize(n, [0.0; 4]);
+        for view in by_view() {
+            for (m, s) in means.iter_mut().zip(view) {
+                *m = std::array::from_fn(|c| m[c] + s[c]);
             }
-            let mean = sum / views_seen;
-            let mut squares = 0.0f32;
-            for v in 0..seen {
-                let d = samples[v * n + k][c] - mean;
-                squares += d * d;
+        }
+        for m in means.iter_mut() {
+            *m = m.map(|sum| sum / views_seen);
+        }
+        variances.clear();
+        variances.resize(n, [0.0; 4]);
+        for view in by_view() {
+            for ((q, s), m) in variances.iter_mut().zip(view).zip(means.iter()) {
+                *q = std::array::from_fn(|c| {
+                    let d = s[c] - m[c];
+                    q[c] + d * d
+                });
             }
-            squares / views_seen
-        };
-        let costs: Vec<f32> = (0..n / patch)
-            .map(|j| {
+        }
+        let costs: Vec<f32> = variances
+            .chunks_exact(patch)
+            .map(|patch| {
                 let mut cost = 0.0f32;
-                for k in j * patch..(j + 1) * patch {
-                    for c in 0..3 {
-                        cost += across_views(k, c);
+                for q in patch {
+                    for squares in &q[..3] {
+                        cost += squares / views_seen;
                     }
                 }
                 cost
@@ -337,15 +352,22 @@ fn tangents(normal: &Vector3<f32>) -> (Vector3<f32>, Vector3<f32>) {
 #[derive(Default)]
 struct Profiles {
     /// Per facing view that sees every probe, its contrast at each probe.
-    samples: Vec<[f32; 3]>,
+    samples: Vec<[f32; 4]>,
     /// One view's pixel positions of the probes.
     positions: Vec<[f32; 2]>,
+    /// Per probe, its mean over the views, then the squared deviations.
+    means: Vec<[f32; 4]>,
+    variances: Vec<[f32; 4]>,
 }
 
-/// Each channel divided by its mean along the profile, minus one.
-fn contrast_in_place(profile: &mut [[f32; 3]]) {
+/// Each channel divided by its mean along the profile, minus one (RGB and
+/// a fourth lane carried along, so that a probe is one vector).
+fn contrast_in_place(profile: &mut [[f32; 4]]) {
     let n = profile.len() as f32;
-    let mean: [f32; 3] = std::array::from_fn(|c| profile.iter().map(|s| s[c]).sum::<f32>() / n);
+    let sums = profile
+        .iter()
+        .fold([0.0f32; 4], |sum, s| std::array::from_fn(|c| sum[c] + s[c]));
+    let mean = sums.map(|sum| sum / n);
     for s in profile {
         *s = std::array::from_fn(|c| s[c] / (mean[c] + 1e-3) - 1.0);
     }
@@ -422,8 +444,8 @@ mod tests {
 
     #[test]
     fn contrast_cancels_gain() {
-        let mut dim = [[0.2, 0.4, 0.6], [0.4, 0.4, 0.3]];
-        let mut bright = [[0.26, 0.52, 0.78], [0.52, 0.52, 0.39]];
+        let mut dim = [[0.2, 0.4, 0.6, 0.0], [0.4, 0.4, 0.3, 0.0]];
+        let mut bright = [[0.26, 0.52, 0.78, 0.0], [0.52, 0.52, 0.39, 0.0]];
         contrast_in_place(&mut dim);
         contrast_in_place(&mut bright);
         for (a, b) in dim.iter().zip(&bright) {
