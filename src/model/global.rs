@@ -119,7 +119,8 @@ impl GlobalStage {
     ) -> Result<Tensor> {
         match (self.net.packed_input_pad(), maps) {
             // The CPU kernels: sampled straight into the packed network's
-            // volume, its logits soft-argmaxed where they lie.
+            // volume, its logits soft-argmaxed as its output layer makes
+            // them.
             (Some(pad), Some(maps)) => {
                 let grid: Vec<[f32; 3]> = self
                     .grid
@@ -129,10 +130,8 @@ impl GlobalStage {
                     .collect();
                 let volume = tracing::debug_span!("global_sampling")
                     .in_scope(|| maps.fuse_volumes(&grid, [self.dim; 3], pad, None, &[], 0))?;
-                let logits = tracing::debug_span!("global_v2v")
-                    .in_scope(|| self.net.forward_to_volumes(&volume))?;
-                let points = tracing::debug_span!("global_soft_argmax")
-                    .in_scope(|| logits.soft_argmax(&grid))?;
+                let points = tracing::debug_span!("global_v2v")
+                    .in_scope(|| self.net.soft_argmax_volumes(&volume, &grid))?;
                 let flat: Vec<f32> = points.into_iter().flatten().collect();
                 let channels = flat.len() / 3;
                 Tensor::from_vec(flat, (channels, 3), features.device())

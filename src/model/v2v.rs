@@ -279,6 +279,20 @@ impl V2v {
         }
     }
 
+    /// The packed network's output on `input` (as for
+    /// [`V2v::forward_to_volumes`]) soft-argmaxed over the voxels at
+    /// `positions`, per output channel, its logits never stored.
+    pub fn soft_argmax_volumes(
+        &self,
+        input: &Volumes,
+        positions: &[[f32; 3]],
+    ) -> Result<Vec<[f32; 3]>> {
+        match &self.packed {
+            Some(packed) => packed.soft_argmax(input, positions),
+            None => candle_core::bail!("soft_argmax_volumes needs a network packed for the CPU"),
+        }
+    }
+
     /// The network packed for the CPU kernels ([`V2v::packed_for_cpu`]) or
     /// not (`packed` false: candle's path everywhere).
     pub fn with_packing(&self, packed: bool) -> Result<V2v> {
@@ -416,6 +430,19 @@ impl PackedV2v {
     }
 
     fn forward_to_volumes(&self, input: &Volumes) -> Result<Volumes> {
+        self.output
+            .forward(&self.before_output(input)?, Epilogue::Linear, 0)
+    }
+
+    /// The soft-argmax of the output layer's channels over the voxels at
+    /// `positions`, the logits never stored.
+    fn soft_argmax(&self, input: &Volumes, positions: &[[f32; 3]]) -> Result<Vec<[f32; 3]>> {
+        self.output
+            .soft_argmax(&self.before_output(input)?, positions)
+    }
+
+    /// Every layer but the output layer.
+    fn before_output(&self, input: &Volumes) -> Result<Volumes> {
         let mut x = self.stem.forward(input, Epilogue::Relu, ROW_PAD)?;
         for res in &self.front {
             x = res.forward(&x)?;
@@ -434,8 +461,7 @@ impl PackedV2v {
         }
         x = self.back.0.forward(&x)?;
         x = self.back.1.forward(&x, Epilogue::Relu, 0)?;
-        x = self.back.2.forward(&x, Epilogue::Relu, 0)?;
-        self.output.forward(&x, Epilogue::Linear, 0)
+        self.back.2.forward(&x, Epilogue::Relu, 0)
     }
 }
 

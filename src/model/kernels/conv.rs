@@ -325,6 +325,25 @@ impl PackedConv {
         Ok(output)
     }
 
+    /// [`Volumes::soft_argmax`] of this layer's linear output on `input`
+    /// without storing it: each row of logits is computed where the
+    /// soft-argmax reads it, once for the maxima and once for the
+    /// exponentials (a 1³ output layer of hundreds of channels writes far
+    /// more than it multiplies). The same values as `forward` then
+    /// `soft_argmax`.
+    pub fn soft_argmax(&self, input: &Volumes, positions: &[[f32; 3]]) -> Result<Vec<[f32; 3]>> {
+        if !matches!(self.shape, Shape::Cube) {
+            candle_core::bail!("a soft-argmax of a layer's output needs a \"same\" convolution");
+        }
+        self.check_input(input)?;
+        let rows = OutputRows {
+            layer: self,
+            input,
+            fma: fma_available(),
+        };
+        super::soft_argmax_rows(&rows, input.batch, input.dims, self.out_channels, positions)
+    }
+
     /// One output row `row` of a "same" convolution.
     #[allow(clippy::too_many_arguments)]
     fn conv_row(
@@ -509,6 +528,35 @@ impl PackedConv {
         }
         let _ = fma;
         job.run_portable(scratch);
+    }
+}
+
+/// A layer's output rows, computed on demand for the soft-argmax.
+struct OutputRows<'a> {
+    layer: &'a PackedConv,
+    input: &'a Volumes,
+    fma: bool,
+}
+
+impl super::SoftArgmaxRows for OutputRows<'_> {
+    /// Taps, the accumulation's scratch and the row's values.
+    type Scratch = (Vec<(usize, usize)>, Vec<f32>, Vec<f32>);
+
+    fn scratch(&self) -> Self::Scratch {
+        let width = self.input.dims[2];
+        (
+            Vec::new(),
+            vec![0f32; 2 * width * self.layer.padded_out],
+            vec![0f32; width * self.layer.out_channels],
+        )
+    }
+
+    fn row<'s>(&'s self, row: usize, scratch: &'s mut Self::Scratch) -> &'s [f32] {
+        let (taps, sums, out) = scratch;
+        let linear = Epilogue::Linear;
+        self.layer
+            .conv_row(self.input, row, 0, taps, sums, out, &linear, self.fma);
+        out
     }
 }
 
@@ -760,6 +808,52 @@ mod tests {
             ("running_var", positive(rng)?),
         ]);
         Norm::new(true, channels, spatial, vb)
+    }
+
+    #[test]
+    fn a_layers_soft_argmax_is_that_of_its_stored_output() -> Result<()> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        // (batch, dims, in, out, kernel): the global output layer's shape,
+        // a 3³ layer, one voxel.
+        for (batch, [d, h, w], cin, cout, k) in [
+            (1, [6, 5, 7], 8, 341, 1),
+            (2, [4, 3, 5], 5, 9, 3),
+            (1, [1, 1, 1], 3, 4, 1),
+        ] {
+            let weight = random(&[cout, cin, k, k, k], &mut rng)?;
+            let bias = random(&[cout], &mut rng)?;
+            let conv = Conv3d::new(
+                cin,
+                cout,
+                k,
+                builder(vec![("weight", weight), ("bias", bias)]),
+            )?;
+            let packed = conv.packed(&norm(cout, &mut rng)?)?;
+            let input =
+                Volumes::from_tensor(&random(&[batch, cin, d, h, w], &mut rng)?, (k - 1) / 2)?;
+            let positions: Vec<[f32; 3]> = (0..d * h * w)
+                .map(|_| std::array::from_fn(|_| rng.random_range(-2.0..2.0)))
+                .collect();
+            let stored = packed
+                .forward(&input, Epilogue::Linear, 0)?
+                .soft_argmax(&positions)?;
+            let fused = packed.soft_argmax(&input, &positions)?;
+            assert_eq!(fused.len(), batch * cout);
+            for (a, b) in fused.iter().flatten().zip(stored.iter().flatten()) {
+                assert!((a - b).abs() <= 1e-6 * b.abs().max(1.0), "{a} vs {b}");
+            }
+        }
+        let up = PackedConv::up(
+            &random(&[4, 4, 2, 2, 2], &mut rng)?,
+            &random(&[4], &mut rng)?,
+            None,
+        )?;
+        let input = Volumes::from_tensor(&random(&[1, 4, 2, 2, 2], &mut rng)?, 0)?;
+        assert!(
+            up.soft_argmax(&input, &[[0.0; 3]; 8]).is_err(),
+            "not a same convolution"
+        );
+        Ok(())
     }
 
     #[test]

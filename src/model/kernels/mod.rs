@@ -132,67 +132,97 @@ impl Volumes {
     }
 }
 
+/// Where the soft-argmax reads its values from, row by row: volumes in
+/// memory, or a layer's output computed row by row and never stored
+/// ([`PackedConv::soft_argmax`]).
+pub(crate) trait SoftArgmaxRows: Sync {
+    /// What one worker keeps from row to row.
+    type Scratch: Send;
+    /// A worker's scratch.
+    fn scratch(&self) -> Self::Scratch;
+    /// Row `row`'s values, channels-last (its `w` voxels, no padding).
+    fn row<'s>(&'s self, row: usize, scratch: &'s mut Self::Scratch) -> &'s [f32];
+}
+
+impl SoftArgmaxRows for Volumes {
+    type Scratch = ();
+    fn scratch(&self) {}
+    fn row<'s>(&'s self, row: usize, _: &'s mut ()) -> &'s [f32] {
+        &self.data[self.at(row, 0)..][..self.dims[2] * self.channels]
+    }
+}
+
 impl Volumes {
     /// Per volume and channel, the softmax of its values over the voxels and
     /// the expectation of `positions` (one per voxel, x fastest) under it:
-    /// (batch · channels) points, channel fastest. Two passes over the
-    /// channels-last data (maxima, then exponentials), parallel over rows.
+    /// (batch · channels) points, channel fastest.
     pub fn soft_argmax(&self, positions: &[[f32; 3]]) -> Result<Vec<[f32; 3]>> {
-        let [d, h, w] = self.dims;
-        if positions.len() != d * h * w {
-            candle_core::bail!(
-                "{} positions for volumes of {:?}",
-                positions.len(),
-                self.dims
-            );
-        }
-        let c = self.channels;
-        let rows_per_item = d * h;
-        let mut points = Vec::with_capacity(self.batch * c);
-        for b in 0..self.batch {
-            let rows = b * rows_per_item..(b + 1) * rows_per_item;
-            let row_values = |row: usize| &self.data[self.at(row, 0)..][..w * c];
-            let max = rows
-                .clone()
-                .into_par_iter()
-                .fold(
-                    || vec![f32::NEG_INFINITY; c],
-                    |mut max, row| {
-                        for voxel in row_values(row).chunks_exact(c) {
-                            for (m, &v) in max.iter_mut().zip(voxel) {
-                                *m = m.max(v);
-                            }
-                        }
-                        max
-                    },
-                )
-                .reduce(
-                    || vec![f32::NEG_INFINITY; c],
-                    |a, b| a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect(),
-                );
-            // Per channel: Σ e, Σ e·x, Σ e·y, Σ e·z.
-            let sums = rows
-                .into_par_iter()
-                .fold(
-                    || ChannelSums::new(c),
-                    |mut sums, row| {
-                        let first_voxel = (row % rows_per_item) * w;
-                        sums.add_row(row_values(row), &positions[first_voxel..][..w], &max);
-                        sums
-                    },
-                )
-                .reduce(|| ChannelSums::new(c), |a, b| a.merged(&b));
-            let [s, sx, sy, sz] = &sums.totals;
-            points.extend((0..c).map(|j| {
-                [
-                    (sx[j] / s[j]) as f32,
-                    (sy[j] / s[j]) as f32,
-                    (sz[j] / s[j]) as f32,
-                ]
-            }));
-        }
-        Ok(points)
+        soft_argmax_rows(self, self.batch, self.dims, self.channels, positions)
     }
+}
+
+/// [`Volumes::soft_argmax`] of the `batch` volumes of `dims` and `channels`
+/// that `rows` gives: two passes over the rows (maxima, then
+/// exponentials), parallel over rows.
+pub(crate) fn soft_argmax_rows<R: SoftArgmaxRows>(
+    rows: &R,
+    batch: usize,
+    dims: [usize; 3],
+    channels: usize,
+    positions: &[[f32; 3]],
+) -> Result<Vec<[f32; 3]>> {
+    let [d, h, w] = dims;
+    if positions.len() != d * h * w {
+        candle_core::bail!("{} positions for volumes of {:?}", positions.len(), dims);
+    }
+    let c = channels;
+    let rows_per_item = d * h;
+    let mut points = Vec::with_capacity(batch * c);
+    for b in 0..batch {
+        let items = b * rows_per_item..(b + 1) * rows_per_item;
+        let max = items
+            .clone()
+            .into_par_iter()
+            .fold(
+                || (vec![f32::NEG_INFINITY; c], rows.scratch()),
+                |(mut max, mut scratch), row| {
+                    for voxel in rows.row(row, &mut scratch).chunks_exact(c) {
+                        for (m, &v) in max.iter_mut().zip(voxel) {
+                            *m = m.max(v);
+                        }
+                    }
+                    (max, scratch)
+                },
+            )
+            .map(|(max, _)| max)
+            .reduce(
+                || vec![f32::NEG_INFINITY; c],
+                |a, b| a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect(),
+            );
+        // Per channel: Σ e, Σ e·x, Σ e·y, Σ e·z.
+        let sums = items
+            .into_par_iter()
+            .fold(
+                || (ChannelSums::new(c), rows.scratch()),
+                |(mut sums, mut scratch), row| {
+                    let first_voxel = (row % rows_per_item) * w;
+                    let values = rows.row(row, &mut scratch);
+                    sums.add_row(values, &positions[first_voxel..][..w], &max);
+                    (sums, scratch)
+                },
+            )
+            .map(|(sums, _)| sums)
+            .reduce(|| ChannelSums::new(c), |a, b| a.merged(&b));
+        let [s, sx, sy, sz] = &sums.totals;
+        points.extend((0..c).map(|j| {
+            [
+                (sx[j] / s[j]) as f32,
+                (sy[j] / s[j]) as f32,
+                (sz[j] / s[j]) as f32,
+            ]
+        }));
+    }
+    Ok(points)
 }
 
 #[cfg(test)]
