@@ -185,11 +185,11 @@ impl ViewMaps {
         taps
     }
 
-    /// One view's bilinear sample at `point` of the channels from `first`
-    /// on, into `out` (one value per channel).
-    #[inline]
-    fn sample(&self, view: usize, point: [f32; 3], first: usize, out: &mut [f32]) {
-        let [(a, wa), (b, wb), (c, wc), (d, wd)] = self.taps(view, point);
+    /// The bilinear sample of `taps` ([`ViewMaps::taps`]) of the channels
+    /// from `first` on, into `out` (one value per channel).
+    #[inline(always)]
+    fn sample(&self, taps: &[(usize, f32); 4], first: usize, out: &mut [f32]) {
+        let [(a, wa), (b, wb), (c, wc), (d, wd)] = *taps;
         let len = out.len();
         let run = |at: usize| &self.data[at + first..][..len];
         let (pa, pb, pc, pd) = (run(a), run(b), run(c), run(d));
@@ -204,6 +204,10 @@ impl ViewMaps {
     /// over views, then each group's `extra` values (`extra_channels` per
     /// group, constant over its voxels); `contrast` turns the trailing
     /// colour channels into contrast over each group first.
+    ///
+    /// Parallel over rows, or over whole groups with `contrast` (its means
+    /// need the group's samples first); each point's taps in every view
+    /// are found once, before any read.
     pub fn fuse_volumes(
         &self,
         points: &[[f32; 3]],
@@ -228,82 +232,92 @@ impl ViewMaps {
         if contrast.is_some_and(|c| c.channels > f) {
             candle_core::bail!("contrast over more channels than the maps' {f}");
         }
-        let means = match contrast {
-            Some(contrast) => self.group_means(points, voxels, contrast.channels),
-            None => Vec::new(),
-        };
         let channels = 2 * f + extra_channels;
         let mut volumes = Volumes::zeros(groups, dims, channels, pad);
-        let [d, h, w] = dims;
-        let row_len = volumes.row_len() * channels;
+        let [_, _, w] = dims;
+        let rows_per_unit = match contrast {
+            Some(_) => voxels / w,
+            None => 1,
+        };
+        let unit_len = rows_per_unit * volumes.row_len() * channels;
         let views = self.views();
         volumes
             .data
-            .par_chunks_mut(row_len)
+            .par_chunks_mut(unit_len)
             .enumerate()
             .for_each_init(
-                || vec![0f32; 3 * f],
-                |buffers, (row, out)| {
+                || (Vec::new(), vec![0f32; 3 * f]),
+                |(taps, buffers), (unit, out)| {
+                    let first_point = unit * rows_per_unit * w;
+                    let group = first_point / voxels;
+                    let unit_points = &points[first_point..][..rows_per_unit * w];
+                    taps.clear();
+                    taps.extend(
+                        unit_points
+                            .iter()
+                            .flat_map(|&point| (0..views).map(move |view| (view, point)))
+                            .map(|(view, point)| self.taps(view, point)),
+                    );
+                    let means = contrast.map(|contrast| self.means(taps, views, contrast.channels));
                     let (sample, rest) = buffers.split_at_mut(f);
                     let (sum, sum_sq) = rest.split_at_mut(f);
-                    let group = row / (d * h);
-                    let first_point = row * w;
-                    for x in 0..w {
-                        sum.fill(0.0);
-                        sum_sq.fill(0.0);
-                        for view in 0..views {
-                            self.sample(view, points[first_point + x], 0, sample);
-                            if let Some(contrast) = contrast {
-                                let mean = &means[(group * views + view) * contrast.channels..]
-                                    [..contrast.channels];
-                                for (s, m) in sample[f - contrast.channels..].iter_mut().zip(mean) {
-                                    *s = (*s / (m + contrast.epsilon) - 1.0) * contrast.scale;
+                    let extra = &extra[group * extra_channels..][..extra_channels];
+                    for (row, out) in out.chunks_exact_mut(out.len() / rows_per_unit).enumerate() {
+                        for x in 0..w {
+                            let point = row * w + x;
+                            sum.fill(0.0);
+                            sum_sq.fill(0.0);
+                            for (view, tap) in taps[point * views..][..views].iter().enumerate() {
+                                self.sample(tap, 0, sample);
+                                if let (Some(contrast), Some(means)) = (contrast, &means) {
+                                    let mean =
+                                        &means[view * contrast.channels..][..contrast.channels];
+                                    for (s, m) in
+                                        sample[f - contrast.channels..].iter_mut().zip(mean)
+                                    {
+                                        *s = (*s / (m + contrast.epsilon) - 1.0) * contrast.scale;
+                                    }
+                                }
+                                for ((s, q), &v) in
+                                    sum.iter_mut().zip(sum_sq.iter_mut()).zip(sample.iter())
+                                {
+                                    *s += v;
+                                    *q += v * v;
                                 }
                             }
-                            for ((s, q), &v) in
-                                sum.iter_mut().zip(sum_sq.iter_mut()).zip(sample.iter())
-                            {
-                                *s += v;
-                                *q += v * v;
+                            let voxel = &mut out[(pad + x) * channels..][..channels];
+                            let inverse = 1.0 / views as f32;
+                            for c in 0..f {
+                                let mean = sum[c] * inverse;
+                                voxel[c] = mean;
+                                voxel[f + c] = sum_sq[c] * inverse - mean * mean;
                             }
+                            voxel[2 * f..].copy_from_slice(extra);
                         }
-                        let voxel = &mut out[(pad + x) * channels..][..channels];
-                        let inverse = 1.0 / views as f32;
-                        for c in 0..f {
-                            let mean = sum[c] * inverse;
-                            voxel[c] = mean;
-                            voxel[f + c] = sum_sq[c] * inverse - mean * mean;
-                        }
-                        voxel[2 * f..]
-                            .copy_from_slice(&extra[group * extra_channels..][..extra_channels]);
                     }
                 },
             );
         Ok(volumes)
     }
 
-    /// Per group and view, the mean of the trailing `channels` samples over
-    /// the group's points: (groups, views, channels).
-    fn group_means(&self, points: &[[f32; 3]], voxels: usize, channels: usize) -> Vec<f32> {
-        let views = self.views();
-        let f = self.channels;
-        let mut means = vec![0f32; points.len() / voxels * views * channels];
-        means
-            .par_chunks_mut(views * channels)
-            .zip(points.par_chunks(voxels))
-            .for_each(|(group, points)| {
-                // Only the colour channels: the means need nothing else.
-                let mut sample = vec![0f32; channels];
-                for (view, mean) in group.chunks_exact_mut(channels).enumerate() {
-                    for &point in points {
-                        self.sample(view, point, f - channels, &mut sample);
-                        for (m, s) in mean.iter_mut().zip(&sample) {
-                            *m += s;
-                        }
-                    }
-                    mean.iter_mut().for_each(|m| *m /= voxels as f32);
+    /// Per view, the mean of the trailing `channels` samples over a
+    /// group's points, from their `taps` (point-major, view-minor):
+    /// (views, channels).
+    fn means(&self, taps: &[[(usize, f32); 4]], views: usize, channels: usize) -> Vec<f32> {
+        let first = self.channels - channels;
+        let points = taps.len() / views;
+        let mut means = vec![0f32; views * channels];
+        // Only the colour channels: the means need nothing else.
+        let mut sample = vec![0f32; channels];
+        for (view, mean) in means.chunks_exact_mut(channels).enumerate() {
+            for point in 0..points {
+                self.sample(&taps[point * views + view], first, &mut sample);
+                for (m, s) in mean.iter_mut().zip(&sample) {
+                    *m += s;
                 }
-            });
+            }
+            mean.iter_mut().for_each(|m| *m /= points as f32);
+        }
         means
     }
 }
