@@ -364,7 +364,8 @@ impl FinestFit {
                     let (y, z) = rest.split_at(k);
                     let (nx, ny, nz) = (head_normal.x * w, head_normal.y * w, head_normal.z * w);
                     for (c, out) in coefficient_part.iter_mut().enumerate() {
-                        *out += nx * x[c] + ny * y[c] + nz * z[c];
+                        let (bx, by, bz) = (f64::from(x[c]), f64::from(y[c]), f64::from(z[c]));
+                        *out += nx * bx + ny * by + nz * bz;
                     }
                 }
                 pose_part[..3].copy_from_slice(turn.as_slice());
@@ -443,12 +444,13 @@ const INITIAL_DAMPING: f64 = 1e-3;
 const MIN_DAMPING: f64 = 1e-9;
 const MAX_DAMPING: f64 = 1e6;
 
-/// A prior's basis (3N × K) in f64, vertex by vertex: each vertex's x, y
-/// and z rows next to each other, so one vertex's derivatives are one
-/// contiguous read.
+/// A prior's basis (3N × K) vertex by vertex: each vertex's x, y and z
+/// rows next to each other, so one vertex's derivatives are one contiguous
+/// read. Kept in f32 as the prior has it (half the memory a fit step reads)
+/// and widened to f64 as it is used, exactly.
 struct VertexBasis {
     components: usize,
-    values: Vec<f64>,
+    values: Vec<f32>,
 }
 
 impl VertexBasis {
@@ -456,13 +458,13 @@ impl VertexBasis {
         let (rows, components) = prior.basis.shape();
         let mut values = Vec::with_capacity(rows * components);
         for r in 0..rows {
-            values.extend(prior.basis.row(r).iter().map(|&b| f64::from(b)));
+            values.extend(prior.basis.row(r).iter());
         }
         VertexBasis { components, values }
     }
 
     /// Vertex `v`'s x, y and z rows, one after the other.
-    fn of(&self, v: usize) -> &[f64] {
+    fn of(&self, v: usize) -> &[f32] {
         let size = 3 * self.components;
         &self.values[v * size..(v + 1) * size]
     }
@@ -475,9 +477,9 @@ impl VertexBasis {
         // adds from −0): three independent chains instead of one.
         let mut sums = [-0.0f64; 3];
         for (((bx, by), bz), c) in x.iter().zip(y).zip(z).zip(coefficients) {
-            sums[0] += bx * c;
-            sums[1] += by * c;
-            sums[2] += bz * c;
+            sums[0] += f64::from(*bx) * c;
+            sums[1] += f64::from(*by) * c;
+            sums[2] += f64::from(*bz) * c;
         }
         Vector3::from(sums)
     }
