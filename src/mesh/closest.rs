@@ -4,6 +4,8 @@
 //! at that vertex's two-ring of triangles, so it costs a few dozen triangle
 //! tests instead of all of them.
 
+use std::cmp::Ordering;
+
 use nalgebra::{Point3, Vector3};
 
 use super::simplify::closest_barycentric;
@@ -16,6 +18,9 @@ const MAX_WALK_STEPS: usize = 8;
 #[derive(Debug, Clone)]
 pub struct NearSurface {
     faces: Vec<[u32; 3]>,
+    /// Per vertex, its own triangles first, then the rest of its two-ring,
+    /// each part in face order: the search finds a near point early and
+    /// skips more of the rest by its bounds.
     rings: Vec<Vec<u32>>,
 }
 
@@ -70,14 +75,19 @@ impl NearSurface {
         }
         let rings = (0..vertex_count)
             .map(|v| {
-                let mut ring: Vec<u32> = faces_of[v]
+                let mut own = faces_of[v].clone();
+                own.sort_unstable();
+                own.dedup();
+                let mut rest: Vec<u32> = own
                     .iter()
                     .flat_map(|&f| faces[f as usize])
                     .flat_map(|u| faces_of[u as usize].iter().copied())
+                    .filter(|f| own.binary_search(f).is_err())
                     .collect();
-                ring.sort_unstable();
-                ring.dedup();
-                ring
+                rest.sort_unstable();
+                rest.dedup();
+                own.extend(rest);
+                own
             })
             .collect();
         NearSurface {
@@ -128,11 +138,13 @@ impl NearSurface {
                 position: Point3::from(q),
             };
             let distance = (found.position - p).norm_squared();
-            // Of equally close triangles the first in ring order wins.
-            if best
-                .as_ref()
-                .is_none_or(|(_, nearest)| distance.total_cmp(nearest).is_lt())
-            {
+            // Of equally close triangles the lowest-numbered wins, in
+            // whatever order they were tried.
+            if best.as_ref().is_none_or(|(nearest, closest)| {
+                (distance.total_cmp(closest), f as usize)
+                    .cmp(&(Ordering::Equal, nearest.face))
+                    .is_lt()
+            }) {
                 best = Some((found, distance));
             }
         }
@@ -254,6 +266,43 @@ mod tests {
         assert!((surface.distance(&p, corner, &positions) - 0.5).abs() < 1e-5);
         let normal = surface.face_normal(walked.face, &positions);
         assert!((normal - Vector3::z()).norm() < 1e-6);
+    }
+
+    #[test]
+    fn of_equally_close_triangles_the_lowest_numbered_wins_from_any_start() {
+        // Right above a vertex six triangles are equally close (the vertex
+        // itself): the search answers the same one from the vertex and
+        // from each of its neighbours, whatever order their rings hold.
+        let (positions, faces) = grid(6);
+        let surface = NearSurface::new(positions.len(), &faces);
+        let vertex = 2 * 6 + 2;
+        let first = faces
+            .iter()
+            .position(|f| f.contains(&(vertex as u32)))
+            .unwrap();
+        let p = positions[vertex] + Vector3::new(0.0, 0.0, 0.7);
+        for start in [
+            vertex,
+            vertex - 1,
+            vertex + 1,
+            vertex - 6,
+            vertex + 6,
+            vertex + 7,
+        ] {
+            let found = surface.closest_near(&p, start, &positions).unwrap();
+            assert_eq!(found.face, first, "from vertex {start}");
+            assert_eq!(found.position, positions[vertex]);
+        }
+        // A vertex's own triangles come first in its ring.
+        let own = faces
+            .iter()
+            .filter(|f| f.contains(&(vertex as u32)))
+            .count();
+        assert!(
+            surface.rings[vertex][..own]
+                .iter()
+                .all(|&f| faces[f as usize].contains(&(vertex as u32)))
+        );
     }
 
     #[test]
