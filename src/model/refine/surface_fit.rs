@@ -203,14 +203,20 @@ impl FinestFit {
         let (mut iteration, mut steps) = (0, 0);
         // Candidates tried, accepted or not (each is a closest-point search).
         let mut tries = 0;
+        // The state's cost, kept from the try that accepted it while the
+        // cost's form stays.
+        let mut known_cost = None;
         while iteration < self.settings.iterations {
             steps += 1;
             let trimming = iteration >= trim_from;
             if iteration == trim_from {
                 // The cost changes; so does how far a step can be trusted.
                 damping = INITIAL_DAMPING;
+                known_cost = None;
             }
-            let cost = self.cost(&state, points, weights, trimming);
+            let cost = known_cost
+                .take()
+                .unwrap_or_else(|| self.cost(&state, points, weights, trimming));
             let (system, rhs) = self.normal_equations(&state, &basis, points, weights, trimming);
             let mut accepted = false;
             while damping <= MAX_DAMPING {
@@ -224,8 +230,10 @@ impl FinestFit {
                 };
                 tries += 1;
                 let candidate = self.stepped(&state, &basis, &step, points);
-                if self.cost(&candidate, points, weights, trimming) < cost {
+                let candidate_cost = self.cost(&candidate, points, weights, trimming);
+                if candidate_cost < cost {
                     state = candidate;
+                    known_cost = Some(candidate_cost);
                     damping = (damping / 10.0).max(MIN_DAMPING);
                     accepted = true;
                     break;
