@@ -73,7 +73,9 @@ impl NearSurface {
                 faces_of[v as usize].push(f as u32);
             }
         }
+        use rayon::prelude::*;
         let rings = (0..vertex_count)
+            .into_par_iter()
             .map(|v| {
                 let mut own = faces_of[v].clone();
                 own.sort_unstable();

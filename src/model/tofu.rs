@@ -23,6 +23,7 @@ use super::sampler::view_disagreement;
 use super::upsample::Upsampler;
 use super::v2v::V2v;
 use super::view_image::ViewImage;
+use crate::mesh::closest::NearSurface;
 use crate::mesh::hierarchy::MeshHierarchy;
 use crate::rig::Rig;
 
@@ -55,8 +56,9 @@ pub struct Tofu {
     /// Moves the fitted finest level off the prior's span where the views
     /// are sure, when configured.
     surface_detail: Option<SurfaceDetail>,
-    /// Triangles of the finest level (for its normals).
-    finest_faces: Vec<[u32; 3]>,
+    /// Triangles of the finest level (for its normals) and their
+    /// closest-point index.
+    finest_surface: NearSurface,
 }
 
 impl Tofu {
@@ -163,7 +165,10 @@ impl Tofu {
             surface_passes: config.surface_passes.max(1),
             surface_settled: config.surface_settled,
             surface_detail: config.surface_detail,
-            finest_faces: hierarchy.levels[0].faces.clone(),
+            finest_surface: NearSurface::new(
+                hierarchy.levels[0].vertex_count,
+                &hierarchy.levels[0].faces,
+            ),
         })
     }
 
@@ -242,7 +247,7 @@ impl Tofu {
 
     /// Triangles of the finest level.
     pub fn finest_faces(&self) -> &[[u32; 3]] {
-        &self.finest_faces
+        self.finest_surface.faces()
     }
 
     /// Levels of the hierarchy.
@@ -445,7 +450,7 @@ impl Tofu {
                 &super::tensor_points(&fitted)?,
                 &swept,
                 &depths,
-                &self.finest_faces,
+                &self.finest_surface,
             );
             reconstruction.levels[0] = super::points_tensor(&moved, fitted.device())?;
             reconstruction.finest_before_detail = Some(fitted);
@@ -465,7 +470,7 @@ impl Tofu {
     ) -> Result<Option<(Vec<Point3<f32>>, Vec<Option<f32>>)>> {
         let start = reconstruction.levels[0].clone();
         let swept = tracing::debug_span!("surface_sweep")
-            .in_scope(|| sweep.refine_in(views, &start, &self.finest_faces))?;
+            .in_scope(|| sweep.refine_in(views, &start, self.finest_faces()))?;
         let Some(fit) = &self.surface_fit else {
             reconstruction.levels[0] = swept;
             return Ok(None);
@@ -473,7 +478,7 @@ impl Tofu {
         let swept_points = super::tensor_points(&swept)?;
         let depths = if fit.weighs_depths() || self.surface_detail.is_some() {
             let _span = tracing::debug_span!("minimum_depths").entered();
-            sweep.minimum_depths_in(views, &swept_points, &self.finest_faces)
+            sweep.minimum_depths_in(views, &swept_points, self.finest_faces())
         } else {
             Vec::new()
         };
@@ -481,7 +486,7 @@ impl Tofu {
             .in_scope(|| fit.fit(&swept_points, &depths, &self.upsampler, swept.device()))?;
         reconstruction.finest_before_fit = Some(swept);
         reconstruction.levels[0] = match fit.resweep(sweep) {
-            Some(resweep) => resweep.refine_in(views, &fitted, &self.finest_faces)?,
+            Some(resweep) => resweep.refine_in(views, &fitted, self.finest_faces())?,
             None => fitted,
         };
         Ok((!depths.is_empty()).then_some((swept_points, depths)))

@@ -51,21 +51,23 @@ impl SurfaceDetail {
         self.depth_weighting.check()
     }
 
-    /// The finest level `fitted` (mesh `faces`) moved along its normals
-    /// towards the surface `swept` (the same mesh as the sweep left it)
-    /// where the sweep was sure: `depths` per swept vertex, the depth of
-    /// its cost minimum ([`super::surface_sweep::minimum_depth`]).
+    /// The finest level `fitted` (its mesh's closest-point index `surface`)
+    /// moved along its normals towards the surface `swept` (the same mesh
+    /// as the sweep left it) where the sweep was sure: `depths` per swept
+    /// vertex, the depth of its cost minimum
+    /// ([`super::surface_sweep::minimum_depth`]).
     pub fn follow(
         &self,
         fitted: &[Point3<f32>],
         swept: &[Point3<f32>],
         depths: &[Option<f32>],
-        faces: &[[u32; 3]],
+        surface: &NearSurface,
     ) -> Vec<Point3<f32>> {
+        use rayon::prelude::*;
+        let faces = surface.faces();
         let normals = vertex_normals(fitted, faces);
-        let surface = NearSurface::new(swept.len(), faces);
         let (targets, weights): (Vec<f32>, Vec<f32>) = fitted
-            .iter()
+            .par_iter()
             .zip(&normals)
             .enumerate()
             .map(|(i, (p, n))| {
