@@ -17,6 +17,24 @@ pub use conv::{Epilogue, PackedConv, max_pool_2, max_pool_3x3_2};
 pub use sampling::{GroupContrast, ViewMaps};
 use softmax::ChannelSums;
 
+/// `f` of a tensor's values in order, read in place where they already
+/// lie on the CPU as contiguous f32, else from a copy.
+pub(crate) fn with_f32_values<R>(xs: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    if xs.dtype() == candle_core::DType::F32 {
+        let (storage, layout) = xs.storage_and_layout();
+        if let (candle_core::Storage::Cpu(cpu), Some((start, end))) =
+            (&*storage, layout.contiguous_offsets())
+        {
+            return Ok(f(&cpu.as_slice::<f32>()?[start..end]));
+        }
+    }
+    let values = xs
+        .to_dtype(candle_core::DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    Ok(f(&values))
+}
+
 /// Zero columns on each side of a row: enough for 3³ kernels (the 7³ stem
 /// of the reference gets an input of its own, see [`Volumes::from_tensor`]).
 pub const ROW_PAD: usize = 1;
@@ -72,7 +90,19 @@ impl Volumes {
         if dims[0] < d || dims[1] < h || dims[2] < w {
             candle_core::bail!("volumes of {:?} cannot hold {:?}", dims, [d, h, w]);
         }
-        let source = xs.flatten_all()?.to_vec1::<f32>()?;
+        with_f32_values(xs, |source| {
+            Self::from_values_extended(source, (batch, channels, [d, h, w]), pad, dims)
+        })
+    }
+
+    /// [`Volumes::from_tensor_extended`] of the values of a (B, C, D, H, W)
+    /// tensor, (B, C, [D, H, W]) its shape.
+    fn from_values_extended(
+        source: &[f32],
+        (batch, channels, [d, h, w]): (usize, usize, [usize; 3]),
+        pad: usize,
+        dims: [usize; 3],
+    ) -> Volumes {
         let mut volumes = Volumes::zeros(batch, dims, channels, pad);
         let row_values = volumes.row_len() * channels;
         let [dd, hh, _] = dims;
@@ -97,7 +127,7 @@ impl Volumes {
                     }
                 }
             });
-        Ok(volumes)
+        volumes
     }
 
     /// As a (B, C, D, H, W) tensor: a transposition, planes (batch item,

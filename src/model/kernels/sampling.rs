@@ -85,11 +85,9 @@ impl ViewMaps {
     /// From (V, F, H, W) feature maps and (V, 3, 4) projections.
     pub fn new(features: &Tensor, projections: &Tensor) -> Result<ViewMaps> {
         let (views, channels, height, width) = features.dims4()?;
-        let planes = features
-            .to_dtype(DType::F32)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
-        let data = channels_last(&planes, channels, height * width);
+        let data = super::with_f32_values(features, |planes| {
+            channels_last(planes, channels, height * width)
+        })?;
         let flat = projections
             .to_dtype(DType::F32)?
             .flatten_all()?
