@@ -585,8 +585,10 @@ struct Accumulation<'a> {
 }
 
 impl Accumulation<'_> {
-    /// Tiles of 8 voxels × 8 output channels or 4 voxels × 16 (then smaller
-    /// tiles for the rest), each in twelve or fewer AVX registers.
+    /// Tiles of 12 voxels × 8 output channels or 6 voxels × 16 (then
+    /// smaller tiles for the rest): twelve accumulators, as many
+    /// independent sums as keep both FMA units busy through their latency,
+    /// with the weights and a broadcast in the 16 AVX registers.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn run_avx2_fma(&self, scratch: &mut [f32]) {
@@ -599,16 +601,20 @@ impl Accumulation<'_> {
                 // within `count` voxels (its slices are bounds-checked).
                 unsafe {
                     match (wide, left) {
+                        (true, 6..) => self.tile_avx2::<6, 2>(x, block, scratch),
                         (true, 4..) => self.tile_avx2::<4, 2>(x, block, scratch),
                         (true, _) => self.tile_avx2::<1, 2>(x, block, scratch),
+                        (false, 12..) => self.tile_avx2::<12, 1>(x, block, scratch),
                         (false, 8..) => self.tile_avx2::<8, 1>(x, block, scratch),
                         (false, 4..) => self.tile_avx2::<4, 1>(x, block, scratch),
                         (false, _) => self.tile_avx2::<1, 1>(x, block, scratch),
                     }
                 }
                 x += match (wide, left) {
-                    (true, 4..) | (false, 4..8) => 4,
+                    (true, 6..) => 6,
+                    (false, 12..) => 12,
                     (false, 8..) => 8,
+                    (_, 4..) => 4,
                     _ => 1,
                 };
             }
@@ -869,6 +875,9 @@ mod tests {
             (1, [8, 8, 8], 16, 32, 1),
             (2, [4, 4, 4], 8, 341, 1),
             (1, [6, 5, 9], 4, 16, 7),
+            // Rows long enough for the widest tiles and their tails.
+            (1, [2, 3, 13], 6, 8, 3),
+            (1, [2, 2, 17], 5, 32, 3),
         ];
         for (batch, [d, h, w], cin, cout, k) in cases {
             let weight = random(&[cout, cin, k, k, k], &mut rng)?;
