@@ -816,6 +816,18 @@ mod tests {
         Norm::new(true, channels, spatial, vb)
     }
 
+    /// A k³ convolution of random weights and bias.
+    fn random_conv(cin: usize, cout: usize, k: usize, rng: &mut impl Rng) -> Result<Conv3d> {
+        let weight = random(&[cout, cin, k, k, k], rng)?;
+        let bias = random(&[cout], rng)?;
+        Conv3d::new(
+            cin,
+            cout,
+            k,
+            builder(vec![("weight", weight), ("bias", bias)]),
+        )
+    }
+
     #[test]
     fn a_layers_soft_argmax_is_that_of_its_stored_output() -> Result<()> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
@@ -826,14 +838,7 @@ mod tests {
             (2, [4, 3, 5], 5, 9, 3),
             (1, [1, 1, 1], 3, 4, 1),
         ] {
-            let weight = random(&[cout, cin, k, k, k], &mut rng)?;
-            let bias = random(&[cout], &mut rng)?;
-            let conv = Conv3d::new(
-                cin,
-                cout,
-                k,
-                builder(vec![("weight", weight), ("bias", bias)]),
-            )?;
+            let conv = random_conv(cin, cout, k, &mut rng)?;
             let packed = conv.packed(&norm(cout, &mut rng)?)?;
             let input =
                 Volumes::from_tensor(&random(&[batch, cin, d, h, w], &mut rng)?, (k - 1) / 2)?;
@@ -880,14 +885,7 @@ mod tests {
             (1, [2, 2, 17], 5, 32, 3),
         ];
         for (batch, [d, h, w], cin, cout, k) in cases {
-            let weight = random(&[cout, cin, k, k, k], &mut rng)?;
-            let bias = random(&[cout], &mut rng)?;
-            let conv = Conv3d::new(
-                cin,
-                cout,
-                k,
-                builder(vec![("weight", weight), ("bias", bias)]),
-            )?;
+            let conv = random_conv(cin, cout, k, &mut rng)?;
             let bn = norm(cout, &mut rng)?;
             let xs = random(&[batch, cin, d, h, w], &mut rng)?;
             let residual = random(&[batch, cout, d, h, w], &mut rng)?;
