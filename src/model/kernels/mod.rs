@@ -1,7 +1,8 @@
 //! CPU inference kernels of the networks: channels-last volumes
 //! ([`Volumes`]; an image is a volume of depth 1), the V2V and feature-net
 //! layers on packed weights (`conv`), volumetric sampling straight into
-//! those volumes (`sampling`), and the soft-argmax's exponentials
+//! those volumes (`sampling`), and the soft-argmax over rows of volumes
+//! or of a layer's output as it is computed, with its exponentials
 //! (`softmax`). Candle's path
 //! (`volume.rs`, `sampler.rs`) stays the one for training and for other
 //! devices; the tests hold every kernel to it.
