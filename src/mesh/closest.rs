@@ -30,11 +30,12 @@ pub struct TriangleBounds(Vec<(Point3<f32>, f32)>);
 
 impl TriangleBounds {
     /// Whether every point of triangle `face` is farther from `p` than
-    /// `squared` (a squared distance).
-    fn beyond(&self, face: usize, p: &Point3<f32>, squared: f32) -> bool {
+    /// `distance`: its sphere lies beyond, compared squared (no root per
+    /// triangle; the spheres' margin covers the rounding).
+    fn beyond(&self, face: usize, p: &Point3<f32>, distance: f32) -> bool {
         let (centre, radius) = self.0[face];
-        let gap = (p - centre).norm() - radius;
-        gap > 0.0 && gap * gap > squared
+        let reach = radius + distance;
+        (p - centre).norm_squared() > reach * reach
     }
 }
 
@@ -125,9 +126,11 @@ impl NearSurface {
         bounds: Option<&TriangleBounds>,
     ) -> Option<SurfacePoint> {
         let mut best: Option<(SurfacePoint, f32)> = None;
+        // The best distance so far, unsquared, for the bounds.
+        let mut reach = f32::INFINITY;
         for &f in &self.rings[vertex] {
-            if let (Some(bounds), Some((_, nearest))) = (bounds, &best)
-                && bounds.beyond(f as usize, p, *nearest)
+            if let Some(bounds) = bounds
+                && bounds.beyond(f as usize, p, reach)
             {
                 continue;
             }
@@ -148,6 +151,7 @@ impl NearSurface {
                     .is_lt()
             }) {
                 best = Some((found, distance));
+                reach = distance.sqrt();
             }
         }
         best.map(|(found, _)| found)
