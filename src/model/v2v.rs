@@ -270,17 +270,8 @@ impl V2v {
         }
     }
 
-    /// [`V2v::forward_volumes`] with the output left as channels-last
-    /// volumes (for [`Volumes::soft_argmax`]).
-    pub fn forward_to_volumes(&self, input: &Volumes) -> Result<Volumes> {
-        match &self.packed {
-            Some(packed) => packed.forward_to_volumes(input),
-            None => candle_core::bail!("forward_to_volumes needs a network packed for the CPU"),
-        }
-    }
-
     /// The packed network's output on `input` (as for
-    /// [`V2v::forward_to_volumes`]) soft-argmaxed over the voxels at
+    /// [`V2v::forward_volumes`]) soft-argmaxed over the voxels at
     /// `positions`, per output channel, its logits never stored.
     pub fn soft_argmax_volumes(
         &self,
