@@ -251,7 +251,7 @@ mod kernels {
     use candle_core::{DType, Device, Module, Tensor};
     use candle_nn::{VarBuilder, VarMap};
     use tofu_rig::model::kernels::{Epilogue, ROW_PAD, Volumes};
-    use tofu_rig::model::layers::Norm;
+    use tofu_rig::model::layers::{Conv2d, Norm};
     use tofu_rig::model::v2v::{V2v, V2vConfig};
     use tofu_rig::model::volume::Conv3d;
 
@@ -322,6 +322,65 @@ mod kernels {
                 Ok(())
             })?;
             let candle = best(5, || {
+                conv.forward(&xs)?.relu()?;
+                Ok(())
+            })?;
+            report(what, gmac, fast, candle);
+        }
+        // Layers of the reference trunk (ResNet-34), 15 views of 512×376:
+        // (what, height, width, in, out, kernel, stride).
+        for (what, h, w, cin, cout, k, stride) in [
+            (
+                "reference stem 7×7 3→64 /2, 15 × 512×376",
+                376,
+                512,
+                3,
+                64,
+                7,
+                2,
+            ),
+            ("reference 3×3 64→64 on 15 × 94×128", 94, 128, 64, 64, 3, 1),
+            (
+                "reference 3×3 128→128 on 15 × 47×64",
+                47,
+                64,
+                128,
+                128,
+                3,
+                1,
+            ),
+            (
+                "reference 3×3 256→256 on 15 × 24×32",
+                24,
+                32,
+                256,
+                256,
+                3,
+                1,
+            ),
+            (
+                "reference 3×3 512→512 on 15 × 12×16",
+                12,
+                16,
+                512,
+                512,
+                3,
+                1,
+            ),
+        ] {
+            let mut weights = std::collections::HashMap::new();
+            weights.insert("weight".to_string(), random(&[cout, cin, k, k])?);
+            let vb = VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu);
+            let conv = Conv2d::new(cin, cout, k, stride, k / 2, false, vb)?;
+            let packed = conv.packed(&Norm::none())?;
+            let xs = random(&[15, cin, h, w])?;
+            let input = Volumes::from_tensor(&xs.unsqueeze(2)?, ROW_PAD.max(k / 2))?;
+            let gmac = packed.macs(&input) as f64 / 1e9;
+            let fast = best(3, || {
+                packed.forward(&input, Epilogue::Relu, ROW_PAD)?;
+                Ok(())
+            })?;
+            let candle = best(1, || {
                 conv.forward(&xs)?.relu()?;
                 Ok(())
             })?;

@@ -46,8 +46,11 @@ impl Epilogue<'_> {
 
 /// A k³ stride-1 "same" convolution, the 2×2×2 stride-2 transposed one (as
 /// 8 interleaved 1³ convolutions) or a k×k 2-D convolution with a stride
-/// and zero padding, packed for [`Volumes`]: weights (tap, input channel,
-/// output channel padded to the output block).
+/// and zero padding, packed for [`Volumes`]: weights (output block, tap,
+/// input channel, output channel in the block), so that a tile reads its
+/// block's weights as one contiguous run (a stride of all the output
+/// channels would cross a memory page every few input channels at 256–512
+/// of them, and the prefetcher stops at pages).
 #[derive(Debug, Clone)]
 pub struct PackedConv {
     kernel: usize,
@@ -56,6 +59,8 @@ pub struct PackedConv {
     out_channels: usize,
     /// Output channels padded to a multiple of the block.
     padded_out: usize,
+    /// Output channels in a register block (8 or 16).
+    block: usize,
     weights: Vec<f32>,
     bias: Vec<f32>,
 }
@@ -156,15 +161,14 @@ impl PackedConv {
             Some((scale, shift)) => (scale.to_vec1::<f32>()?, shift.to_vec1::<f32>()?),
             None => (vec![1.0; out_channels], vec![0.0; out_channels]),
         };
-        let padded_out = out_channels.next_multiple_of(block_of(out_channels));
-        let taps = w.len() / (in_channels * out_channels).max(1);
-        let mut weights = vec![0f32; taps * in_channels * padded_out];
-        for (row, packed) in w
-            .chunks_exact(out_channels)
-            .zip(weights.chunks_exact_mut(padded_out))
-        {
-            for o in 0..out_channels {
-                packed[o] = row[o] * scale[o];
+        let block = block_of(out_channels);
+        let padded_out = out_channels.next_multiple_of(block);
+        // Rows of (tap, input channel), each `out_channels` weights.
+        let rows = w.len() / out_channels.max(1);
+        let mut weights = vec![0f32; rows * padded_out];
+        for (r, row) in w.chunks_exact(out_channels).enumerate() {
+            for (o, (&weight, &scale)) in row.iter().zip(&scale).enumerate() {
+                weights[((o / block) * rows + r) * block + o % block] = weight * scale;
             }
         }
         let mut folded = vec![0f32; padded_out];
@@ -177,6 +181,7 @@ impl PackedConv {
             in_channels,
             out_channels,
             padded_out,
+            block,
             weights,
             bias: folded,
         })
@@ -375,7 +380,7 @@ impl PackedConv {
                 let first = input.at((b * d + zs) * h + ys, 0) - pad * cin;
                 for c in 0..k {
                     let tap = (a * k + bb) * k + c;
-                    taps.push((first + c * cin, tap * cin * self.padded_out));
+                    taps.push((first + c * cin, tap * cin));
                 }
             }
         }
@@ -418,7 +423,7 @@ impl PackedConv {
             // when negative).
             let first = input.at(b * h_in + ys, 0) - padding * cin;
             for j in 0..k {
-                taps.push((first + j * cin, (i * k + j) * cin * self.padded_out));
+                taps.push((first + j * cin, (i * k + j) * cin));
             }
         }
         let scratch = &mut scratch[..w * self.padded_out];
@@ -484,7 +489,7 @@ impl PackedConv {
         for kx in 0..2 {
             let tap = ((z % 2) * 2 + y % 2) * 2 + kx;
             taps.clear();
-            taps.push((source, tap * cin * self.padded_out));
+            taps.push((source, tap * cin));
             let part = &mut scratch[kx * win * self.padded_out..][..win * self.padded_out];
             self.accumulate(&input.data, cin, cin, taps, win, part, fma);
         }
@@ -518,6 +523,7 @@ impl PackedConv {
             count,
             weights: &self.weights,
             padded_out: self.padded_out,
+            block: self.block,
         };
         #[cfg(target_arch = "x86_64")]
         if fma {
@@ -578,10 +584,12 @@ struct Accumulation<'a> {
     cin: usize,
     /// Values from one voxel of the row to the next one read.
     step: usize,
+    /// (input offset of voxel 0, weight row = tap · input channels).
     taps: &'a [(usize, usize)],
     count: usize,
     weights: &'a [f32],
     padded_out: usize,
+    block: usize,
 }
 
 impl Accumulation<'_> {
@@ -592,8 +600,8 @@ impl Accumulation<'_> {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn run_avx2_fma(&self, scratch: &mut [f32]) {
-        let wide = self.padded_out.is_multiple_of(16);
-        for block in (0..self.padded_out).step_by(if wide { 16 } else { 8 }) {
+        let wide = self.block == 16;
+        for block in 0..self.padded_out / self.block {
             let mut x = 0;
             while x < self.count {
                 let left = self.count - x;
@@ -621,7 +629,7 @@ impl Accumulation<'_> {
         }
     }
 
-    /// Voxels `x0..x0 + TX` × output channels `block..block + 8·NB`.
+    /// Voxels `x0..x0 + TX` × the output channels of block `block` (8·NB).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn tile_avx2<const TX: usize, const NB: usize>(
@@ -632,17 +640,19 @@ impl Accumulation<'_> {
     ) {
         use std::arch::x86_64::*;
         let (cin, step) = (self.cin, self.step);
-        let stride = self.padded_out;
+        let width = 8 * NB;
+        let rows = self.weights.len() / self.padded_out;
+        let block_weights = &self.weights[block * rows * width..][..rows * width];
         let mut acc = [[_mm256_setzero_ps(); NB]; TX];
-        for &(source, weight) in self.taps {
+        for &(source, row) in self.taps {
             let voxels = &self.input[source + x0 * step..][..(TX - 1) * step + cin];
-            let weights = &self.weights[weight + block..][..(cin - 1) * stride + 8 * NB];
+            let weights = &block_weights[row * width..][..cin * width];
             for c in 0..cin {
-                // SAFETY: `weights` holds 8·NB values from c·stride on and
+                // SAFETY: `weights` holds 8·NB values from c·width on and
                 // `voxels` the TX voxels' cin values (both sliced above).
                 unsafe {
                     let w: [__m256; NB] = std::array::from_fn(|j| {
-                        _mm256_loadu_ps(weights.as_ptr().add(c * stride + 8 * j))
+                        _mm256_loadu_ps(weights.as_ptr().add(c * width + 8 * j))
                     });
                     for (t, sums) in acc.iter_mut().enumerate() {
                         let v = _mm256_set1_ps(*voxels.get_unchecked(t * step + c));
@@ -654,7 +664,7 @@ impl Accumulation<'_> {
             }
         }
         for (t, sums) in acc.iter().enumerate() {
-            let out = &mut scratch[(x0 + t) * stride + block..][..8 * NB];
+            let out = &mut scratch[(x0 + t) * self.padded_out + block * width..][..width];
             for (j, sum) in sums.iter().enumerate() {
                 // SAFETY: `out` holds 8·NB values.
                 unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(8 * j), *sum) };
@@ -664,16 +674,22 @@ impl Accumulation<'_> {
 
     /// The same sums without SIMD intrinsics (other CPUs).
     fn run_portable(&self, scratch: &mut [f32]) {
-        let stride = self.padded_out;
+        let width = self.block;
+        let rows = self.weights.len() / self.padded_out;
         for x in 0..self.count {
-            let sums = &mut scratch[x * stride..][..stride];
+            let sums = &mut scratch[x * self.padded_out..][..self.padded_out];
             sums.fill(0.0);
-            for &(source, weight) in self.taps {
-                let voxel = &self.input[source + x * self.step..][..self.cin];
-                for (c, &v) in voxel.iter().enumerate() {
-                    let w = &self.weights[weight + c * stride..][..stride];
-                    for (sum, &w) in sums.iter_mut().zip(w) {
-                        *sum += v * w;
+            for (sums, block_weights) in sums
+                .chunks_exact_mut(width)
+                .zip(self.weights.chunks_exact(rows * width))
+            {
+                for &(source, row) in self.taps {
+                    let voxel = &self.input[source + x * self.step..][..self.cin];
+                    let weights = block_weights[row * width..].chunks_exact(width);
+                    for (&v, w) in voxel.iter().zip(weights) {
+                        for (sum, &w) in sums.iter_mut().zip(w) {
+                            *sum += v * w;
+                        }
                     }
                 }
             }
