@@ -366,8 +366,9 @@ impl PackedConv {
         let (k, pad, cin) = (self.kernel, (self.kernel - 1) / 2, input.channels);
         let (b, z, y) = (row / (d * h), (row / h) % d, row % h);
         // Taps whose source row lies inside the volume: (input offset of
-        // output voxel 0, weight offset); x-neighbours outside read the
-        // row's zero padding.
+        // output voxel 0, weight row); x-neighbours outside read the row's
+        // zero padding. A row's k x-taps are one contiguous run of k · cin
+        // values in the input and in the weights: one tap each.
         taps.clear();
         for a in 0..k {
             let Some(zs) = (z + a).checked_sub(pad).filter(|&s| s < d) else {
@@ -378,14 +379,11 @@ impl PackedConv {
                     continue;
                 };
                 let first = input.at((b * d + zs) * h + ys, 0) - pad * cin;
-                for c in 0..k {
-                    let tap = (a * k + bb) * k + c;
-                    taps.push((first + c * cin, tap * cin));
-                }
+                taps.push((first, (a * k + bb) * k * cin));
             }
         }
         let scratch = &mut scratch[..w * self.padded_out];
-        self.accumulate(&input.data, cin, cin, taps, w, scratch, fma);
+        self.accumulate(&input.data, k * cin, cin, taps, w, scratch, fma);
         let residual_row = row * (w + 2 * out_pad) * self.out_channels;
         for x in 0..w {
             let at = (out_pad + x) * self.out_channels;
@@ -419,15 +417,13 @@ impl PackedConv {
             let Some(ys) = (y * stride + i).checked_sub(padding).filter(|&s| s < h_in) else {
                 continue;
             };
-            // Output pixel 0 reads input column j − padding (in the zero pad
-            // when negative).
+            // Output pixel 0 reads input columns −padding.. (in the zero
+            // pad when negative): the row's k taps as one run of k · cin.
             let first = input.at(b * h_in + ys, 0) - padding * cin;
-            for j in 0..k {
-                taps.push((first + j * cin, (i * k + j) * cin));
-            }
+            taps.push((first, i * k * cin));
         }
         let scratch = &mut scratch[..w * self.padded_out];
-        self.accumulate(&input.data, cin, stride * cin, taps, w, scratch, fma);
+        self.accumulate(&input.data, k * cin, stride * cin, taps, w, scratch, fma);
         let residual_row = row * (w + 2 * out_pad) * self.out_channels;
         for x in 0..w {
             let at = (out_pad + x) * self.out_channels;
@@ -500,15 +496,15 @@ impl PackedConv {
         }
     }
 
-    /// scratch[x, o] = Σ over taps (input offset of voxel 0, weight offset)
-    /// and input channels c of input[offset + x·step + c] · weight[c, o],
-    /// for `count` voxels `step` values apart (`cin`, or a stride's
-    /// multiple of it).
+    /// scratch[x, o] = Σ over taps (input offset of voxel 0, weight row r)
+    /// and i < `run` of input[offset + x·step + i] · weight[r + i, o], for
+    /// `count` voxels `step` values apart (the input's channels, or a
+    /// stride's multiple of them).
     #[allow(clippy::too_many_arguments)]
     fn accumulate(
         &self,
         input: &[f32],
-        cin: usize,
+        run: usize,
         step: usize,
         taps: &[(usize, usize)],
         count: usize,
@@ -517,7 +513,7 @@ impl PackedConv {
     ) {
         let job = Accumulation {
             input,
-            cin,
+            run,
             step,
             taps,
             count,
@@ -581,10 +577,12 @@ fn fma_available() -> bool {
 /// One row's accumulation ([`PackedConv::accumulate`]).
 struct Accumulation<'a> {
     input: &'a [f32],
-    cin: usize,
+    /// Contiguous values read per tap and voxel (channels of one or more
+    /// neighbouring input voxels).
+    run: usize,
     /// Values from one voxel of the row to the next one read.
     step: usize,
-    /// (input offset of voxel 0, weight row = tap · input channels).
+    /// (input offset of voxel 0, first weight row).
     taps: &'a [(usize, usize)],
     count: usize,
     weights: &'a [f32],
@@ -639,17 +637,17 @@ impl Accumulation<'_> {
         scratch: &mut [f32],
     ) {
         use std::arch::x86_64::*;
-        let (cin, step) = (self.cin, self.step);
+        let (run, step) = (self.run, self.step);
         let width = 8 * NB;
         let rows = self.weights.len() / self.padded_out;
         let block_weights = &self.weights[block * rows * width..][..rows * width];
         let mut acc = [[_mm256_setzero_ps(); NB]; TX];
         for &(source, row) in self.taps {
-            let voxels = &self.input[source + x0 * step..][..(TX - 1) * step + cin];
-            let weights = &block_weights[row * width..][..cin * width];
-            for c in 0..cin {
+            let voxels = &self.input[source + x0 * step..][..(TX - 1) * step + run];
+            let weights = &block_weights[row * width..][..run * width];
+            for c in 0..run {
                 // SAFETY: `weights` holds 8·NB values from c·width on and
-                // `voxels` the TX voxels' cin values (both sliced above).
+                // `voxels` the TX voxels' runs (both sliced above).
                 unsafe {
                     let w: [__m256; NB] = std::array::from_fn(|j| {
                         _mm256_loadu_ps(weights.as_ptr().add(c * width + 8 * j))
@@ -684,7 +682,7 @@ impl Accumulation<'_> {
                 .zip(self.weights.chunks_exact(rows * width))
             {
                 for &(source, row) in self.taps {
-                    let voxel = &self.input[source + x * self.step..][..self.cin];
+                    let voxel = &self.input[source + x * self.step..][..self.run];
                     let weights = block_weights[row * width..].chunks_exact(width);
                     for (&v, w) in voxel.iter().zip(weights) {
                         for (sum, &w) in sums.iter_mut().zip(w) {
