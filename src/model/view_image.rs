@@ -45,8 +45,8 @@ impl ViewImage {
     }
 
     /// A view of RGB planes `rgb` (3, `height`, `width`) in 0…1 seen
-    /// through `projection`; `None` for a singular projection or planes of
-    /// another size.
+    /// through `projection`; `None` for a singular projection, planes of
+    /// another size or an image narrower or lower than 2 pixels.
     pub fn new(
         rgb: Vec<f32>,
         width: usize,
@@ -56,7 +56,7 @@ impl ViewImage {
         let m: Matrix3<f32> = projection.fixed_columns::<3>(0).into_owned();
         let centre = Point3::from(-(m.try_inverse()? * projection.column(3)));
         let plane = width * height;
-        if rgb.len() != 3 * plane {
+        if rgb.len() != 3 * plane || width < 2 || height < 2 {
             return None;
         }
         let rgb = (0..plane)
@@ -174,11 +174,16 @@ impl ViewImage {
     #[inline(always)]
     fn bilinear(&self, x: f32, y: f32) -> [f32; 4] {
         // Both are ≥ 0 here: truncation is the floor, without a libm call.
-        let (x0, y0) = (x as usize, y as usize);
-        let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
+        // The block's corner stays one short of the last column and row, so
+        // that it is two pairs of neighbouring pixels: on the last column
+        // (row) the far pixel's weight is then exactly 1, the same colour.
+        let x0 = (x as i32 as usize).min(self.width - 2);
+        let y0 = (y as i32 as usize).min(self.height - 2);
         let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-        let at = |xi: usize, yi: usize| &self.rgb[yi * self.width + xi];
-        let (a, b, c, d) = (at(x0, y0), at(x1, y0), at(x0, y1), at(x1, y1));
+        let first = y0 * self.width + x0;
+        let block = &self.rgb[first..first + self.width + 2];
+        let (a, b) = (&block[0], &block[1]);
+        let (c, d) = (&block[self.width], &block[self.width + 1]);
         std::array::from_fn(|k| {
             (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy
         })
