@@ -527,15 +527,20 @@ impl Tofu {
                     l,
                 )?;
                 let _span = tracing::debug_span!("view_disagreement").entered();
+                let disagreement = match &maps {
+                    Some(maps) => {
+                        let rows = refinement.points.to_vec2::<f32>()?;
+                        let points: Vec<[f32; 3]> =
+                            rows.iter().map(|p| [p[0], p[1], p[2]]).collect();
+                        maps.disagreement(&points)
+                    }
+                    None => view_disagreement(dense_features, projections, &refinement.points)?,
+                };
                 refined.push(LevelConfidence {
                     level: l,
                     spread: refinement.spread,
                     shift: refinement.shift,
-                    disagreement: view_disagreement(
-                        dense_features,
-                        projections,
-                        &refinement.points,
-                    )?,
+                    disagreement,
                 });
                 current = refinement.points;
             }

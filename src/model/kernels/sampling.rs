@@ -301,6 +301,46 @@ impl ViewMaps {
     /// Per view, the mean of the trailing `channels` samples over a
     /// group's points, from their `taps` (point-major, view-minor):
     /// (views, channels).
+    /// How much the views disagree at `points`, as
+    /// [`crate::model::sampler::view_disagreement`] measures it (the share
+    /// of the fused feature energy that is variance over views, averaged
+    /// over points), from these maps.
+    pub fn disagreement(&self, points: &[[f32; 3]]) -> f32 {
+        let (views, f) = (self.views(), self.channels);
+        if points.is_empty() || views == 0 {
+            return f32::NAN;
+        }
+        let inverse = 1.0 / views as f32;
+        let shares: f64 = points
+            .par_iter()
+            .map_init(
+                || vec![0f32; 3 * f],
+                |buffers, &point| {
+                    let (sample, rest) = buffers.split_at_mut(f);
+                    let (sum, sum_sq) = rest.split_at_mut(f);
+                    sum.fill(0.0);
+                    sum_sq.fill(0.0);
+                    for view in 0..views {
+                        self.sample(&self.taps(view, point), 0, sample);
+                        for ((s, q), &v) in sum.iter_mut().zip(sum_sq.iter_mut()).zip(&*sample) {
+                            *s += v;
+                            *q += v * v;
+                        }
+                    }
+                    let (mut spread, mut energy) = (0f32, 0f32);
+                    for (&s, &q) in sum.iter().zip(&*sum_sq) {
+                        let mean = s * inverse;
+                        let variance = (q * inverse - mean * mean).max(0.0);
+                        spread += variance;
+                        energy += mean * mean + variance;
+                    }
+                    f64::from(spread / (energy + 1e-12))
+                },
+            )
+            .sum();
+        (shares / points.len() as f64) as f32
+    }
+
     fn means(&self, taps: &[[(usize, f32); 4]], views: usize, channels: usize) -> Vec<f32> {
         let first = self.channels - channels;
         let points = taps.len() / views;
@@ -327,6 +367,54 @@ mod tests {
     use crate::model::sampler::sample_and_fuse_with;
     use candle_core::Device;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn the_views_disagreement_is_that_of_the_candle_path() -> Result<()> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (views, channels, height, width) = (3, 6, 20, 24);
+        let values: Vec<f32> = (0..views * channels * height * width)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let features = Tensor::from_vec(values, (views, channels, height, width), &Device::Cpu)?;
+        // Cameras 2 units in front of the origin, looking along +z, some
+        // points off the maps.
+        let projections: Vec<f32> = (0..views)
+            .flat_map(|v| {
+                let shift = v as f32 * 0.1;
+                [
+                    10.0,
+                    0.0,
+                    12.0,
+                    24.0 + shift,
+                    0.0,
+                    10.0,
+                    10.0,
+                    20.0,
+                    0.0,
+                    0.0,
+                    1.0,
+                    2.0,
+                ]
+            })
+            .collect();
+        let projections = Tensor::from_vec(projections, (views, 3, 4), &Device::Cpu)?;
+        let points: Vec<[f32; 3]> = (0..50)
+            .map(|_| {
+                let mut coordinate = || rng.random_range(-1.5f32..1.5);
+                [coordinate(), coordinate(), coordinate() * 0.3]
+            })
+            .collect();
+        let flat: Vec<f32> = points.iter().flatten().copied().collect();
+        let tensor = Tensor::from_vec(flat, (points.len(), 3), &Device::Cpu)?;
+        let expected = crate::model::sampler::view_disagreement(&features, &projections, &tensor)?;
+        let fast = ViewMaps::new(&features, &projections)?.disagreement(&points);
+        assert!(expected > 0.05, "a test that sees disagreement: {expected}");
+        assert!(
+            (fast - expected).abs() <= 1e-5 * expected.abs().max(1.0),
+            "{fast} against {expected}"
+        );
+        Ok(())
+    }
 
     #[test]
     fn channels_last_is_the_permuted_tensor() -> Result<()> {
