@@ -250,7 +250,7 @@ mod kernels {
 
     use candle_core::{DType, Device, Module, Tensor};
     use candle_nn::{VarBuilder, VarMap};
-    use tofu_rig::model::kernels::{Epilogue, ROW_PAD, Volumes};
+    use tofu_rig::model::kernels::{Epilogue, PackedConv, ROW_PAD, Volumes};
     use tofu_rig::model::layers::{Conv2d, Norm};
     use tofu_rig::model::v2v::{V2v, V2vConfig};
     use tofu_rig::model::volume::Conv3d;
@@ -295,6 +295,32 @@ mod kernels {
                 candle / fast
             );
         };
+        // One layer, packed against candle's path on the same input.
+        let layer = |what: &str,
+                     packed: &PackedConv,
+                     input: &Volumes,
+                     repeats,
+                     candle: &dyn Fn() -> candle_core::Result<Tensor>|
+         -> anyhow::Result<()> {
+            let fast = best(repeats, || {
+                packed.forward(input, Epilogue::Relu, ROW_PAD)?;
+                Ok(())
+            })?;
+            let slow = best(repeats.min(3), || {
+                candle()?.relu()?;
+                Ok(())
+            })?;
+            report(what, packed.macs(input) as f64 / 1e9, fast, slow);
+            Ok(())
+        };
+        let weights = |shape: &[usize], biased: bool| -> anyhow::Result<VarBuilder<'static>> {
+            let mut tensors = std::collections::HashMap::new();
+            tensors.insert("weight".to_string(), random(shape)?);
+            if biased {
+                tensors.insert("bias".to_string(), random(&shape[..1])?);
+            }
+            Ok(VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu))
+        };
         // Single layers of the lite networks: (what, batch, dim, in, out, kernel).
         for (what, batch, dim, cin, cout, k) in [
             ("global 3³ conv 8→8 on 32³", 1, 32, 8, 8, 3),
@@ -304,34 +330,18 @@ mod kernels {
             ("local 3³ conv 8→8 on 256 × 4³", 256, 4, 8, 8, 3),
             ("local 3³ conv 16→16 on 256 × 2³", 256, 2, 16, 16, 3),
         ] {
-            let mut weights = std::collections::HashMap::new();
-            weights.insert("weight".to_string(), random(&[cout, cin, k, k, k])?);
-            weights.insert("bias".to_string(), random(&[cout])?);
-            let conv = Conv3d::new(
-                cin,
-                cout,
-                k,
-                VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu),
-            )?;
-            let packed = conv.packed(&Norm::none())?;
+            let conv = Conv3d::new(cin, cout, k, weights(&[cout, cin, k, k, k], true)?)?;
             let xs = random(&[batch, cin, dim, dim, dim])?;
             let input = Volumes::from_tensor(&xs, ROW_PAD)?;
-            let gmac = packed.macs(&input) as f64 / 1e9;
-            let fast = best(5, || {
-                packed.forward(&input, Epilogue::Relu, ROW_PAD)?;
-                Ok(())
+            layer(what, &conv.packed(&Norm::none())?, &input, 5, &|| {
+                conv.forward(&xs)
             })?;
-            let candle = best(5, || {
-                conv.forward(&xs)?.relu()?;
-                Ok(())
-            })?;
-            report(what, gmac, fast, candle);
         }
-        // Layers of the reference trunk (ResNet-34), 15 views of 512×376:
+        // Layers of the reference trunk (ResNet-34) on 15 views of 512×376:
         // (what, height, width, in, out, kernel, stride).
         for (what, h, w, cin, cout, k, stride) in [
             (
-                "reference stem 7×7 3→64 /2, 15 × 512×376",
+                "trunk stem 7×7 3→64 /2 on 15 × 376×512",
                 376,
                 512,
                 3,
@@ -339,52 +349,18 @@ mod kernels {
                 7,
                 2,
             ),
-            ("reference 3×3 64→64 on 15 × 94×128", 94, 128, 64, 64, 3, 1),
-            (
-                "reference 3×3 128→128 on 15 × 47×64",
-                47,
-                64,
-                128,
-                128,
-                3,
-                1,
-            ),
-            (
-                "reference 3×3 256→256 on 15 × 24×32",
-                24,
-                32,
-                256,
-                256,
-                3,
-                1,
-            ),
-            (
-                "reference 3×3 512→512 on 15 × 12×16",
-                12,
-                16,
-                512,
-                512,
-                3,
-                1,
-            ),
+            ("trunk 3×3 64→64 on 15 × 94×128", 94, 128, 64, 64, 3, 1),
+            ("trunk 3×3 128→128 on 15 × 47×64", 47, 64, 128, 128, 3, 1),
+            ("trunk 3×3 256→256 on 15 × 24×32", 24, 32, 256, 256, 3, 1),
+            ("trunk 3×3 512→512 on 15 × 12×16", 12, 16, 512, 512, 3, 1),
         ] {
-            let mut weights = std::collections::HashMap::new();
-            weights.insert("weight".to_string(), random(&[cout, cin, k, k])?);
-            let vb = VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu);
+            let vb = weights(&[cout, cin, k, k], false)?;
             let conv = Conv2d::new(cin, cout, k, stride, k / 2, false, vb)?;
-            let packed = conv.packed(&Norm::none())?;
             let xs = random(&[15, cin, h, w])?;
             let input = Volumes::from_tensor(&xs.unsqueeze(2)?, ROW_PAD.max(k / 2))?;
-            let gmac = packed.macs(&input) as f64 / 1e9;
-            let fast = best(3, || {
-                packed.forward(&input, Epilogue::Relu, ROW_PAD)?;
-                Ok(())
+            layer(what, &conv.packed(&Norm::none())?, &input, 3, &|| {
+                conv.forward(&xs)
             })?;
-            let candle = best(1, || {
-                conv.forward(&xs)?.relu()?;
-                Ok(())
-            })?;
-            report(what, gmac, fast, candle);
         }
         // Whole networks (layout changes in and out included).
         for (what, config, batch, dim, gmac) in [
