@@ -38,7 +38,10 @@ impl ViewImage {
                 let rgb = rgb.get(v)?.flatten_all()?.to_vec1::<f32>()?;
                 ViewImage::new(rgb, width, height, Matrix3x4::from_fn(|r, c| rows[r][c]))
                     .ok_or_else(|| {
-                        candle_core::Error::Msg(format!("view {v}: singular projection"))
+                        candle_core::Error::Msg(format!(
+                            "view {v}: singular projection or an image under 2×2 pixels \
+                             ({width}×{height})"
+                        ))
                     })
             })
             .collect()

@@ -298,9 +298,6 @@ impl ViewMaps {
         Ok(volumes)
     }
 
-    /// Per view, the mean of the trailing `channels` samples over a
-    /// group's points, from their `taps` (point-major, view-minor):
-    /// (views, channels).
     /// How much the views disagree at `points`, as
     /// [`crate::model::sampler::view_disagreement`] measures it (the share
     /// of the fused feature energy that is variance over views, averaged
@@ -341,6 +338,9 @@ impl ViewMaps {
         (shares / points.len() as f64) as f32
     }
 
+    /// Per view, the mean of the trailing `channels` samples over a
+    /// group's points, from their `taps` (point-major, view-minor):
+    /// (views, channels).
     fn means(&self, taps: &[[(usize, f32); 4]], views: usize, channels: usize) -> Vec<f32> {
         let first = self.channels - channels;
         let points = taps.len() / views;
