@@ -13,7 +13,7 @@
 //! `noise_variance` is the swept surface's error variance along the normal.
 
 use candle_core::{Device, Result, Tensor};
-use nalgebra::{DMatrix, DVector, Point3, UnitQuaternion, Vector3};
+use nalgebra::{DMatrix, DVector, Dyn, Point3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
 use super::RefineSettingsError;
@@ -380,18 +380,35 @@ impl FinestFit {
                 pose_part[3..].copy_from_slice((normal * shift).as_slice());
                 *residual = off_surface * weight;
             });
-        // A transposed copy so the product runs as a blocked matrix product
-        // (`tr_mul` is column dot products, several times slower here).
-        // The two halves of JᵀJ's columns on two threads.
-        let jacobian = rows.transpose();
-        let half = (6 + k) / 2;
-        let (left, right) = rayon::join(
-            || &rows * jacobian.columns(0, half),
-            || &rows * jacobian.columns(half, 6 + k - half),
+        // JᵀJ as a blocked matrix product of the rows with a transposed view
+        // of them (`tr_mul` is column dot products, several times slower
+        // here; a transposed copy is megabytes per step). Symmetric: its
+        // first columns whole on one thread and the rest of the lower
+        // triangle's columns on the other, split where the two take equal
+        // work (m·c = (m − c)²), the missing upper block mirrored.
+        let m = 6 + k;
+        let jacobian =
+            nalgebra::MatrixView::<f64, Dyn, Dyn, Dyn, Dyn>::from_slice_with_strides_generic(
+                rows.as_slice(),
+                Dyn(n),
+                Dyn(m),
+                Dyn(m),
+                Dyn(1),
+            );
+        let split = ((m as f64) * (3.0 - 5f64.sqrt()) / 2.0).round() as usize;
+        let (left, corner) = rayon::join(
+            || &rows * jacobian.columns(0, split),
+            || rows.rows(split, m - split) * jacobian.columns(split, m - split),
         );
-        let mut system = DMatrix::<f64>::zeros(6 + k, 6 + k);
-        system.columns_mut(0, half).copy_from(&left);
-        system.columns_mut(half, 6 + k - half).copy_from(&right);
+        let mut system = DMatrix::<f64>::zeros(m, m);
+        system.columns_mut(0, split).copy_from(&left);
+        system
+            .view_mut((split, split), (m - split, m - split))
+            .copy_from(&corner);
+        let lower = left.rows(split, m - split).transpose();
+        system
+            .view_mut((0, split), (split, m - split))
+            .copy_from(&lower);
         let mut rhs = &rows * &residual;
         for c in 0..k {
             let precision = 1.0 / (self.prior.variances[c] as f64).max(1e-12);
