@@ -383,9 +383,9 @@ impl FinestFit {
         // JᵀJ as a blocked matrix product of the rows with a transposed view
         // of them (`tr_mul` is column dot products, several times slower
         // here; a transposed copy is megabytes per step). Symmetric: its
-        // first columns whole on one thread and the rest of the lower
-        // triangle's columns on the other, split where the two take equal
-        // work (m·c = (m − c)²), the missing upper block mirrored.
+        // first c columns on one thread, the lower-right square on the
+        // other (equal work where m·c = (m − c)²), the upper-right block
+        // mirrored from the first.
         let m = 6 + k;
         let jacobian =
             nalgebra::MatrixView::<f64, Dyn, Dyn, Dyn, Dyn>::from_slice_with_strides_generic(
