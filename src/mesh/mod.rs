@@ -105,6 +105,49 @@ impl Topology {
     }
 }
 
+/// A triangle mesh's connectivity: its triangles and, per vertex, the
+/// vertices it shares a triangle with (sorted), built once per topology and
+/// read by every step that smooths or pools over neighbours.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Connectivity {
+    faces: Vec<[u32; 3]>,
+    neighbours: Vec<Vec<u32>>,
+}
+
+impl Connectivity {
+    /// Of `faces` over `vertex_count` vertices.
+    pub fn new(vertex_count: usize, faces: &[[u32; 3]]) -> Connectivity {
+        let mut neighbours = vec![Vec::new(); vertex_count];
+        for face in faces {
+            for (i, &v) in face.iter().enumerate() {
+                for (j, &u) in face.iter().enumerate() {
+                    if i != j {
+                        neighbours[v as usize].push(u);
+                    }
+                }
+            }
+        }
+        for list in &mut neighbours {
+            list.sort_unstable();
+            list.dedup();
+        }
+        Connectivity {
+            faces: faces.to_vec(),
+            neighbours,
+        }
+    }
+
+    /// The triangles.
+    pub fn faces(&self) -> &[[u32; 3]] {
+        &self.faces
+    }
+
+    /// Per vertex, its neighbours.
+    pub fn neighbours(&self) -> &[Vec<u32>] {
+        &self.neighbours
+    }
+}
+
 /// Area-weighted vertex normals (unit length; zero for unused vertices).
 pub fn vertex_normals(positions: &[Point3<f32>], triangles: &[[u32; 3]]) -> Vec<Vector3<f32>> {
     let mut normals = vec![Vector3::zeros(); positions.len()];
@@ -143,6 +186,17 @@ mod tests {
         assert_eq!(region.triangles, vec![[0, 1, 2], [0, 2, 3]]);
         assert!(region.is_closed_over_vertices());
         assert!(!Topology::from_obj_region(&obj, 0..2, 4).is_closed_over_vertices());
+    }
+
+    #[test]
+    fn neighbours_are_the_vertices_sharing_a_triangle_once_each() {
+        // A quad's two triangles, and a vertex no triangle uses.
+        let mesh = Connectivity::new(5, &[[0, 1, 2], [0, 2, 3]]);
+        assert_eq!(
+            mesh.neighbours(),
+            &[vec![1, 2, 3], vec![0, 2], vec![0, 1, 3], vec![0, 2], vec![]]
+        );
+        assert_eq!(mesh.faces(), &[[0, 1, 2], [0, 2, 3]]);
     }
 
     #[test]

@@ -23,6 +23,7 @@ use super::sampler::view_disagreement;
 use super::upsample::Upsampler;
 use super::v2v::V2v;
 use super::view_image::ViewImage;
+use crate::mesh::Connectivity;
 use crate::mesh::closest::NearSurface;
 use crate::mesh::hierarchy::MeshHierarchy;
 use crate::rig::Rig;
@@ -56,8 +57,9 @@ pub struct Tofu {
     /// Moves the fitted finest level off the prior's span where the views
     /// are sure, when configured.
     surface_detail: Option<SurfaceDetail>,
-    /// Triangles of the finest level (for its normals) and their
-    /// closest-point index.
+    /// The finest level's triangles (for its normals) and neighbours.
+    finest_mesh: Connectivity,
+    /// Its closest-point index.
     finest_surface: NearSurface,
 }
 
@@ -165,6 +167,10 @@ impl Tofu {
             surface_passes: config.surface_passes.max(1),
             surface_settled: config.surface_settled,
             surface_detail: config.surface_detail,
+            finest_mesh: Connectivity::new(
+                hierarchy.levels[0].vertex_count,
+                &hierarchy.levels[0].faces,
+            ),
             finest_surface: NearSurface::new(
                 hierarchy.levels[0].vertex_count,
                 &hierarchy.levels[0].faces,
@@ -247,7 +253,7 @@ impl Tofu {
 
     /// Triangles of the finest level.
     pub fn finest_faces(&self) -> &[[u32; 3]] {
-        self.finest_surface.faces()
+        self.finest_mesh.faces()
     }
 
     /// Levels of the hierarchy.
@@ -450,6 +456,7 @@ impl Tofu {
                 &super::tensor_points(&fitted)?,
                 &swept,
                 &depths,
+                &self.finest_mesh,
                 &self.finest_surface,
             );
             reconstruction.levels[0] = super::points_tensor(&moved, fitted.device())?;
@@ -470,7 +477,7 @@ impl Tofu {
     ) -> Result<Option<(Vec<Point3<f32>>, Vec<Option<f32>>)>> {
         let start = reconstruction.levels[0].clone();
         let swept = tracing::debug_span!("surface_sweep")
-            .in_scope(|| sweep.refine_in(views, &start, self.finest_faces()))?;
+            .in_scope(|| sweep.refine_in(views, &start, &self.finest_mesh))?;
         let Some(fit) = &self.surface_fit else {
             reconstruction.levels[0] = swept;
             return Ok(None);
@@ -478,7 +485,7 @@ impl Tofu {
         let swept_points = super::tensor_points(&swept)?;
         let depths = if fit.weighs_depths() || self.surface_detail.is_some() {
             let _span = tracing::debug_span!("minimum_depths").entered();
-            sweep.minimum_depths_in(views, &swept_points, self.finest_faces())
+            sweep.minimum_depths_in(views, &swept_points, &self.finest_mesh)
         } else {
             Vec::new()
         };
@@ -486,7 +493,7 @@ impl Tofu {
             .in_scope(|| fit.fit(&swept_points, &depths, &self.upsampler, swept.device()))?;
         reconstruction.finest_before_fit = Some(swept);
         reconstruction.levels[0] = match fit.resweep(sweep) {
-            Some(resweep) => resweep.refine_in(views, &fitted, self.finest_faces())?,
+            Some(resweep) => resweep.refine_in(views, &fitted, &self.finest_mesh)?,
             None => fitted,
         };
         Ok((!depths.is_empty()).then_some((swept_points, depths)))

@@ -12,9 +12,8 @@
 use nalgebra::{Point3, Vector3};
 
 use super::RefineSettingsError;
-use super::surface_sweep::neighbours;
 use crate::mesh::closest::NearSurface;
-use crate::mesh::vertex_normals;
+use crate::mesh::{Connectivity, vertex_normals};
 use crate::model::config::SurfaceDetail;
 
 /// Pull of every offset towards the fitted surface, against a fully
@@ -51,21 +50,21 @@ impl SurfaceDetail {
         self.depth_weighting.check()
     }
 
-    /// The finest level `fitted` (its mesh's closest-point index `surface`)
-    /// moved along its normals towards the surface `swept` (the same mesh
-    /// as the sweep left it) where the sweep was sure: `depths` per swept
-    /// vertex, the depth of its cost minimum
+    /// The finest level `fitted` (its `mesh` and that mesh's closest-point
+    /// index `surface`) moved along its normals towards the surface `swept`
+    /// (the same mesh as the sweep left it) where the sweep was sure:
+    /// `depths` per swept vertex, the depth of its cost minimum
     /// ([`super::surface_sweep::minimum_depth`]).
     pub fn follow(
         &self,
         fitted: &[Point3<f32>],
         swept: &[Point3<f32>],
         depths: &[Option<f32>],
+        mesh: &Connectivity,
         surface: &NearSurface,
     ) -> Vec<Point3<f32>> {
         use rayon::prelude::*;
-        let faces = surface.faces();
-        let normals = vertex_normals(fitted, faces);
+        let normals = vertex_normals(fitted, mesh.faces());
         let (targets, weights): (Vec<f32>, Vec<f32>) = fitted
             .par_iter()
             .zip(&normals)
@@ -81,7 +80,7 @@ impl SurfaceDetail {
                 if (gap - n * along).norm() > self.max_offset {
                     return (0.0, 0.0);
                 }
-                let trust: f32 = faces[found.face]
+                let trust: f32 = mesh.faces()[found.face]
                     .iter()
                     .zip(found.weights)
                     .map(|(&c, w)| {
@@ -93,15 +92,11 @@ impl SurfaceDetail {
                 (along, trust)
             })
             .unzip();
-        let offsets: Vec<f32> = smooth_offsets(
-            &targets,
-            &weights,
-            &neighbours(fitted.len(), faces),
-            self.smoothness,
-        )
-        .into_iter()
-        .map(|d| d.clamp(-self.max_offset, self.max_offset))
-        .collect();
+        let offsets: Vec<f32> =
+            smooth_offsets(&targets, &weights, mesh.neighbours(), self.smoothness)
+                .into_iter()
+                .map(|d| d.clamp(-self.max_offset, self.max_offset))
+                .collect();
         displaced(fitted, &normals, &offsets)
     }
 }

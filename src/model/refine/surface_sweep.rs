@@ -16,7 +16,7 @@ use candle_core::{Result, Tensor};
 use nalgebra::{Point3, Vector3};
 
 use super::RefineSettingsError;
-use crate::mesh::vertex_normals;
+use crate::mesh::{Connectivity, vertex_normals};
 use crate::model::config::SurfaceSweep;
 use crate::model::view_image::ViewImage;
 
@@ -58,19 +58,20 @@ impl SurfaceSweep {
         points: &Tensor,
         faces: &[[u32; 3]],
     ) -> Result<Tensor> {
-        self.refine_in(&ViewImage::all(inputs, projections)?, points, faces)
+        let mesh = Connectivity::new(points.dim(0)?, faces);
+        self.refine_in(&ViewImage::all(inputs, projections)?, points, &mesh)
     }
 
     /// [`SurfaceSweep::refine`] in views already read ([`ViewImage::all`]:
-    /// a frame set's passes share them).
+    /// a frame set's passes share them) on the finest level's `mesh`.
     pub fn refine_in(
         &self,
         views: &[ViewImage],
         points: &Tensor,
-        faces: &[[u32; 3]],
+        mesh: &Connectivity,
     ) -> Result<Tensor> {
         let start = crate::model::tensor_points(points)?;
-        match self.rounds_in(views, start, faces).last() {
+        match self.rounds_in(views, start, mesh).last() {
             Some(moved) => crate::model::points_tensor(&moved, points.device()),
             None => Ok(points.clone()),
         }
@@ -83,23 +84,29 @@ impl SurfaceSweep {
         inputs: &Tensor,
         projections: &Tensor,
         points: &Tensor,
-        faces: &'a [[u32; 3]],
+        faces: &[[u32; 3]],
     ) -> Result<impl Iterator<Item = Vec<Point3<f32>>> + 'a> {
         let views = ViewImage::all(inputs, projections)?;
-        Ok(self.rounds_in(views, crate::model::tensor_points(points)?, faces))
+        let start = crate::model::tensor_points(points)?;
+        let mesh = Connectivity::new(start.len(), faces);
+        Ok(self.rounds_in(views, start, mesh))
     }
 
-    /// The rounds from `start` in `views` (owned or borrowed).
-    fn rounds_in<'a, V: std::borrow::Borrow<[ViewImage]> + 'a>(
+    /// The rounds from `start` in `views` on `mesh` (each owned or
+    /// borrowed).
+    fn rounds_in<'a, V, M>(
         &'a self,
         views: V,
         start: Vec<Point3<f32>>,
-        faces: &'a [[u32; 3]],
-    ) -> impl Iterator<Item = Vec<Point3<f32>>> + 'a {
-        let neighbours = neighbours(start.len(), faces);
+        mesh: M,
+    ) -> impl Iterator<Item = Vec<Point3<f32>>> + 'a
+    where
+        V: std::borrow::Borrow<[ViewImage]> + 'a,
+        M: std::borrow::Borrow<Connectivity> + 'a,
+    {
         let mut current = start;
         (0..self.rounds).map(move |_| {
-            current = self.round(views.borrow(), &current, faces, &neighbours);
+            current = self.round(views.borrow(), &current, mesh.borrow());
             current.clone()
         })
     }
@@ -109,12 +116,11 @@ impl SurfaceSweep {
         &self,
         views: &[ViewImage],
         points: &[Point3<f32>],
-        faces: &[[u32; 3]],
-        neighbours: &[Vec<u32>],
+        mesh: &Connectivity,
     ) -> Vec<Point3<f32>> {
-        let normals = vertex_normals(points, faces);
+        let normals = vertex_normals(points, mesh.faces());
         let offsets: Vec<f32> = self
-            .pooled_costs(views, points, &normals, neighbours)
+            .pooled_costs(views, points, &normals, mesh.neighbours())
             .iter()
             .map(|c| c.as_ref().map_or(0.0, |c| self.minimum(c)))
             .collect();
@@ -137,19 +143,20 @@ impl SurfaceSweep {
         points: &[Point3<f32>],
         faces: &[[u32; 3]],
     ) -> Result<Vec<Option<f32>>> {
-        Ok(self.minimum_depths_in(&ViewImage::all(inputs, projections)?, points, faces))
+        let mesh = Connectivity::new(points.len(), faces);
+        Ok(self.minimum_depths_in(&ViewImage::all(inputs, projections)?, points, &mesh))
     }
 
-    /// [`SurfaceSweep::minimum_depths`] in views already read.
+    /// [`SurfaceSweep::minimum_depths`] in views already read, on the
+    /// finest level's `mesh`.
     pub fn minimum_depths_in(
         &self,
         views: &[ViewImage],
         points: &[Point3<f32>],
-        faces: &[[u32; 3]],
+        mesh: &Connectivity,
     ) -> Vec<Option<f32>> {
-        let normals = vertex_normals(points, faces);
-        let neighbours = neighbours(points.len(), faces);
-        self.pooled_costs(views, points, &normals, &neighbours)
+        let normals = vertex_normals(points, mesh.faces());
+        self.pooled_costs(views, points, &normals, mesh.neighbours())
             .iter()
             .map(|c| c.as_deref().map(minimum_depth))
             .collect()
@@ -387,25 +394,6 @@ fn parabola_vertex(costs: &[f32], best: usize) -> f32 {
     (0.5 * (a - c) / curvature).clamp(-0.5, 0.5)
 }
 
-/// Per vertex, the vertices it shares a triangle with.
-pub(super) fn neighbours(vertex_count: usize, faces: &[[u32; 3]]) -> Vec<Vec<u32>> {
-    let mut neighbours = vec![Vec::new(); vertex_count];
-    for face in faces {
-        for (i, &v) in face.iter().enumerate() {
-            for (j, &u) in face.iter().enumerate() {
-                if i != j {
-                    neighbours[v as usize].push(u);
-                }
-            }
-        }
-    }
-    for list in &mut neighbours {
-        list.sort_unstable();
-        list.dedup();
-    }
-    neighbours
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -422,16 +410,17 @@ mod tests {
     fn pooling_lets_neighbours_outvote_a_stray_minimum() {
         // Three vertices of one triangle; the first's profile points the
         // other way, the third has none.
-        let ring = neighbours(3, &[[0u32, 1, 2]]);
+        let mesh = Connectivity::new(3, &[[0u32, 1, 2]]);
+        let ring = mesh.neighbours();
         let costs = vec![Some(vec![0.5, 1.0, 1.5]), Some(vec![1.5, 1.2, 0.3]), None];
-        let once = pooled(costs.clone(), &ring, 1);
+        let once = pooled(costs.clone(), ring, 1);
         assert_eq!(once[0], Some(vec![2.0, 2.2, 1.8]));
         assert_eq!(
             once[2],
             Some(vec![2.0, 2.2, 1.8]),
             "filled from its neighbours"
         );
-        assert_eq!(pooled(costs.clone(), &ring, 0), costs);
+        assert_eq!(pooled(costs.clone(), ring, 0), costs);
     }
 
     #[test]
