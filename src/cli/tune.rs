@@ -366,6 +366,14 @@ pub struct ConfigureArgs {
     /// Stop the passes once one moved the mesh by less than this (median), mm.
     #[arg(long, value_name = "MM")]
     surface_settled_mm: Option<f64>,
+    /// From the second pass on, scale each set's sweep minimum depths so
+    /// that their median reads as this before the fit and the detail weigh
+    /// them (the shipped ramps were chosen where it is 0.58).
+    #[arg(long, value_name = "MEDIAN", conflicts_with = "absolute_depths")]
+    relative_depths: Option<f32>,
+    /// Weigh the sweep minimum depths as they are, in every pass.
+    #[arg(long)]
+    absolute_depths: bool,
     /// Free-form detail after the last pass: the fitted surface moved along
     /// its normals towards the swept surface where the sweep was sure (off
     /// the prior's span), with the settings below.
@@ -418,6 +426,12 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
     if let Some(mm) = args.surface_settled_mm {
         config.surface_settled = (mm / 1000.0 / config.metres_per_unit) as f32;
     }
+    if let Some(median) = args.relative_depths {
+        config.relative_depths = Some(median);
+    }
+    if args.absolute_depths {
+        config.relative_depths = None;
+    }
     if args.surface_detail {
         config.surface_detail = Some(SurfaceDetail {
             smoothness: args.surface_detail_smoothness,
@@ -464,8 +478,14 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
         ),
         None => String::new(),
     };
+    let depths = match config.relative_depths {
+        Some(median) => format!(
+            "; from the second pass on, sweep minimum depths scaled to a median of {median}"
+        ),
+        None => String::new(),
+    };
     println!(
-        "wrote {}: {views}; up to {} pass(es) of the surface sweep and fit, the last once one moves the mesh less than {:.2} mm{detail}; tracking {:?}",
+        "wrote {}: {views}; up to {} pass(es) of the surface sweep and fit, the last once one moves the mesh less than {:.2} mm{depths}{detail}; tracking {:?}",
         args.out.display(),
         config.surface_passes,
         mm(config.surface_settled),

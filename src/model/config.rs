@@ -75,6 +75,14 @@ pub struct ModelConfig {
     /// (median over its vertices, model world units); 0 = every pass runs.
     #[serde(default)]
     pub surface_settled: f32,
+    /// From the second pass on, each set's sweep minimum depths are scaled
+    /// so that their median reads as this before the fit and the detail
+    /// weigh them: images with less contrast than the renders the depth
+    /// ramps were chosen on give shallower minima everywhere, and a fixed
+    /// ramp then trusts almost nothing. The first pass, which starts from
+    /// the networks, reads them as they are. `None`: never scaled.
+    #[serde(default)]
+    pub relative_depths: Option<f32>,
     /// Free-form detail after the last pass: the fitted surface moved along
     /// its normals where the views are sure it lies off the prior's span;
     /// `None` in bundles that predate it (the output stays in the span).
@@ -224,6 +232,7 @@ impl ModelConfig {
             surface_fit: None,
             surface_passes: 1,
             surface_settled: 0.0,
+            relative_depths: None,
             surface_detail: None,
             view_scale: None,
         }
@@ -258,6 +267,7 @@ impl ModelConfig {
             surface_fit: None,
             surface_passes: 1,
             surface_settled: 0.0,
+            relative_depths: None,
             surface_detail: None,
             view_scale: None,
         }
@@ -303,6 +313,13 @@ impl ModelConfig {
             return Err(format!(
                 "surface_settled {} is not a non-negative distance",
                 self.surface_settled
+            ));
+        }
+        if let Some(median) = self.relative_depths
+            && !(median > 0.0 && median <= 1.0)
+        {
+            return Err(format!(
+                "relative_depths {median} is not a minimum depth in (0, 1]"
             ));
         }
         if let Some(v) = self.view_scale

@@ -19,6 +19,7 @@ use super::local::LocalStage;
 use super::preprocess::unnormalized_rgb;
 use super::refine::shape_prior::ShapePrior;
 use super::refine::surface_fit::FinestFit;
+use super::refine::surface_sweep::scale_to_median;
 use super::sampler::view_disagreement;
 use super::upsample::Upsampler;
 use super::v2v::V2v;
@@ -54,6 +55,9 @@ pub struct Tofu {
     /// A pass that moved the finest level less than this (median, world
     /// units) is the last.
     surface_settled: f32,
+    /// The median the sweep's minimum depths are scaled to from the second
+    /// pass on ([`ModelConfig::relative_depths`]).
+    relative_depths: Option<f32>,
     /// Moves the fitted finest level off the prior's span where the views
     /// are sure, when configured.
     surface_detail: Option<SurfaceDetail>,
@@ -166,6 +170,7 @@ impl Tofu {
             surface_fit: None,
             surface_passes: config.surface_passes.max(1),
             surface_settled: config.surface_settled,
+            relative_depths: config.relative_depths,
             surface_detail: config.surface_detail,
             finest_mesh: Connectivity::new(
                 hierarchy.levels[0].vertex_count,
@@ -442,7 +447,8 @@ impl Tofu {
         let mut last_sweep = None;
         for pass in 0..passes {
             let start = reconstruction.levels[0].clone();
-            last_sweep = self.sweep_and_fit(&sweep, &views, reconstruction)?;
+            let relative_depths = self.relative_depths.filter(|_| pass > 0);
+            last_sweep = self.sweep_and_fit(&sweep, &views, reconstruction, relative_depths)?;
             let moved = median_distance(&start, &reconstruction.levels[0])?;
             tracing::debug!(pass, moved, "surface pass");
             if moved < self.surface_settled {
@@ -468,12 +474,14 @@ impl Tofu {
 
     /// One pass of the sweep, the fit and its resweep over the finest
     /// level; the swept points and their minimum depths when a fit ran and
-    /// read them (its depth weighting, or the surface detail, needs them).
+    /// read them (its depth weighting, or the surface detail, needs them),
+    /// scaled to the median `relative_depths` when given.
     fn sweep_and_fit(
         &self,
         sweep: &SurfaceSweep,
         views: &[ViewImage],
         reconstruction: &mut Reconstruction,
+        relative_depths: Option<f32>,
     ) -> Result<Option<(Vec<Point3<f32>>, Vec<Option<f32>>)>> {
         let start = reconstruction.levels[0].clone();
         let swept = tracing::debug_span!("surface_sweep")
@@ -485,7 +493,11 @@ impl Tofu {
         let swept_points = super::tensor_points(&swept)?;
         let depths = if fit.weighs_depths() || self.surface_detail.is_some() {
             let _span = tracing::debug_span!("minimum_depths").entered();
-            sweep.minimum_depths_in(views, &swept_points, &self.finest_mesh)
+            let mut depths = sweep.minimum_depths_in(views, &swept_points, &self.finest_mesh);
+            if let Some(median) = relative_depths {
+                scale_to_median(&mut depths, median);
+            }
+            depths
         } else {
             Vec::new()
         };

@@ -341,6 +341,25 @@ pub fn minimum_depth(costs: &[f32]) -> f32 {
     }
 }
 
+/// `depths` ([`minimum_depth`]s) scaled so that the median of those known
+/// is `median`, each at most 1: a set whose images give shallower minima
+/// everywhere is read as one that gives the depths a ramp was chosen on.
+/// Unchanged where none is known or their median is 0.
+pub fn scale_to_median(depths: &mut [Option<f32>], median: f32) {
+    let mut known: Vec<f32> = depths.iter().flatten().copied().collect();
+    if known.is_empty() {
+        return;
+    }
+    let middle = known.len() / 2;
+    let (_, &mut own, _) = known.select_nth_unstable_by(middle, f32::total_cmp);
+    if own > 0.0 {
+        let scale = median / own;
+        for depth in depths.iter_mut().flatten() {
+            *depth = (*depth * scale).min(1.0);
+        }
+    }
+}
+
 /// Two unit vectors spanning the plane normal to `normal`.
 fn tangents(normal: &Vector3<f32>) -> (Vector3<f32>, Vector3<f32>) {
     let helper = if normal.x.abs() < 0.9 {
@@ -429,6 +448,26 @@ mod tests {
         assert!((minimum_depth(&[1.5, 0.0, 1.5]) - 1.0).abs() < 1e-6);
         assert!((minimum_depth(&[1.2, 0.6, 1.2]) - 0.4).abs() < 1e-6);
         assert_eq!(minimum_depth(&[0.0, 0.0]), 0.0, "no contrast at all");
+    }
+
+    #[test]
+    fn depths_scale_to_a_median_and_stay_depths() {
+        let mut depths = vec![Some(0.2), None, Some(0.4), Some(0.3), Some(0.9)];
+        scale_to_median(&mut depths, 0.6);
+        // The known median 0.4 (of 0.2, 0.3, 0.4, 0.9) becomes 0.6.
+        let expected = [Some(0.3), None, Some(0.6), Some(0.45), Some(1.0)];
+        for (d, e) in depths.iter().zip(expected) {
+            match (d, e) {
+                (Some(d), Some(e)) => assert!((d - e).abs() < 1e-6, "{depths:?}"),
+                (d, e) => assert_eq!(*d, e),
+            }
+        }
+        let mut flat = vec![Some(0.0), Some(0.0), None];
+        scale_to_median(&mut flat, 0.6);
+        assert_eq!(flat, vec![Some(0.0), Some(0.0), None], "no contrast at all");
+        let mut unseen: Vec<Option<f32>> = vec![None, None];
+        scale_to_median(&mut unseen, 0.6);
+        assert_eq!(unseen, vec![None, None]);
     }
 
     #[test]
