@@ -13,6 +13,7 @@ use tofu_rig::model::bundle::ModelBundle;
 use tofu_rig::model::config::SurfaceSweep;
 use tofu_rig::model::preprocess::network_views;
 use tofu_rig::model::tensor_points;
+use tofu_rig::model::tofu::Tofu;
 use tofu_rig::rig::Rig;
 use tofu_rig::train::data::SampleSource;
 
@@ -88,4 +89,58 @@ fn the_sweep_brings_vertices_pushed_off_the_surface_back() {
             .expect("sweep"),
     );
     assert!(stayed < 1.0, "on the surface → {stayed:.2} mm");
+}
+
+/// Depths read relative to each set's median (`ModelConfig::relative_depths`)
+/// leave the first pass, which starts from the networks, as it was, and
+/// change what the fit and the detail make of the passes after it.
+#[test]
+fn relative_depths_change_only_the_passes_after_the_first() {
+    let device = Device::Cpu;
+    let rig = Rig::load(&common::rig_config("synthetic-8cam.toml")).expect("rig");
+    let shipped = ModelBundle::load(
+        &common::repo_root().join("models/tofu-lite.safetensors"),
+        &device,
+    )
+    .expect("model");
+    let source = SampleSource::new(
+        common::face_model(),
+        &rig,
+        [4],
+        shipped.config.metres_per_unit,
+    );
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let sample = source.sample(8, &mut rng);
+    let images: Vec<_> = sample.images.iter().collect();
+    let cameras: Vec<_> = sample.views.iter().collect();
+    let focus = rig.capture_volume.centre_in_world();
+    let (inputs, projections) =
+        network_views(&images, &cameras, &shipped.config, &focus, &device).expect("views");
+    let finest = |passes: usize, relative_depths: Option<f32>| {
+        let mut bundle = shipped.clone();
+        bundle.config.surface_passes = passes;
+        bundle.config.surface_settled = 0.0;
+        bundle.config.relative_depths = relative_depths;
+        let tofu = Tofu::for_rig(&bundle, &rig, &device).expect("tofu");
+        let levels = tofu
+            .reconstruct(&inputs, &projections)
+            .expect("reconstruct")
+            .levels;
+        tensor_points(&levels[0]).expect("points")
+    };
+    assert_eq!(
+        finest(1, None),
+        finest(1, Some(0.9)),
+        "one pass: the depths read as they are"
+    );
+    let (absolute, relative) = (finest(2, None), finest(2, Some(0.9)));
+    let largest_move = absolute
+        .iter()
+        .zip(&relative)
+        .map(|(a, b)| (a - b).norm())
+        .fold(0.0f32, f32::max);
+    assert!(
+        largest_move > 1e-3,
+        "the second pass weighs its depths relative to the set's median: moved {largest_move} units at most"
+    );
 }

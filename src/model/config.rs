@@ -637,4 +637,20 @@ mod tests {
         }
         assert!("bright".parse::<DenseColour>().is_err());
     }
+
+    #[test]
+    fn relative_depths_are_a_depth_and_absent_from_older_bundles() {
+        let mut config = ModelConfig::lite(341);
+        let stored = serde_json::to_value(&config).unwrap();
+        let mut older = stored.clone();
+        older.as_object_mut().unwrap().remove("relative_depths");
+        let read: ModelConfig = serde_json::from_value(older).unwrap();
+        assert_eq!(read.relative_depths, None);
+        for median in [0.0, -0.2, 1.5, f32::NAN] {
+            config.relative_depths = Some(median);
+            assert!(config.check().is_err(), "{median}");
+        }
+        config.relative_depths = Some(0.58);
+        assert_eq!(config.check(), Ok(()));
+    }
 }
