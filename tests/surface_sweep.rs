@@ -17,27 +17,60 @@ use tofu_rig::model::tofu::Tofu;
 use tofu_rig::rig::Rig;
 use tofu_rig::train::data::SampleSource;
 
-#[test]
-fn the_sweep_brings_vertices_pushed_off_the_surface_back() {
+/// The synthetic 8-camera rig, the shipped bundle and one set of 8
+/// rendered views with its truth, as the network reads them.
+struct RenderedSet {
+    rig: Rig,
+    bundle: ModelBundle,
+    sample: tofu_rig::train::data::Sample,
+    inputs: Tensor,
+    projections: Tensor,
+}
+
+/// [`RenderedSet`] of the sample drawn with `seed`.
+fn rendered_set(seed: u64) -> RenderedSet {
     let device = Device::Cpu;
-    let model = common::face_model();
     let rig = Rig::load(&common::rig_config("synthetic-8cam.toml")).expect("rig");
     let bundle = ModelBundle::load(
         &common::repo_root().join("models/tofu-lite.safetensors"),
         &device,
     )
     .expect("model");
-    let config = &bundle.config;
-    let level0 = &bundle.hierarchy.levels[0];
-    let ids = level0.template_ids.as_ref().expect("template ids");
-    let source = SampleSource::new(model, &rig, [4], config.metres_per_unit);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let source = SampleSource::new(
+        common::face_model(),
+        &rig,
+        [4],
+        bundle.config.metres_per_unit,
+    );
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let sample = source.sample(8, &mut rng);
     let images: Vec<_> = sample.images.iter().collect();
     let cameras: Vec<_> = sample.views.iter().collect();
     let focus = rig.capture_volume.centre_in_world();
     let (inputs, projections) =
-        network_views(&images, &cameras, config, &focus, &device).expect("views");
+        network_views(&images, &cameras, &bundle.config, &focus, &device).expect("views");
+    RenderedSet {
+        rig,
+        bundle,
+        sample,
+        inputs,
+        projections,
+    }
+}
+
+#[test]
+fn the_sweep_brings_vertices_pushed_off_the_surface_back() {
+    let device = Device::Cpu;
+    let RenderedSet {
+        bundle,
+        sample,
+        inputs,
+        projections,
+        ..
+    } = rendered_set(3);
+    let config = &bundle.config;
+    let level0 = &bundle.hierarchy.levels[0];
+    let ids = level0.template_ids.as_ref().expect("template ids");
     let truth: Vec<Point3<f32>> = ids
         .iter()
         .map(|&t| sample.face_vertices[t as usize])
@@ -97,25 +130,13 @@ fn the_sweep_brings_vertices_pushed_off_the_surface_back() {
 #[test]
 fn relative_depths_change_only_the_passes_after_the_first() {
     let device = Device::Cpu;
-    let rig = Rig::load(&common::rig_config("synthetic-8cam.toml")).expect("rig");
-    let shipped = ModelBundle::load(
-        &common::repo_root().join("models/tofu-lite.safetensors"),
-        &device,
-    )
-    .expect("model");
-    let source = SampleSource::new(
-        common::face_model(),
-        &rig,
-        [4],
-        shipped.config.metres_per_unit,
-    );
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-    let sample = source.sample(8, &mut rng);
-    let images: Vec<_> = sample.images.iter().collect();
-    let cameras: Vec<_> = sample.views.iter().collect();
-    let focus = rig.capture_volume.centre_in_world();
-    let (inputs, projections) =
-        network_views(&images, &cameras, &shipped.config, &focus, &device).expect("views");
+    let RenderedSet {
+        rig,
+        bundle: shipped,
+        inputs,
+        projections,
+        ..
+    } = rendered_set(5);
     let finest = |passes: usize, relative_depths: Option<f32>| {
         let mut bundle = shipped.clone();
         bundle.config.surface_passes = passes;
