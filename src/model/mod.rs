@@ -48,3 +48,9 @@ pub fn tensor_points(
         .map(|p| nalgebra::Point3::new(p[0], p[1], p[2]))
         .collect())
 }
+
+/// The upper median of `values` (reordered), `None` when there are none.
+pub fn median(values: &mut [f32]) -> Option<f32> {
+    let middle = values.len() / 2;
+    (!values.is_empty()).then(|| *values.select_nth_unstable_by(middle, f32::total_cmp).1)
+}

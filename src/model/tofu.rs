@@ -584,12 +584,7 @@ impl Tofu {
 /// Median distance between corresponding rows of two (N, 3) point tensors.
 fn median_distance(a: &Tensor, b: &Tensor) -> Result<f32> {
     let mut distances: Vec<f32> = (a - b)?.sqr()?.sum(1)?.sqrt()?.to_vec1()?;
-    if distances.is_empty() {
-        return Ok(0.0);
-    }
-    let middle = distances.len() / 2;
-    let (_, median, _) = distances.select_nth_unstable_by(middle, f32::total_cmp);
-    Ok(*median)
+    Ok(super::median(&mut distances).unwrap_or(0.0))
 }
 
 /// `count` rotations drawn from a fixed seed: the grids a model with

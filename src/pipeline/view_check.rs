@@ -313,12 +313,7 @@ fn view_gains(colours: &[Vec<Option<[f32; 3]>>]) -> Vec<[f32; 3]> {
 
 /// The median of `values` (reordered; NaN when empty).
 fn median(values: &mut [f32]) -> f32 {
-    if values.is_empty() {
-        return f32::NAN;
-    }
-    let middle = values.len() / 2;
-    let (_, m, _) = values.select_nth_unstable_by(middle, f32::total_cmp);
-    *m
+    crate::model::median(values).unwrap_or(f32::NAN)
 }
 
 /// Per camera, the last frame's bytes (hash) and frame set: a camera that

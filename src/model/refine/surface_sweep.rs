@@ -347,12 +347,9 @@ pub fn minimum_depth(costs: &[f32]) -> f32 {
 /// Unchanged where none is known or their median is 0.
 pub fn scale_to_median(depths: &mut [Option<f32>], median: f32) {
     let mut known: Vec<f32> = depths.iter().flatten().copied().collect();
-    if known.is_empty() {
-        return;
-    }
-    let middle = known.len() / 2;
-    let (_, &mut own, _) = known.select_nth_unstable_by(middle, f32::total_cmp);
-    if own > 0.0 {
+    if let Some(own) = crate::model::median(&mut known)
+        && own > 0.0
+    {
         let scale = median / own;
         for depth in depths.iter_mut().flatten() {
             *depth = (*depth * scale).min(1.0);
