@@ -8,6 +8,7 @@ mod common;
 
 use tofu_rig::eval::{EvalSettings, evaluate};
 use tofu_rig::model::bundle::ModelBundle;
+use tofu_rig::pipeline::reconstruct::Probe;
 use tofu_rig::rig::Rig;
 use tofu_rig::train::data::Conditions;
 use tofu_rig::train::{RateChange, TrainSettings, TrainedStages, train};
@@ -197,14 +198,41 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
 
     // The sample carries its truth: the scores agree with replay's own.
     let sample = recording("recordings/sample-8cam.mcap");
-    let own = evaluate_recording(&sample, &bundle, model, None, Some(1), None, false)
-        .expect("sample scored");
+    let own = evaluate_recording(
+        &sample,
+        &bundle,
+        model,
+        None,
+        Some(1),
+        None,
+        Probe::default(),
+    )
+    .expect("sample scored");
     assert_eq!(own.frames.len(), 1);
     let replayed = own.summary.median_v2v_mm.expect("replay measured it");
     assert!(
         (own.frames[0].v2v.median_mm - replayed).abs() < 1e-3,
         "{own:?}"
     );
+    // Perturbed inputs: other bits, the same figures within a last-bit
+    // change's spread, and the report says so.
+    let perturbed = Probe {
+        start_at_truth: false,
+        perturb_seed: Some(1),
+    };
+    let moved = evaluate_recording(&sample, &bundle, model, None, Some(1), None, perturbed)
+        .expect("perturbed sample scored");
+    assert!(
+        moved.meshes[0].0.vertices != own.meshes[0].0.vertices,
+        "the perturbation reaches the mesh"
+    );
+    assert!(
+        (moved.v2v.median_mm - own.v2v.median_mm).abs() < 0.05,
+        "{} against {} mm",
+        moved.v2v.median_mm,
+        own.v2v.median_mm
+    );
+    assert!(report(&[moved], "tofu eval", "shipped", 1.0, "").contains("Perturbed"));
     assert_eq!(own.regions.len(), FACE_REGIONS.len());
     assert_eq!(own.regions.iter().map(|r| r.vertices).sum::<usize>(), 9409);
     assert!(
@@ -228,10 +256,18 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
     // The outside recording's truth is beside it; s2m is never above v2v.
     let (outside, truth_path, truth) = pathtraced_2001();
     assert!(
-        evaluate_recording(&outside, &bundle, model, None, Some(1), None, false)
-            .unwrap_err()
-            .to_string()
-            .contains("no reconstructed frame set has ground truth"),
+        evaluate_recording(
+            &outside,
+            &bundle,
+            model,
+            None,
+            Some(1),
+            None,
+            Probe::default()
+        )
+        .unwrap_err()
+        .to_string()
+        .contains("no reconstructed frame set has ground truth"),
         "a recording without truth is named"
     );
     let scored = evaluate_recording(
@@ -241,7 +277,7 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
         Some((truth_path.as_path(), &truth)),
         Some(1),
         None,
-        false,
+        Probe::default(),
     )
     .expect("outside scored");
     let frame = &scored.frames[0];
@@ -278,7 +314,7 @@ fn recordings_are_scored_against_their_truth_in_the_recording_or_beside_it() {
         Some((truth_path.as_path(), &truth)),
         Some(2),
         Some(tracking),
-        false,
+        Probe::default(),
     )
     .expect("scored when tracking");
     let counts = tracked.summary.tracking.expect("tracking counts");
@@ -320,7 +356,7 @@ fn further_passes_of_the_sweep_and_fit_go_on_from_the_first() {
             Some((&truth_path, &truth)),
             Some(1),
             None,
-            false,
+            Probe::default(),
         )
         .expect("scored");
         v2v.push(score.v2v.median_mm);
@@ -344,8 +380,11 @@ fn the_surface_steps_can_start_at_the_true_mesh() {
     bundle.config.surface_passes = 1;
     let sample = recording("recordings/sample-8cam.mcap");
     let score = |start_at_truth| {
-        evaluate_recording(&sample, &bundle, model, None, Some(1), None, start_at_truth)
-            .expect("scored")
+        let probe = Probe {
+            start_at_truth,
+            perturb_seed: None,
+        };
+        evaluate_recording(&sample, &bundle, model, None, Some(1), None, probe).expect("scored")
     };
     let (networks, truth) = (score(false), score(true));
     let stage = |s: &tofu_rig::eval::recording::RecordingScore, name: &str| {
@@ -395,7 +434,10 @@ fn the_surface_steps_can_start_at_the_true_mesh() {
         Some((&truth_path, &truth)),
         Some(1),
         None,
-        true,
+        Probe {
+            start_at_truth: true,
+            perturb_seed: None,
+        },
     )
     .expect_err("no truth of its own to start from");
     assert!(
@@ -414,8 +456,12 @@ fn the_fit_does_not_pull_a_wide_jaw_closed() {
     let model = common::face_model();
     let bundle = shipped();
     let recording = recording("recordings/validation/pt-3102.mcap");
-    let score =
-        evaluate_recording(&recording, &bundle, model, None, Some(3), None, true).expect("scored");
+    let from_truth = Probe {
+        start_at_truth: true,
+        perturb_seed: None,
+    };
+    let score = evaluate_recording(&recording, &bundle, model, None, Some(3), None, from_truth)
+        .expect("scored");
     let widest = score.widest_mouth().expect("a set with the mouth measured");
     let opening = widest.mouth_opening_mm.expect("opening");
     let jaw = widest.jaw_landmarks_mm.expect("jaw landmarks");

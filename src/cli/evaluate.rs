@@ -63,12 +63,18 @@ pub struct EvalArgs {
     /// With --recording: start the surface sweep, fit and detail of every set at its true mesh (the recording's /ground_truth/face) instead of the networks' result, to measure what those steps do on their own.
     #[arg(long, conflicts_with = "tracking")]
     start_at_truth: bool,
+    /// With --recording: add seeded noise of a thousandth of an 8-bit step to every network input, to measure how far the figures move with a last-bit change (run a few seeds: the spread a choice between settings has to beat).
+    #[arg(long)]
+    perturb_seed: Option<u64>,
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     use tofu_rig::eval::{EvalSettings, evaluate, report, write_pictures};
     if !args.recording.is_empty() {
         return eval_recordings(args);
+    }
+    if args.perturb_seed.is_some() {
+        bail!("--perturb-seed needs --recording");
     }
     if args.start_at_truth {
         bail!(
@@ -146,7 +152,10 @@ fn eval_recordings(args: EvalArgs) -> anyhow::Result<()> {
             truth.as_ref().map(|(p, t)| (p.as_path(), t)),
             args.max_sets,
             tracking,
-            args.start_at_truth,
+            tofu_rig::pipeline::reconstruct::Probe {
+                start_at_truth: args.start_at_truth,
+                perturb_seed: args.perturb_seed,
+            },
         )?;
         scores.push(score);
         recordings.push(recording);

@@ -152,7 +152,7 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         sinks: args.sinks.settings(true)?,
         tracking,
         device: args.reconstruction.device,
-        start_at_truth: false,
+        probe: Default::default(),
     };
     let expected = recording.image_counts().into_iter().max().unwrap_or(0);
     let expected = args.max_sets.map_or(expected, |m| m.min(expected));

@@ -19,6 +19,7 @@ use crate::mesh::closest::NearSurface;
 use crate::model::bundle::ModelBundle;
 use crate::model::config::TrackingSettings;
 use crate::pipeline::accounting::Latency;
+use crate::pipeline::reconstruct::{PERTURBATION, Probe};
 use crate::pipeline::replay::{ReplaySettings, ReplaySummary, replay};
 use crate::pipeline::sinks::{OutputMesh, SinkSettings};
 use crate::pipeline::truth::match_truth;
@@ -103,13 +104,14 @@ pub struct RecordingScore {
     pub summary: ReplaySummary,
     /// The scored meshes, in order (for pictures).
     pub meshes: Vec<(OutputMesh, Vec<Point3<f32>>)>,
-    /// The sweep, fit and detail started at the true meshes.
-    pub started_at_truth: bool,
+    /// What the evaluation changed about each set's reconstruction.
+    pub probe: Probe,
 }
 
 /// Replays `recording` with `bundle` (at most `max_sets` sets, tracking
-/// when `tracking` says how, the sweep, fit and detail started at the
-/// recording's true meshes when `start_at_truth`) and scores every set
+/// when `tracking` says how, each set's reconstruction changed as `probe`
+/// says: the sweep, fit and detail started at the recording's true
+/// meshes, the inputs perturbed) and scores every set
 /// against its truth: the recording's own, else `truth_file`'s frame at the
 /// set's exposure (within half a frame period).
 pub fn evaluate_recording(
@@ -119,9 +121,9 @@ pub fn evaluate_recording(
     truth_file: Option<(&Path, &TruthFile)>,
     max_sets: Option<u64>,
     tracking: Option<TrackingSettings>,
-    start_at_truth: bool,
+    probe: Probe,
 ) -> Result<RecordingScore> {
-    if let (true, Some((file, _))) = (start_at_truth, truth_file) {
+    if let (true, Some((file, _))) = (probe.start_at_truth, truth_file) {
         bail!(
             "{}: a start at the truth starts from the recording's own /ground_truth/face, and this one is scored against {}",
             recording.path(),
@@ -132,7 +134,7 @@ pub fn evaluate_recording(
     let settings = ReplaySettings {
         max_sets,
         tracking,
-        start_at_truth,
+        probe,
         sinks: SinkSettings {
             meshes: Some(sender),
             ..SinkSettings::default()
@@ -241,7 +243,7 @@ pub fn evaluate_recording(
         frames,
         summary,
         meshes,
-        started_at_truth: start_at_truth,
+        probe,
     })
 }
 
@@ -382,8 +384,14 @@ pub fn report(
                     .join("; ")
             }
         );
-        if s.started_at_truth {
+        if s.probe.start_at_truth {
             out += "Started at the truth: the surface sweep, fit and detail of every set ran from its true finest mesh, not from the networks' (whose own results are the global and local rows below).\n\n";
+        }
+        if let Some(seed) = s.probe.perturb_seed {
+            let _ = writeln!(
+                out,
+                "Perturbed: every network input plus uniform noise of ±{PERTURBATION:e} (seed {seed}), a thousandth of an 8-bit step: the figures' spread under a last-bit change.\n"
+            );
         }
         out += &model_time(&s.summary);
         out += "| region | vertices | median v2v | mean v2v | median s2m | s2m < 1 mm |\n|---|---|---|---|---|---|\n";

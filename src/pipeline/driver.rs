@@ -27,7 +27,7 @@ use super::control::{SessionState, SetProgress};
 use super::interrupt;
 use super::latest::{LatestSlot, Taken};
 use super::prepare::{Preparation, Prepared};
-use super::reconstruct::{Reconstructed, Reconstructor};
+use super::reconstruct::{Probe, Reconstructed, Reconstructor};
 use super::record::write_frames;
 use super::sinks::{SinkSettings, Sinks};
 use super::truth::{GroundTruthJoin, JoinedSet};
@@ -111,9 +111,8 @@ pub struct DriveSettings {
     pub observer: Option<Arc<SessionState>>,
     /// Where the model runs.
     pub device: ComputeDevice,
-    /// Start the sweep, fit and detail at each set's true mesh
-    /// ([`Reconstructor::start_at_truth`]; evaluation).
-    pub start_at_truth: bool,
+    /// What an evaluation changes about each set's reconstruction.
+    pub probe: Probe,
 }
 
 /// Counters and memory at one moment of a run.
@@ -218,10 +217,8 @@ pub fn drive<S: FrameSource>(
     let device = settings.device.open()?;
     let mut reconstructor =
         Reconstructor::new(bundle, &preparation.rig, settings.tracking, &device)?
-            .keep_stages(settings.sinks.meshes.is_some());
-    if settings.start_at_truth {
-        reconstructor = reconstructor.start_at_truth(bundle)?;
-    }
+            .keep_stages(settings.sinks.meshes.is_some())
+            .probed(settings.probe, bundle)?;
     let mut sinks = Sinks::open(&settings.sinks, &preparation.rig, bundle)?;
     let notes = sinks.notes();
     let queue = settings.queue.max(1);

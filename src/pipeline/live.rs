@@ -209,7 +209,7 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
         sample_every: settings.sample_every,
         observer: None,
         device: settings.device,
-        start_at_truth: false,
+        probe: Default::default(),
     };
     let mut source = RigSource::open(rig, &settings.transport, &settings.stop)?;
     let control = match &settings.control {

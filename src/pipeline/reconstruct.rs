@@ -45,6 +45,23 @@ pub struct StageMesh {
     pub vertices: Vec<Point3<f32>>,
 }
 
+/// What an evaluation changes about every set's reconstruction to measure
+/// it; the default changes nothing.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Probe {
+    /// Start the sweep, fit and detail at each set's true mesh (the
+    /// recording's `/ground_truth/face`): what those steps do on their own.
+    pub start_at_truth: bool,
+    /// Add seeded noise of a thousandth of an 8-bit step to every network
+    /// input: how far the figures move with a last-bit change, the spread
+    /// a choice between settings has to beat (`docs/outside-data.md`).
+    pub perturb_seed: Option<u64>,
+}
+
+/// Noise added to a network input by [`Probe::perturb_seed`]: ± this, in
+/// input units (an 8-bit step is about 0.017 of them after normalisation).
+pub const PERTURBATION: f32 = 1.5e-5;
+
 /// The model, and the tracker when tracking: turns prepared sets into
 /// meshes, one after the other.
 pub struct Reconstructor {
@@ -62,6 +79,8 @@ pub struct Reconstructor {
     /// Start the sweep, fit and detail at each set's true finest mesh
     /// (template rows of the finest level), for evaluation.
     truth_start: Option<Vec<u32>>,
+    /// Seed of the inputs' perturbation ([`Probe::perturb_seed`]).
+    perturb_seed: Option<u64>,
 }
 
 impl Reconstructor {
@@ -82,7 +101,19 @@ impl Reconstructor {
             min_views: rig.min_views.max(2),
             keep_stages: false,
             truth_start: None,
+            perturb_seed: None,
         })
+    }
+
+    /// The reconstructor changed as `probe` says (evaluation).
+    pub fn probed(self, probe: Probe, bundle: &ModelBundle) -> Result<Reconstructor> {
+        let mut probed = if probe.start_at_truth {
+            self.start_at_truth(bundle)?
+        } else {
+            self
+        };
+        probed.perturb_seed = probe.perturb_seed;
+        Ok(probed)
     }
 
     /// Start the sweep, fit and detail of every set at its true finest
@@ -119,6 +150,10 @@ impl Reconstructor {
         prepared
             .upload(&self.device)
             .map_err(|e| fail(&prepared, SetFailure::NetworkInput(e.to_string())))?;
+        if let Some(seed) = self.perturb_seed {
+            prepared.inputs = perturbed(&prepared.inputs, seed ^ prepared.index)
+                .map_err(|e| fail(&prepared, SetFailure::NetworkInput(e.to_string())))?;
+        }
         let (mut reconstruction, mut mode) = self
             .run(&prepared)
             .map_err(|e| fail(&prepared, SetFailure::Reconstruction(e.to_string())))?;
@@ -292,4 +327,15 @@ impl Reconstructor {
             .map(|level| self.metres(level))
             .collect()
     }
+}
+
+/// `inputs` plus uniform noise of ±[`PERTURBATION`] drawn from `seed`.
+fn perturbed(inputs: &candle_core::Tensor, seed: u64) -> candle_core::Result<candle_core::Tensor> {
+    use rand::{Rng, SeedableRng};
+    let mut random = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let noise: Vec<f32> = (0..inputs.elem_count())
+        .map(|_| random.random_range(-PERTURBATION..=PERTURBATION))
+        .collect();
+    let noise = candle_core::Tensor::from_vec(noise, inputs.shape(), inputs.device())?;
+    inputs.to_dtype(candle_core::DType::F32)? + noise
 }

@@ -13,6 +13,7 @@ use serde::Serialize;
 use super::accounting::{FailedSet, LeftOutViews, SkippedEntry, StageLatencies};
 use super::driver::{DriveSettings, FrameSource, Handover, SourceEvent, drive};
 use super::interrupt;
+use super::reconstruct::Probe;
 use super::sinks::SinkSettings;
 use crate::model::bundle::ModelBundle;
 use crate::model::config::TrackingSettings;
@@ -38,9 +39,8 @@ pub struct ReplaySettings {
     pub tracking: Option<TrackingSettings>,
     /// Where the model runs.
     pub device: ComputeDevice,
-    /// Start the sweep, fit and detail at each set's true mesh (the
-    /// recording's `/ground_truth/face`): evaluation of those steps alone.
-    pub start_at_truth: bool,
+    /// What an evaluation changes about each set's reconstruction.
+    pub probe: Probe,
 }
 
 /// Everything a replay did, machine-readable.
@@ -165,7 +165,7 @@ pub fn replay(
         sample_every: Duration::from_secs(10),
         observer: None,
         device: settings.device,
-        start_at_truth: settings.start_at_truth,
+        probe: settings.probe,
     };
     let mut source = RecordingSource::new(recording, settings.range);
     let driven = drive(

@@ -219,7 +219,8 @@ impl FinestFit {
                 .unwrap_or_else(|| self.cost(&state, points, weights, trimming));
             let (system, rhs) = self.normal_equations(&state, &basis, points, weights, trimming);
             let mut accepted = false;
-            while damping <= MAX_DAMPING {
+            let mut rejected = 0;
+            while damping <= MAX_DAMPING && rejected < MAX_REJECTED_TRIES {
                 let mut damped = system.clone();
                 for d in 0..damped.nrows() {
                     damped[(d, d)] *= 1.0 + damping;
@@ -238,6 +239,7 @@ impl FinestFit {
                     accepted = true;
                     break;
                 }
+                rejected += 1;
                 damping *= 10.0;
             }
             iteration += 1;
@@ -463,11 +465,18 @@ impl FinestFit {
 }
 
 /// Damping of the first Levenberg–Marquardt step (× the diagonal), and
-/// its bounds: a step that cannot lower the cost even at the largest ends
-/// the fit.
+/// its bounds: a step that cannot lower the cost even at the largest (or
+/// within [`MAX_REJECTED_TRIES`]) ends the fit's half.
 const INITIAL_DAMPING: f64 = 1e-3;
 const MIN_DAMPING: f64 = 1e-9;
 const MAX_DAMPING: f64 = 1e6;
+
+/// Candidates of one step rejected before the fit counts as converged
+/// (the damping then 10⁴ times where the step began): proving convergence
+/// all the way to [`MAX_DAMPING`] took about half of a fit's closest-point
+/// searches, and the figures it bought lie within their spread
+/// (`docs/temporal.md`, "The fit's convergence").
+const MAX_REJECTED_TRIES: u32 = 4;
 
 /// A prior's basis (3N × K) vertex by vertex: each vertex's x, y and z
 /// rows next to each other, so one vertex's derivatives are one contiguous
