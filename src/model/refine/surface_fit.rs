@@ -219,14 +219,14 @@ impl FinestFit {
                 .unwrap_or_else(|| self.cost(&state, points, weights, trimming));
             let (system, rhs) = self.normal_equations(&state, &basis, points, weights, trimming);
             let mut accepted = false;
-            let mut rejected = 0;
-            while damping <= MAX_DAMPING && rejected < MAX_REJECTED_TRIES {
+            while damping <= MAX_DAMPING {
                 let mut damped = system.clone();
+                let scale = 1.0 + 10f64.powi(damping);
                 for d in 0..damped.nrows() {
-                    damped[(d, d)] *= 1.0 + damping;
+                    damped[(d, d)] *= scale;
                 }
                 let Some(step) = damped.cholesky().map(|c| c.solve(&rhs)) else {
-                    damping *= 10.0;
+                    damping += 1;
                     continue;
                 };
                 tries += 1;
@@ -235,12 +235,11 @@ impl FinestFit {
                 if candidate_cost < cost {
                     state = candidate;
                     known_cost = Some(candidate_cost);
-                    damping = (damping / 10.0).max(MIN_DAMPING);
+                    damping = (damping - 1).max(MIN_DAMPING);
                     accepted = true;
                     break;
                 }
-                rejected += 1;
-                damping *= 10.0;
+                damping += 1;
             }
             iteration += 1;
             if !accepted {
@@ -464,19 +463,16 @@ impl FinestFit {
     }
 }
 
-/// Damping of the first Levenberg–Marquardt step (× the diagonal), and
-/// its bounds: a step that cannot lower the cost even at the largest (or
-/// within [`MAX_REJECTED_TRIES`]) ends the fit's half.
-const INITIAL_DAMPING: f64 = 1e-3;
-const MIN_DAMPING: f64 = 1e-9;
-const MAX_DAMPING: f64 = 1e6;
-
-/// Candidates of one step rejected before the fit counts as converged
-/// (the damping then 10⁴ times where the step began): proving convergence
-/// all the way to [`MAX_DAMPING`] took about half of a fit's closest-point
-/// searches, and the figures it bought lie within their spread
-/// (`docs/temporal.md`, "The fit's convergence").
-const MAX_REJECTED_TRIES: u32 = 4;
+/// Damping of the first Levenberg–Marquardt step (× the diagonal) as a
+/// power of ten, and its bounds. At the smallest the step is Gauss–Newton's
+/// to five digits, so going lower only lengthens the climb back after an
+/// overshoot; a step that cannot lower the cost even at the largest (about
+/// a tenth of Gauss–Newton's) ends the fit's half. The range 10⁻⁹…10⁶ used
+/// before took 53 candidates a fit instead of 33 for figures within their
+/// spread (`docs/temporal.md`, "The fit's convergence").
+const INITIAL_DAMPING: i32 = -3;
+const MIN_DAMPING: i32 = -5;
+const MAX_DAMPING: i32 = 1;
 
 /// A prior's basis (3N × K) vertex by vertex: each vertex's x, y and z
 /// rows next to each other, so one vertex's derivatives are one contiguous
