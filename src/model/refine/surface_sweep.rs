@@ -18,7 +18,7 @@ use nalgebra::{Point3, Vector3};
 use super::RefineSettingsError;
 use crate::mesh::{Connectivity, vertex_normals};
 use crate::model::config::SurfaceSweep;
-use crate::model::view_image::ViewImage;
+use crate::model::view_image::{Lattice, Texels, ViewImage};
 
 impl SurfaceSweep {
     /// Settings a sweep can run with: a positive finite range, a finite
@@ -171,7 +171,7 @@ impl SurfaceSweep {
         neighbours: &[Vec<u32>],
     ) -> Vec<Option<Vec<f32>>> {
         use rayon::prelude::*;
-        let probes = self.probe_steps();
+        let probes = Lattice::new(&self.probe_steps());
         let costs: Vec<Option<Vec<f32>>> = points
             .par_iter()
             .zip(normals.par_iter())
@@ -211,7 +211,7 @@ impl SurfaceSweep {
         views: &[ViewImage],
         point: &Point3<f32>,
         normal: &Vector3<f32>,
-        probes: &[[f32; 3]],
+        probes: &Lattice,
         scratch: &mut Profiles,
     ) -> Option<Vec<f32>> {
         let (t1, t2) = tangents(normal);
@@ -219,7 +219,7 @@ impl SurfaceSweep {
         // Per facing view, its colour at every probe (offset-major).
         let Profiles {
             samples,
-            positions,
+            texels,
             means,
             variances,
         } = scratch;
@@ -235,60 +235,16 @@ impl SurfaceSweep {
                 view.project_direction(&t2),
             ];
             let start = samples.len();
-            if view.colours_on_lattice(
-                &view.project(point),
-                &directions,
-                probes,
-                positions,
-                samples,
-            ) {
-                contrast_in_place(&mut samples[start..]);
+            if view.colours_on_lattice(&view.project(point), &directions, probes, texels, samples) {
+                contrast(&mut samples[start..]);
                 seen += 1;
             }
         }
         if seen < 2 {
             return None;
         }
-        let n = probes.len();
-        let patch = n / (2 * self.steps_per_side + 1);
-        // The variance over the views of every probe's channels, the views
-        // read one after the other (contiguous runs that vectorise).
-        let views_seen = seen as f32;
-        let by_view = || samples.chunks_exact(n).take(seen);
-        means.clear();
-        means.resize(n, [0.0; 4]);
-        for view in by_view() {
-            for (m, s) in means.iter_mut().zip(view) {
-                *m = std::array::from_fn(|c| m[c] + s[c]);
-            }
-        }
-        for m in means.iter_mut() {
-            *m = m.map(|sum| sum / views_seen);
-        }
-        variances.clear();
-        variances.resize(n, [0.0; 4]);
-        for view in by_view() {
-            for ((q, s), m) in variances.iter_mut().zip(view).zip(means.iter()) {
-                *q = std::array::from_fn(|c| {
-                    let d = s[c] - m[c];
-                    q[c] + d * d
-                });
-            }
-        }
-        let costs: Vec<f32> = variances
-            .chunks_exact(patch)
-            .map(|patch| {
-                let mut cost = 0.0f32;
-                for q in patch {
-                    for squares in &q[..3] {
-                        cost += squares / views_seen;
-                    }
-                }
-                cost
-            })
-            .collect();
-        let mean = costs.iter().sum::<f32>() / costs.len() as f32;
-        (mean > 0.0).then(|| costs.iter().map(|c| c / mean).collect())
+        let patch = probes.len() / (2 * self.steps_per_side + 1);
+        disagreement_costs(samples, seen, patch, means, variances)
     }
 
     /// The offset of the lowest cost, between steps.
@@ -376,24 +332,130 @@ fn tangents(normal: &Vector3<f32>) -> (Vector3<f32>, Vector3<f32>) {
 struct Profiles {
     /// Per facing view that sees every probe, its contrast at each probe.
     samples: Vec<[f32; 4]>,
-    /// One view's pixel positions of the probes.
-    positions: Vec<[f32; 2]>,
+    /// One view's texels of the probes.
+    texels: Texels,
     /// Per probe, its mean over the views, then the squared deviations.
     means: Vec<[f32; 4]>,
     variances: Vec<[f32; 4]>,
 }
 
 /// Each channel divided by its mean along the profile, minus one (RGB and
-/// a fourth lane carried along, so that a probe is one vector).
-fn contrast_in_place(profile: &mut [[f32; 4]]) {
+/// a fourth lane carried along, so that a probe is one vector), in place.
+fn contrast(profile: &mut [[f32; 4]]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, which is all the function enables.
+        unsafe { contrast_avx2(profile) };
+        return;
+    }
+    contrast_portable(profile);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn contrast_avx2(profile: &mut [[f32; 4]]) {
+    contrast_portable(profile);
+}
+
+#[inline(always)]
+fn contrast_portable(profile: &mut [[f32; 4]]) {
     let n = profile.len() as f32;
     let sums = profile
         .iter()
         .fold([0.0f32; 4], |sum, s| std::array::from_fn(|c| sum[c] + s[c]));
     let mean = sums.map(|sum| sum / n);
-    for s in profile {
-        *s = std::array::from_fn(|c| s[c] / (mean[c] + 1e-3) - 1.0);
+    // Two probes per eight lanes: the flat run vectorises across probes.
+    let divisors = [mean, mean].map(|m| m.map(|m| m + 1e-3));
+    let divisors = divisors.as_flattened();
+    for pair in profile.as_flattened_mut().chunks_mut(8) {
+        for (s, d) in pair.iter_mut().zip(divisors) {
+            *s = *s / d - 1.0;
+        }
     }
+}
+
+/// Per patch of `patch` probes, the variance over the `seen` views of
+/// `samples` (view-major, their contrast at every probe), summed over the
+/// patch's probes and RGB, divided by its mean over the patches; `None`
+/// for a profile without contrast. `means` and `variances` are scratch.
+fn disagreement_costs(
+    samples: &[[f32; 4]],
+    seen: usize,
+    patch: usize,
+    means: &mut Vec<[f32; 4]>,
+    variances: &mut Vec<[f32; 4]>,
+) -> Option<Vec<f32>> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, which is all the function enables.
+        return unsafe { disagreement_costs_avx2(samples, seen, patch, means, variances) };
+    }
+    disagreement_costs_portable(samples, seen, patch, means, variances)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn disagreement_costs_avx2(
+    samples: &[[f32; 4]],
+    seen: usize,
+    patch: usize,
+    means: &mut Vec<[f32; 4]>,
+    variances: &mut Vec<[f32; 4]>,
+) -> Option<Vec<f32>> {
+    disagreement_costs_portable(samples, seen, patch, means, variances)
+}
+
+#[inline(always)]
+fn disagreement_costs_portable(
+    samples: &[[f32; 4]],
+    seen: usize,
+    patch: usize,
+    means: &mut Vec<[f32; 4]>,
+    variances: &mut Vec<[f32; 4]>,
+) -> Option<Vec<f32>> {
+    let n = samples.len() / seen;
+    // The views read one after the other, as flat runs of every probe's
+    // channels (each value on its own: the runs vectorise).
+    let views_seen = seen as f32;
+    let by_view = || samples.chunks_exact(n).take(seen).map(|v| v.as_flattened());
+    means.clear();
+    means.resize(n, [0.0; 4]);
+    let flat_means = means.as_flattened_mut();
+    for view in by_view() {
+        for (m, s) in flat_means.iter_mut().zip(view) {
+            *m += s;
+        }
+    }
+    for m in flat_means.iter_mut() {
+        *m /= views_seen;
+    }
+    variances.clear();
+    variances.resize(n, [0.0; 4]);
+    let flat_variances = variances.as_flattened_mut();
+    for view in by_view() {
+        for ((q, s), m) in flat_variances
+            .iter_mut()
+            .zip(view)
+            .zip(means.as_flattened())
+        {
+            let d = s - m;
+            *q += d * d;
+        }
+    }
+    let costs: Vec<f32> = variances
+        .chunks_exact(patch)
+        .map(|patch| {
+            let mut cost = 0.0f32;
+            for q in patch {
+                for squares in &q[..3] {
+                    cost += squares / views_seen;
+                }
+            }
+            cost
+        })
+        .collect();
+    let mean = costs.iter().sum::<f32>() / costs.len() as f32;
+    (mean > 0.0).then(|| costs.iter().map(|c| c / mean).collect())
 }
 
 /// Sub-step position of a discrete minimum at `best` from its neighbours'
@@ -471,8 +533,8 @@ mod tests {
     fn contrast_cancels_gain() {
         let mut dim = [[0.2, 0.4, 0.6, 0.0], [0.4, 0.4, 0.3, 0.0]];
         let mut bright = [[0.26, 0.52, 0.78, 0.0], [0.52, 0.52, 0.39, 0.0]];
-        contrast_in_place(&mut dim);
-        contrast_in_place(&mut bright);
+        contrast(&mut dim);
+        contrast(&mut bright);
         for (a, b) in dim.iter().zip(&bright) {
             for c in 0..3 {
                 assert!((a[c] - b[c]).abs() < 0.01, "{dim:?} {bright:?}");
