@@ -130,7 +130,6 @@ impl ViewImage {
         texels: &mut Texels,
         out: &mut Vec<[f32; 4]>,
     ) -> bool {
-        let n = lattice.len();
         texels.fit(lattice);
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
@@ -140,8 +139,7 @@ impl ViewImage {
         self.colours_on_lattice_portable(at, directions, lattice, texels, out)
     }
 
-    /// [`ViewImage::colours_on_lattice`] without SIMD intrinsics, `texels`
-    /// fitted to `lattice`.
+    /// [`ViewImage::colours_on_lattice`] without SIMD intrinsics.
     fn colours_on_lattice_portable(
         &self,
         at: &Vector3<f32>,
@@ -151,6 +149,7 @@ impl ViewImage {
         out: &mut Vec<[f32; 4]>,
     ) -> bool {
         let n = lattice.len();
+        texels.fit(lattice);
         if !self.texels(at, directions, lattice, texels) {
             return false;
         }
@@ -537,7 +536,6 @@ mod tests {
             let mut texels = Texels::default();
             let mut reads = |portable: bool| {
                 let mut out = vec![[7.0f32; 4]];
-                texels.fit(&lattice);
                 let inside = match portable {
                     true => view.colours_on_lattice_portable(
                         &at,

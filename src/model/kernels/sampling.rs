@@ -68,6 +68,20 @@ pub struct ViewMaps {
     read_scale: [f32; 2],
 }
 
+/// What [`ViewMaps::fuse_volumes`] fuses, unit by unit.
+struct UnitLayout<'a> {
+    points: &'a [[f32; 3]],
+    /// Rows of the volume per unit, and points per row.
+    rows_per_unit: usize,
+    row: usize,
+    /// Points per volume.
+    voxels: usize,
+    pad: usize,
+    contrast: Option<GroupContrast>,
+    extra: &'a [f32],
+    extra_channels: usize,
+}
+
 /// Colour channels read as contrast over each group of points (a vertex's
 /// local grid): divided by their mean over the group in that view, minus
 /// one, times `scale`.
@@ -183,6 +197,136 @@ impl ViewMaps {
         taps
     }
 
+    /// The taps ([`ViewMaps::taps`]) of every point of `points` in every
+    /// view into `taps`, point-major, view-minor; eight points at a time
+    /// where the CPU has AVX2 (the same operations in the same order, so
+    /// the same taps to the bit).
+    fn taps_of(&self, points: &[[f32; 3]], taps: &mut Vec<[(usize, f32); 4]>) {
+        let views = self.views();
+        taps.clear();
+        taps.resize(points.len() * views, [(0, 0.0); 4]);
+        let mut done = 0;
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            for (chunk, out) in points.chunks_exact(8).zip(taps.chunks_exact_mut(8 * views)) {
+                for view in 0..views {
+                    // SAFETY: the CPU has AVX2, which is all the function
+                    // enables.
+                    unsafe { self.eight_taps_avx2(view, chunk, out) };
+                }
+            }
+            done = points.len() / 8 * 8;
+        }
+        for (point, out) in points[done..]
+            .iter()
+            .zip(taps[done * views..].chunks_exact_mut(views))
+        {
+            for (view, tap) in out.iter_mut().enumerate() {
+                *tap = self.taps(view, *point);
+            }
+        }
+    }
+
+    /// [`ViewMaps::taps`] of eight `points` in `view`, into `out` (their
+    /// taps in every view, point-major).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn eight_taps_avx2(
+        &self,
+        view: usize,
+        points: &[[f32; 3]],
+        out: &mut [[(usize, f32); 4]],
+    ) {
+        use std::arch::x86_64::*;
+        let views = self.views();
+        let p = &self.projections[view];
+        let coordinate = |axis: usize| {
+            let lanes: [f32; 8] = std::array::from_fn(|k| points[k][axis]);
+            // SAFETY: eight lanes.
+            unsafe { _mm256_loadu_ps(lanes.as_ptr()) }
+        };
+        let (px, py, pz) = (coordinate(0), coordinate(1), coordinate(2));
+        let splat = _mm256_set1_ps;
+        let row = |r: usize| {
+            let sum = _mm256_add_ps(
+                _mm256_mul_ps(splat(p[4 * r]), px),
+                _mm256_mul_ps(splat(p[4 * r + 1]), py),
+            );
+            let sum = _mm256_add_ps(sum, _mm256_mul_ps(splat(p[4 * r + 2]), pz));
+            _mm256_add_ps(sum, splat(p[4 * r + 3]))
+        };
+        let depth = row(2);
+        let (u, v) = (_mm256_div_ps(row(0), depth), _mm256_div_ps(row(1), depth));
+        let read = |coordinate: __m256, scale: f32, size: usize| {
+            let normalised = _mm256_sub_ps(_mm256_mul_ps(coordinate, splat(scale)), splat(1.0));
+            let scaled = _mm256_mul_ps(_mm256_add_ps(normalised, splat(1.0)), splat(size as f32));
+            _mm256_mul_ps(_mm256_sub_ps(scaled, splat(1.0)), splat(0.5))
+        };
+        let x = read(u, self.read_scale[0], self.width);
+        let y = read(v, self.read_scale[1], self.height);
+        let magnitude = |a: __m256| _mm256_andnot_ps(splat(-0.0), a);
+        let finite = _mm256_and_ps(
+            _mm256_cmp_ps::<_CMP_LT_OQ>(magnitude(x), splat(f32::INFINITY)),
+            _mm256_cmp_ps::<_CMP_LT_OQ>(magnitude(y), splat(f32::INFINITY)),
+        );
+        let floor = |a: __m256| _mm256_round_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(a);
+        let (x0, y0) = (floor(x), floor(y));
+        let (fx, fy) = (_mm256_sub_ps(x, x0), _mm256_sub_ps(y, y0));
+        let (last_x, last_y) = (self.width as f32 - 1.0, self.height as f32 - 1.0);
+        let base = view * self.height * self.width;
+        let mut corners = [([0i32; 8], [0f32; 8]); 4];
+        for ((dx, dy), (pixels, weights)) in [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)]
+            .into_iter()
+            .zip(corners.iter_mut())
+        {
+            let (xi, yi) = (_mm256_add_ps(x0, splat(dx)), _mm256_add_ps(y0, splat(dy)));
+            let on_map = _mm256_and_ps(
+                _mm256_and_ps(
+                    _mm256_cmp_ps::<_CMP_GE_OQ>(xi, _mm256_setzero_ps()),
+                    _mm256_cmp_ps::<_CMP_LE_OQ>(xi, splat(last_x)),
+                ),
+                _mm256_and_ps(
+                    _mm256_cmp_ps::<_CMP_GE_OQ>(yi, _mm256_setzero_ps()),
+                    _mm256_cmp_ps::<_CMP_LE_OQ>(yi, splat(last_y)),
+                ),
+            );
+            let wx = if dx == 0.0 {
+                _mm256_sub_ps(splat(1.0), fx)
+            } else {
+                fx
+            };
+            let wy = if dy == 0.0 {
+                _mm256_sub_ps(splat(1.0), fy)
+            } else {
+                fy
+            };
+            let weight = _mm256_and_ps(_mm256_mul_ps(wx, wy), _mm256_and_ps(on_map, finite));
+            // Pixels off the map are never read (their weight is 0 and
+            // their offset replaced below).
+            let pixel = _mm256_add_epi32(
+                _mm256_mullo_epi32(
+                    _mm256_cvttps_epi32(yi),
+                    _mm256_set1_epi32(self.width as i32),
+                ),
+                _mm256_cvttps_epi32(xi),
+            );
+            let pixel = _mm256_and_si256(pixel, _mm256_castps_si256(_mm256_and_ps(on_map, finite)));
+            // SAFETY: eight lanes each.
+            unsafe {
+                _mm256_storeu_si256(pixels.as_mut_ptr().cast(), pixel);
+                _mm256_storeu_ps(weights.as_mut_ptr(), weight);
+            }
+        }
+        for k in 0..8 {
+            // A tap off the map reads the view's first pixel with weight 0,
+            // as the scalar taps do.
+            out[k * views + view] = std::array::from_fn(|corner| {
+                let (pixels, weights) = &corners[corner];
+                ((base + pixels[k] as usize) * self.channels, weights[k])
+            });
+        }
+    }
+
     /// The bilinear sample of `taps` ([`ViewMaps::taps`]) of the channels
     /// from `first` on, into `out` (one value per channel).
     #[inline(always)]
@@ -238,7 +382,16 @@ impl ViewMaps {
             None => 1,
         };
         let unit_len = rows_per_unit * volumes.row_len() * channels;
-        let views = self.views();
+        let layout = UnitLayout {
+            points,
+            rows_per_unit,
+            row: w,
+            voxels,
+            pad,
+            contrast,
+            extra,
+            extra_channels,
+        };
         volumes
             .data
             .par_chunks_mut(unit_len)
@@ -246,56 +399,94 @@ impl ViewMaps {
             .for_each_init(
                 || (Vec::new(), vec![0f32; 3 * f]),
                 |(taps, buffers), (unit, out)| {
-                    let first_point = unit * rows_per_unit * w;
-                    let group = first_point / voxels;
-                    let unit_points = &points[first_point..][..rows_per_unit * w];
-                    taps.clear();
-                    taps.extend(
-                        unit_points
-                            .iter()
-                            .flat_map(|&point| (0..views).map(move |view| (view, point)))
-                            .map(|(view, point)| self.taps(view, point)),
-                    );
-                    let means = contrast.map(|contrast| self.means(taps, views, contrast.channels));
-                    let (sample, rest) = buffers.split_at_mut(f);
-                    let (sum, sum_sq) = rest.split_at_mut(f);
-                    let extra = &extra[group * extra_channels..][..extra_channels];
-                    for (row, out) in out.chunks_exact_mut(out.len() / rows_per_unit).enumerate() {
-                        for x in 0..w {
-                            let point = row * w + x;
-                            sum.fill(0.0);
-                            sum_sq.fill(0.0);
-                            for (view, tap) in taps[point * views..][..views].iter().enumerate() {
-                                self.sample(tap, 0, sample);
-                                if let (Some(contrast), Some(means)) = (contrast, &means) {
-                                    let mean =
-                                        &means[view * contrast.channels..][..contrast.channels];
-                                    for (s, m) in
-                                        sample[f - contrast.channels..].iter_mut().zip(mean)
-                                    {
-                                        *s = (*s / (m + contrast.epsilon) - 1.0) * contrast.scale;
-                                    }
-                                }
-                                for ((s, q), &v) in
-                                    sum.iter_mut().zip(sum_sq.iter_mut()).zip(sample.iter())
-                                {
-                                    *s += v;
-                                    *q += v * v;
-                                }
-                            }
-                            let voxel = &mut out[(pad + x) * channels..][..channels];
-                            let inverse = 1.0 / views as f32;
-                            for c in 0..f {
-                                let mean = sum[c] * inverse;
-                                voxel[c] = mean;
-                                voxel[f + c] = sum_sq[c] * inverse - mean * mean;
-                            }
-                            voxel[2 * f..].copy_from_slice(extra);
-                        }
+                    #[cfg(target_arch = "x86_64")]
+                    if std::arch::is_x86_feature_detected!("avx2") {
+                        // SAFETY: the CPU has AVX2, which is all the
+                        // function enables.
+                        unsafe { self.fuse_unit_avx2(&layout, unit, out, taps, buffers) };
+                        return;
                     }
+                    self.fuse_unit(&layout, unit, out, taps, buffers);
                 },
             );
         Ok(volumes)
+    }
+
+    /// [`ViewMaps::fuse_unit`] compiled for AVX2 (the same operations: the
+    /// same bits, in wider registers).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn fuse_unit_avx2(
+        &self,
+        layout: &UnitLayout,
+        unit: usize,
+        out: &mut [f32],
+        taps: &mut Vec<[(usize, f32); 4]>,
+        buffers: &mut [f32],
+    ) {
+        self.fuse_unit(layout, unit, out, taps, buffers);
+    }
+
+    /// One unit of [`ViewMaps::fuse_volumes`] (a row, or a whole group
+    /// with contrast) into its volume data `out`; `taps` and `buffers`
+    /// (3F values) are a worker's scratch.
+    #[inline(always)]
+    fn fuse_unit(
+        &self,
+        layout: &UnitLayout,
+        unit: usize,
+        out: &mut [f32],
+        taps: &mut Vec<[(usize, f32); 4]>,
+        buffers: &mut [f32],
+    ) {
+        let &UnitLayout {
+            points,
+            rows_per_unit,
+            row: w,
+            voxels,
+            pad,
+            contrast,
+            extra,
+            extra_channels,
+        } = layout;
+        let (f, views) = (self.channels, self.views());
+        let channels = 2 * f + extra_channels;
+        let first_point = unit * rows_per_unit * w;
+        let group = first_point / voxels;
+        let unit_points = &points[first_point..][..rows_per_unit * w];
+        self.taps_of(unit_points, taps);
+        let means = contrast.map(|contrast| self.means(taps, views, contrast.channels));
+        let (sample, rest) = buffers.split_at_mut(f);
+        let (sum, sum_sq) = rest.split_at_mut(f);
+        let extra = &extra[group * extra_channels..][..extra_channels];
+        for (row, out) in out.chunks_exact_mut(out.len() / rows_per_unit).enumerate() {
+            for x in 0..w {
+                let point = row * w + x;
+                sum.fill(0.0);
+                sum_sq.fill(0.0);
+                for (view, tap) in taps[point * views..][..views].iter().enumerate() {
+                    self.sample(tap, 0, sample);
+                    if let (Some(contrast), Some(means)) = (contrast, &means) {
+                        let mean = &means[view * contrast.channels..][..contrast.channels];
+                        for (s, m) in sample[f - contrast.channels..].iter_mut().zip(mean) {
+                            *s = (*s / (m + contrast.epsilon) - 1.0) * contrast.scale;
+                        }
+                    }
+                    for ((s, q), &v) in sum.iter_mut().zip(sum_sq.iter_mut()).zip(sample.iter()) {
+                        *s += v;
+                        *q += v * v;
+                    }
+                }
+                let voxel = &mut out[(pad + x) * channels..][..channels];
+                let inverse = 1.0 / views as f32;
+                for c in 0..f {
+                    let mean = sum[c] * inverse;
+                    voxel[c] = mean;
+                    voxel[f + c] = sum_sq[c] * inverse - mean * mean;
+                }
+                voxel[2 * f..].copy_from_slice(extra);
+            }
+        }
     }
 
     /// How much the views disagree at `points`, as
