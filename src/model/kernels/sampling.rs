@@ -608,6 +608,48 @@ mod tests {
     }
 
     #[test]
+    fn taps_eight_at_a_time_are_the_taps_one_by_one() -> Result<()> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let (views, channels, height, width) = (2, 3, 9, 11);
+        let features = Tensor::zeros((views, channels, height, width), DType::F32, &Device::Cpu)?;
+        let projections = Tensor::from_vec(
+            [
+                [
+                    4.0f32, 0.0, 5.0, 10.0, 0.0, 4.0, 4.0, 8.0, 0.0, 0.0, 1.0, 2.0,
+                ],
+                [3.0, 0.5, 5.0, 10.0, 0.0, 3.5, 4.0, 8.0, 0.1, 0.0, 1.0, 2.0],
+            ]
+            .concat(),
+            (views, 3, 4),
+            &Device::Cpu,
+        )?;
+        let maps = ViewMaps::new(&features, &projections)?;
+        // On and off the maps, one at the first camera's centre (no taps),
+        // 8·4 + 3 points: whole groups of eight and a rest.
+        let mut points: Vec<[f32; 3]> = (0..35)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-3.0f32..3.0)))
+            .collect();
+        points[5] = [0.0, 0.0, -2.0];
+        let mut taps = Vec::new();
+        maps.taps_of(&points, &mut taps);
+        let one_by_one: Vec<[(usize, f32); 4]> = points
+            .iter()
+            .flat_map(|&point| (0..views).map(move |view| (view, point)))
+            .map(|(view, point)| maps.taps(view, point))
+            .collect();
+        assert_eq!(taps, one_by_one);
+        assert!(
+            taps.iter().flatten().any(|&(_, weight)| weight == 0.0),
+            "taps off the map"
+        );
+        assert!(
+            taps.iter().flatten().any(|&(_, weight)| weight > 0.1),
+            "taps on it"
+        );
+        Ok(())
+    }
+
+    #[test]
     fn channels_last_is_the_permuted_tensor() -> Result<()> {
         // Pixels per view not a multiple of the block, one view, one channel.
         for (views, channels, height, width) in [(3, 5, 17, 23), (1, 1, 2, 3), (2, 11, 16, 16)] {
