@@ -130,57 +130,68 @@ impl ViewImage {
         texels: &mut Texels,
         out: &mut Vec<[f32; 4]>,
     ) -> bool {
-        texels.fit(lattice);
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, which is all the function enables.
-            return unsafe { self.colours_on_lattice_avx2(at, directions, lattice, texels, out) };
-        }
-        self.colours_on_lattice_portable(at, directions, lattice, texels, out)
+        self.read_lattice(
+            &Placement { at, directions },
+            lattice,
+            texels,
+            out,
+            has_avx2(),
+        )
     }
 
-    /// [`ViewImage::colours_on_lattice`] without SIMD intrinsics.
-    fn colours_on_lattice_portable(
+    /// [`ViewImage::colours_on_lattice`] with AVX2 (`simd`, which the
+    /// caller has checked the CPU for) or portable loops.
+    fn read_lattice(
         &self,
-        at: &Vector3<f32>,
-        directions: &[Vector3<f32>; 3],
+        placement: &Placement,
         lattice: &Lattice,
         texels: &mut Texels,
         out: &mut Vec<[f32; 4]>,
+        simd: bool,
     ) -> bool {
-        let n = lattice.len();
         texels.fit(lattice);
-        if !self.texels(at, directions, lattice, texels) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `simd` only where the CPU has AVX2, which is all the
+        // functions enable.
+        let inside = match simd {
+            true => unsafe { self.texels_avx2(placement, lattice, texels) },
+            false => self.texels(placement, lattice, texels),
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let inside = self.texels(placement, lattice, texels);
+        if !inside {
             return false;
         }
         let first = out.len();
-        out.resize(first + n, [0.0; 4]);
+        out.resize(first + lattice.len(), [0.0; 4]);
+        let reads = &mut out[first..];
+        #[cfg(target_arch = "x86_64")]
+        if simd {
+            // SAFETY: as above; every texel is inside (checked above).
+            unsafe { self.blend_texels_avx2(texels, reads) };
+            return true;
+        }
         let fractions = texels.fx.iter().zip(&texels.fy);
-        for ((read, &texel), (&fx, &fy)) in
-            out[first..].iter_mut().zip(&texels.first).zip(fractions)
-        {
+        for ((read, &texel), (&fx, &fy)) in reads.iter_mut().zip(&texels.first).zip(fractions) {
             *read = self.blend(texel, [fx, fy]);
         }
         true
     }
 
-    /// [`ViewImage::colours_on_lattice`] with AVX2: texels eight points at a
-    /// time (the same operations in the same order as [`ViewImage::pixel`]
-    /// and [`ViewImage::texel`], so the same bits), each read as two runs
-    /// of two pixels.
+    /// [`ViewImage::texels`] eight points at a time: the same operations
+    /// in the same order as [`ViewImage::pixel`] and [`ViewImage::texel`],
+    /// so the same bits.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn colours_on_lattice_avx2(
+    unsafe fn texels_avx2(
         &self,
-        at: &Vector3<f32>,
-        directions: &[Vector3<f32>; 3],
+        placement: &Placement,
         lattice: &Lattice,
         texels: &mut Texels,
-        out: &mut Vec<[f32; 4]>,
     ) -> bool {
         use std::arch::x86_64::*;
         let n = lattice.len();
-        let [d0, d1, d2] = directions;
+        let (at, [d0, d1, d2]) = (placement.at, placement.directions);
         let [s0, s1, s2] = &lattice.steps;
         let splat = _mm256_set1_ps;
         let (last_x, last_y) = (self.width as f32 - 1.0, self.height as f32 - 1.0);
@@ -248,16 +259,19 @@ impl ViewImage {
                 _mm256_storeu_ps(texels.fy.as_mut_ptr().add(k), fy);
             }
         }
-        if _mm256_movemask_ps(inside) != 0xff {
-            return false;
-        }
-        let first = out.len();
-        out.resize(first + n, [0.0; 4]);
+        _mm256_movemask_ps(inside) == 0xff
+    }
+
+    /// The reads of inside `texels` into `reads` (one per lattice point),
+    /// each as two 256-bit loads of a pixel pair blended with the same
+    /// multiplies and adds as [`ViewImage::blend`].
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn blend_texels_avx2(&self, texels: &Texels, reads: &mut [[f32; 4]]) {
+        use std::arch::x86_64::*;
         let rgb = self.rgb.as_ptr().cast::<f32>();
         let fractions = texels.fx.iter().zip(&texels.fy);
-        for ((read, &texel), (&fx, &fy)) in
-            out[first..].iter_mut().zip(&texels.first).zip(fractions)
-        {
+        for ((read, &texel), (&fx, &fy)) in reads.iter_mut().zip(&texels.first).zip(fractions) {
             let texel = texel as usize;
             // SAFETY: an inside point's block starts at a pixel from (0, 0)
             // to (W − 2, H − 2) ([`ViewImage::texel`]): its two runs of two
@@ -279,19 +293,12 @@ impl ViewImage {
                 _mm_storeu_ps(read.as_mut_ptr(), blended);
             }
         }
-        true
     }
 
-    /// The texels of the lattice's points into `texels` (fitted to the
-    /// lattice); whether all of them are inside.
-    fn texels(
-        &self,
-        at: &Vector3<f32>,
-        directions: &[Vector3<f32>; 3],
-        lattice: &Lattice,
-        texels: &mut Texels,
-    ) -> bool {
-        let [d0, d1, d2] = directions;
+    /// The texels of the lattice's points placed at `placement` into
+    /// `texels` (fitted to the lattice); whether all of them are inside.
+    fn texels(&self, placement: &Placement, lattice: &Lattice, texels: &mut Texels) -> bool {
+        let (at, [d0, d1, d2]) = (placement.at, placement.directions);
         let mut inside = true;
         for k in 0..lattice.len() {
             let [s0, s1, s2] = [0, 1, 2].map(|i| lattice.steps[i][k]);
@@ -362,6 +369,25 @@ impl ViewImage {
             (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy
         })
     }
+}
+
+/// Whether this CPU has AVX2 (checked once by the standard library).
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Where a lattice's points lie in a view: the point of zero steps and the
+/// three step directions, homogeneous image coordinates.
+struct Placement<'a> {
+    at: &'a Vector3<f32>,
+    directions: &'a [Vector3<f32>; 3],
 }
 
 /// The steps of a lattice of points along three directions
@@ -537,13 +563,13 @@ mod tests {
             let mut reads = |portable: bool| {
                 let mut out = vec![[7.0f32; 4]];
                 let inside = match portable {
-                    true => view.colours_on_lattice_portable(
-                        &at,
-                        &directions,
-                        &lattice,
-                        &mut texels,
-                        &mut out,
-                    ),
+                    true => {
+                        let placement = Placement {
+                            at: &at,
+                            directions: &directions,
+                        };
+                        view.read_lattice(&placement, &lattice, &mut texels, &mut out, false)
+                    }
                     false => {
                         view.colours_on_lattice(&at, &directions, &lattice, &mut texels, &mut out)
                     }

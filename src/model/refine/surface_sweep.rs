@@ -218,10 +218,7 @@ impl SurfaceSweep {
         let (t1, t2) = (t1 * self.patch_spacing, t2 * self.patch_spacing);
         // Per facing view, its colour at every probe (offset-major).
         let Profiles {
-            samples,
-            texels,
-            means,
-            variances,
+            samples, texels, ..
         } = scratch;
         samples.clear();
         let mut seen = 0;
@@ -244,7 +241,7 @@ impl SurfaceSweep {
             return None;
         }
         let patch = probes.len() / (2 * self.steps_per_side + 1);
-        disagreement_costs(samples, seen, patch, means, variances)
+        scratch.disagreement_costs(seen, patch)
     }
 
     /// The offset of the lowest cost, between steps.
@@ -339,6 +336,80 @@ struct Profiles {
     variances: Vec<[f32; 4]>,
 }
 
+impl Profiles {
+    /// Per patch of `patch` probes, the variance over the `seen` views of
+    /// `samples` (view-major, their contrast at every probe), summed over
+    /// the patch's probes and RGB, divided by its mean over the patches;
+    /// `None` for a profile without contrast.
+    fn disagreement_costs(&mut self, seen: usize, patch: usize) -> Option<Vec<f32>> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, which is all the function enables.
+            return unsafe { self.disagreement_costs_avx2(seen, patch) };
+        }
+        self.disagreement_costs_portable(seen, patch)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn disagreement_costs_avx2(&mut self, seen: usize, patch: usize) -> Option<Vec<f32>> {
+        self.disagreement_costs_portable(seen, patch)
+    }
+
+    #[inline(always)]
+    fn disagreement_costs_portable(&mut self, seen: usize, patch: usize) -> Option<Vec<f32>> {
+        let Profiles {
+            samples,
+            means,
+            variances,
+            ..
+        } = self;
+        let n = samples.len() / seen;
+        // The views read one after the other, as flat runs of every probe's
+        // channels (each value on its own: the runs vectorise).
+        let views_seen = seen as f32;
+        let by_view = || samples.chunks_exact(n).take(seen).map(|v| v.as_flattened());
+        means.clear();
+        means.resize(n, [0.0; 4]);
+        let flat_means = means.as_flattened_mut();
+        for view in by_view() {
+            for (m, s) in flat_means.iter_mut().zip(view) {
+                *m += s;
+            }
+        }
+        for m in flat_means.iter_mut() {
+            *m /= views_seen;
+        }
+        variances.clear();
+        variances.resize(n, [0.0; 4]);
+        let flat_variances = variances.as_flattened_mut();
+        for view in by_view() {
+            for ((q, s), m) in flat_variances
+                .iter_mut()
+                .zip(view)
+                .zip(means.as_flattened())
+            {
+                let d = s - m;
+                *q += d * d;
+            }
+        }
+        let costs: Vec<f32> = variances
+            .chunks_exact(patch)
+            .map(|patch| {
+                let mut cost = 0.0f32;
+                for q in patch {
+                    for squares in &q[..3] {
+                        cost += squares / views_seen;
+                    }
+                }
+                cost
+            })
+            .collect();
+        let mean = costs.iter().sum::<f32>() / costs.len() as f32;
+        (mean > 0.0).then(|| costs.iter().map(|c| c / mean).collect())
+    }
+}
+
 /// Each channel divided by its mean along the profile, minus one (RGB and
 /// a fourth lane carried along, so that a probe is one vector), in place.
 fn contrast(profile: &mut [[f32; 4]]) {
@@ -372,90 +443,6 @@ fn contrast_portable(profile: &mut [[f32; 4]]) {
             *s = *s / d - 1.0;
         }
     }
-}
-
-/// Per patch of `patch` probes, the variance over the `seen` views of
-/// `samples` (view-major, their contrast at every probe), summed over the
-/// patch's probes and RGB, divided by its mean over the patches; `None`
-/// for a profile without contrast. `means` and `variances` are scratch.
-fn disagreement_costs(
-    samples: &[[f32; 4]],
-    seen: usize,
-    patch: usize,
-    means: &mut Vec<[f32; 4]>,
-    variances: &mut Vec<[f32; 4]>,
-) -> Option<Vec<f32>> {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, which is all the function enables.
-        return unsafe { disagreement_costs_avx2(samples, seen, patch, means, variances) };
-    }
-    disagreement_costs_portable(samples, seen, patch, means, variances)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn disagreement_costs_avx2(
-    samples: &[[f32; 4]],
-    seen: usize,
-    patch: usize,
-    means: &mut Vec<[f32; 4]>,
-    variances: &mut Vec<[f32; 4]>,
-) -> Option<Vec<f32>> {
-    disagreement_costs_portable(samples, seen, patch, means, variances)
-}
-
-#[inline(always)]
-fn disagreement_costs_portable(
-    samples: &[[f32; 4]],
-    seen: usize,
-    patch: usize,
-    means: &mut Vec<[f32; 4]>,
-    variances: &mut Vec<[f32; 4]>,
-) -> Option<Vec<f32>> {
-    let n = samples.len() / seen;
-    // The views read one after the other, as flat runs of every probe's
-    // channels (each value on its own: the runs vectorise).
-    let views_seen = seen as f32;
-    let by_view = || samples.chunks_exact(n).take(seen).map(|v| v.as_flattened());
-    means.clear();
-    means.resize(n, [0.0; 4]);
-    let flat_means = means.as_flattened_mut();
-    for view in by_view() {
-        for (m, s) in flat_means.iter_mut().zip(view) {
-            *m += s;
-        }
-    }
-    for m in flat_means.iter_mut() {
-        *m /= views_seen;
-    }
-    variances.clear();
-    variances.resize(n, [0.0; 4]);
-    let flat_variances = variances.as_flattened_mut();
-    for view in by_view() {
-        for ((q, s), m) in flat_variances
-            .iter_mut()
-            .zip(view)
-            .zip(means.as_flattened())
-        {
-            let d = s - m;
-            *q += d * d;
-        }
-    }
-    let costs: Vec<f32> = variances
-        .chunks_exact(patch)
-        .map(|patch| {
-            let mut cost = 0.0f32;
-            for q in patch {
-                for squares in &q[..3] {
-                    cost += squares / views_seen;
-                }
-            }
-            cost
-        })
-        .collect();
-    let mean = costs.iter().sum::<f32>() / costs.len() as f32;
-    (mean > 0.0).then(|| costs.iter().map(|c| c / mean).collect())
 }
 
 /// Sub-step position of a discrete minimum at `best` from its neighbours'
