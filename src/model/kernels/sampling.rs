@@ -68,6 +68,10 @@ pub struct ViewMaps {
     read_scale: [f32; 2],
 }
 
+/// A fusing worker's scratch: a unit's taps, and 3F values (a sample, the
+/// sums and the sums of squares over views).
+type UnitScratch = (Vec<[(usize, f32); 4]>, Vec<f32>);
+
 /// What [`ViewMaps::fuse_volumes`] fuses, unit by unit.
 struct UnitLayout<'a> {
     points: &'a [[f32; 3]],
@@ -398,15 +402,15 @@ impl ViewMaps {
             .enumerate()
             .for_each_init(
                 || (Vec::new(), vec![0f32; 3 * f]),
-                |(taps, buffers), (unit, out)| {
+                |scratch, (unit, out)| {
                     #[cfg(target_arch = "x86_64")]
                     if std::arch::is_x86_feature_detected!("avx2") {
                         // SAFETY: the CPU has AVX2, which is all the
                         // function enables.
-                        unsafe { self.fuse_unit_avx2(&layout, unit, out, taps, buffers) };
+                        unsafe { self.fuse_unit_avx2(&layout, unit, out, scratch) };
                         return;
                     }
-                    self.fuse_unit(&layout, unit, out, taps, buffers);
+                    self.fuse_unit(&layout, unit, out, scratch);
                 },
             );
         Ok(volumes)
@@ -421,44 +425,34 @@ impl ViewMaps {
         layout: &UnitLayout,
         unit: usize,
         out: &mut [f32],
-        taps: &mut Vec<[(usize, f32); 4]>,
-        buffers: &mut [f32],
+        scratch: &mut UnitScratch,
     ) {
-        self.fuse_unit(layout, unit, out, taps, buffers);
+        self.fuse_unit(layout, unit, out, scratch);
     }
 
     /// One unit of [`ViewMaps::fuse_volumes`] (a row, or a whole group
-    /// with contrast) into its volume data `out`; `taps` and `buffers`
-    /// (3F values) are a worker's scratch.
+    /// with contrast) into its volume data `out`, with a worker's scratch.
     #[inline(always)]
     fn fuse_unit(
         &self,
         layout: &UnitLayout,
         unit: usize,
         out: &mut [f32],
-        taps: &mut Vec<[(usize, f32); 4]>,
-        buffers: &mut [f32],
+        scratch: &mut UnitScratch,
     ) {
-        let &UnitLayout {
-            points,
-            rows_per_unit,
-            row: w,
-            voxels,
-            pad,
-            contrast,
-            extra,
-            extra_channels,
-        } = layout;
+        let (taps, buffers) = scratch;
+        let (rows_per_unit, w, contrast) = (layout.rows_per_unit, layout.row, layout.contrast);
         let (f, views) = (self.channels, self.views());
+        let extra_channels = layout.extra_channels;
         let channels = 2 * f + extra_channels;
         let first_point = unit * rows_per_unit * w;
-        let group = first_point / voxels;
-        let unit_points = &points[first_point..][..rows_per_unit * w];
+        let group = first_point / layout.voxels;
+        let unit_points = &layout.points[first_point..][..rows_per_unit * w];
         self.taps_of(unit_points, taps);
         let means = contrast.map(|contrast| self.means(taps, views, contrast.channels));
         let (sample, rest) = buffers.split_at_mut(f);
         let (sum, sum_sq) = rest.split_at_mut(f);
-        let extra = &extra[group * extra_channels..][..extra_channels];
+        let extra = &layout.extra[group * extra_channels..][..extra_channels];
         for (row, out) in out.chunks_exact_mut(out.len() / rows_per_unit).enumerate() {
             for x in 0..w {
                 let point = row * w + x;
@@ -477,7 +471,7 @@ impl ViewMaps {
                         *q += v * v;
                     }
                 }
-                let voxel = &mut out[(pad + x) * channels..][..channels];
+                let voxel = &mut out[(layout.pad + x) * channels..][..channels];
                 let inverse = 1.0 / views as f32;
                 for c in 0..f {
                     let mean = sum[c] * inverse;
