@@ -6,6 +6,7 @@
 use candle_core::{Result, Tensor};
 use nalgebra::{Matrix3, Matrix3x4, Point3, Vector3, Vector4};
 
+use super::kernels::has_avx2;
 use super::preprocess::unnormalized_rgb;
 
 /// One view of a set, read at world points.
@@ -368,18 +369,6 @@ impl ViewImage {
         std::array::from_fn(|k| {
             (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy
         })
-    }
-}
-
-/// Whether this CPU has AVX2 (checked once by the standard library).
-fn has_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
     }
 }
 

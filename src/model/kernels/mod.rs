@@ -18,6 +18,19 @@ pub use conv::{Epilogue, PackedConv, max_pool_2, max_pool_3x3_2};
 pub use sampling::{GroupContrast, ViewMaps};
 use softmax::ChannelSums;
 
+/// Whether this CPU has AVX2 (checked once by the standard library), for
+/// code that picks its SIMD or portable loops at run time.
+pub(crate) fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// `f` of a tensor's values in order, read in place where they already
 /// lie on the CPU as contiguous f32, else from a copy.
 pub(crate) fn with_f32_values<R>(xs: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
