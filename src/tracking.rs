@@ -168,7 +168,7 @@ impl Tracker {
             }
         };
         let mode = FrameMode::Full(reason);
-        let full = tofu.reconstruct(inputs, projections)?;
+        let full = tofu.reconstruct_every_level(inputs, projections)?;
         if let Some(c) = full.refined.first() {
             tracing::debug!(
                 capture_s,

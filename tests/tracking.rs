@@ -197,3 +197,60 @@ fn a_tracked_frame_starts_from_the_previous_mesh_and_keeps_every_level() -> Resu
     assert_ne!(points(&tracked.levels[0])?, points(&networks)?);
     Ok(())
 }
+
+#[test]
+fn a_bundle_refines_its_local_levels_frame_by_frame_and_tracking_still_judges() -> Result<()> {
+    let scene = Scene::new()?;
+    let acting = performance(
+        common::face_model(),
+        &scene.subject,
+        &PerformanceSpec {
+            fps: scene.rig.fps,
+            frames: 2,
+            seed: 11,
+        },
+    );
+    let (inputs, projections) = scene.views(&acting[0], 0)?;
+    let levels = scene.bundle.hierarchy.levels.len();
+    for local_levels in [0, 1] {
+        let mut bundle = scene.bundle.clone();
+        bundle.config.local_levels = Some(local_levels);
+        let tofu = Tofu::for_rig(&bundle, &scene.rig, &Device::Cpu)?;
+        let full = tofu.reconstruct(&inputs, &projections)?;
+        // The coarsest local levels refined, the finer ones only upsampled.
+        let refined: Vec<usize> = full.refined.iter().map(|c| c.level).collect();
+        let expected: Vec<usize> = (0..local_levels).map(|i| levels - 2 - i).collect();
+        assert_eq!(refined, expected, "{local_levels} local level(s)");
+        for level in 1..levels - 1 - local_levels {
+            let upsampled = tofu.upsampler().upsample(&full.levels[level + 1], level)?;
+            assert_eq!(
+                points(&full.levels[level])?,
+                points(&upsampled)?,
+                "level {level}"
+            );
+        }
+        let networks = tofu.upsampler().upsample(&full.levels[1], 0)?;
+        let kept = full.finest_before_sweep.as_ref().expect("a sweep ran");
+        assert_eq!(points(kept)?, points(&networks)?);
+        // A tracker's whole-network set refines every level, so the set
+        // after it is judged and tracked.
+        let mut tracker = Tracker::new(TrackingSettings::default());
+        let period = 1.0 / scene.rig.fps;
+        let mut modes = Vec::new();
+        for (frame, params) in acting.iter().enumerate() {
+            let (inputs, projections) = scene.views(params, frame as u64)?;
+            let (result, mode) =
+                tracker.reconstruct(&tofu, &inputs, &projections, frame as f64 * period)?;
+            if frame == 0 {
+                assert_eq!(result.refined.len(), levels - 2);
+            }
+            modes.push(mode);
+        }
+        assert_eq!(
+            modes,
+            [FrameMode::Full(FullReason::First), FrameMode::Tracked],
+            "{local_levels} local level(s)"
+        );
+    }
+    Ok(())
+}

@@ -360,6 +360,17 @@ pub struct ConfigureArgs {
     /// Resize each image by the bundle's input scale instead of a view scale.
     #[arg(long, conflicts_with = "view_scale")]
     no_view_scale: bool,
+    /// Grids the global stage averages its points over (the first
+    /// unrotated, the others turned by the bundle's fixed rotations).
+    #[arg(long)]
+    global_grids: Option<usize>,
+    /// Local levels refined frame by frame, coarsest first, the finer ones
+    /// only upsampled before the surface steps (0: none).
+    #[arg(long, conflicts_with = "all_local_levels")]
+    local_levels: Option<usize>,
+    /// Refine every local level frame by frame.
+    #[arg(long)]
+    all_local_levels: bool,
     /// Most passes of the surface sweep and fit, each from where the last ended.
     #[arg(long)]
     surface_passes: Option<usize>,
@@ -420,6 +431,22 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
     if args.no_view_scale {
         config.view_scale = None;
     }
+    if let Some(grids) = args.global_grids {
+        config.global_rotations = grids;
+    }
+    if let Some(levels) = args.local_levels {
+        let refinable = bundle.refinable_levels();
+        anyhow::ensure!(
+            levels <= refinable,
+            "--local-levels {levels}: {} refines at most {refinable} local levels",
+            args.model.model.display()
+        );
+        bundle.config.local_levels = Some(levels);
+    }
+    if args.all_local_levels {
+        bundle.config.local_levels = None;
+    }
+    let config = &mut bundle.config;
     if let Some(passes) = args.surface_passes {
         config.surface_passes = passes;
     }
@@ -484,9 +511,14 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
         ),
         None => String::new(),
     };
+    let local = match config.local_levels {
+        Some(levels) => format!("{levels} local level(s) refined"),
+        None => "every local level refined".to_owned(),
+    };
     println!(
-        "wrote {}: {views}; up to {} pass(es) of the surface sweep and fit, the last once one moves the mesh less than {:.2} mm{depths}{detail}; tracking {:?}",
+        "wrote {}: {views}; {} global grid(s), {local}; up to {} pass(es) of the surface sweep and fit, the last once one moves the mesh less than {:.2} mm{depths}{detail}; tracking {:?}",
         args.out.display(),
+        config.global_rotations,
         config.surface_passes,
         mm(config.surface_settled),
         config.tracking

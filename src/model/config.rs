@@ -58,6 +58,10 @@ pub struct ModelConfig {
     /// on the rotation.
     #[serde(default = "one_grid")]
     pub global_rotations: usize,
+    /// Local levels refined frame by frame, coarsest first, the finer ones
+    /// only upsampled before the surface steps; `None`: every level.
+    #[serde(default)]
+    pub local_levels: Option<usize>,
     /// Photometric refinement of the finest level along its normals, which
     /// is otherwise only upsampled; `None` in bundles that predate it.
     #[serde(default)]
@@ -228,6 +232,7 @@ impl ModelConfig {
             tracking: TrackingSettings::default(),
             dense_colour: DenseColour::None,
             global_rotations: 1,
+            local_levels: None,
             surface_sweep: None,
             surface_fit: None,
             surface_passes: 1,
@@ -263,6 +268,7 @@ impl ModelConfig {
             tracking: TrackingSettings::default(),
             dense_colour: DenseColour::None,
             global_rotations: 1,
+            local_levels: None,
             surface_sweep: None,
             surface_fit: None,
             surface_passes: 1,

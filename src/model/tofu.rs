@@ -44,6 +44,8 @@ pub struct Tofu {
     dense_colour: DenseColour,
     /// Rotations of the global grid averaged besides the unrotated one.
     global_rotations: Vec<Tensor>,
+    /// Local levels refined frame by frame ([`ModelConfig::local_levels`]).
+    local_levels: usize,
     /// Fitted to the global stage's points, when the bundle has one.
     shape_prior: Option<ShapePrior>,
     /// Moves the finest level onto photo-consistency, when configured.
@@ -165,6 +167,7 @@ impl Tofu {
             tracking: TrackingIndices::new(hierarchy, device)?,
             dense_colour: config.dense_colour,
             global_rotations: fixed_rotations(config.global_rotations.saturating_sub(1), device)?,
+            local_levels: config.local_levels.unwrap_or(usize::MAX),
             shape_prior: None,
             surface_sweep: config.surface_sweep,
             surface_fit: None,
@@ -269,8 +272,21 @@ impl Tofu {
     /// Reconstructs one frame set: `inputs` (V, 3, H, W) network inputs and
     /// `projections` (V, 3, 4) `K·[R|t]` in model world units. Returns the
     /// points of every level (index = level, 0 finest), model world units.
+    /// The local levels refined are the bundle's
+    /// ([`ModelConfig::local_levels`]).
     pub fn reconstruct(&self, inputs: &Tensor, projections: &Tensor) -> Result<Reconstruction> {
-        self.reconstruct_starting(inputs, projections, None)
+        self.reconstruct_starting(inputs, projections, None, self.local_levels)
+    }
+
+    /// [`Tofu::reconstruct`] with every local level refined, whatever the
+    /// bundle's `local_levels`: a tracker's whole-network set, since the
+    /// tracked sets after it are judged against its first refined level.
+    pub fn reconstruct_every_level(
+        &self,
+        inputs: &Tensor,
+        projections: &Tensor,
+    ) -> Result<Reconstruction> {
+        self.reconstruct_starting(inputs, projections, None, usize::MAX)
     }
 
     /// [`Tofu::reconstruct`] with the sweep, fit and detail started from
@@ -283,7 +299,7 @@ impl Tofu {
         projections: &Tensor,
         finest: &Tensor,
     ) -> Result<Reconstruction> {
-        self.reconstruct_starting(inputs, projections, Some(finest))
+        self.reconstruct_starting(inputs, projections, Some(finest), self.local_levels)
     }
 
     fn reconstruct_starting(
@@ -291,6 +307,7 @@ impl Tofu {
         inputs: &Tensor,
         projections: &Tensor,
         finest: Option<&Tensor>,
+        local_levels: usize,
     ) -> Result<Reconstruction> {
         let (features, dense_features) = self.features(inputs)?;
         let coarsest = self.coarsest_points(&features, projections)?;
@@ -298,7 +315,7 @@ impl Tofu {
         let below = coarsest_level - 1;
         let up = self.upsampler.upsample(&coarsest, below)?;
         let mut reconstruction =
-            self.descend(&dense_features, projections, up, below, usize::MAX)?;
+            self.descend(&dense_features, projections, up, below, local_levels)?;
         reconstruction.levels.push(coarsest);
         let networks = match finest {
             Some(finest) if finest.dims() != reconstruction.levels[0].dims() => {

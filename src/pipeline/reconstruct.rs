@@ -209,11 +209,16 @@ impl Reconstructor {
     }
 
     /// The model's full reconstruction of a set (no tracking), from its
-    /// true mesh when [`Reconstructor::start_at_truth`] says so.
+    /// true mesh when [`Reconstructor::start_at_truth`] says so; every
+    /// local level refined when tracking (the tracker judges the next sets
+    /// against it).
     fn full(&self, prepared: &Prepared) -> Result<Reconstruction> {
         let (inputs, projections) = (&prepared.inputs, &prepared.projections);
         let Some(ids) = &self.truth_start else {
-            return Ok(self.tofu.reconstruct(inputs, projections)?);
+            return Ok(match self.tracker {
+                Some(_) => self.tofu.reconstruct_every_level(inputs, projections)?,
+                None => self.tofu.reconstruct(inputs, projections)?,
+            });
         };
         let truth = prepared
             .ground_truth
