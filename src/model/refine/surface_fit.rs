@@ -218,7 +218,7 @@ impl FinestFit {
                 .take()
                 .unwrap_or_else(|| self.cost(&state, points, weights, trimming));
             let (system, rhs) = self.normal_equations(&state, &basis, points, weights, trimming);
-            let (mut accepted, mut converged) = (false, false);
+            let mut accepted = false;
             while damping <= MAX_DAMPING {
                 let mut damped = system.clone();
                 let scale = 1.0 + 10f64.powi(damping);
@@ -232,9 +232,7 @@ impl FinestFit {
                 tries += 1;
                 let candidate = self.stepped(&state, &basis, &step, points);
                 let candidate_cost = self.cost(&candidate, points, weights, trimming);
-                if candidate_cost.total < cost.total {
-                    converged = cost.total - candidate_cost.total
-                        < CONVERGED_SHARE * (cost.total - cost.capped);
+                if candidate_cost < cost {
                     state = candidate;
                     known_cost = Some(candidate_cost);
                     damping = (damping - 1).max(MIN_DAMPING);
@@ -244,7 +242,7 @@ impl FinestFit {
                 damping += 1;
             }
             iteration += 1;
-            if !accepted || converged {
+            if !accepted {
                 // Converged: on to the trimmed half, or done.
                 if trimming {
                     break;
@@ -292,9 +290,9 @@ impl FinestFit {
         points: &[Point3<f32>],
         weights: &[f32],
         trimming: bool,
-    ) -> Cost {
+    ) -> f64 {
         let normal_sigma = (self.prior.noise_variance.max(f32::MIN_POSITIVE) as f64).sqrt();
-        let (surface, capped) = points
+        let surface: f64 = points
             .iter()
             .zip(&state.matches)
             .zip(weights)
@@ -302,20 +300,16 @@ impl FinestFit {
             .map(|(p, found, weight)| {
                 let normal = self.surface.face_normal(found.face, &state.world);
                 let sigmas = normal.dot(&(p - found.position)).abs() as f64 / normal_sigma;
-                let (cost, capped) = robust_cost(sigmas, self.settings.outlier_sigmas, trimming);
-                (weight * cost, if capped { weight * cost } else { 0.0 })
+                weight * robust_cost(sigmas, self.settings.outlier_sigmas, trimming)
             })
-            .fold((0.0, 0.0), |(s, c), (ps, pc)| (s + ps, c + pc));
+            .sum();
         let shape: f64 = state
             .coefficients
             .iter()
             .zip(self.prior.variances.iter())
             .map(|(c, v)| c * c / (*v as f64).max(1e-12))
             .sum();
-        Cost {
-            total: surface + shape,
-            capped,
-        }
+        surface + shape
     }
 
     /// Gauss–Newton normal equations (JᵀJ, −Jᵀr) at `state`, each point's
@@ -480,13 +474,6 @@ const INITIAL_DAMPING: i32 = -3;
 const MIN_DAMPING: i32 = -5;
 const MAX_DAMPING: i32 = 1;
 
-/// A step that lowers the cost by less than this share of it (less the
-/// trimmed points' capped part) ends its half. Without it each half ran to its iteration cap or climbed the
-/// damping to its largest to prove it had converged: 33 candidates a fit
-/// on pathtraced-2001 against 14 with it, for figures within their spread
-/// over perturbed runs (`docs/model.md`, "Eleventh session").
-const CONVERGED_SHARE: f64 = 1e-3;
-
 /// A prior's basis (3N × K) vertex by vertex: each vertex's x, y and z
 /// rows next to each other, so one vertex's derivatives are one contiguous
 /// read. Kept in f32 as the prior has it (half the memory a fit step reads)
@@ -564,22 +551,14 @@ impl FitState {
     }
 }
 
-/// A fit state's cost, and the part of it at the trimmed points' cap (no
-/// small step lowers that part, so convergence is judged on the rest).
-#[derive(Debug, Clone, Copy)]
-struct Cost {
-    total: f64,
-    capped: f64,
-}
-
 /// A point's cost `sigmas` standard deviations off the surface: quadratic,
 /// then linear beyond `outlier_sigmas` (Huber), or, when `trimming`,
-/// constant beyond it (the point left out: `true`).
-fn robust_cost(sigmas: f64, outlier_sigmas: Option<f32>, trimming: bool) -> (f64, bool) {
+/// constant beyond it (the point left out).
+fn robust_cost(sigmas: f64, outlier_sigmas: Option<f32>, trimming: bool) -> f64 {
     match outlier_sigmas.map(f64::from) {
-        Some(h) if sigmas > h && trimming => (h * h, true),
-        Some(h) if sigmas > h => (2.0 * h * sigmas - h * h, false),
-        _ => (sigmas * sigmas, false),
+        Some(h) if sigmas > h && trimming => h * h,
+        Some(h) if sigmas > h => 2.0 * h * sigmas - h * h,
+        _ => sigmas * sigmas,
     }
 }
 
