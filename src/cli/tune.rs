@@ -377,6 +377,10 @@ pub struct ConfigureArgs {
     /// Stop the passes once one moved the mesh by less than this (median), mm.
     #[arg(long, value_name = "MM")]
     surface_settled_mm: Option<f64>,
+    /// Rounds of each surface sweep of a pass (frame by frame; tracked sets
+    /// have `--tracking-rounds`).
+    #[arg(long)]
+    sweep_rounds: Option<usize>,
     /// From the second pass on, scale each set's sweep minimum depths so
     /// that their median reads as this before the fit and the detail weigh
     /// them (the shipped ramps were chosen where it is 0.58).
@@ -450,6 +454,16 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
     if let Some(passes) = args.surface_passes {
         config.surface_passes = passes;
     }
+    if let Some(rounds) = args.sweep_rounds {
+        anyhow::ensure!(rounds > 0, "--sweep-rounds: a sweep runs at least 1 round");
+        let sweep = config.surface_sweep.as_mut().with_context(|| {
+            format!(
+                "--sweep-rounds: {} has no surface sweep",
+                args.model.model.display()
+            )
+        })?;
+        sweep.rounds = rounds;
+    }
     if let Some(mm) = args.surface_settled_mm {
         config.surface_settled = (mm / 1000.0 / config.metres_per_unit) as f32;
     }
@@ -516,10 +530,11 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
         None => "every local level refined".to_owned(),
     };
     println!(
-        "wrote {}: {views}; {} global grid(s), {local}; up to {} pass(es) of the surface sweep and fit, the last once one moves the mesh less than {:.2} mm{depths}{detail}; tracking {:?}",
+        "wrote {}: {views}; {} global grid(s), {local}; up to {} pass(es) of the surface sweep ({} rounds) and fit, the last once one moves the mesh less than {:.2} mm{depths}{detail}; tracking {:?}",
         args.out.display(),
         config.global_rotations,
         config.surface_passes,
+        config.surface_sweep.map_or(0, |s| s.rounds),
         mm(config.surface_settled),
         config.tracking
     );
