@@ -396,3 +396,44 @@ fn non_finite_weights_are_refused_on_load_naming_the_tensor() -> Result<()> {
     assert!(message.contains("nan.safetensors"), "{message}");
     Ok(())
 }
+
+#[test]
+fn configure_sets_the_frame_by_frame_stages_and_refuses_levels_the_bundle_lacks() -> Result<()> {
+    let shipped = common::repo_root().join("models/tofu-lite.safetensors");
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("configured.safetensors");
+    let configure = |args: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_tofu"))
+            .arg("configure")
+            .arg("--model")
+            .arg(&shipped)
+            .arg("--out")
+            .arg(&out)
+            .args(args)
+            .output()
+    };
+    let done = configure(&[
+        "--local-levels",
+        "0",
+        "--global-grids",
+        "2",
+        "--sweep-rounds",
+        "3",
+    ])?;
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let config = ModelBundle::load(&out, &Device::Cpu)?.config;
+    assert_eq!(config.local_levels, Some(0));
+    assert_eq!(config.global_rotations, 2);
+    assert_eq!(config.surface_sweep.map(|s| s.rounds), Some(3));
+    for refused in [["--local-levels", "3"], ["--sweep-rounds", "0"]] {
+        let done = configure(&refused)?;
+        let error = String::from_utf8_lossy(&done.stderr);
+        assert!(!done.status.success(), "{refused:?} accepted");
+        assert!(error.contains(refused[0]), "{refused:?}: {error}");
+    }
+    Ok(())
+}

@@ -39,6 +39,16 @@ impl Scene {
         })
     }
 
+    /// `frames` frames of the subject's performance drawn with `seed`.
+    fn acting(&self, frames: usize, seed: u64) -> Vec<FaceParams> {
+        let spec = PerformanceSpec {
+            fps: self.rig.fps,
+            frames,
+            seed,
+        };
+        performance(common::face_model(), &self.subject, &spec)
+    }
+
     /// Network inputs of `params` seen by every camera.
     fn views(&self, params: &FaceParams, frame: u64) -> Result<(Tensor, Tensor)> {
         let cameras = &self.rig.cameras;
@@ -80,12 +90,7 @@ fn tracks_between_keyframes_and_falls_back_after_a_cut_or_a_jump() -> Result<()>
         .with_test_writer()
         .try_init();
     let scene = Scene::new()?;
-    let spec = PerformanceSpec {
-        fps: scene.rig.fps,
-        frames: 4,
-        seed: 11,
-    };
-    let acting = performance(common::face_model(), &scene.subject, &spec);
+    let acting = scene.acting(4, 11);
     let settings = TrackingSettings {
         keyframe_every: 2,
         ..TrackingSettings::default()
@@ -137,16 +142,7 @@ fn tracks_between_keyframes_and_falls_back_after_a_cut_or_a_jump() -> Result<()>
 #[test]
 fn a_tracked_frame_starts_from_the_previous_mesh_and_keeps_every_level() -> Result<()> {
     let scene = Scene::new()?;
-    let params = performance(
-        common::face_model(),
-        &scene.subject,
-        &PerformanceSpec {
-            fps: scene.rig.fps,
-            frames: 1,
-            seed: 5,
-        },
-    )
-    .remove(0);
+    let params = scene.acting(1, 5).remove(0);
     let (inputs, projections) = scene.views(&params, 0)?;
     let full = scene.tofu.reconstruct(&inputs, &projections)?;
     let tracked = scene.tofu.track(
@@ -201,15 +197,7 @@ fn a_tracked_frame_starts_from_the_previous_mesh_and_keeps_every_level() -> Resu
 #[test]
 fn a_bundle_refines_its_local_levels_frame_by_frame_and_tracking_still_judges() -> Result<()> {
     let scene = Scene::new()?;
-    let acting = performance(
-        common::face_model(),
-        &scene.subject,
-        &PerformanceSpec {
-            fps: scene.rig.fps,
-            frames: 2,
-            seed: 11,
-        },
-    );
+    let acting = scene.acting(2, 11);
     let (inputs, projections) = scene.views(&acting[0], 0)?;
     let levels = scene.bundle.hierarchy.levels.len();
     for local_levels in [0, 1] {

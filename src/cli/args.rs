@@ -225,6 +225,9 @@ pub struct TrackingArgs {
     /// Rounds of each surface sweep of a tracked set (0: the model's own).
     #[arg(long, requires = "tracking")]
     pub tracking_rounds: Option<usize>,
+    /// A tracked set's passes stop once one moved the mesh less than this (median), mm (default: the model's own).
+    #[arg(long, value_name = "MM", requires = "tracking")]
+    pub tracking_settled_mm: Option<f64>,
 }
 
 impl TrackingArgs {
@@ -242,6 +245,9 @@ impl TrackingArgs {
             max_gap_s: self.max_gap_s,
             surface_passes: self.tracking_passes,
             sweep_rounds: self.tracking_rounds,
+            surface_settled: self
+                .tracking_settled_mm
+                .map(|mm| (mm / 1000.0 / bundle.config.metres_per_unit) as f32),
         };
         Ok(Some(bundle.tracking_settings(&overrides)?))
     }

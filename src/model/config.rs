@@ -476,6 +476,11 @@ pub struct TrackingSettings {
     /// Rounds of each surface sweep of a tracked set; 0: the model's own
     /// [`SurfaceSweep::rounds`].
     pub sweep_rounds: usize,
+    /// A tracked set's passes stop once one moved the mesh less than this
+    /// (median, model world units); `None`: the model's own
+    /// [`ModelConfig::surface_settled`]. A tracked set starts from the
+    /// last finished surface, nearer than the networks put a full one.
+    pub surface_settled: Option<f32>,
 }
 
 impl Default for TrackingSettings {
@@ -494,6 +499,7 @@ impl Default for TrackingSettings {
             max_gap_s: 0.1,
             surface_passes: 0,
             sweep_rounds: 4,
+            surface_settled: None,
         }
     }
 }
@@ -517,6 +523,8 @@ pub struct TrackingOverrides {
     pub surface_passes: Option<usize>,
     /// [`TrackingSettings::sweep_rounds`].
     pub sweep_rounds: Option<usize>,
+    /// [`TrackingSettings::surface_settled`].
+    pub surface_settled: Option<f32>,
 }
 
 /// Why tracking settings cannot be used with a model.
@@ -586,6 +594,16 @@ impl TrackingSettings {
             max_gap_s: positive("max_gap_s", overrides.max_gap_s, self.max_gap_s)?,
             surface_passes: overrides.surface_passes.unwrap_or(self.surface_passes),
             sweep_rounds: overrides.sweep_rounds.unwrap_or(self.sweep_rounds),
+            surface_settled: match overrides.surface_settled {
+                Some(d) if !(d.is_finite() && d >= 0.0) => {
+                    return Err(TrackingSettingsError::NotPositive {
+                        setting: "surface_settled",
+                        value: f64::from(d),
+                    });
+                }
+                Some(d) => Some(d),
+                None => self.surface_settled,
+            },
         })
     }
 }
@@ -633,6 +651,18 @@ mod tests {
                 ..
             })
         ));
+        let settled = |d| TrackingOverrides {
+            surface_settled: Some(d),
+            ..TrackingOverrides::default()
+        };
+        assert_eq!(own.surface_settled, None, "the model's own by default");
+        assert_eq!(
+            own.with_overrides(&settled(0.15), 2)
+                .unwrap()
+                .surface_settled,
+            Some(0.15)
+        );
+        assert!(own.with_overrides(&settled(-1.0), 2).is_err());
     }
 
     #[test]

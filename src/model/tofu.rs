@@ -337,6 +337,7 @@ impl Tofu {
             &mut reconstruction,
             self.surface_passes,
             0,
+            self.surface_settled,
         )?;
         if let Some(networks) = networks {
             // The networks' own finest level, not the start it was replaced by.
@@ -380,7 +381,7 @@ impl Tofu {
     /// levels from there down are refined, the rest only upsampled; no
     /// global stage. The finest level's surface steps start from `previous`
     /// moved as the refined level moved (the last set's finished surface,
-    /// carried along), with the tracked passes and sweep rounds of
+    /// carried along), with the tracked passes, sweep rounds and settling distance of
     /// `settings`. The coarsest level is read off the refined one. Needs
     /// nested levels ([`MeshHierarchy::restriction`]).
     pub fn track(
@@ -433,6 +434,7 @@ impl Tofu {
             &mut reconstruction,
             passes,
             settings.sweep_rounds,
+            settings.surface_settled.unwrap_or(self.surface_settled),
         )?;
         if networks.is_some() {
             reconstruction.finest_before_sweep = networks;
@@ -442,8 +444,9 @@ impl Tofu {
 
     /// The configured surface sweep, then the surface fit and its resweep,
     /// of the finest level, in place, at most `passes` passes of sweeps of
-    /// `sweep_rounds` rounds (0: the sweep's own); the meshes before the
-    /// first pass's sweep and the last pass's fit are kept.
+    /// `sweep_rounds` rounds (0: the sweep's own), the last once one moved
+    /// the mesh less than `settled` (median); the meshes before the first
+    /// pass's sweep and the last pass's fit are kept.
     fn finish_finest(
         &self,
         inputs: &Tensor,
@@ -451,6 +454,7 @@ impl Tofu {
         reconstruction: &mut Reconstruction,
         passes: usize,
         sweep_rounds: usize,
+        settled: f32,
     ) -> Result<()> {
         let Some(mut sweep) = self.surface_sweep else {
             return Ok(());
@@ -468,7 +472,7 @@ impl Tofu {
             last_sweep = self.sweep_and_fit(&sweep, &views, reconstruction, relative_depths)?;
             let moved = median_distance(&start, &reconstruction.levels[0])?;
             tracing::debug!(pass, moved, "surface pass");
-            if moved < self.surface_settled {
+            if moved < settled {
                 break;
             }
         }
