@@ -546,6 +546,14 @@ pub enum TrackingSettingsError {
         /// Given value.
         value: f64,
     },
+    /// A distance that must be finite and not negative.
+    #[error("tracking `{setting}` must be a distance of 0 or more, got {value}")]
+    NotADistance {
+        /// Field name.
+        setting: &'static str,
+        /// Given value.
+        value: f64,
+    },
 }
 
 impl TrackingSettings {
@@ -596,7 +604,7 @@ impl TrackingSettings {
             sweep_rounds: overrides.sweep_rounds.unwrap_or(self.sweep_rounds),
             surface_settled: match overrides.surface_settled {
                 Some(d) if !(d.is_finite() && d >= 0.0) => {
-                    return Err(TrackingSettingsError::NotPositive {
+                    return Err(TrackingSettingsError::NotADistance {
                         setting: "surface_settled",
                         value: f64::from(d),
                     });
@@ -662,7 +670,13 @@ mod tests {
                 .surface_settled,
             Some(0.15)
         );
-        assert!(own.with_overrides(&settled(-1.0), 2).is_err());
+        assert!(matches!(
+            own.with_overrides(&settled(-1.0), 2),
+            Err(TrackingSettingsError::NotADistance {
+                setting: "surface_settled",
+                ..
+            })
+        ));
     }
 
     #[test]

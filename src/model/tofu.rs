@@ -381,8 +381,8 @@ impl Tofu {
     /// levels from there down are refined, the rest only upsampled; no
     /// global stage. The finest level's surface steps start from `previous`
     /// moved as the refined level moved (the last set's finished surface,
-    /// carried along), with the tracked passes, sweep rounds and settling distance of
-    /// `settings`. The coarsest level is read off the refined one. Needs
+    /// carried along), with the tracked passes, sweep rounds and settling
+    /// distance of `settings`. The coarsest level is read off the refined one. Needs
     /// nested levels ([`MeshHierarchy::restriction`]).
     pub fn track(
         &self,
