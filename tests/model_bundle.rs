@@ -294,6 +294,7 @@ fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
             full_at: 0.8,
         }),
         resweep_rounds: 1,
+        point_weight: 1.0,
     });
     let refused = |bundle: &ModelBundle, name: &str| -> Result<String> {
         let path = dir.path().join(name);
@@ -419,6 +420,8 @@ fn configure_sets_the_frame_by_frame_stages_and_refuses_levels_the_bundle_lacks(
         "2",
         "--sweep-rounds",
         "3",
+        "--surface-fit-point-weight",
+        "0.5",
     ])?;
     assert!(
         done.status.success(),
@@ -429,7 +432,12 @@ fn configure_sets_the_frame_by_frame_stages_and_refuses_levels_the_bundle_lacks(
     assert_eq!(config.local_levels, Some(0));
     assert_eq!(config.global_rotations, 2);
     assert_eq!(config.surface_sweep.map(|s| s.rounds), Some(3));
-    for refused in [["--local-levels", "3"], ["--sweep-rounds", "0"]] {
+    assert_eq!(config.surface_fit.map(|f| f.point_weight), Some(0.5));
+    for refused in [
+        ["--local-levels", "3"],
+        ["--sweep-rounds", "0"],
+        ["--surface-fit-point-weight", "0"],
+    ] {
         let done = configure(&refused)?;
         let error = String::from_utf8_lossy(&done.stderr);
         assert!(!done.status.success(), "{refused:?} accepted");

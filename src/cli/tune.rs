@@ -381,6 +381,11 @@ pub struct ConfigureArgs {
     /// have `--tracking-rounds`).
     #[arg(long)]
     sweep_rounds: Option<usize>,
+    /// What one swept point counts for in the surface fit against its
+    /// prior (1: an independent measurement with the prior's noise; the
+    /// sweep's neighbouring points share their errors).
+    #[arg(long)]
+    surface_fit_point_weight: Option<f32>,
     /// From the second pass on, scale each set's sweep minimum depths so
     /// that their median reads as this before the fit and the detail weigh
     /// them (the shipped ramps were chosen where it is 0.58).
@@ -467,6 +472,19 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
     if let Some(mm) = args.surface_settled_mm {
         config.surface_settled = (mm / 1000.0 / config.metres_per_unit) as f32;
     }
+    if let Some(weight) = args.surface_fit_point_weight {
+        anyhow::ensure!(
+            weight.is_finite() && weight > 0.0,
+            "--surface-fit-point-weight {weight}: a point counts for a positive weight"
+        );
+        let fit = config.surface_fit.as_mut().with_context(|| {
+            format!(
+                "--surface-fit-point-weight: {} has no surface fit",
+                args.model.model.display()
+            )
+        })?;
+        fit.point_weight = weight;
+    }
     if let Some(median) = args.relative_depths {
         config.relative_depths = Some(median);
     }
@@ -529,8 +547,16 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
         Some(levels) => format!("{levels} local level(s) refined"),
         None => "every local level refined".to_owned(),
     };
+    let fit = match (&config.surface_fit, &bundle.surface_prior) {
+        (Some(fit), Some(prior)) => format!(
+            " (σ {:.2} mm along the normal, a point counting {})",
+            mm(prior.noise_variance.sqrt()),
+            fit.point_weight
+        ),
+        _ => String::new(),
+    };
     println!(
-        "wrote {}: {views}; {} global grid(s), {local}; up to {} pass(es) of the surface sweep ({} rounds) and fit, the last once one moves the mesh less than {:.2} mm{depths}{detail}; tracking {:?}",
+        "wrote {}: {views}; {} global grid(s), {local}; up to {} pass(es) of the surface sweep ({} rounds) and fit{fit}, the last once one moves the mesh less than {:.2} mm{depths}{detail}; tracking {:?}",
         args.out.display(),
         config.global_rotations,
         config.surface_passes,

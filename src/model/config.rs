@@ -425,6 +425,13 @@ pub struct SurfaceFit {
     pub depth_weighting: Option<DepthWeighting>,
     /// Rounds of the bundle's sweep after the fit (0 = none).
     pub resweep_rounds: usize,
+    /// What one swept point counts for against the prior (1 = one
+    /// independent measurement with the prior's noise). The sweep's
+    /// errors are shared by neighbouring points (pooled profiles, patches
+    /// that overlap), so its points carry fewer independent measurements
+    /// than there are points.
+    #[serde(default = "unit_weight")]
+    pub point_weight: f32,
 }
 
 /// A swept point's weight in the fit by the [`minimum_depth`] of its cost
@@ -444,6 +451,10 @@ pub struct DepthWeighting {
 
 fn default_iterations() -> usize {
     8
+}
+
+fn unit_weight() -> f32 {
+    1.0
 }
 
 /// When to track and when to reconstruct in full.

@@ -225,6 +225,7 @@ fn candidates(
                             iterations,
                             depth_weighting,
                             resweep_rounds: 0,
+                            point_weight: 1.0,
                         };
                         fit.check()
                             .map_err(|e| anyhow::anyhow!("surface fit settings: {e}"))?;

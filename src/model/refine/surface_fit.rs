@@ -83,6 +83,13 @@ impl SurfaceFit {
         {
             return Err(out_of_range("outlier_sigmas", f64::from(h), "positive"));
         }
+        if !(self.point_weight.is_finite() && self.point_weight > 0.0) {
+            return Err(out_of_range(
+                "point_weight",
+                f64::from(self.point_weight),
+                "positive",
+            ));
+        }
         self.depth_weighting
             .as_ref()
             .map_or(Ok(()), DepthWeighting::check)
@@ -250,8 +257,31 @@ impl FinestFit {
                 iteration = iteration.max(trim_from);
             }
         }
-        tracing::debug!(steps, tries, "surface fit");
+        tracing::debug!(
+            steps,
+            tries,
+            off_surface = self.median_off_surface(&state, points, weights),
+            "surface fit"
+        );
         state.world
+    }
+
+    /// The median distance along the normal of the points that count off
+    /// the fitted surface: how noisy the swept surface was (logged).
+    fn median_off_surface(&self, state: &FitState, points: &[Point3<f32>], weights: &[f32]) -> f64 {
+        let mut offs: Vec<f64> = points
+            .iter()
+            .zip(&state.matches)
+            .zip(weights)
+            .filter(|(_, w)| **w > 0.0)
+            .filter_map(|((p, found), _)| found.as_ref().map(|f| (p, f)))
+            .map(|(p, found)| {
+                let normal = self.surface.face_normal(found.face, &state.world);
+                normal.dot(&(p - found.position)).abs() as f64
+            })
+            .collect();
+        offs.sort_by(f64::total_cmp);
+        offs.get(offs.len() / 2).copied().unwrap_or(0.0)
     }
 
     /// Where [`FinestFit::fit_level`] starts. Where every prior vertex has
@@ -302,7 +332,8 @@ impl FinestFit {
                 let sigmas = normal.dot(&(p - found.position)).abs() as f64 / normal_sigma;
                 weight * robust_cost(sigmas, self.settings.outlier_sigmas, trimming)
             })
-            .sum();
+            .sum::<f64>()
+            * f64::from(self.settings.point_weight);
         let shape: f64 = state
             .coefficients
             .iter()
@@ -348,7 +379,7 @@ impl FinestFit {
                     .face_normal(found.face, &state.world)
                     .cast::<f64>();
                 let off_surface = normal.dot(&(p - found.position).cast::<f64>());
-                let trust = weight as f64
+                let trust = f64::from(weight * self.settings.point_weight)
                     * robust_weight(
                         off_surface.abs() / normal_sigma,
                         self.settings.outlier_sigmas,
@@ -614,6 +645,7 @@ mod tests {
                 iterations: 30,
                 depth_weighting: None,
                 resweep_rounds: 0,
+                point_weight: 1.0,
             },
             prior: ShapePrior::from_shapes(&bowls(), 1, 0.01),
             rows: Vec::new(),
@@ -687,6 +719,33 @@ mod tests {
     }
 
     #[test]
+    fn a_lighter_point_weight_is_the_same_points_with_more_noise() {
+        let (truth, observed, starts) = slid_bowl();
+        let alike = vec![1.0; starts.len()];
+        let weighted = |point_weight: f32| {
+            let mut fit = bowl_fit(None);
+            fit.settings.point_weight = point_weight;
+            fit.fit_level(&observed, &starts, &alike)
+        };
+        let mut noisier = bowl_fit(None);
+        noisier.prior.noise_variance *= 2.0;
+        let noisier = noisier.fit_level(&observed, &starts, &alike);
+        let half = weighted(0.5);
+        assert!(worst(&half, &noisier) < 1e-4, "{}", worst(&half, &noisier));
+        // Nearly weightless points leave the prior's shape, posed on them.
+        assert!(worst(&weighted(1.0), &truth) < 0.01);
+        assert!(worst(&weighted(1e-6), &truth) > 0.1);
+        let mut zero = bowl_fit(None).settings;
+        zero.point_weight = 0.0;
+        assert!(
+            zero.check()
+                .unwrap_err()
+                .to_string()
+                .contains("point_weight")
+        );
+    }
+
+    #[test]
     fn depth_weights_ramp_from_zero_to_one() {
         let ramp = DepthWeighting {
             zero_at: 0.5,
@@ -705,6 +764,7 @@ mod tests {
                 full_at: 0.5,
             }),
             resweep_rounds: 0,
+            point_weight: 1.0,
         };
         let error = backwards.check().unwrap_err();
         assert!(
