@@ -180,3 +180,47 @@ fn a_rig_with_lens_distortion_reconstructs_like_its_pinhole_twin() {
     eprintln!("distorted rig vs pinhole twin: median {median:.3} mm apart");
     assert!(median < 1.1, "meshes {median:.3} mm apart");
 }
+
+/// Frame by frame, several sets reconstructed at once (each on one compute
+/// thread) reach the sinks in capture order with the meshes of one set at
+/// a time; tracking, which starts each set from the one before, refuses
+/// more than one.
+#[test]
+fn parallel_sets_reach_the_sinks_in_order_with_the_same_meshes() {
+    let recording = sample();
+    let bundle = shipped_model();
+    let meshes = |parallel_sets: usize| {
+        let (sender, receiver) = crossbeam_channel::unbounded();
+        let settings = ReplaySettings {
+            max_sets: Some(4),
+            parallel_sets,
+            sinks: SinkSettings {
+                meshes: Some(sender),
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let summary = replay(&recording, &bundle, &settings, &|_| {}).expect("replay");
+        assert_eq!(summary.sets_reconstructed, 4, "{:?}", summary.failed);
+        drop(settings);
+        receiver
+            .iter()
+            .map(|mesh| (mesh.index, mesh.vertices))
+            .collect::<Vec<_>>()
+    };
+    let one_at_a_time = meshes(1);
+    let indices: Vec<u64> = one_at_a_time.iter().map(|(index, _)| *index).collect();
+    assert_eq!(indices, [0, 1, 2, 3]);
+    assert_eq!(meshes(3), one_at_a_time);
+
+    let tracking = ReplaySettings {
+        max_sets: Some(1),
+        parallel_sets: 2,
+        tracking: Some(Default::default()),
+        ..Default::default()
+    };
+    let error = replay(&recording, &bundle, &tracking, &|_| {})
+        .expect_err("two parallel sets cannot track")
+        .to_string();
+    assert!(error.contains("cannot track"), "{error}");
+}

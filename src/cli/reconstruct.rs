@@ -29,6 +29,9 @@ pub struct ReplayArgs {
     /// Frame sets buffered between stages.
     #[arg(long, default_value_t = 2)]
     queue: usize,
+    /// Frame sets reconstructed at once, each on one compute thread [default: one per core frame by frame, 1 with --tracking].
+    #[arg(long)]
+    parallel_sets: Option<usize>,
     #[command(flatten)]
     sinks: SinkArgs,
 }
@@ -153,6 +156,7 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         tracking,
         device: args.reconstruction.device,
         probe: Default::default(),
+        parallel_sets: args.parallel_sets.unwrap_or(0),
     };
     let expected = recording.image_counts().into_iter().max().unwrap_or(0);
     let expected = args.max_sets.map_or(expected, |m| m.min(expected));

@@ -3,7 +3,10 @@
 //! the synchronizer (and the ground-truth join when the source has truth),
 //! then a hand-over to the prepare stage, the model and the sinks, each on
 //! its own thread over bounded channels. Decode of set t+1 overlaps the
-//! model on t; a slow sink back-pressures the model.
+//! model on t; a slow sink back-pressures the model. Frame by frame, the
+//! model may work on several sets at once, each on one compute thread (the
+//! cores' work splits more evenly by sets than within one), and the sets
+//! reach the sinks in order all the same.
 //!
 //! The hand-over is the program's policy: replay hands every set on in
 //! order (the source waits for the model), live keeps only the newest set
@@ -18,7 +21,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use crossbeam_channel::{RecvTimeoutError, Sender, bounded};
+use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, bounded};
 use nalgebra::Point3;
 use serde::Serialize;
 
@@ -38,6 +41,7 @@ use crate::model::device::ComputeDevice;
 use crate::recording::{ChunkCompression, ImageFormat};
 use crate::rig::Rig;
 use crate::sync::{SkippedSet, SyncConfig, SyncEvent, SyncReport, Synchronizer};
+use crate::tracking::Tracker;
 use crate::transport::ipc::{HeaderProblem, Rejection};
 use crate::viz::RerunNotes;
 
@@ -113,6 +117,24 @@ pub struct DriveSettings {
     pub device: ComputeDevice,
     /// What an evaluation changes about each set's reconstruction.
     pub probe: Probe,
+    /// Frame sets reconstructed at once, each on one compute thread (0: one
+    /// per core frame by frame, one when tracking; more than one cannot
+    /// track, since a tracked set starts from the one before).
+    pub parallel_sets: usize,
+}
+
+impl DriveSettings {
+    /// How many sets the model works on at once ([`DriveSettings::parallel_sets`]).
+    fn set_workers(&self) -> Result<usize> {
+        match (self.parallel_sets, self.tracking.is_some()) {
+            (0, true) => Ok(1),
+            (0, false) => Ok(std::thread::available_parallelism().map_or(1, |n| n.get())),
+            (n, true) if n > 1 => anyhow::bail!(
+                "{n} parallel sets cannot track: a tracked set starts from the one before (give 1, or reconstruct frame by frame)"
+            ),
+            (n, _) => Ok(n),
+        }
+    }
 }
 
 /// Counters and memory at one moment of a run.
@@ -215,25 +237,80 @@ pub fn drive<S: FrameSource>(
 ) -> Result<Driven<S::End>> {
     let preparation = Preparation::new(rig, bundle, settings.sinks.keep());
     let device = settings.device.open()?;
-    let mut reconstructor =
-        Reconstructor::new(bundle, &preparation.rig, settings.tracking, &device)?
-            .keep_stages(settings.sinks.meshes.is_some())
-            .probed(settings.probe, bundle)?;
+    let reconstructor = Reconstructor::new(bundle, &preparation.rig, settings.tracking, &device)?
+        .keep_stages(settings.sinks.meshes.is_some())
+        .probed(settings.probe, bundle)?;
+    let workers = settings.set_workers()?;
+    // One set at a time runs on every compute thread; several at once run
+    // on one thread each.
+    let worker_computes = match workers {
+        1 => Vec::new(),
+        n => (0..n)
+            .map(|_| Compute::new(settings.capture_first, Some(1)))
+            .collect::<Result<Vec<_>>>()?,
+    };
+    let mut tracker = reconstructor.tracker();
     let mut sinks = Sinks::open(&settings.sinks, &preparation.rig, bundle)?;
     let notes = sinks.notes();
     let queue = settings.queue.max(1);
     let slot = LatestSlot::<Emitted>::default();
     let (to_prepare, from_source) = bounded::<Emitted>(queue);
-    let (to_model, from_prepare) = bounded::<Stage<Prepared>>(queue);
+    let (to_model, from_prepare) = bounded::<(u64, Stage<Prepared>)>(queue.max(workers));
+    let (to_order, from_workers) = bounded::<(u64, Stage<Reconstructed>)>(queue.max(workers));
     let (to_sinks, from_model) = bounded::<Stage<Reconstructed>>(queue);
     let (to_recorder, from_receiver) =
         bounded::<Frame>(settings.record.as_ref().map_or(1, |(_, q)| (*q).max(1)));
     let shared = Shared::default();
     let started = Instant::now();
-    let compute = Compute::new(settings.capture_first)?;
+    let compute = Compute::new(settings.capture_first, None)?;
     let (preparation, slot, shared, compute) = (&preparation, &slot, &shared, &compute);
+    let reconstructor = &reconstructor;
     let observer = settings.observer.as_deref();
 
+    // Each model thread's loop: every set it takes, in its own order.
+    let reconstruct_each =
+        |compute: &Compute,
+         mut tracker: Option<Tracker>,
+         inbox: Receiver<(u64, Stage<Prepared>)>,
+         outbox: Sender<(u64, Stage<Reconstructed>)>| {
+            if settings.capture_first {
+                lower_this_threads_priority();
+            }
+            let span = tracing::info_span!("reconstruct");
+            for (place, stage) in inbox {
+                let out = match stage {
+                    Stage::Failed(failed) => Stage::Failed(failed),
+                    Stage::Item(prepared) if shared.sinks_failed.load(Ordering::Relaxed) => {
+                        Stage::Failed(FailedSet {
+                            index: prepared.index,
+                            reference_ns: prepared.reference_ns,
+                            reason: SetFailure::Sink("a sink had failed before it".into()),
+                        })
+                    }
+                    Stage::Item(prepared) if interrupt::requested() => Stage::Failed(FailedSet {
+                        index: prepared.index,
+                        reference_ns: prepared.reference_ns,
+                        reason: SetFailure::Interrupted,
+                    }),
+                    Stage::Item(prepared) => {
+                        let index = prepared.index;
+                        let done = span.in_scope(|| {
+                            tracing::debug_span!("set", index).in_scope(|| {
+                                compute
+                                    .run(|| reconstructor.reconstruct(prepared, tracker.as_mut()))
+                            })
+                        });
+                        match done {
+                            Ok(done) => Stage::Item(done),
+                            Err(failed) => Stage::Failed(failed),
+                        }
+                    }
+                };
+                if outbox.send((place, out)).is_err() {
+                    break; // the sinks failed; their error is reported below
+                }
+            }
+        };
     std::thread::scope(|scope| {
         let recording = settings.record.as_ref().map(|(path, _)| {
             scope.spawn(move || {
@@ -266,14 +343,17 @@ pub fn drive<S: FrameSource>(
                     },
                 }
             };
+            // The order sets leave in, restored after the model.
+            let mut sequence = 0u64..;
             while let Some(((set, truth), emitted)) = next() {
+                let place = sequence.next().expect("unbounded");
                 if interrupt::requested() {
                     let stage = Stage::Failed(FailedSet {
                         index: set.index,
                         reference_ns: set.reference_ns,
                         reason: SetFailure::Interrupted,
                     });
-                    if to_model.send(stage).is_err() {
+                    if to_model.send((place, stage)).is_err() {
                         break;
                     }
                     continue;
@@ -287,47 +367,38 @@ pub fn drive<S: FrameSource>(
                     Ok(prepared) => Stage::Item(prepared),
                     Err(failed) => Stage::Failed(failed),
                 };
-                if to_model.send(stage).is_err() {
+                if to_model.send((place, stage)).is_err() {
                     break;
                 }
             }
             shared.downstream_gone.store(true, Ordering::Relaxed);
             slot.close();
         });
-        let modelling = scope.spawn(move || {
-            if settings.capture_first {
-                lower_this_threads_priority();
+        let modelling: Vec<_> = match worker_computes.is_empty() {
+            true => {
+                let (tracker, inbox, outbox) =
+                    (tracker.take(), from_prepare.clone(), to_order.clone());
+                vec![scope.spawn(move || reconstruct_each(compute, tracker, inbox, outbox))]
             }
-            let span = tracing::info_span!("reconstruct");
-            for stage in from_prepare {
-                let out = match stage {
-                    Stage::Failed(failed) => Stage::Failed(failed),
-                    Stage::Item(prepared) if shared.sinks_failed.load(Ordering::Relaxed) => {
-                        Stage::Failed(FailedSet {
-                            index: prepared.index,
-                            reference_ns: prepared.reference_ns,
-                            reason: SetFailure::Sink("a sink had failed before it".into()),
-                        })
+            false => worker_computes
+                .iter()
+                .map(|own| {
+                    let (inbox, outbox) = (from_prepare.clone(), to_order.clone());
+                    scope.spawn(move || reconstruct_each(own, None, inbox, outbox))
+                })
+                .collect(),
+        };
+        drop((from_prepare, to_order));
+        let ordering = scope.spawn(move || {
+            let mut waiting = BTreeMap::new();
+            let mut next = 0u64;
+            for (place, stage) in from_workers {
+                waiting.insert(place, stage);
+                while let Some(stage) = waiting.remove(&next) {
+                    if to_sinks.send(stage).is_err() {
+                        return;
                     }
-                    Stage::Item(prepared) if interrupt::requested() => Stage::Failed(FailedSet {
-                        index: prepared.index,
-                        reference_ns: prepared.reference_ns,
-                        reason: SetFailure::Interrupted,
-                    }),
-                    Stage::Item(prepared) => {
-                        let index = prepared.index;
-                        let done = span.in_scope(|| {
-                            tracing::debug_span!("set", index)
-                                .in_scope(|| compute.run(|| reconstructor.reconstruct(prepared)))
-                        });
-                        match done {
-                            Ok(done) => Stage::Item(done),
-                            Err(failed) => Stage::Failed(failed),
-                        }
-                    }
-                };
-                if to_sinks.send(out).is_err() {
-                    break; // the sinks failed; their error is reported below
+                    next += 1;
                 }
             }
         });
@@ -471,7 +542,10 @@ pub fn drive<S: FrameSource>(
             .map(|writer| writer.join().expect("the writer thread does not panic"))
             .transpose();
         preparing.join().expect("the prepare thread does not panic");
-        modelling.join().expect("the model thread does not panic");
+        for worker in modelling {
+            worker.join().expect("the model threads do not panic");
+        }
+        ordering.join().expect("the ordering thread does not panic");
         let sunk = sinking.join().expect("the sink thread does not panic");
         let end = end?;
         let recorded = recorded?;
@@ -505,29 +579,31 @@ pub fn drive<S: FrameSource>(
 const COMPUTE_NICENESS: i32 = 10;
 
 /// Where the parallel work of prepare and reconstruct runs: rayon's global
-/// pool, or with `capture_first` a pool as large whose threads run at a
-/// lower priority.
+/// pool, or a pool of its own: of `threads` threads (as many as the global
+/// one by default), at a lower priority with `capture_first`.
 enum Compute {
     Global,
-    Background(rayon::ThreadPool),
+    Own(rayon::ThreadPool),
 }
 
 impl Compute {
-    fn new(capture_first: bool) -> Result<Compute> {
-        if !capture_first {
+    fn new(capture_first: bool, threads: Option<usize>) -> Result<Compute> {
+        if !capture_first && threads.is_none() {
             return Ok(Compute::Global);
         }
-        let pool = rayon::ThreadPoolBuilder::new()
+        let mut pool = rayon::ThreadPoolBuilder::new()
             .thread_name(|i| format!("compute-{i}"))
-            .start_handler(|_| lower_this_threads_priority())
-            .build()?;
-        Ok(Compute::Background(pool))
+            .num_threads(threads.unwrap_or(0));
+        if capture_first {
+            pool = pool.start_handler(|_| lower_this_threads_priority());
+        }
+        Ok(Compute::Own(pool.build()?))
     }
 
     fn run<T: Send>(&self, work: impl FnOnce() -> T + Send) -> T {
         match self {
             Compute::Global => work(),
-            Compute::Background(pool) => pool.install(work),
+            Compute::Own(pool) => pool.install(work),
         }
     }
 }

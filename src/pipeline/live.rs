@@ -210,6 +210,8 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
         observer: None,
         device: settings.device,
         probe: Default::default(),
+        // Live, the newest set at the lowest latency: one at a time.
+        parallel_sets: 1,
     };
     let mut source = RigSource::open(rig, &settings.transport, &settings.stop)?;
     let control = match &settings.control {

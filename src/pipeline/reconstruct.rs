@@ -1,5 +1,5 @@
-//! Reconstruct: the model (and the tracker when tracking) turning prepared
-//! sets into meshes in metres, one after the other. The view that disagrees
+//! Reconstruct: the model turning prepared sets into meshes in metres, set
+//! by set, or through a tracker that carries each set into the next. The view that disagrees
 //! most with the others on the reconstructed surface is left out and the
 //! set reconstructed again without it, until none disagrees.
 
@@ -62,13 +62,15 @@ pub struct Probe {
 /// input units (an 8-bit step is about 0.017 of them after normalisation).
 pub const PERTURBATION: f32 = 1.5e-5;
 
-/// The model, and the tracker when tracking: turns prepared sets into
-/// meshes, one after the other.
+/// The model: turns prepared sets into meshes. Frame by frame it holds no
+/// state between sets, so several threads may share it; tracking, the
+/// sets go through one [`Tracker`] ([`Reconstructor::tracker`]), in order.
 pub struct Reconstructor {
     tofu: Tofu,
     /// Where the model runs; each set's inputs are uploaded there once.
     device: Device,
-    tracker: Option<Tracker>,
+    /// How to track, when tracking.
+    tracking: Option<TrackingSettings>,
     metres_per_unit: f32,
     /// Rig camera names, for the views left out.
     camera_names: Vec<String>,
@@ -95,7 +97,7 @@ impl Reconstructor {
         Ok(Reconstructor {
             tofu: Tofu::for_rig(bundle, rig, device)?,
             device: device.clone(),
-            tracker: tracking.map(Tracker::new),
+            tracking,
             metres_per_unit: bundle.config.metres_per_unit as f32,
             camera_names: rig.cameras.iter().map(|c| c.name.clone()).collect(),
             min_views: rig.min_views.max(2),
@@ -121,7 +123,7 @@ impl Reconstructor {
     /// set without ground truth fails. Needs the finest level's template
     /// indices (`bundle`'s hierarchy) and no tracking.
     pub fn start_at_truth(mut self, bundle: &ModelBundle) -> Result<Reconstructor> {
-        if self.tracker.is_some() {
+        if self.tracking.is_some() {
             anyhow::bail!(
                 "a start at the true mesh replaces the networks' start of every set: it cannot track"
             );
@@ -139,8 +141,19 @@ impl Reconstructor {
         self
     }
 
-    /// Reconstructs one prepared set: every level in metres.
-    pub fn reconstruct(&mut self, mut prepared: Prepared) -> Result<Reconstructed, FailedSet> {
+    /// The state a tracking run carries from set to set (none frame by
+    /// frame).
+    pub fn tracker(&self) -> Option<Tracker> {
+        self.tracking.map(Tracker::new)
+    }
+
+    /// Reconstructs one prepared set: every level in metres; through
+    /// `tracker` when tracking (sets in capture order).
+    pub fn reconstruct(
+        &self,
+        mut prepared: Prepared,
+        mut tracker: Option<&mut Tracker>,
+    ) -> Result<Reconstructed, FailedSet> {
         let started = Instant::now();
         let fail = |prepared: &Prepared, reason| FailedSet {
             index: prepared.index,
@@ -155,7 +168,7 @@ impl Reconstructor {
                 .map_err(|e| fail(&prepared, SetFailure::NetworkInput(e.to_string())))?;
         }
         let (mut reconstruction, mut mode) = self
-            .run(&prepared)
+            .run(&prepared, tracker.as_deref_mut())
             .map_err(|e| fail(&prepared, SetFailure::Reconstruction(e.to_string())))?;
         while let Some(worst) = self
             .most_disagreeing_view(&prepared, &reconstruction)
@@ -166,7 +179,7 @@ impl Reconstructor {
             reconstruction = self
                 .full(&prepared)
                 .map_err(|e| fail(&prepared, SetFailure::Reconstruction(e.to_string())))?;
-            if let (Some(tracker), Some(was)) = (self.tracker.as_mut(), mode) {
+            if let (Some(tracker), Some(was)) = (tracker.as_deref_mut(), mode) {
                 mode = Some(tracker.replace_last(&reconstruction, was));
             }
         }
@@ -196,9 +209,13 @@ impl Reconstructor {
 
     /// The model's reconstruction of a set, through the tracker when
     /// tracking.
-    fn run(&mut self, prepared: &Prepared) -> Result<(Reconstruction, Option<FrameMode>)> {
+    fn run(
+        &self,
+        prepared: &Prepared,
+        tracker: Option<&mut Tracker>,
+    ) -> Result<(Reconstruction, Option<FrameMode>)> {
         let (inputs, projections) = (&prepared.inputs, &prepared.projections);
-        Ok(match self.tracker.as_mut() {
+        Ok(match tracker {
             Some(tracker) => {
                 let capture_s = prepared.reference_ns as f64 * 1e-9;
                 let (r, mode) = tracker.reconstruct(&self.tofu, inputs, projections, capture_s)?;
@@ -215,7 +232,7 @@ impl Reconstructor {
     fn full(&self, prepared: &Prepared) -> Result<Reconstruction> {
         let (inputs, projections) = (&prepared.inputs, &prepared.projections);
         let Some(ids) = &self.truth_start else {
-            return Ok(match self.tracker {
+            return Ok(match self.tracking {
                 Some(_) => self.tofu.reconstruct_every_level(inputs, projections)?,
                 None => self.tofu.reconstruct(inputs, projections)?,
             });

@@ -41,6 +41,9 @@ pub struct ReplaySettings {
     pub device: ComputeDevice,
     /// What an evaluation changes about each set's reconstruction.
     pub probe: Probe,
+    /// Frame sets reconstructed at once ([`DriveSettings::parallel_sets`];
+    /// 0: one per core frame by frame).
+    pub parallel_sets: usize,
 }
 
 /// Everything a replay did, machine-readable.
@@ -166,6 +169,7 @@ pub fn replay(
         observer: None,
         device: settings.device,
         probe: settings.probe,
+        parallel_sets: settings.parallel_sets,
     };
     let mut source = RecordingSource::new(recording, settings.range);
     let driven = drive(
