@@ -29,9 +29,6 @@ pub struct ReplayArgs {
     /// Frame sets buffered between stages.
     #[arg(long, default_value_t = 2)]
     queue: usize,
-    /// Frame sets reconstructed at once, each on one compute thread [default: one per core frame by frame, 1 with --tracking].
-    #[arg(long)]
-    parallel_sets: Option<usize>,
     #[command(flatten)]
     sinks: SinkArgs,
 }
@@ -156,7 +153,7 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         tracking,
         device: args.reconstruction.device,
         probe: Default::default(),
-        parallel_sets: args.parallel_sets.unwrap_or(0),
+        parallel_sets: args.reconstruction.parallel_sets.unwrap_or(0),
     };
     let expected = recording.image_counts().into_iter().max().unwrap_or(0);
     let expected = args.max_sets.map_or(expected, |m| m.min(expected));
@@ -273,6 +270,7 @@ pub fn live(args: LiveArgs) -> anyhow::Result<()> {
         record: args.record.clone(),
         sample_every,
         device: args.reconstruction.device,
+        parallel_sets: args.reconstruction.parallel_sets.unwrap_or(1),
         ..LiveSettings::default()
     };
     eprintln!(

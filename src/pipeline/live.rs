@@ -57,6 +57,9 @@ pub struct LiveSettings {
     pub control: Option<ControlSettings>,
     /// Where the model runs.
     pub device: ComputeDevice,
+    /// Frame sets reconstructed at once, each on one compute thread: more
+    /// sets reconstructed, each later ([`DriveSettings::parallel_sets`]).
+    pub parallel_sets: usize,
 }
 
 impl Default for LiveSettings {
@@ -72,6 +75,7 @@ impl Default for LiveSettings {
             sample_every: Duration::from_secs(10),
             control: None,
             device: ComputeDevice::Cpu,
+            parallel_sets: 1,
         }
     }
 }
@@ -210,8 +214,7 @@ pub fn run_live(rig: &Rig, bundle: &ModelBundle, settings: &LiveSettings) -> Res
         observer: None,
         device: settings.device,
         probe: Default::default(),
-        // Live, the newest set at the lowest latency: one at a time.
-        parallel_sets: 1,
+        parallel_sets: settings.parallel_sets,
     };
     let mut source = RigSource::open(rig, &settings.transport, &settings.stop)?;
     let control = match &settings.control {
