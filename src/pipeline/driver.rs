@@ -118,7 +118,7 @@ pub struct DriveSettings {
     /// What an evaluation changes about each set's reconstruction.
     pub probe: Probe,
     /// Frame sets reconstructed at once, each on one compute thread (0: one
-    /// per core frame by frame, one when tracking; more than one cannot
+    /// per core frame by frame on the CPU, else one; more than one cannot
     /// track, since a tracked set starts from the one before).
     pub parallel_sets: usize,
 }
@@ -126,9 +126,10 @@ pub struct DriveSettings {
 impl DriveSettings {
     /// How many sets the model works on at once ([`DriveSettings::parallel_sets`]).
     fn set_workers(&self) -> Result<usize> {
+        let on_cpu = self.device == ComputeDevice::Cpu;
         match (self.parallel_sets, self.tracking.is_some()) {
-            (0, true) => Ok(1),
-            (0, false) => Ok(std::thread::available_parallelism().map_or(1, |n| n.get())),
+            (0, false) if on_cpu => Ok(std::thread::available_parallelism().map_or(1, |n| n.get())),
+            (0, _) => Ok(1),
             (n, true) if n > 1 => anyhow::bail!(
                 "{n} parallel sets cannot track: a tracked set starts from the one before (give 1, or reconstruct frame by frame)"
             ),

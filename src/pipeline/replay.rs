@@ -42,7 +42,7 @@ pub struct ReplaySettings {
     /// What an evaluation changes about each set's reconstruction.
     pub probe: Probe,
     /// Frame sets reconstructed at once ([`DriveSettings::parallel_sets`];
-    /// 0: one per core frame by frame).
+    /// 0: one per core frame by frame on the CPU).
     pub parallel_sets: usize,
 }
 
