@@ -455,18 +455,18 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
     if args.all_local_levels {
         bundle.config.local_levels = None;
     }
+    let lacks =
+        |flag: &str, stage: &str| format!("{flag}: {} has no {stage}", args.model.model.display());
     let config = &mut bundle.config;
     if let Some(passes) = args.surface_passes {
         config.surface_passes = passes;
     }
     if let Some(rounds) = args.sweep_rounds {
         anyhow::ensure!(rounds > 0, "--sweep-rounds: a sweep runs at least 1 round");
-        let sweep = config.surface_sweep.as_mut().with_context(|| {
-            format!(
-                "--sweep-rounds: {} has no surface sweep",
-                args.model.model.display()
-            )
-        })?;
+        let sweep = config
+            .surface_sweep
+            .as_mut()
+            .with_context(|| lacks("--sweep-rounds", "surface sweep"))?;
         sweep.rounds = rounds;
     }
     if let Some(mm) = args.surface_settled_mm {
@@ -477,12 +477,10 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
             weight.is_finite() && weight > 0.0,
             "--surface-fit-point-weight {weight}: a point counts for a positive weight"
         );
-        let fit = config.surface_fit.as_mut().with_context(|| {
-            format!(
-                "--surface-fit-point-weight: {} has no surface fit",
-                args.model.model.display()
-            )
-        })?;
+        let fit = config
+            .surface_fit
+            .as_mut()
+            .with_context(|| lacks("--surface-fit-point-weight", "surface fit"))?;
         fit.point_weight = weight;
     }
     if let Some(median) = args.relative_depths {
