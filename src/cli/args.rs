@@ -180,7 +180,7 @@ pub struct ReconstructionArgs {
     /// Where the model runs: cpu, or cuda / cuda:N in a build with `--features cuda` (docs/gpu.md).
     #[arg(long, default_value = "cpu")]
     pub device: ComputeDevice,
-    /// Frame sets reconstructed at once, each on one compute thread: more sets per second, each later [default: one per core replaying frame by frame on the CPU; 1 live (the newest set soonest), with --tracking and on a GPU].
+    /// Frame sets reconstructed at once, each on one compute thread: more sets per second, each later (1: the newest live set soonest) [default: one per core frame by frame on the CPU; 1 with --tracking and on a GPU].
     #[arg(long)]
     pub parallel_sets: Option<usize>,
 }

@@ -270,7 +270,7 @@ pub fn live(args: LiveArgs) -> anyhow::Result<()> {
         record: args.record.clone(),
         sample_every,
         device: args.reconstruction.device,
-        parallel_sets: args.reconstruction.parallel_sets.unwrap_or(1),
+        parallel_sets: args.reconstruction.parallel_sets.unwrap_or(0),
         ..LiveSettings::default()
     };
     eprintln!(

@@ -11,7 +11,8 @@
 //! The hand-over is the program's policy: replay hands every set on in
 //! order (the source waits for the model), live keeps only the newest set
 //! ([`LatestSlot`]) so a model slower than the rig skips sets, counted,
-//! instead of falling behind. Every emitted set ends reconstructed, failed
+//! instead of falling behind, and takes it only when a model thread is free
+//! for it. Every emitted set ends reconstructed, failed
 //! (with its reason) or replaced (live), and every frame is counted by the
 //! synchronizer.
 
@@ -268,50 +269,64 @@ pub fn drive<S: FrameSource>(
     let reconstructor = &reconstructor;
     let observer = settings.observer.as_deref();
 
+    // Newest wins: a set leaves the slot only when a model thread is free
+    // for it (one token per free thread), so it is the newest set when its
+    // reconstruction starts, not one that waited a reconstruction behind
+    // another.
+    let newest = settings.handover == Handover::NewestWins;
+    let (to_free, free_threads) = bounded::<()>(workers);
+    if newest {
+        for _ in 0..workers {
+            to_free.send(()).expect("room for every thread");
+        }
+    }
     // Each model thread's loop: every set it takes, in its own order.
-    let reconstruct_each =
-        |compute: &Compute,
-         mut tracker: Option<Tracker>,
-         inbox: Receiver<(u64, Stage<Prepared>)>,
-         outbox: Sender<(u64, Stage<Reconstructed>)>| {
-            if settings.capture_first {
-                lower_this_threads_priority();
-            }
-            let span = tracing::info_span!("reconstruct");
-            for (place, stage) in inbox {
-                let out = match stage {
-                    Stage::Failed(failed) => Stage::Failed(failed),
-                    Stage::Item(prepared) if shared.sinks_failed.load(Ordering::Relaxed) => {
-                        Stage::Failed(FailedSet {
-                            index: prepared.index,
-                            reference_ns: prepared.reference_ns,
-                            reason: SetFailure::Sink("a sink had failed before it".into()),
-                        })
-                    }
-                    Stage::Item(prepared) if interrupt::requested() => Stage::Failed(FailedSet {
+    let reconstruct_each = |compute: &Compute,
+                            mut tracker: Option<Tracker>,
+                            inbox: Receiver<(u64, Stage<Prepared>)>,
+                            outbox: Sender<(u64, Stage<Reconstructed>)>,
+                            free: Option<Sender<()>>| {
+        if settings.capture_first {
+            lower_this_threads_priority();
+        }
+        let span = tracing::info_span!("reconstruct");
+        for (place, stage) in inbox {
+            let out = match stage {
+                Stage::Failed(failed) => Stage::Failed(failed),
+                Stage::Item(prepared) if shared.sinks_failed.load(Ordering::Relaxed) => {
+                    Stage::Failed(FailedSet {
                         index: prepared.index,
                         reference_ns: prepared.reference_ns,
-                        reason: SetFailure::Interrupted,
-                    }),
-                    Stage::Item(prepared) => {
-                        let index = prepared.index;
-                        let done = span.in_scope(|| {
-                            tracing::debug_span!("set", index).in_scope(|| {
-                                compute
-                                    .run(|| reconstructor.reconstruct(prepared, tracker.as_mut()))
-                            })
-                        });
-                        match done {
-                            Ok(done) => Stage::Item(done),
-                            Err(failed) => Stage::Failed(failed),
-                        }
-                    }
-                };
-                if outbox.send((place, out)).is_err() {
-                    break; // the sinks failed; their error is reported below
+                        reason: SetFailure::Sink("a sink had failed before it".into()),
+                    })
                 }
+                Stage::Item(prepared) if interrupt::requested() => Stage::Failed(FailedSet {
+                    index: prepared.index,
+                    reference_ns: prepared.reference_ns,
+                    reason: SetFailure::Interrupted,
+                }),
+                Stage::Item(prepared) => {
+                    let index = prepared.index;
+                    let done = span.in_scope(|| {
+                        tracing::debug_span!("set", index).in_scope(|| {
+                            compute.run(|| reconstructor.reconstruct(prepared, tracker.as_mut()))
+                        })
+                    });
+                    match done {
+                        Ok(done) => Stage::Item(done),
+                        Err(failed) => Stage::Failed(failed),
+                    }
+                }
+            };
+            if let Some(free) = &free {
+                // Never full: one token per set taken.
+                let _ = free.send(());
             }
-        };
+            if outbox.send((place, out)).is_err() {
+                break; // the sinks failed; their error is reported below
+            }
+        }
+    };
     std::thread::scope(|scope| {
         let recording = settings.record.as_ref().map(|(path, _)| {
             scope.spawn(move || {
@@ -325,7 +340,6 @@ pub fn drive<S: FrameSource>(
                 )
             })
         });
-        let newest = settings.handover == Handover::NewestWins;
         let inbox = (!newest).then_some(from_source);
         let preparing = scope.spawn(move || {
             if settings.capture_first {
@@ -335,13 +349,16 @@ pub fn drive<S: FrameSource>(
             let next = || -> Option<Emitted> {
                 match &inbox {
                     Some(receiver) => receiver.recv().ok(),
-                    None => loop {
-                        match slot.take(Duration::from_millis(100)) {
-                            Taken::Item(item) => break Some(item),
-                            Taken::Empty => continue,
-                            Taken::Closed => break None,
+                    None => {
+                        free_threads.recv().ok()?;
+                        loop {
+                            match slot.take(Duration::from_millis(100)) {
+                                Taken::Item(item) => break Some(item),
+                                Taken::Empty => continue,
+                                Taken::Closed => break None,
+                            }
                         }
-                    },
+                    }
                 }
             };
             // The order sets leave in, restored after the model.
@@ -375,21 +392,26 @@ pub fn drive<S: FrameSource>(
             shared.downstream_gone.store(true, Ordering::Relaxed);
             slot.close();
         });
+        let free = || newest.then(|| to_free.clone());
         let modelling: Vec<_> = match worker_computes.is_empty() {
             true => {
-                let (tracker, inbox, outbox) =
-                    (tracker.take(), from_prepare.clone(), to_order.clone());
-                vec![scope.spawn(move || reconstruct_each(compute, tracker, inbox, outbox))]
+                let (tracker, inbox, outbox, free) = (
+                    tracker.take(),
+                    from_prepare.clone(),
+                    to_order.clone(),
+                    free(),
+                );
+                vec![scope.spawn(move || reconstruct_each(compute, tracker, inbox, outbox, free))]
             }
             false => worker_computes
                 .iter()
                 .map(|own| {
-                    let (inbox, outbox) = (from_prepare.clone(), to_order.clone());
-                    scope.spawn(move || reconstruct_each(own, None, inbox, outbox))
+                    let (inbox, outbox, free) = (from_prepare.clone(), to_order.clone(), free());
+                    scope.spawn(move || reconstruct_each(own, None, inbox, outbox, free))
                 })
                 .collect(),
         };
-        drop((from_prepare, to_order));
+        drop((from_prepare, to_order, to_free));
         let ordering = scope.spawn(move || {
             let mut waiting = BTreeMap::new();
             let mut next = 0u64;

@@ -75,7 +75,7 @@ impl Default for LiveSettings {
             sample_every: Duration::from_secs(10),
             control: None,
             device: ComputeDevice::Cpu,
-            parallel_sets: 1,
+            parallel_sets: 0,
         }
     }
 }
