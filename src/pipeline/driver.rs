@@ -251,7 +251,7 @@ pub fn drive<S: FrameSource>(
             .map(|_| Compute::new(settings.capture_first, Some(1)))
             .collect::<Result<Vec<_>>>()?,
     };
-    let mut tracker = reconstructor.tracker();
+    let tracker = reconstructor.tracker();
     let mut sinks = Sinks::open(&settings.sinks, &preparation.rig, bundle)?;
     let notes = sinks.notes();
     let queue = settings.queue.max(1);
@@ -393,23 +393,17 @@ pub fn drive<S: FrameSource>(
             slot.close();
         });
         let free = || newest.then(|| to_free.clone());
-        let modelling: Vec<_> = match worker_computes.is_empty() {
-            true => {
-                let (tracker, inbox, outbox, free) = (
-                    tracker.take(),
-                    from_prepare.clone(),
-                    to_order.clone(),
-                    free(),
-                );
-                vec![scope.spawn(move || reconstruct_each(compute, tracker, inbox, outbox, free))]
-            }
-            false => worker_computes
+        let modelling: Vec<_> = if worker_computes.is_empty() {
+            let (inbox, outbox, free) = (from_prepare.clone(), to_order.clone(), free());
+            vec![scope.spawn(move || reconstruct_each(compute, tracker, inbox, outbox, free))]
+        } else {
+            worker_computes
                 .iter()
                 .map(|own| {
                     let (inbox, outbox, free) = (from_prepare.clone(), to_order.clone(), free());
                     scope.spawn(move || reconstruct_each(own, None, inbox, outbox, free))
                 })
-                .collect(),
+                .collect()
         };
         drop((from_prepare, to_order, to_free));
         let ordering = scope.spawn(move || {
