@@ -1,7 +1,8 @@
 //! Reconstruct: the model turning prepared sets into meshes in metres, set
-//! by set, or through a tracker that carries each set into the next. The view that disagrees
-//! most with the others on the reconstructed surface is left out and the
-//! set reconstructed again without it, until none disagrees.
+//! by set, or through a tracker that carries each set into the next. The
+//! view that disagrees most with the others on the reconstructed surface is
+//! left out and the set reconstructed again without it, until none
+//! disagrees.
 
 use std::time::Instant;
 
