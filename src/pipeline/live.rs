@@ -58,7 +58,8 @@ pub struct LiveSettings {
     /// Where the model runs.
     pub device: ComputeDevice,
     /// Frame sets reconstructed at once, each on one compute thread: more
-    /// sets reconstructed, each later ([`DriveSettings::parallel_sets`]).
+    /// sets reconstructed, each later (0: one per core;
+    /// [`DriveSettings::parallel_sets`]).
     pub parallel_sets: usize,
 }
 
