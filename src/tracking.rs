@@ -1,27 +1,30 @@
 //! Tracking mode for sequences: after a full reconstruction, the next frame
-//! set starts from its mesh and runs only the local stages
-//! ([`Tofu::track`]): no global stage. Full inference comes back for the
-//! first frame, after a cut (a gap or a step back in capture time), after
-//! every `keyframe_every` tracked frames (a keyframe: bounds drift), and
-//! when the tracked frame's result is unsure; such a frame is then
-//! reconstructed again in full.
-//! Unsure, measured against the last full frame on the first refined level:
-//! the local stage's soft-argmax spread grew by more than `max_spread_ratio`,
-//! its vertices moved more than `max_shift_ratio` times as far as the least
-//! the local stage moved them since (and at) the last full frame (a tracked
-//! start lies no farther from the surface than the global stage's, so it
-//! should move them no farther; much farther means it started beyond the
-//! grid's reach: the face jumped), or how
-//! much the views disagree at the refined points changed by more than
+//! set starts from its mesh and runs only the local stages, or none, before
+//! its surface steps ([`Tofu::track`]): no global stage. Full inference
+//! comes back for the first frame, after a cut (a gap or a step back in
+//! capture time), after every `keyframe_every` tracked frames (a keyframe:
+//! bounds drift), and when the tracked frame's result is unsure; such a
+//! frame is then reconstructed again in full.
+//! Unsure, measured against the last full frame: on the first refined level
+//! (when one is refined), the local stage's soft-argmax spread grew by more
+//! than `max_spread_ratio`, its vertices moved more than `max_shift_ratio`
+//! times as far as the least the local stage moved them since (and at) the
+//! last full frame (a tracked start lies no farther from the surface than
+//! the global stage's, so it should move them no farther; much farther
+//! means it started beyond the grid's reach: the face jumped), or how much
+//! the views disagree at the refined points changed by more than
 //! `max_disagreement_change` either way (a mesh left behind by a jump sits
-//! on background, where views often agree *more*). `docs/temporal.md` has
-//! the measurements behind the defaults.
+//! on background, where views often agree *more*); and on the finished
+//! surface (when the surface steps read the sweep's minimum depths), its
+//! median minimum depth fell by more than `max_depth_drop` (a surface left
+//! where the face was finds no sharp minimum). `docs/temporal.md` has the
+//! measurements behind the defaults.
 
 use candle_core::{Result, Tensor};
 use serde::Serialize;
 
 use crate::model::config::TrackingSettings;
-use crate::model::tofu::{LevelConfidence, Reconstruction, Tofu};
+use crate::model::tofu::{LevelConfidence, Reconstruction, SurfaceConfidence, Tofu};
 
 /// Why a frame set was reconstructed in full.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -100,6 +103,8 @@ pub struct Tracker {
     previous: Option<Tensor>,
     /// Confidence of the first refined level at the last full frame.
     full: Option<LevelConfidence>,
+    /// Confidence of the finished surface at the last full frame.
+    full_surface: Option<SurfaceConfidence>,
     /// The least shift of the first refined level since (and at) the last
     /// full frame, model units.
     least_shift: Option<f32>,
@@ -115,6 +120,7 @@ impl Tracker {
             settings,
             previous: None,
             full: None,
+            full_surface: None,
             least_shift: None,
             tracked_since_full: 0,
             last_capture_s: None,
@@ -146,15 +152,15 @@ impl Tracker {
             }
             Some(previous) => {
                 let tracked = tofu.track(inputs, projections, previous, &self.settings)?;
-                if let Some(c) = tracked.refined.first() {
-                    tracing::debug!(
-                        capture_s,
-                        spread = c.spread,
-                        shift = c.shift,
-                        disagreement = c.disagreement,
-                        "tracked"
-                    );
-                }
+                let c = tracked.refined.first();
+                tracing::debug!(
+                    capture_s,
+                    spread = c.map(|c| c.spread),
+                    shift = c.map(|c| c.shift),
+                    disagreement = c.map(|c| c.disagreement),
+                    median_depth = tracked.surface.map(|s| s.median_depth),
+                    "tracked"
+                );
                 if self.confident(&tracked) {
                     if let (Some(least), Some(now)) = (self.least_shift, tracked.refined.first()) {
                         self.least_shift = Some(least.min(now.shift));
@@ -169,16 +175,16 @@ impl Tracker {
         };
         let mode = FrameMode::Full(reason);
         let full = tofu.reconstruct_every_level(inputs, projections)?;
-        if let Some(c) = full.refined.first() {
-            tracing::debug!(
-                capture_s,
-                ?reason,
-                spread = c.spread,
-                shift = c.shift,
-                disagreement = c.disagreement,
-                "whole network"
-            );
-        }
+        let c = full.refined.first();
+        tracing::debug!(
+            capture_s,
+            ?reason,
+            spread = c.map(|c| c.spread),
+            shift = c.map(|c| c.shift),
+            disagreement = c.map(|c| c.disagreement),
+            median_depth = full.surface.map(|s| s.median_depth),
+            "whole network"
+        );
         self.set_full(&full);
         self.counts.count(mode);
         Ok((full, mode))
@@ -204,16 +210,38 @@ impl Tracker {
     /// Tracking goes on from the full reconstruction `full`.
     fn set_full(&mut self, full: &Reconstruction) {
         self.full = full.refined.first().copied();
+        self.full_surface = full.surface;
         self.least_shift = self.full.map(|c| c.shift);
         self.previous = Some(full.levels[0].clone());
         self.tracked_since_full = 0;
     }
 
-    /// Whether a tracked result is as sure as the last full one.
+    /// Whether a tracked result is as sure as the last full one, by every
+    /// signal it has: its first refined level's unless none was refined,
+    /// its finished surface's where the surface steps read the sweep's
+    /// minimum depths. A set with neither is never sure.
     fn confident(&self, tracked: &Reconstruction) -> bool {
-        let (Some(now), Some(full)) = (tracked.refined.first(), self.full) else {
-            return false;
+        let refined = match (tracked.refined.first(), self.full) {
+            (Some(now), Some(full)) => Some(self.level_sure(now, &full)),
+            (None, _) if self.settings.refined_levels == 0 => None,
+            _ => Some(false),
         };
+        let surface = match (tracked.surface, self.full_surface) {
+            (Some(now), Some(full)) => Some(
+                now.median_depth >= full.median_depth * (1.0 - self.settings.max_depth_drop),
+            ),
+            (None, None) => None,
+            _ => Some(false),
+        };
+        match (refined, surface) {
+            (None, None) => false,
+            (refined, surface) => refined.unwrap_or(true) && surface.unwrap_or(true),
+        }
+    }
+
+    /// Whether the first refined level `now` is as sure as the last full
+    /// set's `full`.
+    fn level_sure(&self, now: &LevelConfidence, full: &LevelConfidence) -> bool {
         let change = (now.disagreement / full.disagreement.max(f32::MIN_POSITIVE) - 1.0).abs();
         let least_shift = self.least_shift.unwrap_or(full.shift);
         now.spread <= full.spread * self.settings.max_spread_ratio
@@ -231,6 +259,17 @@ impl Tracker {
 mod tests {
     use super::*;
 
+    fn result(refined: Vec<LevelConfidence>, median_depth: Option<f32>) -> Reconstruction {
+        Reconstruction {
+            levels: Vec::new(),
+            refined,
+            finest_before_sweep: None,
+            finest_before_fit: None,
+            finest_before_detail: None,
+            surface: median_depth.map(|median_depth| SurfaceConfidence { median_depth }),
+        }
+    }
+
     fn confidence(spread: f32, shift: f32, disagreement: f32) -> LevelConfidence {
         LevelConfidence {
             level: 2,
@@ -247,15 +286,7 @@ mod tests {
         let mut tracker = Tracker::new(TrackingSettings::default());
         tracker.full = Some(confidence(0.26, 0.15, 0.21));
         tracker.least_shift = Some(0.1);
-        let sure = |now| {
-            tracker.confident(&Reconstruction {
-                levels: Vec::new(),
-                refined: vec![now],
-                finest_before_sweep: None,
-                finest_before_fit: None,
-                finest_before_detail: None,
-            })
-        };
+        let sure = |now| tracker.confident(&result(vec![now], None));
         assert!(sure(confidence(0.27, 0.07, 0.21)));
         assert!(sure(confidence(0.27, 0.14, 0.21)), "1.4× the least shift");
         assert!(!sure(confidence(0.33, 0.07, 0.21)), "spread 1.27×");
@@ -265,5 +296,37 @@ mod tests {
         );
         assert!(!sure(confidence(0.27, 0.07, 0.18)), "disagreement −14 %");
         assert!(!sure(confidence(0.27, 0.07, 0.24)), "disagreement +14 %");
+    }
+
+    #[test]
+    fn a_surface_tracked_set_is_judged_by_its_sweep_depths() {
+        // No refined level: the last full set's surface read a median
+        // minimum depth of 0.66.
+        let mut tracker = Tracker::new(TrackingSettings {
+            refined_levels: 0,
+            ..TrackingSettings::default()
+        });
+        tracker.full = Some(confidence(0.26, 0.15, 0.21));
+        tracker.full_surface = Some(SurfaceConfidence { median_depth: 0.66 });
+        let sure = |depth| tracker.confident(&result(Vec::new(), depth));
+        assert!(sure(Some(0.69)), "sharper than the full set");
+        assert!(sure(Some(0.52)), "21 % shallower");
+        assert!(!sure(Some(0.48)), "27 % shallower");
+        assert!(!sure(Some(0.30)), "the face jumped away");
+        assert!(!sure(None), "nothing to judge by");
+
+        // With a refined level, both must hold.
+        tracker.settings.refined_levels = 1;
+        tracker.least_shift = Some(0.1);
+        let sure = |level, depth| tracker.confident(&result(vec![level], depth));
+        assert!(sure(confidence(0.27, 0.07, 0.21), Some(0.66)));
+        assert!(!sure(confidence(0.27, 0.07, 0.21), Some(0.30)));
+        assert!(!sure(confidence(0.33, 0.07, 0.21), Some(0.66)));
+        tracker.full_surface = None;
+        let sure = |level, depth| tracker.confident(&result(vec![level], depth));
+        assert!(
+            sure(confidence(0.27, 0.07, 0.21), None),
+            "a model whose surface steps read no depths: the level alone"
+        );
     }
 }

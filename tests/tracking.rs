@@ -90,9 +90,21 @@ fn tracks_between_keyframes_and_falls_back_after_a_cut_or_a_jump() -> Result<()>
         .with_test_writer()
         .try_init();
     let scene = Scene::new()?;
+    for refined_levels in [1, 0] {
+        tracks_and_falls_back(&scene, refined_levels)
+            .map_err(|e| e.context(format!("{refined_levels} refined level(s)")))?;
+    }
+    Ok(())
+}
+
+/// The cut and jump sequence of the test above, tracking with
+/// `refined_levels` local levels (0: the surface steps alone, judged by the
+/// sweep's depths).
+fn tracks_and_falls_back(scene: &Scene, refined_levels: usize) -> Result<()> {
     let acting = scene.acting(4, 11);
     let settings = TrackingSettings {
         keyframe_every: 2,
+        refined_levels,
         ..TrackingSettings::default()
     };
     let mut tracker = Tracker::new(settings);
@@ -191,6 +203,26 @@ fn a_tracked_frame_starts_from_the_previous_mesh_and_keeps_every_level() -> Resu
     let kept = tracked.finest_before_sweep.as_ref().expect("a sweep ran");
     assert_eq!(points(kept)?, points(&networks)?);
     assert_ne!(points(&tracked.levels[0])?, points(&networks)?);
+
+    // No refined level: no network runs, the surface steps start from the
+    // previous finished surface itself, every coarser level is read off it,
+    // and the sweep's depths judge the result.
+    let surface_only = TrackingSettings {
+        refined_levels: 0,
+        ..TrackingSettings::default()
+    };
+    let tracked = scene
+        .tofu
+        .track(&inputs, &projections, &full.levels[0], &surface_only)?;
+    assert!(tracked.refined.is_empty());
+    let start = tracked.finest_before_sweep.as_ref().expect("a sweep ran");
+    assert_eq!(points(start)?, previous);
+    for (i, p) in points(&tracked.levels[refined])?.iter().enumerate() {
+        assert_eq!(*p, previous[rows[i] as usize]);
+    }
+    assert_ne!(points(&tracked.levels[0])?, previous, "the surface steps ran");
+    let depth = tracked.surface.expect("the sweep's depths read").median_depth;
+    assert!((0.0..=1.0).contains(&depth), "{depth}");
     Ok(())
 }
 

@@ -204,7 +204,7 @@ pub struct TrackingArgs {
     /// Track: start each frame set from the previous mesh and run only the local stages, falling back to the whole network when unsure, after a cut and at keyframes.
     #[arg(long)]
     pub tracking: bool,
-    /// Local levels refined when tracking (1: the coarsest refined level only, finer ones upsampled).
+    /// Local levels refined when tracking (1: the coarsest refined level only, finer ones upsampled; 0: no network, the surface steps alone from the last finished surface).
     #[arg(long, requires = "tracking")]
     pub tracking_levels: Option<usize>,
     /// Whole network after this many tracked sets (0: only when needed).
@@ -219,6 +219,9 @@ pub struct TrackingArgs {
     /// Fall back when the views' disagreement at the tracked points differs from the last full set's by more than this share, either way.
     #[arg(long, requires = "tracking")]
     pub max_disagreement_change: Option<f32>,
+    /// Fall back when the tracked surface's median sweep minimum depth is below the last full set's by more than this share.
+    #[arg(long, requires = "tracking")]
+    pub max_depth_drop: Option<f32>,
     /// A gap in capture time longer than this (s) is a cut: the whole network runs.
     #[arg(long, requires = "tracking")]
     pub max_gap_s: Option<f64>,
@@ -245,6 +248,7 @@ impl TrackingArgs {
             max_spread_ratio: self.max_spread_ratio,
             max_shift_ratio: self.max_shift_ratio,
             max_disagreement_change: self.max_disagreement_change,
+            max_depth_drop: self.max_depth_drop,
             max_gap_s: self.max_gap_s,
             surface_passes: self.tracking_passes,
             sweep_rounds: self.tracking_rounds,

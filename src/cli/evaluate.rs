@@ -235,6 +235,7 @@ pub fn eval_temporal(args: EvalTemporalArgs) -> anyhow::Result<()> {
         args.subject,
         args.seed,
         bundle.config.tracking,
+        bundle.reads_sweep_depths(),
     );
     let started = Instant::now();
     let sequences = reconstruct_sequences(&model, &rig, &bundle, &settings)?;

@@ -112,7 +112,8 @@ pub struct TrackedRun {
     pub tracked_confidence: Confidence,
 }
 
-/// Mean soft-argmax spread and shift of a level over frames, mm.
+/// Mean soft-argmax spread and shift of a level over frames, mm, and the
+/// finished surface's median sweep minimum depth.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Confidence {
     /// Spread, mm.
@@ -121,8 +122,12 @@ pub struct Confidence {
     pub shift_mm: f64,
     /// View disagreement at the refined points.
     pub disagreement: f64,
-    /// Frames.
+    /// Frames with a refined level.
     pub frames: usize,
+    /// Median sweep minimum depth of the finished surface.
+    pub median_depth: f64,
+    /// Frames whose surface steps read the depths.
+    pub surfaces: usize,
 }
 
 impl Confidence {
@@ -134,6 +139,28 @@ impl Confidence {
             self.disagreement = (self.disagreement * n + first.disagreement as f64) / (n + 1.0);
             self.frames += 1;
         }
+        if let Some(surface) = reconstruction.surface {
+            let n = self.surfaces as f64;
+            self.median_depth = (self.median_depth * n + surface.median_depth as f64) / (n + 1.0);
+            self.surfaces += 1;
+        }
+    }
+
+    /// `spread / shift (mm), disagreement | median depth`, `—` for what no
+    /// frame had.
+    fn cells(&self) -> String {
+        let level = match self.frames {
+            0 => "—".to_owned(),
+            _ => format!(
+                "{:.2} / {:.2}, {:.4}",
+                self.spread_mm, self.shift_mm, self.disagreement
+            ),
+        };
+        let depth = match self.surfaces {
+            0 => "—".to_owned(),
+            _ => format!("{:.3}", self.median_depth),
+        };
+        format!("{level} | {depth}")
     }
 }
 
@@ -143,15 +170,11 @@ pub fn tracking_name(settings: &TrackingSettings) -> String {
         0 => "no keyframes".to_string(),
         n => format!("keyframe every {n}"),
     };
-    format!(
-        "tracking ({} refined level{}, {keyframes})",
-        settings.refined_levels,
-        if settings.refined_levels == 1 {
-            ""
-        } else {
-            "s"
-        }
-    )
+    match settings.refined_levels {
+        0 => format!("tracking (no refined level, {keyframes})"),
+        1 => format!("tracking (1 refined level, {keyframes})"),
+        n => format!("tracking ({n} refined levels, {keyframes})"),
+    }
 }
 
 /// Renders and reconstructs the performance and the held pose, frame by
@@ -516,15 +539,15 @@ pub fn speed_markdown(sequences: &Sequences) -> String {
     let full = sequences.full_seconds_per_frame;
     let c = sequences.full_confidence;
     let mut out = format!(
-        "| mode | model time per frame (s) | speed-up | tracked frames | whole network: first / cut / keyframe / unsure | first refined level: spread / shift (mm), view disagreement |\n|---|---|---|---|---|---|\n| frame by frame | {full:.3} | 1.00× | — | all | {:.2} / {:.2}, {:.4} |\n",
-        c.spread_mm, c.shift_mm, c.disagreement
+        "| mode | model time per frame (s) | speed-up | tracked frames | whole network: first / cut / keyframe / unsure | first refined level: spread / shift (mm), view disagreement | sweep median minimum depth |\n|---|---|---|---|---|---|---|\n| frame by frame | {full:.3} | 1.00× | — | all | {} |\n",
+        c.cells()
     );
     for run in &sequences.tracked {
         let k = run.counts;
         let t = run.tracked_confidence;
         let _ = writeln!(
             out,
-            "| {} | {:.3} | {:.2}× | {} | {} / {} / {} / {} | {:.2} / {:.2}, {:.4} |",
+            "| {} | {:.3} | {:.2}× | {} | {} / {} / {} / {} | {} |",
             tracking_name(&run.settings),
             run.seconds_per_frame,
             full / run.seconds_per_frame.max(1e-9),
@@ -533,9 +556,7 @@ pub fn speed_markdown(sequences: &Sequences) -> String {
             k.cut,
             k.keyframe,
             k.low_confidence,
-            t.spread_mm,
-            t.shift_mm,
-            t.disagreement
+            t.cells()
         );
     }
     out
@@ -635,6 +656,7 @@ impl TemporalEvalSettings {
         subject_seed: u64,
         seed: u64,
         own_tracking: TrackingSettings,
+        surface_tracking: bool,
     ) -> TemporalEvalSettings {
         let one = |min_cutoff_hz, beta| OneEuroSettings {
             min_cutoff_hz,
@@ -660,17 +682,23 @@ impl TemporalEvalSettings {
             seed,
             one_euro,
             smoothers: vec![(2, 1.0), (4, 2.0), (6, 3.0)],
-            tracking: tracking_variants(own_tracking),
+            tracking: tracking_variants(own_tracking, surface_tracking),
         }
     }
 }
 
 /// The tracking settings compared: the model's own and variants of it
-/// (refined levels, keyframe interval), in one order whatever the model's
-/// own are.
-pub fn tracking_variants(own: TrackingSettings) -> Vec<TrackingSettings> {
+/// (refined levels, keyframe interval; no refined level where
+/// `surface_tracking`, a model whose surface steps can judge a set), in one
+/// order whatever the model's own are.
+pub fn tracking_variants(own: TrackingSettings, surface_tracking: bool) -> Vec<TrackingSettings> {
     let mut variants = vec![own];
-    for (refined_levels, keyframe_every) in [(1, 0), (1, 2), (1, 3), (1, 5), (1, 10), (2, 10)] {
+    let surface_only: &[(usize, u32)] = match surface_tracking {
+        true => &[(0, 0), (0, 10)],
+        false => &[],
+    };
+    let with_levels = [(1, 0), (1, 2), (1, 3), (1, 5), (1, 10), (2, 10)];
+    for &(refined_levels, keyframe_every) in surface_only.iter().chain(&with_levels) {
         let variant = TrackingSettings {
             refined_levels,
             keyframe_every,

@@ -462,7 +462,10 @@ fn unit_weight() -> f32 {
 #[serde(deny_unknown_fields, default)]
 pub struct TrackingSettings {
     /// Local levels refined when tracking, from the coarsest refined one
-    /// down; the finer ones are upsampled only.
+    /// down; the finer ones are upsampled only. 0: no network runs on a
+    /// tracked set, its surface steps alone start from the last finished
+    /// surface (needs surface steps that read the sweep's minimum depths,
+    /// which judge it).
     pub refined_levels: usize,
     /// Full inference after this many tracked frames (0: only when needed).
     pub keyframe_every: u32,
@@ -478,6 +481,11 @@ pub struct TrackingSettings {
     /// Fall back when the views' disagreement at the tracked points differs
     /// from the last full frame's by more than this share, either way.
     pub max_disagreement_change: f32,
+    /// Fall back when the tracked surface's median sweep minimum depth
+    /// ([`SurfaceConfidence`](super::tofu::SurfaceConfidence)) is below the
+    /// last full frame's by more than this share: a face that jumped out
+    /// from under the carried surface leaves it on shallow minima.
+    pub max_depth_drop: f32,
     /// A gap in capture time longer than this is a cut, s.
     pub max_gap_s: f64,
     /// Most passes of the surface sweep and fit of a tracked set (they start
@@ -507,6 +515,7 @@ impl Default for TrackingSettings {
             max_spread_ratio: 1.2,
             max_shift_ratio: 1.5,
             max_disagreement_change: 0.1,
+            max_depth_drop: 0.25,
             max_gap_s: 0.1,
             surface_passes: 0,
             sweep_rounds: 4,
@@ -528,6 +537,8 @@ pub struct TrackingOverrides {
     pub max_shift_ratio: Option<f32>,
     /// [`TrackingSettings::max_disagreement_change`].
     pub max_disagreement_change: Option<f32>,
+    /// [`TrackingSettings::max_depth_drop`].
+    pub max_depth_drop: Option<f32>,
     /// [`TrackingSettings::max_gap_s`].
     pub max_gap_s: Option<f64>,
     /// [`TrackingSettings::surface_passes`].
@@ -541,17 +552,31 @@ pub struct TrackingOverrides {
 /// Why tracking settings cannot be used with a model.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TrackingSettingsError {
-    /// More levels to refine than the model has, or none.
-    #[error("tracking refined levels {given}: the model refines 1 to {refinable} levels")]
+    /// More levels to refine than the model has.
+    #[error("tracking refined levels {given}: the model refines at most {refinable} levels")]
     RefinedLevels {
         /// Asked for.
         given: usize,
         /// Levels the model refines.
         refinable: usize,
     },
+    /// No refined level, on a model whose surface steps read no sweep
+    /// minimum depths to judge a tracked set by.
+    #[error(
+        "tracking with no refined level needs surface steps that read the sweep's minimum depths (a surface fit weighing them, or a surface detail); this model has none"
+    )]
+    NothingToJudge,
     /// A threshold that must be a positive number.
     #[error("tracking `{setting}` must be a positive number, got {value}")]
     NotPositive {
+        /// Field name.
+        setting: &'static str,
+        /// Given value.
+        value: f64,
+    },
+    /// A share that must lie in 0…1.
+    #[error("tracking `{setting}` must be a share from 0 to 1, got {value}")]
+    NotAShare {
         /// Field name.
         setting: &'static str,
         /// Given value.
@@ -569,11 +594,13 @@ pub enum TrackingSettingsError {
 
 impl TrackingSettings {
     /// These settings with `overrides` applied, checked for a model that
-    /// refines `refinable` levels.
+    /// refines `refinable` levels and whose surface steps read the sweep's
+    /// minimum depths or not (`reads_depths`).
     pub fn with_overrides(
         self,
         overrides: &TrackingOverrides,
         refinable: usize,
+        reads_depths: bool,
     ) -> Result<TrackingSettings, TrackingSettingsError> {
         let positive = |setting: &'static str, value: Option<f64>, own: f64| match value {
             Some(v) if !(v.is_finite() && v > 0.0) => {
@@ -586,11 +613,14 @@ impl TrackingSettings {
             positive(setting, value.map(f64::from), f64::from(own)).map(|v| v as f32)
         };
         let refined_levels = overrides.refined_levels.unwrap_or(self.refined_levels);
-        if overrides.refined_levels.is_some() && !(1..=refinable).contains(&refined_levels) {
+        if overrides.refined_levels.is_some() && refined_levels > refinable {
             return Err(TrackingSettingsError::RefinedLevels {
                 given: refined_levels,
                 refinable,
             });
+        }
+        if refined_levels == 0 && !reads_depths {
+            return Err(TrackingSettingsError::NothingToJudge);
         }
         Ok(TrackingSettings {
             refined_levels,
@@ -610,6 +640,16 @@ impl TrackingSettings {
                 overrides.max_disagreement_change,
                 self.max_disagreement_change,
             )?,
+            max_depth_drop: match overrides.max_depth_drop {
+                Some(d) if !(0.0..=1.0).contains(&d) => {
+                    return Err(TrackingSettingsError::NotAShare {
+                        setting: "max_depth_drop",
+                        value: f64::from(d),
+                    });
+                }
+                Some(d) => d,
+                None => self.max_depth_drop,
+            },
             max_gap_s: positive("max_gap_s", overrides.max_gap_s, self.max_gap_s)?,
             surface_passes: overrides.surface_passes.unwrap_or(self.surface_passes),
             sweep_rounds: overrides.sweep_rounds.unwrap_or(self.sweep_rounds),
@@ -642,6 +682,7 @@ mod tests {
                     ..TrackingOverrides::default()
                 },
                 2,
+                true,
             )
             .unwrap();
         assert_eq!(changed.keyframe_every, 3);
@@ -652,19 +693,38 @@ mod tests {
             ..TrackingOverrides::default()
         };
         assert_eq!(
-            own.with_overrides(&levels(3), 2),
+            own.with_overrides(&levels(3), 2, true),
             Err(TrackingSettingsError::RefinedLevels {
                 given: 3,
                 refinable: 2
             })
         );
-        assert!(own.with_overrides(&levels(0), 2).is_err());
+        assert_eq!(
+            own.with_overrides(&levels(0), 2, true).unwrap().refined_levels,
+            0,
+            "the surface steps alone"
+        );
+        assert_eq!(
+            own.with_overrides(&levels(0), 2, false),
+            Err(TrackingSettingsError::NothingToJudge)
+        );
+        let drop = |d| TrackingOverrides {
+            max_depth_drop: Some(d),
+            ..TrackingOverrides::default()
+        };
+        assert_eq!(
+            own.with_overrides(&drop(0.4), 2, false).unwrap().max_depth_drop,
+            0.4
+        );
+        for bad in [-0.1, 1.5, f32::NAN] {
+            assert!(own.with_overrides(&drop(bad), 2, true).is_err(), "{bad}");
+        }
         let nan = TrackingOverrides {
             max_shift_ratio: Some(f32::NAN),
             ..TrackingOverrides::default()
         };
         assert!(matches!(
-            own.with_overrides(&nan, 2),
+            own.with_overrides(&nan, 2, true),
             Err(TrackingSettingsError::NotPositive {
                 setting: "max_shift_ratio",
                 ..
@@ -676,13 +736,13 @@ mod tests {
         };
         assert_eq!(own.surface_settled, None, "the model's own by default");
         assert_eq!(
-            own.with_overrides(&settled(0.15), 2)
+            own.with_overrides(&settled(0.15), 2, true)
                 .unwrap()
                 .surface_settled,
             Some(0.15)
         );
         assert!(matches!(
-            own.with_overrides(&settled(-1.0), 2),
+            own.with_overrides(&settled(-1.0), 2, true),
             Err(TrackingSettingsError::NotADistance {
                 setting: "surface_settled",
                 ..

@@ -315,7 +315,7 @@ impl Tofu {
         let below = coarsest_level - 1;
         let up = self.upsampler.upsample(&coarsest, below)?;
         let mut reconstruction =
-            self.descend(&dense_features, projections, up, below, local_levels)?;
+            self.descend(Some(&dense_features), projections, up, below, local_levels)?;
         reconstruction.levels.push(coarsest);
         let networks = match finest {
             Some(finest) if finest.dims() != reconstruction.levels[0].dims() => {
@@ -382,8 +382,10 @@ impl Tofu {
     /// global stage. The finest level's surface steps start from `previous`
     /// moved as the refined level moved (the last set's finished surface,
     /// carried along), with the tracked passes, sweep rounds and settling
-    /// distance of `settings`. The coarsest level is read off the refined one. Needs
-    /// nested levels ([`MeshHierarchy::restriction`]).
+    /// distance of `settings`. With no refined level (0) no network runs:
+    /// the surface steps start from `previous` itself, and the coarser
+    /// levels are read off it. The coarsest level is read off the refined
+    /// one. Needs nested levels ([`MeshHierarchy::restriction`]).
     pub fn track(
         &self,
         inputs: &Tensor,
@@ -396,15 +398,18 @@ impl Tofu {
                 "tracking needs a hierarchy whose coarser levels are subsets of the finer ones (template indices per level)".into(),
             )
         })?;
-        let dense_features = self.dense_features(inputs)?;
+        let dense_features = match settings.refined_levels {
+            0 => None,
+            _ => Some(self.dense_features(inputs)?),
+        };
         let first = self.levels - 2;
         let start = previous.index_select(&tracking.from_finest, 0)?;
         let mut reconstruction = self.descend(
-            &dense_features,
+            dense_features.as_ref(),
             projections,
             start.clone(),
             first,
-            settings.refined_levels.max(1),
+            settings.refined_levels,
         )?;
         let refined = &reconstruction.levels[first];
         let coarsest = refined.index_select(&tracking.coarsest_from_refined, 0)?;
@@ -413,8 +418,13 @@ impl Tofu {
         // the surface steps would start over from the networks' accuracy.
         // The last set's finished surface, moved as the refined level moved,
         // starts them where they ended (`docs/temporal.md`).
+        if dense_features.is_none() {
+            // No network moved anything: the surface steps go on from where
+            // the last set's ended.
+            reconstruction.levels[0] = previous.clone();
+        }
         let networks = match self.surface_sweep {
-            Some(_) => {
+            Some(_) if dense_features.is_some() => {
                 let motion = (&reconstruction.levels[0]
                     - self.upsampler.upsample_to_finest(&start, first)?)?;
                 Some(std::mem::replace(
@@ -422,7 +432,7 @@ impl Tofu {
                     (previous + motion)?,
                 ))
             }
-            None => None,
+            _ => None,
         };
         let passes = match settings.surface_passes {
             0 => self.surface_passes,
@@ -476,13 +486,16 @@ impl Tofu {
                 break;
             }
         }
-        if let (Some(detail), Some((swept, depths))) = (&self.surface_detail, last_sweep) {
+        reconstruction.surface = last_sweep.as_ref().map(|swept| SurfaceConfidence {
+            median_depth: swept.median_depth,
+        });
+        if let (Some(detail), Some(swept)) = (&self.surface_detail, last_sweep) {
             let fitted = reconstruction.levels[0].clone();
             let _span = tracing::debug_span!("surface_detail").entered();
             let moved = detail.follow(
                 &super::tensor_points(&fitted)?,
-                &swept,
-                &depths,
+                &swept.points,
+                &swept.depths,
                 &self.finest_mesh,
                 &self.finest_surface,
             );
@@ -503,7 +516,7 @@ impl Tofu {
         views: &[ViewImage],
         reconstruction: &mut Reconstruction,
         relative_depths: Option<f32>,
-    ) -> Result<Option<(Vec<Point3<f32>>, Vec<Option<f32>>)>> {
+    ) -> Result<Option<SweptSurface>> {
         let start = reconstruction.levels[0].clone();
         let swept = tracing::debug_span!("surface_sweep")
             .in_scope(|| sweep.refine_in(views, &start, &self.finest_mesh))?;
@@ -512,15 +525,16 @@ impl Tofu {
             return Ok(None);
         };
         let swept_points = super::tensor_points(&swept)?;
-        let depths = if fit.weighs_depths() || self.surface_detail.is_some() {
+        let (depths, median_depth) = if fit.weighs_depths() || self.surface_detail.is_some() {
             let _span = tracing::debug_span!("minimum_depths").entered();
             let mut depths = sweep.minimum_depths_in(views, &swept_points, &self.finest_mesh);
+            let median_depth = super::median(&mut depths.iter().flatten().copied().collect::<Vec<_>>());
             if let Some(median) = relative_depths {
                 scale_to_median(&mut depths, median);
             }
-            depths
+            (depths, median_depth)
         } else {
-            Vec::new()
+            (Vec::new(), None)
         };
         let fitted = tracing::debug_span!("surface_fit")
             .in_scope(|| fit.fit(&swept_points, &depths, &self.upsampler, swept.device()))?;
@@ -529,17 +543,21 @@ impl Tofu {
             Some(resweep) => resweep.refine_in(views, &fitted, &self.finest_mesh)?,
             None => fitted,
         };
-        Ok((!depths.is_empty()).then_some((swept_points, depths)))
+        Ok(median_depth.map(|median_depth| SweptSurface {
+            points: swept_points,
+            depths,
+            median_depth,
+        }))
     }
 
     /// From `points` of level `level`: refines them (unless `level` is the
     /// finest), then per finer level
     /// upsamples and refines (`refined_levels` levels refined in all, the
-    /// rest upsampled only); the finest level is always upsampled only.
-    /// Levels `0..=level`, finest first.
+    /// rest upsampled only; none without `dense_features`); the finest
+    /// level is always upsampled only. Levels `0..=level`, finest first.
     fn descend(
         &self,
-        dense_features: &Tensor,
+        dense_features: Option<&Tensor>,
         projections: &Tensor,
         points: Tensor,
         level: usize,
@@ -548,16 +566,16 @@ impl Tofu {
         let mut levels = Vec::with_capacity(level + 1);
         let mut refined = Vec::new();
         let mut current = points;
-        let maps = match refined_levels.min(level) {
-            0 => None,
-            _ => tracing::debug_span!("view_maps")
-                .in_scope(|| self.local.cpu_maps(dense_features, projections))?,
+        let maps = match (dense_features, refined_levels.min(level)) {
+            (Some(features), 1..) => tracing::debug_span!("view_maps")
+                .in_scope(|| self.local.cpu_maps(features, projections))?,
+            _ => None,
         };
         for l in (1..=level).rev() {
             if l != level {
                 current = self.upsampler.upsample(&current, l)?;
             }
-            if refined.len() < refined_levels {
+            if let Some(dense_features) = dense_features.filter(|_| refined.len() < refined_levels) {
                 let _span = tracing::debug_span!("local_stage", level = l).entered();
                 let refinement = self.local.refine_with(
                     dense_features,
@@ -598,8 +616,18 @@ impl Tofu {
             finest_before_sweep: None,
             finest_before_fit: None,
             finest_before_detail: None,
+            surface: None,
         })
     }
+}
+
+/// The last pass's swept finest level, with what the sweep read of it.
+struct SweptSurface {
+    points: Vec<Point3<f32>>,
+    /// Each point's minimum depth, as the fit and the detail weigh it.
+    depths: Vec<Option<f32>>,
+    /// The median of the depths as the sweep measured them (unscaled).
+    median_depth: f32,
 }
 
 /// Median distance between corresponding rows of two (N, 3) point tensors.
@@ -636,6 +664,20 @@ pub struct Reconstruction {
     /// The finest level as fitted, before the free-form detail moved it
     /// (`None` without the detail).
     pub finest_before_detail: Option<Tensor>,
+    /// How sure the last sweep was of the surface (`None` where the
+    /// surface steps read no minimum depths).
+    pub surface: Option<SurfaceConfidence>,
+}
+
+/// How sure the last surface sweep was of the finished surface.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SurfaceConfidence {
+    /// The median over the finest level of each vertex's sweep minimum
+    /// depth ([`super::refine::surface_sweep::minimum_depth`]: 0 for a flat
+    /// cost profile, towards 1 for a sharp minimum), as measured, before
+    /// any scaling to [`ModelConfig::relative_depths`]. A mesh left where
+    /// the face was reads far shallower minima than one on the face.
+    pub median_depth: f32,
 }
 
 /// How sure the local stage was on one level (means over its vertices,
