@@ -227,9 +227,9 @@ impl Tracker {
             _ => Some(false),
         };
         let surface = match (tracked.surface, self.full_surface) {
-            (Some(now), Some(full)) => Some(
-                now.median_depth >= full.median_depth * (1.0 - self.settings.max_depth_drop),
-            ),
+            (Some(now), Some(full)) => {
+                Some(now.median_depth >= full.median_depth * (1.0 - self.settings.max_depth_drop))
+            }
             (None, None) => None,
             _ => Some(false),
         };

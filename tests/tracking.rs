@@ -220,8 +220,15 @@ fn a_tracked_frame_starts_from_the_previous_mesh_and_keeps_every_level() -> Resu
     for (i, p) in points(&tracked.levels[refined])?.iter().enumerate() {
         assert_eq!(*p, previous[rows[i] as usize]);
     }
-    assert_ne!(points(&tracked.levels[0])?, previous, "the surface steps ran");
-    let depth = tracked.surface.expect("the sweep's depths read").median_depth;
+    assert_ne!(
+        points(&tracked.levels[0])?,
+        previous,
+        "the surface steps ran"
+    );
+    let depth = tracked
+        .surface
+        .expect("the sweep's depths read")
+        .median_depth;
     assert!((0.0..=1.0).contains(&depth), "{depth}");
     Ok(())
 }

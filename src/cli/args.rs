@@ -222,7 +222,7 @@ pub struct TrackingArgs {
     /// Fall back when the tracked surface's median sweep minimum depth is below the last full set's by more than this share.
     #[arg(long, requires = "tracking")]
     pub max_depth_drop: Option<f32>,
-    /// A gap in capture time longer than this (s) is a cut: the whole network runs.
+    /// A gap in capture time longer than this (s) is a cut: the whole network runs [default: the model's own; live, at least 2 s].
     #[arg(long, requires = "tracking")]
     pub max_gap_s: Option<f64>,
     /// Most passes of the surface sweep and fit of a tracked set (0: the model's own).

@@ -241,12 +241,25 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
     }
 }
 
+/// The least cut gap of live tracking, s. Live, the newest set wins, so the
+/// next set reconstructed was captured when the last one finished: a whole
+/// network set later on a CPU (about a second on 2 cores). A recording's
+/// gap of that length is frames lost; live it is the processor's own
+/// pace, and the tracked set's confidence still catches a face that moved
+/// too far in it.
+const LIVE_MAX_GAP_S: f64 = 2.0;
+
 pub fn live(args: LiveArgs) -> anyhow::Result<()> {
     use tofu_rig::pipeline::live::{LiveSettings, run_live};
 
     args.summary.check()?;
     let rig = Rig::load(&args.rig)?;
-    let (bundle, tracking) = args.reconstruction.load()?;
+    let (bundle, mut tracking) = args.reconstruction.load()?;
+    if let Some(tracking) = &mut tracking
+        && args.reconstruction.tracking.max_gap_s.is_none()
+    {
+        tracking.max_gap_s = tracking.max_gap_s.max(LIVE_MAX_GAP_S);
+    }
     let sample_every = seconds(Some(args.sample_every_s), "--sample-every-s")?
         .unwrap_or(std::time::Duration::from_secs(10));
     let control = args

@@ -84,9 +84,9 @@ impl ModelBundle {
         let config = &self.config;
         config.surface_sweep.is_some()
             && self.surface_prior.is_some()
-            && config.surface_fit.is_some_and(|fit| {
-                fit.depth_weighting.is_some() || config.surface_detail.is_some()
-            })
+            && config
+                .surface_fit
+                .is_some_and(|fit| fit.depth_weighting.is_some() || config.surface_detail.is_some())
     }
 
     /// Writes the bundle whole or not at all (the previous file stays until

@@ -700,7 +700,9 @@ mod tests {
             })
         );
         assert_eq!(
-            own.with_overrides(&levels(0), 2, true).unwrap().refined_levels,
+            own.with_overrides(&levels(0), 2, true)
+                .unwrap()
+                .refined_levels,
             0,
             "the surface steps alone"
         );
@@ -713,7 +715,9 @@ mod tests {
             ..TrackingOverrides::default()
         };
         assert_eq!(
-            own.with_overrides(&drop(0.4), 2, false).unwrap().max_depth_drop,
+            own.with_overrides(&drop(0.4), 2, false)
+                .unwrap()
+                .max_depth_drop,
             0.4
         );
         for bad in [-0.1, 1.5, f32::NAN] {

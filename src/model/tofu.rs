@@ -528,7 +528,8 @@ impl Tofu {
         let (depths, median_depth) = if fit.weighs_depths() || self.surface_detail.is_some() {
             let _span = tracing::debug_span!("minimum_depths").entered();
             let mut depths = sweep.minimum_depths_in(views, &swept_points, &self.finest_mesh);
-            let median_depth = super::median(&mut depths.iter().flatten().copied().collect::<Vec<_>>());
+            let median_depth =
+                super::median(&mut depths.iter().flatten().copied().collect::<Vec<_>>());
             if let Some(median) = relative_depths {
                 scale_to_median(&mut depths, median);
             }
@@ -575,7 +576,8 @@ impl Tofu {
             if l != level {
                 current = self.upsampler.upsample(&current, l)?;
             }
-            if let Some(dense_features) = dense_features.filter(|_| refined.len() < refined_levels) {
+            if let Some(dense_features) = dense_features.filter(|_| refined.len() < refined_levels)
+            {
                 let _span = tracing::debug_span!("local_stage", level = l).entered();
                 let refinement = self.local.refine_with(
                     dense_features,
