@@ -204,7 +204,7 @@ pub struct TrackingArgs {
     /// Track: start each frame set from the previous mesh and run only the local stages, falling back to the whole network when unsure, after a cut and at keyframes.
     #[arg(long)]
     pub tracking: bool,
-    /// Local levels refined when tracking (1: the coarsest refined level only, finer ones upsampled; 0: no network, the surface steps alone from the last finished surface).
+    /// Local levels refined when tracking (1: the coarsest refined level only, finer ones upsampled; 0: no network, the surface steps alone from the last finished surface) [default: the model's own; live, 0 where the model's surface steps can judge a tracked set].
     #[arg(long, requires = "tracking")]
     pub tracking_levels: Option<usize>,
     /// Whole network after this many tracked sets (0: only when needed).

@@ -11,8 +11,12 @@ use tofu_rig::sync::SyncReport;
 use tofu_rig::tracking::TrackingCounts;
 use tofu_rig::transport::contract::ReceiveCounts;
 
+use tofu_rig::model::bundle::ModelBundle;
+use tofu_rig::model::config::TrackingSettings;
+
 use super::args::{
-    ReconstructionArgs, RecordingArgs, SinkArgs, StopArgs, SummaryArgs, TransportArgs, seconds,
+    ReconstructionArgs, RecordingArgs, SinkArgs, StopArgs, SummaryArgs, TrackingArgs,
+    TransportArgs, seconds,
 };
 
 #[derive(Args)]
@@ -249,17 +253,33 @@ fn print_replay_summary(s: &tofu_rig::pipeline::replay::ReplaySummary, rig: &Rig
 /// too far in it.
 const LIVE_MAX_GAP_S: f64 = 2.0;
 
+/// Live tracking as the model tracks, with what live differs in where the
+/// command line left it open: the cut gap at least [`LIVE_MAX_GAP_S`], and
+/// no refined level where the model's surface steps can judge a set (the
+/// surface steps alone: 6.6 % of a 30 fps rig's sets against 3.8 % with one
+/// level, whose tests judged a third of the live attempts unsure;
+/// `docs/temporal.md`, "Tracking without a refined level").
+fn live_tracking(
+    mut tracking: TrackingSettings,
+    given: &TrackingArgs,
+    bundle: &ModelBundle,
+) -> TrackingSettings {
+    if given.max_gap_s.is_none() {
+        tracking.max_gap_s = tracking.max_gap_s.max(LIVE_MAX_GAP_S);
+    }
+    if given.tracking_levels.is_none() && bundle.reads_sweep_depths() {
+        tracking.refined_levels = 0;
+    }
+    tracking
+}
+
 pub fn live(args: LiveArgs) -> anyhow::Result<()> {
     use tofu_rig::pipeline::live::{LiveSettings, run_live};
 
     args.summary.check()?;
     let rig = Rig::load(&args.rig)?;
-    let (bundle, mut tracking) = args.reconstruction.load()?;
-    if let Some(tracking) = &mut tracking
-        && args.reconstruction.tracking.max_gap_s.is_none()
-    {
-        tracking.max_gap_s = tracking.max_gap_s.max(LIVE_MAX_GAP_S);
-    }
+    let (bundle, tracking) = args.reconstruction.load()?;
+    let tracking = tracking.map(|t| live_tracking(t, &args.reconstruction.tracking, &bundle));
     let sample_every = seconds(Some(args.sample_every_s), "--sample-every-s")?
         .unwrap_or(std::time::Duration::from_secs(10));
     let control = args
