@@ -730,3 +730,50 @@ fn host_name() -> String {
         .or_else(|| std::env::var("HOSTNAME").ok())
         .unwrap_or_else(|| "localhost".to_string())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tracking_args(levels: Option<usize>, max_gap_s: Option<f64>) -> TrackingArgs {
+        TrackingArgs {
+            tracking: true,
+            tracking_levels: levels,
+            keyframe_every: None,
+            max_spread_ratio: None,
+            max_shift_ratio: None,
+            max_disagreement_change: None,
+            max_depth_drop: None,
+            max_gap_s,
+            tracking_passes: None,
+            tracking_rounds: None,
+            tracking_settled_mm: None,
+        }
+    }
+
+    fn shipped() -> ModelBundle {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/tofu-lite.safetensors");
+        ModelBundle::load(&path, &candle_core::Device::Cpu).expect("the shipped bundle")
+    }
+
+    #[test]
+    fn live_tracks_on_the_surface_steps_and_cuts_late_unless_told() {
+        let bundle = shipped();
+        let own = bundle.config.tracking;
+        assert_eq!(own.refined_levels, 1, "the shipped bundle's own");
+        let open = tracking_args(None, None);
+        let live = live_tracking(open.settings(&bundle).unwrap().unwrap(), &open, &bundle);
+        assert_eq!(live.refined_levels, 0);
+        assert_eq!(live.max_gap_s, LIVE_MAX_GAP_S);
+
+        let told = tracking_args(Some(1), Some(0.1));
+        let live = live_tracking(told.settings(&bundle).unwrap().unwrap(), &told, &bundle);
+        assert_eq!((live.refined_levels, live.max_gap_s), (1, 0.1));
+
+        // Surface steps that read no depths cannot judge a set alone.
+        let bare = shipped().without_surface_refinement();
+        let live = live_tracking(open.settings(&bare).unwrap().unwrap(), &open, &bare);
+        assert_eq!(live.refined_levels, own.refined_levels);
+    }
+}
