@@ -234,6 +234,9 @@ pub struct TrackingArgs {
     /// A tracked set's passes stop once one moved the mesh less than this (median), mm (default: the model's own).
     #[arg(long, value_name = "MM", requires = "tracking")]
     pub tracking_settled_mm: Option<f64>,
+    /// Most iterations of each surface fit of a tracked set (0: the model's fit's own).
+    #[arg(long, requires = "tracking")]
+    pub tracking_fit_iterations: Option<usize>,
 }
 
 impl TrackingArgs {
@@ -252,6 +255,7 @@ impl TrackingArgs {
             max_gap_s: self.max_gap_s,
             surface_passes: self.tracking_passes,
             sweep_rounds: self.tracking_rounds,
+            fit_iterations: self.tracking_fit_iterations,
             surface_settled: self
                 .tracking_settled_mm
                 .map(|mm| (mm / 1000.0 / bundle.config.metres_per_unit) as f32),

@@ -748,6 +748,7 @@ mod tests {
             tracking_passes: None,
             tracking_rounds: None,
             tracking_settled_mm: None,
+            tracking_fit_iterations: None,
         }
     }
 

@@ -500,6 +500,11 @@ pub struct TrackingSettings {
     /// [`ModelConfig::surface_settled`]. A tracked set starts from the
     /// last finished surface, nearer than the networks put a full one.
     pub surface_settled: Option<f32>,
+    /// Most iterations of each surface fit of a tracked set; 0: the
+    /// model's own [`SurfaceFit::iterations`]. A tracked set's swept points
+    /// stand for the vertices of a fitted surface already, so a long fit
+    /// only slides them further (`docs/temporal.md`).
+    pub fit_iterations: usize,
 }
 
 impl Default for TrackingSettings {
@@ -520,6 +525,7 @@ impl Default for TrackingSettings {
             surface_passes: 0,
             sweep_rounds: 4,
             surface_settled: None,
+            fit_iterations: 8,
         }
     }
 }
@@ -547,6 +553,8 @@ pub struct TrackingOverrides {
     pub sweep_rounds: Option<usize>,
     /// [`TrackingSettings::surface_settled`].
     pub surface_settled: Option<f32>,
+    /// [`TrackingSettings::fit_iterations`].
+    pub fit_iterations: Option<usize>,
 }
 
 /// Why tracking settings cannot be used with a model.
@@ -653,6 +661,7 @@ impl TrackingSettings {
             max_gap_s: positive("max_gap_s", overrides.max_gap_s, self.max_gap_s)?,
             surface_passes: overrides.surface_passes.unwrap_or(self.surface_passes),
             sweep_rounds: overrides.sweep_rounds.unwrap_or(self.sweep_rounds),
+            fit_iterations: overrides.fit_iterations.unwrap_or(self.fit_iterations),
             surface_settled: match overrides.surface_settled {
                 Some(d) if !(d.is_finite() && d >= 0.0) => {
                     return Err(TrackingSettingsError::NotADistance {
@@ -752,6 +761,30 @@ mod tests {
                 ..
             })
         ));
+    }
+
+    #[test]
+    fn tracking_settings_absent_from_older_bundles_take_the_defaults() {
+        // The shipped bundle's tracking settings as it stores them.
+        let older = serde_json::json!({
+            "refined_levels": 1, "keyframe_every": 10, "max_spread_ratio": 1.2,
+            "max_shift_ratio": 1.5, "max_disagreement_change": 0.1, "max_gap_s": 0.1,
+            "surface_passes": 0, "sweep_rounds": 4, "surface_settled": 0.15
+        });
+        let read: TrackingSettings = serde_json::from_value(older).unwrap();
+        let defaults = TrackingSettings::default();
+        assert_eq!(read.max_depth_drop, defaults.max_depth_drop);
+        assert_eq!(read.fit_iterations, 8);
+        assert_eq!(read.surface_settled, Some(0.15));
+        let fewer = TrackingOverrides {
+            fit_iterations: Some(0),
+            ..TrackingOverrides::default()
+        };
+        assert_eq!(
+            read.with_overrides(&fewer, 2, true).unwrap().fit_iterations,
+            0,
+            "the model's fit's own"
+        );
     }
 
     #[test]

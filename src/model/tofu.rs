@@ -331,14 +331,13 @@ impl Tofu {
             )),
             None => None,
         };
-        self.finish_finest(
-            inputs,
-            projections,
-            &mut reconstruction,
-            self.surface_passes,
-            0,
-            self.surface_settled,
-        )?;
+        let steps = SurfaceSteps {
+            passes: self.surface_passes,
+            sweep_rounds: 0,
+            settled: self.surface_settled,
+            fit_iterations: 0,
+        };
+        self.finish_finest(inputs, projections, &mut reconstruction, &steps)?;
         if let Some(networks) = networks {
             // The networks' own finest level, not the start it was replaced by.
             reconstruction.finest_before_sweep = Some(networks);
@@ -434,18 +433,16 @@ impl Tofu {
             }
             _ => None,
         };
-        let passes = match settings.surface_passes {
-            0 => self.surface_passes,
-            passes => passes.min(self.surface_passes),
+        let steps = SurfaceSteps {
+            passes: match settings.surface_passes {
+                0 => self.surface_passes,
+                passes => passes.min(self.surface_passes),
+            },
+            sweep_rounds: settings.sweep_rounds,
+            settled: settings.surface_settled.unwrap_or(self.surface_settled),
+            fit_iterations: settings.fit_iterations,
         };
-        self.finish_finest(
-            inputs,
-            projections,
-            &mut reconstruction,
-            passes,
-            settings.sweep_rounds,
-            settings.surface_settled.unwrap_or(self.surface_settled),
-        )?;
+        self.finish_finest(inputs, projections, &mut reconstruction, &steps)?;
         if networks.is_some() {
             reconstruction.finest_before_sweep = networks;
         }
@@ -453,36 +450,39 @@ impl Tofu {
     }
 
     /// The configured surface sweep, then the surface fit and its resweep,
-    /// of the finest level, in place, at most `passes` passes of sweeps of
-    /// `sweep_rounds` rounds (0: the sweep's own), the last once one moved
-    /// the mesh less than `settled` (median); the meshes before the first
-    /// pass's sweep and the last pass's fit are kept.
+    /// of the finest level, in place, as many passes as `steps` allow; the
+    /// meshes before the first pass's sweep and the last pass's fit are
+    /// kept.
     fn finish_finest(
         &self,
         inputs: &Tensor,
         projections: &Tensor,
         reconstruction: &mut Reconstruction,
-        passes: usize,
-        sweep_rounds: usize,
-        settled: f32,
+        steps: &SurfaceSteps,
     ) -> Result<()> {
         let Some(mut sweep) = self.surface_sweep else {
             return Ok(());
         };
-        if sweep_rounds > 0 {
-            sweep.rounds = sweep_rounds;
+        if steps.sweep_rounds > 0 {
+            sweep.rounds = steps.sweep_rounds;
         }
         let views =
             tracing::debug_span!("view_images").in_scope(|| ViewImage::all(inputs, projections))?;
         let unswept = reconstruction.levels[0].clone();
         let mut last_sweep = None;
-        for pass in 0..passes {
+        for pass in 0..steps.passes {
             let start = reconstruction.levels[0].clone();
             let relative_depths = self.relative_depths.filter(|_| pass > 0);
-            last_sweep = self.sweep_and_fit(&sweep, &views, reconstruction, relative_depths)?;
+            last_sweep = self.sweep_and_fit(
+                &sweep,
+                &views,
+                reconstruction,
+                relative_depths,
+                steps.fit_iterations,
+            )?;
             let moved = median_distance(&start, &reconstruction.levels[0])?;
             tracing::debug!(pass, moved, "surface pass");
-            if moved < settled {
+            if moved < steps.settled {
                 break;
             }
         }
@@ -506,16 +506,18 @@ impl Tofu {
         Ok(())
     }
 
-    /// One pass of the sweep, the fit and its resweep over the finest
-    /// level; the swept points and their minimum depths when a fit ran and
-    /// read them (its depth weighting, or the surface detail, needs them),
-    /// scaled to the median `relative_depths` when given.
+    /// One pass of the sweep, the fit (at most `fit_iterations`
+    /// iterations, 0: its own) and its resweep over the finest level; the
+    /// swept points and their minimum depths when a fit ran and read them
+    /// (its depth weighting, or the surface detail, needs them), scaled to
+    /// the median `relative_depths` when given.
     fn sweep_and_fit(
         &self,
         sweep: &SurfaceSweep,
         views: &[ViewImage],
         reconstruction: &mut Reconstruction,
         relative_depths: Option<f32>,
+        fit_iterations: usize,
     ) -> Result<Option<SweptSurface>> {
         let start = reconstruction.levels[0].clone();
         let swept = tracing::debug_span!("surface_sweep")
@@ -537,8 +539,15 @@ impl Tofu {
         } else {
             (Vec::new(), None)
         };
-        let fitted = tracing::debug_span!("surface_fit")
-            .in_scope(|| fit.fit(&swept_points, &depths, &self.upsampler, swept.device()))?;
+        let fitted = tracing::debug_span!("surface_fit").in_scope(|| {
+            fit.fit(
+                &swept_points,
+                &depths,
+                fit_iterations,
+                &self.upsampler,
+                swept.device(),
+            )
+        })?;
         reconstruction.finest_before_fit = Some(swept);
         reconstruction.levels[0] = match fit.resweep(sweep) {
             Some(resweep) => resweep.refine_in(views, &fitted, &self.finest_mesh)?,
@@ -621,6 +630,19 @@ impl Tofu {
             surface: None,
         })
     }
+}
+
+/// How much of the surface steps a set runs.
+struct SurfaceSteps {
+    /// Most passes of the sweep and fit.
+    passes: usize,
+    /// Rounds of each sweep; 0: the sweep's own.
+    sweep_rounds: usize,
+    /// A pass that moved the mesh less than this (median, world units) is
+    /// the last.
+    settled: f32,
+    /// Most iterations of each fit; 0: the fit's own.
+    fit_iterations: usize,
 }
 
 /// The last pass's swept finest level, with what the sweep read of it.

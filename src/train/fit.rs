@@ -147,7 +147,7 @@ pub fn select_surface_fit(
         scores.score(0, &truth, &swept);
         let depths = sweep.minimum_depths(&inputs, &projections, &swept, &finest.faces)?;
         for (f, fit) in fits.iter().enumerate() {
-            let fitted = fit.fit(&swept, &depths, tofu.upsampler(), &device)?;
+            let fitted = fit.fit(&swept, &depths, 0, tofu.upsampler(), &device)?;
             let first = 1 + f * per_fit;
             scores.score(first, &truth, &tensor_points(&fitted)?);
             let rounds = resweep.rounds(&inputs, &projections, &fitted, &finest.faces)?;

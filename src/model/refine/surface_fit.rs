@@ -154,12 +154,14 @@ impl FinestFit {
     /// The finest level after the fit, before any resweep: the prior fitted
     /// to the prior level's rows of `swept` (N₀), each weighted by its
     /// sweep minimum's depth in `depths` (N₀; read only where
-    /// [`FinestFit::weighs_depths`]), and upsampled back to the finest
+    /// [`FinestFit::weighs_depths`]), in at most `iterations` iterations
+    /// (0: [`SurfaceFit::iterations`]), and upsampled back to the finest
     /// level with `upsampler`.
     pub fn fit(
         &self,
         swept: &[Point3<f32>],
         depths: &[Option<f32>],
+        iterations: usize,
         upsampler: &Upsampler,
         device: &Device,
     ) -> Result<Tensor> {
@@ -173,7 +175,11 @@ impl FinestFit {
                 .collect(),
             None => vec![1.0; points.len()],
         };
-        let fitted = self.fit_level(&points, &vertices, &weights);
+        let iterations = match iterations {
+            0 => self.settings.iterations,
+            n => n,
+        };
+        let fitted = self.fit_level_in(&points, &vertices, &weights, iterations);
         upsampler.upsample_to_finest(
             &crate::model::points_tensor(&fitted, device)?,
             self.settings.level,
@@ -202,18 +208,30 @@ impl FinestFit {
         vertices: &[usize],
         weights: &[f32],
     ) -> Vec<Point3<f32>> {
+        self.fit_level_in(points, vertices, weights, self.settings.iterations)
+    }
+
+    /// [`FinestFit::fit_level`] in at most `iterations` iterations, the
+    /// second half trimmed.
+    fn fit_level_in(
+        &self,
+        points: &[Point3<f32>],
+        vertices: &[usize],
+        weights: &[f32],
+        iterations: usize,
+    ) -> Vec<Point3<f32>> {
         let basis = VertexBasis::of_prior(&self.prior);
         let mut state = self.start(points, vertices);
         state.place(&self.surface, points);
         let mut damping = INITIAL_DAMPING;
-        let trim_from = self.settings.iterations / 2;
+        let trim_from = iterations / 2;
         let (mut iteration, mut steps) = (0, 0);
         // Candidates tried, accepted or not (each is a closest-point search).
         let mut tries = 0;
         // The state's cost, kept from the try that accepted it while the
         // cost's form stays.
         let mut known_cost = None;
-        while iteration < self.settings.iterations {
+        while iteration < iterations {
             steps += 1;
             let trimming = iteration >= trim_from;
             if iteration == trim_from {
