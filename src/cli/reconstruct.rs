@@ -255,9 +255,9 @@ const LIVE_MAX_GAP_S: f64 = 2.0;
 
 /// Live tracking as the model tracks, with what live differs in where the
 /// command line left it open: the cut gap at least [`LIVE_MAX_GAP_S`], and
-/// no refined level where the model's surface steps can judge a set (the
-/// surface steps alone: 6.6 % of a 30 fps rig's sets against 3.8 % with one
-/// level, whose tests judged a third of the live attempts unsure;
+/// no refined level where the model's surface steps can judge a set (live,
+/// the surface steps alone reconstructed twice the sets of one refined
+/// level, whose tests judged a third of the attempts unsure;
 /// `docs/temporal.md`, "Tracking without a refined level").
 fn live_tracking(
     mut tracking: TrackingSettings,
