@@ -256,7 +256,7 @@ const LIVE_MAX_GAP_S: f64 = 2.0;
 /// Live tracking as the model tracks, with what live differs in where the
 /// command line left it open: the cut gap at least [`LIVE_MAX_GAP_S`], and
 /// no refined level where the model's surface steps can judge a set (live,
-/// the surface steps alone reconstructed twice the sets of one refined
+/// the surface steps alone reconstructed 1.7 times the sets of one refined
 /// level, whose tests judged a third of the attempts unsure;
 /// `docs/temporal.md`, "Tracking without a refined level").
 fn live_tracking(
