@@ -231,7 +231,21 @@ fn finest_steps(
             settings.iterations
         ),
         FINEST_RUNS,
-        || fit.fit(&swept_points, &depths, model.upsampler(), device),
+        || fit.fit(&swept_points, &depths, 0, model.upsampler(), device),
+    )?;
+    let tracked_iterations = tofu_rig::model::config::TrackingSettings::default().fit_iterations;
+    timed(
+        &format!("lite: surface fit of a tracked set, up to {tracked_iterations} iterations"),
+        FINEST_RUNS,
+        || {
+            fit.fit(
+                &swept_points,
+                &depths,
+                tracked_iterations,
+                model.upsampler(),
+                device,
+            )
+        },
     )?;
     if let Some(resweep) = fit.resweep(&sweep) {
         timed(
