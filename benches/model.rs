@@ -197,15 +197,16 @@ fn finest_steps(
     plain.config.surface_fit = None;
     plain.surface_prior = None;
     let model = Tofu::new(&plain, device)?;
-    let finest = model.reconstruct(&inputs, &projections)?.levels[0].clone();
+    let finest =
+        tofu_rig::model::tensor_points(&model.reconstruct(&inputs, &projections)?.levels[0])?;
     let faces = &bundle.hierarchy.levels[0].faces;
     let swept = timed(
         &format!(
-            "lite: surface sweep, {} rounds (rendered views)",
+            "lite: surface sweep, {} rounds, with its minimum depths (rendered views)",
             sweep.rounds
         ),
         FINEST_RUNS,
-        || sweep.refine(&inputs, &projections, &finest, faces),
+        || sweep.sweep(&inputs, &projections, &finest, faces),
     )?;
     let (Some(settings), Some(prior)) = (bundle.config.surface_fit, &bundle.surface_prior) else {
         println!("lite: no surface fit in the bundle");
@@ -213,16 +214,7 @@ fn finest_steps(
     };
     let fit =
         FinestFit::new(settings, prior.clone(), &bundle.hierarchy).map_err(anyhow::Error::msg)?;
-    let swept_points = tofu_rig::model::tensor_points(&swept)?;
-    let depths = if fit.weighs_depths() {
-        timed(
-            "lite: sweep minimum depths (rendered views)",
-            FINEST_RUNS,
-            || sweep.minimum_depths(&inputs, &projections, &swept_points, faces),
-        )?
-    } else {
-        Vec::new()
-    };
+    let (swept_points, depths) = (&swept.points, &swept.depths);
     let fitted = timed(
         &format!(
             "lite: surface fit, level {}, {} components, up to {} iterations",
@@ -231,7 +223,7 @@ fn finest_steps(
             settings.iterations
         ),
         FINEST_RUNS,
-        || fit.fit(&swept_points, &depths, 0, model.upsampler(), device),
+        || fit.fit(swept_points, depths, 0, model.upsampler(), device),
     )?;
     let tracked_iterations = tofu_rig::model::config::TrackingSettings::default().fit_iterations;
     timed(
@@ -239,8 +231,8 @@ fn finest_steps(
         FINEST_RUNS,
         || {
             fit.fit(
-                &swept_points,
-                &depths,
+                swept_points,
+                depths,
                 tracked_iterations,
                 model.upsampler(),
                 device,

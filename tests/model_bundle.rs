@@ -289,6 +289,7 @@ fn surface_fit_round_trips_and_needs_its_prior_level_and_sweep() -> Result<()> {
         level: 1,
         outlier_sigmas: Some(2.0),
         iterations: 20,
+        refit_iterations: 8,
         depth_weighting: Some(DepthWeighting {
             zero_at: 0.5,
             full_at: 0.8,

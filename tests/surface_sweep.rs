@@ -125,10 +125,11 @@ fn the_sweep_brings_vertices_pushed_off_the_surface_back() {
 }
 
 /// Depths read relative to each set's median (`ModelConfig::relative_depths`)
-/// leave the first pass, which starts from the networks, as it was, and
-/// change what the fit and the detail make of the passes after it.
+/// and the shorter fit of a refit (`SurfaceFit::refit_iterations`) leave
+/// the first pass, which starts from the networks, as it was, and change
+/// what the passes after it make of their sweeps.
 #[test]
-fn relative_depths_change_only_the_passes_after_the_first() {
+fn only_the_passes_after_the_first_read_relative_depths_and_refit_briefly() {
     let device = Device::Cpu;
     let RenderedSet {
         rig,
@@ -137,11 +138,13 @@ fn relative_depths_change_only_the_passes_after_the_first() {
         projections,
         ..
     } = rendered_set(5);
-    let finest = |passes: usize, relative_depths: Option<f32>| {
+    let finest = |passes: usize, relative_depths: Option<f32>, refit_iterations: usize| {
         let mut bundle = shipped.clone();
         bundle.config.surface_passes = passes;
         bundle.config.surface_settled = 0.0;
         bundle.config.relative_depths = relative_depths;
+        let fit = bundle.config.surface_fit.as_mut().expect("the shipped fit");
+        fit.refit_iterations = refit_iterations;
         let tofu = Tofu::for_rig(&bundle, &rig, &device).expect("tofu");
         let levels = tofu
             .reconstruct(&inputs, &projections)
@@ -149,19 +152,84 @@ fn relative_depths_change_only_the_passes_after_the_first() {
             .levels;
         tensor_points(&levels[0]).expect("points")
     };
+    let first = finest(1, None, 8);
     assert_eq!(
-        finest(1, None),
-        finest(1, Some(0.9)),
+        first,
+        finest(1, Some(0.9), 8),
         "one pass: the depths read as they are"
     );
-    let (absolute, relative) = (finest(2, None), finest(2, Some(0.9)));
-    let largest_move = absolute
-        .iter()
-        .zip(&relative)
-        .map(|(a, b)| (a - b).norm())
-        .fold(0.0f32, f32::max);
+    assert_eq!(
+        first,
+        finest(1, None, 2),
+        "one pass: the fit's own iterations"
+    );
+    let largest_move = |a: &[Point3<f32>], b: &[Point3<f32>]| {
+        a.iter()
+            .zip(b)
+            .map(|(a, b)| (a - b).norm())
+            .fold(0.0f32, f32::max)
+    };
+    let absolute = finest(2, None, 8);
+    let relative = finest(2, Some(0.9), 8);
+    let moved = largest_move(&absolute, &relative);
     assert!(
-        largest_move > 1e-3,
-        "the second pass weighs its depths relative to the set's median: moved {largest_move} units at most"
+        moved > 1e-3,
+        "the second pass weighs its depths relative to the set's median: moved {moved} units at most"
+    );
+    let refit_longer = finest(2, None, 0);
+    let moved = largest_move(&absolute, &refit_longer);
+    assert!(
+        moved > 1e-3,
+        "the second pass's fit stops at its refit iterations: moved {moved} units at most"
+    );
+}
+
+/// A sweep's depths are those of the profiles its last round placed the
+/// points by: two rounds' are the second round's, from where the first
+/// left the points; with no round, those of the profiles where the points
+/// stand. On the true surface most minima are deep.
+#[test]
+fn a_sweeps_depths_are_its_last_rounds() {
+    let RenderedSet {
+        bundle,
+        sample,
+        inputs,
+        projections,
+        ..
+    } = rendered_set(3);
+    let level0 = &bundle.hierarchy.levels[0];
+    let ids = level0.template_ids.as_ref().expect("template ids");
+    let truth: Vec<Point3<f32>> = ids
+        .iter()
+        .map(|&t| sample.face_vertices[t as usize])
+        .collect();
+    let shipped = bundle.config.surface_sweep.expect("the shipped sweep");
+    let sweep = |rounds: usize, from: &[Point3<f32>]| {
+        SurfaceSweep { rounds, ..shipped }
+            .sweep(&inputs, &projections, from, &level0.faces)
+            .expect("sweep")
+    };
+    let once = sweep(1, &truth);
+    let twice = sweep(2, &truth);
+    let once_more = sweep(1, &once.points);
+    assert_eq!(twice.points, once_more.points);
+    assert_eq!(twice.depths, once_more.depths);
+    let standing = sweep(0, &truth);
+    assert_eq!(standing.points, truth, "no round moves nothing");
+    assert_eq!(standing.depths, once.depths);
+    assert_ne!(once.depths, twice.depths, "each round measures its own");
+
+    let mut known: Vec<f64> = twice.depths.iter().flatten().map(|&d| d as f64).collect();
+    assert!(
+        known.len() > truth.len() / 2,
+        "{} of {} vertices seen by two views",
+        known.len(),
+        truth.len()
+    );
+    known.sort_by(f64::total_cmp);
+    let median = known[known.len() / 2];
+    assert!(
+        median > 0.3,
+        "median minimum depth {median:.2} on the true surface"
     );
 }

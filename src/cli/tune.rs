@@ -381,6 +381,10 @@ pub struct ConfigureArgs {
     /// have `--tracking-rounds`).
     #[arg(long)]
     sweep_rounds: Option<usize>,
+    /// Most iterations of the surface fit in a set's passes after its first
+    /// (0: as many as the first's).
+    #[arg(long)]
+    refit_iterations: Option<usize>,
     /// What one swept point counts for in the surface fit against its
     /// prior (1: an independent measurement with the prior's noise; the
     /// sweep's neighbouring points share their errors).
@@ -472,6 +476,13 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
     if let Some(mm) = args.surface_settled_mm {
         config.surface_settled = (mm / 1000.0 / config.metres_per_unit) as f32;
     }
+    if let Some(iterations) = args.refit_iterations {
+        let fit = config
+            .surface_fit
+            .as_mut()
+            .with_context(|| lacks("--refit-iterations", "surface fit"))?;
+        fit.refit_iterations = iterations;
+    }
     if let Some(weight) = args.surface_fit_point_weight {
         anyhow::ensure!(
             weight.is_finite() && weight > 0.0,
@@ -547,9 +558,14 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
     };
     let fit = match (&config.surface_fit, &bundle.surface_prior) {
         (Some(fit), Some(prior)) => format!(
-            " (σ {:.2} mm along the normal, a point counting {})",
+            " (σ {:.2} mm along the normal, a point counting {}, at most {} iterations, {} after the first pass)",
             mm(prior.noise_variance.sqrt()),
-            fit.point_weight
+            fit.point_weight,
+            fit.iterations,
+            match fit.refit_iterations {
+                0 => fit.iterations,
+                n => n,
+            }
         ),
         _ => String::new(),
     };

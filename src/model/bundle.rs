@@ -77,16 +77,14 @@ impl ModelBundle {
         )
     }
 
-    /// Whether the surface steps read the sweep's minimum depths: a sweep
-    /// and a fit with its prior, and the fit weighing the points by them
-    /// or a surface detail following them.
+    /// Whether the surface steps measure the sweep's minimum depths (a
+    /// set's [`SurfaceConfidence`](crate::model::tofu::SurfaceConfidence)):
+    /// a sweep, and a fit with its prior after it.
     pub fn reads_sweep_depths(&self) -> bool {
         let config = &self.config;
         config.surface_sweep.is_some()
             && self.surface_prior.is_some()
-            && config
-                .surface_fit
-                .is_some_and(|fit| fit.depth_weighting.is_some() || config.surface_detail.is_some())
+            && config.surface_fit.is_some()
     }
 
     /// Writes the bundle whole or not at all (the previous file stays until

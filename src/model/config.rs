@@ -419,6 +419,14 @@ pub struct SurfaceFit {
     /// the fitted surface afresh.
     #[serde(default = "default_iterations")]
     pub iterations: usize,
+    /// Most iterations of the fits of a set's passes after its first
+    /// (0: `iterations`): their sweeps start from a fitted surface, so the
+    /// swept points stand for a fitted face's vertices already and a long
+    /// fit only slides them along the skin (`docs/model.md`, "Fourteenth
+    /// session"). Tracked sets have
+    /// [`TrackingSettings::fit_iterations`].
+    #[serde(default = "default_refit_iterations")]
+    pub refit_iterations: usize,
     /// How much each swept point counts by how sure the sweep was of it;
     /// `None` = all alike (bundles written before it).
     #[serde(default)]
@@ -451,6 +459,18 @@ pub struct DepthWeighting {
 
 fn default_iterations() -> usize {
     8
+}
+
+fn default_refit_iterations() -> usize {
+    SurfaceFit::REFIT_ITERATIONS
+}
+
+impl SurfaceFit {
+    /// [`SurfaceFit::refit_iterations`] unless a bundle says otherwise:
+    /// within the spread of the full 30 on the outside validation
+    /// recordings, at 1.17× the sets per second (`docs/model.md`,
+    /// "Fourteenth session").
+    pub const REFIT_ITERATIONS: usize = 8;
 }
 
 fn unit_weight() -> f32 {
@@ -568,10 +588,10 @@ pub enum TrackingSettingsError {
         /// Levels the model refines.
         refinable: usize,
     },
-    /// No refined level, on a model whose surface steps read no sweep
+    /// No refined level, on a model whose surface steps measure no sweep
     /// minimum depths to judge a tracked set by.
     #[error(
-        "tracking with no refined level needs surface steps that read the sweep's minimum depths (a surface fit weighing them, or a surface detail); this model has none"
+        "tracking with no refined level needs surface steps that measure the sweep's minimum depths (a surface sweep and a surface fit); this model has none"
     )]
     NothingToJudge,
     /// A threshold that must be a positive number.
@@ -785,6 +805,19 @@ mod tests {
             0,
             "the model's fit's own"
         );
+    }
+
+    #[test]
+    fn a_fit_stored_before_refits_were_capped_caps_them() {
+        // The shipped bundle's surface fit as it stores it.
+        let older = serde_json::json!({
+            "level": 1, "outlier_sigmas": 1.0, "iterations": 30,
+            "depth_weighting": {"zero_at": 0.5, "full_at": 0.8}, "resweep_rounds": 0
+        });
+        let read: SurfaceFit = serde_json::from_value(older).unwrap();
+        assert_eq!(read.iterations, 30);
+        assert_eq!(read.refit_iterations, SurfaceFit::REFIT_ITERATIONS);
+        assert!(read.refit_iterations < read.iterations);
     }
 
     #[test]

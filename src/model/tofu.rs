@@ -19,7 +19,7 @@ use super::local::LocalStage;
 use super::preprocess::unnormalized_rgb;
 use super::refine::shape_prior::ShapePrior;
 use super::refine::surface_fit::FinestFit;
-use super::refine::surface_sweep::scale_to_median;
+use super::refine::surface_sweep::{Swept, scale_to_median};
 use super::sampler::view_disagreement;
 use super::upsample::Upsampler;
 use super::v2v::V2v;
@@ -336,6 +336,10 @@ impl Tofu {
             sweep_rounds: 0,
             settled: self.surface_settled,
             fit_iterations: 0,
+            refit_iterations: self
+                .surface_fit
+                .as_ref()
+                .map_or(0, |fit| fit.settings.refit_iterations),
         };
         self.finish_finest(inputs, projections, &mut reconstruction, &steps)?;
         if let Some(networks) = networks {
@@ -441,6 +445,7 @@ impl Tofu {
             sweep_rounds: settings.sweep_rounds,
             settled: settings.surface_settled.unwrap_or(self.surface_settled),
             fit_iterations: settings.fit_iterations,
+            refit_iterations: settings.fit_iterations,
         };
         self.finish_finest(inputs, projections, &mut reconstruction, &steps)?;
         if networks.is_some() {
@@ -478,7 +483,10 @@ impl Tofu {
                 &views,
                 reconstruction,
                 relative_depths,
-                steps.fit_iterations,
+                match pass {
+                    0 => steps.fit_iterations,
+                    _ => steps.refit_iterations,
+                },
             )?;
             let moved = median_distance(&start, &reconstruction.levels[0])?;
             tracing::debug!(pass, moved, "surface pass");
@@ -508,9 +516,8 @@ impl Tofu {
 
     /// One pass of the sweep, the fit (at most `fit_iterations`
     /// iterations, 0: its own) and its resweep over the finest level; the
-    /// swept points and their minimum depths when a fit ran and read them
-    /// (its depth weighting, or the surface detail, needs them), scaled to
-    /// the median `relative_depths` when given.
+    /// swept points and their minimum depths ([`Swept::depths`]) when a fit
+    /// ran, scaled to the median `relative_depths` when given.
     fn sweep_and_fit(
         &self,
         sweep: &SurfaceSweep,
@@ -519,26 +526,21 @@ impl Tofu {
         relative_depths: Option<f32>,
         fit_iterations: usize,
     ) -> Result<Option<SweptSurface>> {
-        let start = reconstruction.levels[0].clone();
-        let swept = tracing::debug_span!("surface_sweep")
-            .in_scope(|| sweep.refine_in(views, &start, &self.finest_mesh))?;
+        let start = super::tensor_points(&reconstruction.levels[0])?;
+        let Swept {
+            points: swept_points,
+            mut depths,
+        } = tracing::debug_span!("surface_sweep")
+            .in_scope(|| sweep.sweep_in(views, start, &self.finest_mesh));
+        let swept = super::points_tensor(&swept_points, reconstruction.levels[0].device())?;
         let Some(fit) = &self.surface_fit else {
             reconstruction.levels[0] = swept;
             return Ok(None);
         };
-        let swept_points = super::tensor_points(&swept)?;
-        let (depths, median_depth) = if fit.weighs_depths() || self.surface_detail.is_some() {
-            let _span = tracing::debug_span!("minimum_depths").entered();
-            let mut depths = sweep.minimum_depths_in(views, &swept_points, &self.finest_mesh);
-            let median_depth =
-                super::median(&mut depths.iter().flatten().copied().collect::<Vec<_>>());
-            if let Some(median) = relative_depths {
-                scale_to_median(&mut depths, median);
-            }
-            (depths, median_depth)
-        } else {
-            (Vec::new(), None)
-        };
+        let median_depth = super::median(&mut depths.iter().flatten().copied().collect::<Vec<_>>());
+        if let Some(median) = relative_depths {
+            scale_to_median(&mut depths, median);
+        }
         let fitted = tracing::debug_span!("surface_fit").in_scope(|| {
             fit.fit(
                 &swept_points,
@@ -641,8 +643,10 @@ struct SurfaceSteps {
     /// A pass that moved the mesh less than this (median, world units) is
     /// the last.
     settled: f32,
-    /// Most iterations of each fit; 0: the fit's own.
+    /// Most iterations of the first pass's fit; 0: the fit's own.
     fit_iterations: usize,
+    /// Most iterations of each later pass's fit; 0: the fit's own.
+    refit_iterations: usize,
 }
 
 /// The last pass's swept finest level, with what the sweep read of it.

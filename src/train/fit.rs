@@ -20,6 +20,7 @@ use crate::model::bundle::ModelBundle;
 use crate::model::config::{DepthWeighting, SurfaceFit, SurfaceSweep};
 use crate::model::refine::shape_prior::ShapePrior;
 use crate::model::refine::surface_fit::FinestFit;
+use crate::model::refine::surface_sweep::Swept;
 use crate::model::tensor_points;
 use crate::model::tofu::Tofu;
 use crate::report::RunInfo;
@@ -116,6 +117,8 @@ pub fn select_surface_fit(
     let full = ShapePrior::from_shapes(&shapes, max_components, 1.0);
     let fits = candidates(settings, &full, hierarchy)?;
     let mut plain = bundle.clone();
+    // The networks alone: each trial sweeps their mesh once, then fits.
+    plain.config.surface_sweep = None;
     plain.config.surface_fit = None;
     plain.surface_prior = None;
     let tofu = Tofu::for_rig(&plain, rig, &device)?;
@@ -139,13 +142,16 @@ pub fn select_surface_fit(
             projections,
         } = set?;
         let reconstruction = tofu.reconstruct(&inputs, &projections)?;
-        let swept = tensor_points(&reconstruction.levels[0])?;
+        let networks = tensor_points(&reconstruction.levels[0])?;
+        let Swept {
+            points: swept,
+            depths,
+        } = sweep.sweep(&inputs, &projections, &networks, &finest.faces)?;
         let truth: Vec<Point3<f32>> = finest_ids
             .iter()
             .map(|&i| sample.face_vertices[i as usize])
             .collect();
         scores.score(0, &truth, &swept);
-        let depths = sweep.minimum_depths(&inputs, &projections, &swept, &finest.faces)?;
         for (f, fit) in fits.iter().enumerate() {
             let fitted = fit.fit(&swept, &depths, 0, tofu.upsampler(), &device)?;
             let first = 1 + f * per_fit;
@@ -223,6 +229,7 @@ fn candidates(
                             level: settings.level,
                             outlier_sigmas,
                             iterations,
+                            refit_iterations: SurfaceFit::REFIT_ITERATIONS,
                             depth_weighting,
                             resweep_rounds: 0,
                             point_weight: 1.0,

@@ -661,6 +661,7 @@ mod tests {
                 level: 1,
                 outlier_sigmas,
                 iterations: 30,
+                refit_iterations: 0,
                 depth_weighting: None,
                 resweep_rounds: 0,
                 point_weight: 1.0,
@@ -777,6 +778,7 @@ mod tests {
             level: 1,
             outlier_sigmas: None,
             iterations: 1,
+            refit_iterations: 0,
             depth_weighting: Some(DepthWeighting {
                 zero_at: 0.8,
                 full_at: 0.5,

@@ -70,11 +70,41 @@ impl SurfaceSweep {
         points: &Tensor,
         mesh: &Connectivity,
     ) -> Result<Tensor> {
-        let start = crate::model::tensor_points(points)?;
-        match self.rounds_in(views, start, mesh).last() {
-            Some(moved) => crate::model::points_tensor(&moved, points.device()),
-            None => Ok(points.clone()),
+        let swept = self.sweep_in(views, crate::model::tensor_points(points)?, mesh);
+        crate::model::points_tensor(&swept.points, points.device())
+    }
+
+    /// [`SurfaceSweep::refine`] with how sure the sweep is of each vertex
+    /// ([`Swept::depths`]).
+    pub fn sweep(
+        &self,
+        inputs: &Tensor,
+        projections: &Tensor,
+        points: &[Point3<f32>],
+        faces: &[[u32; 3]],
+    ) -> Result<Swept> {
+        let mesh = Connectivity::new(points.len(), faces);
+        let views = ViewImage::all(inputs, projections)?;
+        Ok(self.sweep_in(&views, points.to_vec(), &mesh))
+    }
+
+    /// [`SurfaceSweep::sweep`] from `start` in views already read, on the
+    /// finest level's `mesh`.
+    pub fn sweep_in(
+        &self,
+        views: &[ViewImage],
+        start: Vec<Point3<f32>>,
+        mesh: &Connectivity,
+    ) -> Swept {
+        let mut points = start;
+        let mut depths = None;
+        for _ in 0..self.rounds {
+            let (moved, round_depths) = self.round(views, &points, mesh);
+            points = moved;
+            depths = Some(round_depths);
         }
+        let depths = depths.unwrap_or_else(|| self.round(views, &points, mesh).1);
+        Swept { points, depths }
     }
 
     /// [`SurfaceSweep::refine`] one round at a time: `rounds()` yields the
@@ -87,79 +117,36 @@ impl SurfaceSweep {
         faces: &[[u32; 3]],
     ) -> Result<impl Iterator<Item = Vec<Point3<f32>>> + 'a> {
         let views = ViewImage::all(inputs, projections)?;
-        let start = crate::model::tensor_points(points)?;
-        let mesh = Connectivity::new(start.len(), faces);
-        Ok(self.rounds_in(views, start, mesh))
-    }
-
-    /// The rounds from `start` in `views` on `mesh` (each owned or
-    /// borrowed).
-    fn rounds_in<'a, V, M>(
-        &'a self,
-        views: V,
-        start: Vec<Point3<f32>>,
-        mesh: M,
-    ) -> impl Iterator<Item = Vec<Point3<f32>>> + 'a
-    where
-        V: std::borrow::Borrow<[ViewImage]> + 'a,
-        M: std::borrow::Borrow<Connectivity> + 'a,
-    {
-        let mut current = start;
-        (0..self.rounds).map(move |_| {
-            current = self.round(views.borrow(), &current, mesh.borrow());
+        let mut current = crate::model::tensor_points(points)?;
+        let mesh = Connectivity::new(current.len(), faces);
+        Ok((0..self.rounds).map(move |_| {
+            current = self.round(&views, &current, &mesh).0;
             current.clone()
-        })
+        }))
     }
 
-    /// One sweep over every vertex, the offsets smoothed and applied.
+    /// One sweep over every vertex, the offsets smoothed and applied, with
+    /// the [`minimum_depth`] of each vertex's pooled profile (`None` where
+    /// fewer than two views see it).
     fn round(
         &self,
         views: &[ViewImage],
         points: &[Point3<f32>],
         mesh: &Connectivity,
-    ) -> Vec<Point3<f32>> {
+    ) -> (Vec<Point3<f32>>, Vec<Option<f32>>) {
         let normals = vertex_normals(points, mesh.faces());
-        let offsets: Vec<f32> = self
-            .pooled_costs(views, points, &normals, mesh.neighbours())
-            .iter()
-            .map(|c| c.as_ref().map_or(0.0, |c| self.minimum(c)))
-            .collect();
-        points
+        let costs = self.pooled_costs(views, points, &normals, mesh.neighbours());
+        let moved = points
             .iter()
             .zip(&normals)
-            .zip(&offsets)
-            .map(|((p, n), d)| p + n * *d)
-            .collect()
-    }
-
-    /// Per vertex of `points` (finest level, mesh `faces`), how sure the
-    /// sweep is of it: the [`minimum_depth`] of its pooled cost profile
-    /// along its normal (`None` where fewer than two views see it). Wrong
-    /// surfaces the sweep settles on are mostly shallow minima.
-    pub fn minimum_depths(
-        &self,
-        inputs: &Tensor,
-        projections: &Tensor,
-        points: &[Point3<f32>],
-        faces: &[[u32; 3]],
-    ) -> Result<Vec<Option<f32>>> {
-        let mesh = Connectivity::new(points.len(), faces);
-        Ok(self.minimum_depths_in(&ViewImage::all(inputs, projections)?, points, &mesh))
-    }
-
-    /// [`SurfaceSweep::minimum_depths`] in views already read, on the
-    /// finest level's `mesh`.
-    pub fn minimum_depths_in(
-        &self,
-        views: &[ViewImage],
-        points: &[Point3<f32>],
-        mesh: &Connectivity,
-    ) -> Vec<Option<f32>> {
-        let normals = vertex_normals(points, mesh.faces());
-        self.pooled_costs(views, points, &normals, mesh.neighbours())
+            .zip(&costs)
+            .map(|((p, n), c)| p + n * c.as_ref().map_or(0.0, |c| self.minimum(c)))
+            .collect();
+        let depths = costs
             .iter()
             .map(|c| c.as_deref().map(minimum_depth))
-            .collect()
+            .collect();
+        (moved, depths)
     }
 
     /// Every vertex's cost profile along its normal, pooled.
@@ -252,6 +239,18 @@ impl SurfaceSweep {
             .unwrap_or(costs.len() / 2);
         self.offsets()[best] + step * parabola_vertex(costs, best)
     }
+}
+
+/// A finest level after a sweep, with how sure the sweep was of it.
+#[derive(Debug, Clone)]
+pub struct Swept {
+    /// The swept points.
+    pub points: Vec<Point3<f32>>,
+    /// Per point, the [`minimum_depth`] of the pooled cost profile whose
+    /// minimum placed it in the last round (`None` where fewer than two
+    /// views saw it): wrong surfaces the sweep settles on are mostly
+    /// shallow minima. With no round, of the profile where it stands.
+    pub depths: Vec<Option<f32>>,
 }
 
 /// Cost profiles summed `passes` times over each vertex and its neighbours
