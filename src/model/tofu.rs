@@ -7,7 +7,6 @@
 
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use nalgebra::Point3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -497,13 +496,13 @@ impl Tofu {
         reconstruction.surface = last_sweep.as_ref().map(|swept| SurfaceConfidence {
             median_depth: swept.median_depth,
         });
-        if let (Some(detail), Some(swept)) = (&self.surface_detail, last_sweep) {
+        if let (Some(detail), Some(last)) = (&self.surface_detail, last_sweep) {
             let fitted = reconstruction.levels[0].clone();
             let _span = tracing::debug_span!("surface_detail").entered();
             let moved = detail.follow(
                 &super::tensor_points(&fitted)?,
-                &swept.points,
-                &swept.depths,
+                &last.swept.points,
+                &last.swept.depths,
                 &self.finest_mesh,
                 &self.finest_surface,
             );
@@ -527,37 +526,34 @@ impl Tofu {
         fit_iterations: usize,
     ) -> Result<Option<SweptSurface>> {
         let start = super::tensor_points(&reconstruction.levels[0])?;
-        let Swept {
-            points: swept_points,
-            mut depths,
-        } = tracing::debug_span!("surface_sweep")
+        let mut swept = tracing::debug_span!("surface_sweep")
             .in_scope(|| sweep.sweep_in(views, start, &self.finest_mesh));
-        let swept = super::points_tensor(&swept_points, reconstruction.levels[0].device())?;
+        let swept_tensor = super::points_tensor(&swept.points, reconstruction.levels[0].device())?;
         let Some(fit) = &self.surface_fit else {
-            reconstruction.levels[0] = swept;
+            reconstruction.levels[0] = swept_tensor;
             return Ok(None);
         };
-        let median_depth = super::median(&mut depths.iter().flatten().copied().collect::<Vec<_>>());
+        let mut known: Vec<f32> = swept.depths.iter().flatten().copied().collect();
+        let median_depth = super::median(&mut known);
         if let Some(median) = relative_depths {
-            scale_to_median(&mut depths, median);
+            scale_to_median(&mut swept.depths, median);
         }
         let fitted = tracing::debug_span!("surface_fit").in_scope(|| {
             fit.fit(
-                &swept_points,
-                &depths,
+                &swept.points,
+                &swept.depths,
                 fit_iterations,
                 &self.upsampler,
-                swept.device(),
+                swept_tensor.device(),
             )
         })?;
-        reconstruction.finest_before_fit = Some(swept);
+        reconstruction.finest_before_fit = Some(swept_tensor);
         reconstruction.levels[0] = match fit.resweep(sweep) {
             Some(resweep) => resweep.refine_in(views, &fitted, &self.finest_mesh)?,
             None => fitted,
         };
         Ok(median_depth.map(|median_depth| SweptSurface {
-            points: swept_points,
-            depths,
+            swept,
             median_depth,
         }))
     }
@@ -651,9 +647,9 @@ struct SurfaceSteps {
 
 /// The last pass's swept finest level, with what the sweep read of it.
 struct SweptSurface {
-    points: Vec<Point3<f32>>,
-    /// Each point's minimum depth, as the fit and the detail weigh it.
-    depths: Vec<Option<f32>>,
+    /// Its depths as the fit and the detail weigh them (scaled where the
+    /// pass reads them relative to their median).
+    swept: Swept,
     /// The median of the depths as the sweep measured them (unscaled).
     median_depth: f32,
 }
