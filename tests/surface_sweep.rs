@@ -58,23 +58,32 @@ fn rendered_set(seed: u64) -> RenderedSet {
     }
 }
 
+impl RenderedSet {
+    /// The true finest-level vertices of the set.
+    fn finest_truth(&self) -> Vec<Point3<f32>> {
+        let ids = self.bundle.hierarchy.levels[0]
+            .template_ids
+            .as_ref()
+            .expect("template ids");
+        ids.iter()
+            .map(|&t| self.sample.face_vertices[t as usize])
+            .collect()
+    }
+}
+
 #[test]
 fn the_sweep_brings_vertices_pushed_off_the_surface_back() {
     let device = Device::Cpu;
+    let set = rendered_set(3);
+    let truth = set.finest_truth();
     let RenderedSet {
         bundle,
-        sample,
         inputs,
         projections,
         ..
-    } = rendered_set(3);
+    } = set;
     let config = &bundle.config;
     let level0 = &bundle.hierarchy.levels[0];
-    let ids = level0.template_ids.as_ref().expect("template ids");
-    let truth: Vec<Point3<f32>> = ids
-        .iter()
-        .map(|&t| sample.face_vertices[t as usize])
-        .collect();
     let mm = config.metres_per_unit as f32 * 1000.0;
     let normals = vertex_normals(&truth, &level0.faces);
     let pushed: Vec<f32> = truth
@@ -190,23 +199,13 @@ fn only_the_passes_after_the_first_read_relative_depths_and_refit_briefly() {
 /// stand. On the true surface most minima are deep.
 #[test]
 fn a_sweeps_depths_are_its_last_rounds() {
-    let RenderedSet {
-        bundle,
-        sample,
-        inputs,
-        projections,
-        ..
-    } = rendered_set(3);
-    let level0 = &bundle.hierarchy.levels[0];
-    let ids = level0.template_ids.as_ref().expect("template ids");
-    let truth: Vec<Point3<f32>> = ids
-        .iter()
-        .map(|&t| sample.face_vertices[t as usize])
-        .collect();
-    let shipped = bundle.config.surface_sweep.expect("the shipped sweep");
+    let set = rendered_set(3);
+    let truth = set.finest_truth();
+    let faces = &set.bundle.hierarchy.levels[0].faces;
+    let shipped = set.bundle.config.surface_sweep.expect("the shipped sweep");
     let sweep = |rounds: usize, from: &[Point3<f32>]| {
         SurfaceSweep { rounds, ..shipped }
-            .sweep(&inputs, &projections, from, &level0.faces)
+            .sweep(&set.inputs, &set.projections, from, faces)
             .expect("sweep")
     };
     let once = sweep(1, &truth);
