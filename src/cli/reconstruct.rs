@@ -772,7 +772,7 @@ mod tests {
         let live = live_tracking(told.settings(&bundle).unwrap().unwrap(), &told, &bundle);
         assert_eq!((live.refined_levels, live.max_gap_s), (1, 0.1));
 
-        // Surface steps that read no depths cannot judge a set alone.
+        // Surface steps that measure no depths cannot judge a set alone.
         let bare = shipped().without_surface_refinement();
         let live = live_tracking(open.settings(&bare).unwrap().unwrap(), &open, &bare);
         assert_eq!(live.refined_levels, own.refined_levels);

@@ -562,10 +562,7 @@ pub fn configure(args: ConfigureArgs) -> anyhow::Result<()> {
             mm(prior.noise_variance.sqrt()),
             fit.point_weight,
             fit.iterations,
-            match fit.refit_iterations {
-                0 => fit.iterations,
-                n => n,
-            }
+            fit.iterations_capped_at(fit.refit_iterations)
         ),
         _ => String::new(),
     };

@@ -471,6 +471,15 @@ impl SurfaceFit {
     /// recordings, at 1.17× the sets per second (`docs/model.md`,
     /// "Fourteenth session").
     pub const REFIT_ITERATIONS: usize = 8;
+
+    /// The iterations a fit capped at `cap` runs (0: no cap, its own
+    /// [`SurfaceFit::iterations`]).
+    pub fn iterations_capped_at(&self, cap: usize) -> usize {
+        match cap {
+            0 => self.iterations,
+            cap => cap,
+        }
+    }
 }
 
 fn unit_weight() -> f32 {

@@ -175,11 +175,8 @@ impl FinestFit {
                 .collect(),
             None => vec![1.0; points.len()],
         };
-        let iterations = match iterations {
-            0 => self.settings.iterations,
-            n => n,
-        };
-        let fitted = self.fit_level_in(&points, &vertices, &weights, iterations);
+        let iterations = self.settings.iterations_capped_at(iterations);
+        let fitted = self.fit_level(&points, &vertices, &weights, iterations);
         upsampler.upsample_to_finest(
             &crate::model::points_tensor(&fitted, device)?,
             self.settings.level,
@@ -201,19 +198,9 @@ impl FinestFit {
     /// origin) and the coefficients from [`FinestFit::start`]: the
     /// matches move with the mesh, so a plain Gauss–Newton step can
     /// overshoot along the directions the surface hardly fixes; a step is
-    /// taken only where it lowers the cost.
+    /// taken only where it lowers the cost; at most `iterations`
+    /// iterations, the second half trimmed.
     pub fn fit_level(
-        &self,
-        points: &[Point3<f32>],
-        vertices: &[usize],
-        weights: &[f32],
-    ) -> Vec<Point3<f32>> {
-        self.fit_level_in(points, vertices, weights, self.settings.iterations)
-    }
-
-    /// [`FinestFit::fit_level`] in at most `iterations` iterations, the
-    /// second half trimmed.
-    fn fit_level_in(
         &self,
         points: &[Point3<f32>],
         vertices: &[usize],
@@ -626,6 +613,7 @@ mod tests {
     use nalgebra::{Isometry3, Translation3, Vector3};
 
     const SIDE: usize = 7;
+    const BOWL_ITERATIONS: usize = 30;
 
     /// A 7 × 7 patch of the paraboloid z = a·(x² + y²) at (x, y).
     fn bowl_point(a: f32, x: f32, y: f32) -> Point3<f32> {
@@ -660,7 +648,7 @@ mod tests {
             settings: SurfaceFit {
                 level: 1,
                 outlier_sigmas,
-                iterations: 30,
+                iterations: BOWL_ITERATIONS,
                 refit_iterations: 0,
                 depth_weighting: None,
                 resweep_rounds: 0,
@@ -727,7 +715,12 @@ mod tests {
             .collect();
         let by_vertex = worst(&fit.prior.fit(&all_slid), &truth);
         let by_surface = worst(
-            &fit.fit_level(&observed, &starts, &vec![1.0; starts.len()]),
+            &fit.fit_level(
+                &observed,
+                &starts,
+                &vec![1.0; starts.len()],
+                BOWL_ITERATIONS,
+            ),
             &truth,
         );
         assert!(
@@ -744,11 +737,11 @@ mod tests {
         let weighted = |point_weight: f32| {
             let mut fit = bowl_fit(None);
             fit.settings.point_weight = point_weight;
-            fit.fit_level(&observed, &starts, &alike)
+            fit.fit_level(&observed, &starts, &alike, BOWL_ITERATIONS)
         };
         let mut noisier = bowl_fit(None);
         noisier.prior.noise_variance *= 2.0;
-        let noisier = noisier.fit_level(&observed, &starts, &alike);
+        let noisier = noisier.fit_level(&observed, &starts, &alike, BOWL_ITERATIONS);
         let half = weighted(0.5);
         assert!(worst(&half, &noisier) < 1e-4, "{}", worst(&half, &noisier));
         // Nearly weightless points leave the prior's shape, posed on them.
@@ -804,17 +797,17 @@ mod tests {
         }
         let alike = vec![1.0; starts.len()];
         let plain = worst(
-            &bowl_fit(None).fit_level(&observed, &starts, &alike),
+            &bowl_fit(None).fit_level(&observed, &starts, &alike, BOWL_ITERATIONS),
             &truth,
         );
         let trimmed = worst(
-            &bowl_fit(Some(2.0)).fit_level(&observed, &starts, &alike),
+            &bowl_fit(Some(2.0)).fit_level(&observed, &starts, &alike, BOWL_ITERATIONS),
             &truth,
         );
         let mut unsure = alike.clone();
         unsure[14..17].fill(0.0);
         let weighed = worst(
-            &bowl_fit(None).fit_level(&observed, &starts, &unsure),
+            &bowl_fit(None).fit_level(&observed, &starts, &unsure, BOWL_ITERATIONS),
             &truth,
         );
         assert!(plain > 0.1, "least squares follows the patch: {plain}");
