@@ -4,15 +4,14 @@
 use std::path::PathBuf;
 
 use clap::Args;
+use tofu_rig::model::bundle::ModelBundle;
+use tofu_rig::model::config::TrackingSettings;
 use tofu_rig::pipeline::accounting::{FailedSet, LeftOutViews, SkippedEntry, StageLatencies};
 use tofu_rig::recording::{ChunkCompression, ImageFormat};
 use tofu_rig::rig::Rig;
 use tofu_rig::sync::SyncReport;
 use tofu_rig::tracking::TrackingCounts;
 use tofu_rig::transport::contract::ReceiveCounts;
-
-use tofu_rig::model::bundle::ModelBundle;
-use tofu_rig::model::config::TrackingSettings;
 
 use super::args::{
     ReconstructionArgs, RecordingArgs, SinkArgs, StopArgs, SummaryArgs, TrackingArgs,
